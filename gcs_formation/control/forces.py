@@ -1,0 +1,327 @@
+"""The artificial-potential-field forces (ERRATA.md §4), vectorised over vehicles.
+
+All forces are accelerations in m/s^2, ENU, evaluated at positions in metres. Every function
+takes arrays whose last axis is 3 and broadcasts over the leading axes, so the same code serves
+the leader reference (shape (3,)) and the followers (shape (n, 3)). Where a force has a
+potential, the matching ``*_potential`` function returns U (m^2/s^2) so tests can check
+F = −∇U by finite differences.
+
+Degenerate geometry is made finite on purpose (documented in docs/control.md):
+- a vehicle exactly at the target / its slot gets zero attraction;
+- inside an obstacle, or closer than ``OBSTACLE_MIN_DISTANCE_M`` to its surface, the repulsion
+  has the magnitude it has at that distance and points from the obstacle's centre outwards
+  (straight up if the vehicle is exactly at the centre);
+- two vehicles closer than ``VEHICLE_MIN_DISTANCE_M`` get the repulsion of that distance, and
+  two exactly coincident vehicles get none (there is no direction to push them apart).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .gains import ControlInputError, check_rows
+
+__all__ = [
+    "OBSTACLE_MIN_DISTANCE_M",
+    "VEHICLE_MIN_DISTANCE_M",
+    "Obstacles",
+    "damping",
+    "formation_attraction",
+    "formation_potential",
+    "obstacle_potential",
+    "obstacle_repulsion",
+    "target_attraction",
+    "target_potential",
+    "vehicle_repulsion",
+    "vehicle_repulsion_magnitude",
+    "vehicle_repulsion_potential",
+]
+
+#: Below this surface distance (m), and inside an obstacle, the repulsion stops growing.
+OBSTACLE_MIN_DISTANCE_M = 0.01
+#: Below this centre distance (m) the inter-vehicle repulsion stops growing.
+VEHICLE_MIN_DISTANCE_M = 1e-3
+#: A pair or obstacle closer than this (m, centre to centre) has no defined direction.
+_COINCIDENT_M = 1e-12
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Obstacles:
+    """Static spherical obstacles: ``centers_m`` (m, 3) ENU, ``radii_m`` (m,) >= 0.
+
+    Distances are measured to the surface (|x − c| − r); the paper's point obstacles have
+    radius 0.
+    """
+
+    centers_m: np.ndarray
+    radii_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        centers = check_rows("obstacles.centers_m", self.centers_m)
+        radii = check_rows("obstacles.radii_m", self.radii_m, n=centers.shape[0], width=None)
+        if (radii < 0).any():
+            raise ControlInputError(
+                f"obstacles.radii_m: expected >= 0, got {radii[radii < 0][0]} "
+                f"in row {int(np.argmax(radii < 0))}")
+        centers = centers.copy()
+        radii = radii.copy()
+        centers.flags.writeable = False
+        radii.flags.writeable = False
+        object.__setattr__(self, "centers_m", centers)
+        object.__setattr__(self, "radii_m", radii)
+
+    @classmethod
+    def none(cls) -> Obstacles:
+        """No obstacles."""
+        return cls(centers_m=np.zeros((0, 3)), radii_m=np.zeros(0))
+
+    def __len__(self) -> int:
+        return int(self.centers_m.shape[0])
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
+
+
+# --- target attraction (leader reference) -------------------------------------------------
+
+def target_attraction(x: np.ndarray, target: np.ndarray, *, alpha1: float, d_tmin: float,
+                      r_goal: float | None = None) -> np.ndarray:
+    """F_t on the leader reference at ``x`` (…, 3) toward ``target`` (3,), m/s^2.
+
+    Far branch (d >= d_tmin): alpha1·d·n = alpha1 (target − x). Near branch: alpha1·d_tmin·n
+    (the paper's constant-magnitude branch, with the gain the print omits); with ``r_goal``
+    (improved) it is multiplied by min(1, d/r_goal) so the force vanishes at the target.
+    """
+    diff = np.asarray(target, dtype=np.float64) - np.asarray(x, dtype=np.float64)
+    d = _norm(diff)
+    safe_d = np.where(d > 0, d, 1.0)
+    near = alpha1 * d_tmin / safe_d
+    if r_goal is not None:
+        near = near * np.minimum(1.0, d / r_goal)
+    scale = np.where(d >= d_tmin, alpha1, np.where(d > 0, near, 0.0))
+    return diff * scale[..., None]
+
+
+def target_potential(x: np.ndarray, target: np.ndarray, *, alpha1: float, d_tmin: float,
+                     r_goal: float | None = None) -> np.ndarray:
+    """U_t whose −∇ is ``target_attraction`` (constants chosen so U is continuous)."""
+    d = _norm(np.asarray(target, dtype=np.float64) - np.asarray(x, dtype=np.float64))
+    def near_u(dist: np.ndarray | float) -> np.ndarray:
+        dist = np.asarray(dist, dtype=np.float64)
+        if r_goal is None:
+            return alpha1 * d_tmin * dist
+        inner = alpha1 * d_tmin * dist * dist / (2.0 * r_goal)
+        return np.where(dist < r_goal, inner, alpha1 * d_tmin * (dist - r_goal / 2.0))
+
+    near = near_u(d)
+    at_switch = near_u(d_tmin)
+    far = 0.5 * alpha1 * d * d - 0.5 * alpha1 * d_tmin * d_tmin + at_switch
+    return np.where(d >= d_tmin, far, near)
+
+
+# --- formation-point attraction (followers) -----------------------------------------------
+
+def formation_attraction(x: np.ndarray, slots: np.ndarray, *, alpha2: float,
+                         d_bmin: float) -> np.ndarray:
+    """F_b = alpha2·d·n toward each vehicle's slot x_b = x_d + δ_i if d >= d_bmin, else 0.
+
+    ``x``, ``slots``: (n, 3) m. Returns (n, 3) m/s^2.
+    """
+    diff = np.asarray(slots, dtype=np.float64) - np.asarray(x, dtype=np.float64)
+    d = _norm(diff)
+    return diff * np.where(d >= d_bmin, alpha2, 0.0)[..., None]
+
+
+def formation_potential(x: np.ndarray, slots: np.ndarray, *, alpha2: float,
+                        d_bmin: float) -> np.ndarray:
+    """U_b = ½·alpha2·d² outside the dead zone d < d_bmin, 0 inside (as printed)."""
+    d = _norm(np.asarray(slots, dtype=np.float64) - np.asarray(x, dtype=np.float64))
+    return np.where(d >= d_bmin, 0.5 * alpha2 * d * d, 0.0)
+
+
+# --- obstacle repulsion -------------------------------------------------------------------
+
+def _obstacle_geometry(x: np.ndarray, obstacles: Obstacles) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vectors away from each obstacle (…, m, 3) and surface distances (…, m)."""
+    diff = np.asarray(x, dtype=np.float64)[..., None, :] - obstacles.centers_m
+    dc = _norm(diff)
+    coincident = dc <= _COINCIDENT_M
+    n = np.where(coincident[..., None], _UP, diff / np.where(coincident, 1.0, dc)[..., None])
+    return n, dc - obstacles.radii_m
+
+
+def obstacle_repulsion(x: np.ndarray, obstacles: Obstacles, *, alpha4: float, d_o: float,
+                       gradient: bool = True) -> np.ndarray:
+    """F_o on each position ``x`` (…, 3) summed over obstacles, m/s^2, pointing away.
+
+    With ``gradient`` (improved, Khatib): alpha4 (1/d − 1/d_o) n / d² for d < d_o. Without
+    (paper): the printed alpha4 (d − d_o) n_io / d², read with n_io from the vehicle to the
+    obstacle as its subscript says, i.e. alpha4 (d_o − d) n / d² away from the obstacle (the
+    printed text's "from the obstacle to the vehicle" would make it attract). d is the distance
+    to the surface, floored at OBSTACLE_MIN_DISTANCE_M (inside the obstacle too).
+    """
+    if len(obstacles) == 0:
+        return np.zeros(np.shape(x), dtype=np.float64)
+    n, d = _obstacle_geometry(x, obstacles)
+    dd = np.maximum(d, OBSTACLE_MIN_DISTANCE_M)
+    if gradient:
+        mag = alpha4 * (1.0 / dd - 1.0 / d_o) / (dd * dd)
+    else:
+        mag = alpha4 * (d_o - dd) / (dd * dd)
+    mag = np.where(d < d_o, mag, 0.0)
+    return np.einsum("...m,...mi->...i", mag, n)
+
+
+def obstacle_potential(x: np.ndarray, obstacles: Obstacles, *, alpha4: float,
+                       d_o: float) -> np.ndarray:
+    """Khatib's U_o = ½·alpha4 (1/d − 1/d_o)² for d <= d_o, summed over obstacles.
+
+    Valid (−∇U_o = obstacle_repulsion(gradient=True)) outside the OBSTACLE_MIN_DISTANCE_M floor.
+    """
+    if len(obstacles) == 0:
+        return np.zeros(np.shape(x)[:-1], dtype=np.float64)
+    _, d = _obstacle_geometry(x, obstacles)
+    dd = np.maximum(d, OBSTACLE_MIN_DISTANCE_M)
+    u = np.where(d <= d_o, 0.5 * alpha4 * (1.0 / dd - 1.0 / d_o) ** 2, 0.0)
+    return u.sum(axis=-1)
+
+
+# --- inter-vehicle repulsion --------------------------------------------------------------
+
+def vehicle_repulsion_magnitude(d: np.ndarray, *, alpha3: float, d_safe: float,
+                                corrected: bool = True) -> np.ndarray:
+    """Signed magnitude of the pair force along n_ij (from j to i) at centre distance ``d``.
+
+    Corrected: alpha3 (e^ds − e^d)/(e^d − 1) >= 0 for d < d_safe (zero at d_safe, ~alpha3·
+    (e^ds − 1)/d near contact). Printed: alpha3 e^d/(e^d − e^ds), negative (attractive) inside
+    d_safe and singular at d_safe; kept only to reproduce the paper, with the denominator held
+    at least 1e-9 away from zero so it stays finite. Zero for d >= d_safe.
+    """
+    d = np.asarray(d, dtype=np.float64)
+    dd = np.maximum(d, VEHICLE_MIN_DISTANCE_M)
+    if corrected:
+        mag = alpha3 * (np.exp(d_safe) - np.exp(dd)) / np.expm1(dd)
+    else:
+        den = np.exp(dd) - np.exp(d_safe)
+        den = np.where(np.abs(den) < 1e-9, -1e-9, den)
+        mag = alpha3 * np.exp(dd) / den
+    return np.where(d < d_safe, mag, 0.0)
+
+
+def _pair_potential(d: np.ndarray, alpha3: float, d_safe: float) -> np.ndarray:
+    # Antiderivative of the corrected force: G(s) = (e^ds − 1) ln(1 − e^−s) − s, U = G(ds) − G(d).
+    def g(s: np.ndarray | float) -> np.ndarray:
+        return np.expm1(d_safe) * np.log(-np.expm1(-np.asarray(s, dtype=np.float64))) - s
+
+    dd = np.maximum(d, VEHICLE_MIN_DISTANCE_M)
+    return np.where(d < d_safe, alpha3 * (g(d_safe) - g(dd)), 0.0)
+
+
+def vehicle_repulsion_potential(x: np.ndarray, *, alpha3: float, d_safe: float) -> float:
+    """Total pair potential Σ_{i<j} U(d_ij) of the corrected repulsion for positions (n, 3)."""
+    x = np.asarray(x, dtype=np.float64)
+    diff = x[:, None, :] - x[None, :, :]
+    d = _norm(diff)
+    iu = np.triu_indices(x.shape[0], k=1)
+    return float(_pair_potential(d[iu], alpha3, d_safe).sum())
+
+
+def _pairs_dense(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every ordered pair (i, j), i != j, closer than d_safe: O(n²), for small fleets."""
+    diff = x[:, None, :] - x[None, :, :]
+    d2 = np.einsum("ijk,ijk->ij", diff, diff)
+    np.fill_diagonal(d2, np.inf)
+    i, j = np.nonzero(d2 < d_safe * d_safe)
+    return i, j
+
+
+_OFFSETS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)],
+                    dtype=np.int64)
+
+
+def _pairs_grid(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Ordered pairs closer than d_safe found through a cell grid of side d_safe.
+
+    Each vehicle looks only into its own and the 26 neighbouring cells, so the cost is
+    O(27·n·log n) instead of O(n²). Returns None if the cell keys would overflow int64
+    (a fleet spread over > ~2e6 cells per axis), in which case the caller goes dense.
+    """
+    cells = np.floor(x / d_safe)
+    lo = cells.min(axis=0) - 1.0
+    span = cells.max(axis=0) - lo + 2.0
+    if float(np.prod(span)) >= 2.0**62:
+        return None
+    c = (cells - lo).astype(np.int64)
+    sy, sz = int(span[1]), int(span[2])
+    mult = np.array([sy * sz, sz, 1], dtype=np.int64)
+    keys = c @ mult
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    probe = (keys[None, :] + (_OFFSETS @ mult)[:, None]).ravel()       # (27·n,)
+    start = np.searchsorted(sorted_keys, probe, side="left")
+    count = np.searchsorted(sorted_keys, probe, side="right") - start
+    total = int(count.sum())
+    n = x.shape[0]
+    owner = np.repeat(np.tile(np.arange(n), _OFFSETS.shape[0]), count)
+    # Position of each candidate inside its run: a global arange minus the run's first index.
+    run_first = np.repeat(np.cumsum(count) - count, count)
+    j = order[np.repeat(start, count) + (np.arange(total) - run_first)]
+    diff = x[owner] - x[j]
+    keep = (np.einsum("ij,ij->i", diff, diff) < d_safe * d_safe) & (owner != j)
+    return owner[keep], j[keep]
+
+
+#: Up to this many vehicles the O(n²) pair search is cheaper than the grid.
+DENSE_PAIRS_MAX = 48
+
+
+def vehicle_repulsion(x: np.ndarray, *, alpha3: float, d_safe: float, corrected: bool = True,
+                      active: np.ndarray | None = None) -> np.ndarray:
+    """Σ_j F_rep(x_i, x_j) for each vehicle, (n, 3) m/s^2, pushing i away from j (corrected).
+
+    ``x``: (n, 3) m. Only pairs closer than ``d_safe`` are ever formed (grid search for large
+    fleets), so memory stays O(n + pairs). ``active`` (n,) bool drops vehicles from both ends.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    n = x.shape[0]
+    out = np.zeros((n, 3))
+    if n < 2 or d_safe <= 0 or alpha3 == 0:
+        return out
+    idx = None
+    if active is not None:
+        idx = np.flatnonzero(active)
+        xs = x[idx]
+    else:
+        xs = x
+    if xs.shape[0] < 2:
+        return out
+    found = None if xs.shape[0] <= DENSE_PAIRS_MAX else _pairs_grid(xs, d_safe)
+    i, j = found if found is not None else _pairs_dense(xs, d_safe)
+    if i.size == 0:
+        return out
+    diff = xs[i] - xs[j]
+    d = _norm(diff)
+    mag = vehicle_repulsion_magnitude(d, alpha3=alpha3, d_safe=d_safe, corrected=corrected)
+    scale = np.where(d > _COINCIDENT_M, mag / np.where(d > _COINCIDENT_M, d, 1.0), 0.0)
+    contrib = diff * scale[:, None]
+    m = xs.shape[0]
+    acc = np.stack([np.bincount(i, weights=contrib[:, k], minlength=m) for k in range(3)],
+                   axis=1)
+    if idx is None:
+        return acc
+    out[idx] = acc
+    return out
+
+
+# --- damping ------------------------------------------------------------------------------
+
+def damping(v: np.ndarray, *, alpha5: float, v_ref: np.ndarray | None = None) -> np.ndarray:
+    """F_k = −alpha5 (v − v_ref), m/s^2; ``v_ref`` None means −alpha5·v (the paper's form)."""
+    v = np.asarray(v, dtype=np.float64)
+    if v_ref is None:
+        return -alpha5 * v
+    return -alpha5 * (v - np.asarray(v_ref, dtype=np.float64))
