@@ -1,0 +1,249 @@
+"""The fixed-rate formation loop: snapshot → common frame → controller → safety → send.
+
+One tick (DESIGN.md "The station's loop"):
+
+1. take every member's latest state (position and velocity already in the common ENU frame,
+   with the monotonic time it was received) — a snapshot, never waiting for a packet;
+2. compute each state's age on the station clock; a member whose state is older than
+   ``stale_after_s`` (or never arrived) is taken **out of the formation** (the controller's
+   ``active`` mask), commanded to hold (``on_stale``) and the whole formation holds (the leader
+   reference stops, ``controller.hold()``); it does not come back by itself;
+3. ``FormationController.tick`` (prediction by age, the law, clamps);
+4. safety: NaN refusal and the acceleration / speed clamps again, the geofence on every
+   position setpoint (a second line of defence: nothing non-finite or over-limit leaves);
+5. send to every active member that is streaming, in the setpoint form of its autopilot.
+
+The loop knows nothing of MAVLink: a member is anything with :class:`LoopMember`'s methods
+(``gcs_formation.station.fleet`` wraps a MAVLink ``Vehicle``), so the benchmark and the tests
+exercise the very same tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from gcs_formation.errors import SafetyError
+from gcs_formation.station.clock import FixedRate, StationClock
+
+SetpointForm = str  # "accel" | "vel_accel" | "pos_vel_accel"
+
+FORM_FIELDS: dict[str, tuple[bool, bool]] = {
+    # form: (carries position, carries velocity)
+    "accel": (False, False),
+    "vel_accel": (False, True),
+    "pos_vel_accel": (True, True),
+}
+
+
+@dataclass(frozen=True)
+class MemberState:
+    """A member's latest state in the common ENU frame: (3,) arrays, ``stamp_mono`` in
+    ``time.monotonic()`` seconds (the receive time of the position message)."""
+
+    pos_m: np.ndarray
+    vel_mps: np.ndarray
+    stamp_mono: float
+
+
+class LoopMember(Protocol):
+    """What the loop needs from one vehicle."""
+
+    name: str
+    setpoint_form: SetpointForm
+
+    def latest_state(self) -> MemberState | None: ...
+
+    def send_setpoint_enu(self, *, pos_m: np.ndarray | None, vel_mps: np.ndarray | None,
+                          accel_mps2: np.ndarray) -> None: ...
+
+
+@dataclass
+class LoopEvent:
+    """Something the loop did that the operator and the report must know about."""
+
+    t_s: float
+    vehicle: str
+    kind: str  # "stale" (taken out of the formation), "refused" (non-finite setpoint held)
+    detail: str
+
+
+@dataclass
+class AgeStats:
+    """Telemetry age at use (station seconds), over active members and ticks."""
+
+    samples: list[float] = field(default_factory=list)
+    keep: int = 500_000
+
+    def add(self, ages: np.ndarray) -> None:
+        self.samples.extend(float(a) for a in ages)
+        if len(self.samples) > self.keep:
+            del self.samples[: len(self.samples) - self.keep]
+
+    def summary(self) -> dict[str, float]:
+        a = np.asarray(self.samples, dtype=float)
+        if not a.size:
+            return {"telemetry_age_mean_s": 0.0, "telemetry_age_p99_s": 0.0,
+                    "telemetry_age_max_s": 0.0}
+        return {"telemetry_age_mean_s": float(a.mean()),
+                "telemetry_age_p99_s": float(np.percentile(a, 99)),
+                "telemetry_age_max_s": float(a.max())}
+
+
+class FormationLoop:
+    """Runs ``controller`` against ``members`` at ``period_s`` on ``clock``.
+
+    ``controller`` is a ``gcs_formation.control.controller.FormationController`` (anything with
+    its ``tick/hold/resume``). ``streaming`` (per member) gates what is sent: ArduPilot must not
+    receive a setpoint while its takeoff climbs. ``recorder(now_s, pos, vel, active, sp)`` is
+    called after each tick (the flight log). ``on_stale(index)`` is called once when a member
+    is taken out (the station commands it to hold, without blocking the loop).
+    ``safety_fn(i, pos, vel, acc) -> (pos, vel, acc)`` checks one member's setpoint (raises
+    ``SafetyError`` on a non-finite value) — the station passes ``gcs_formation.safety``'s.
+    """
+
+    def __init__(
+        self,
+        members: Sequence[LoopMember],
+        controller: Any,
+        *,
+        clock: StationClock,
+        period_s: float,
+        stale_after_s: float = 0.5,
+        safety_fn: Callable[[int, Any, Any, Any], tuple[Any, Any, Any]] | None = None,
+        recorder: Callable[..., None] | None = None,
+        on_stale: Callable[[int], None] | None = None,
+        on_hold: Callable[[str], None] | None = None,
+    ):
+        self.members = list(members)
+        n = len(self.members)
+        self.controller = controller
+        self.clock = clock
+        self.scheduler = FixedRate(clock, period_s)
+        self.stale_after_s = float(stale_after_s)
+        self.safety_fn = safety_fn
+        self.recorder = recorder
+        self.on_stale = on_stale
+        self.on_hold = on_hold
+        self.active = np.ones(n, dtype=bool)
+        self.streaming = np.zeros(n, dtype=bool)
+        self.events: list[LoopEvent] = []
+        self.ages = AgeStats()
+        self.last_pos = np.zeros((n, 3))
+        self.last_vel = np.zeros((n, 3))
+        self.last_age = np.full(n, np.inf)
+        self._seen = np.zeros(n, dtype=bool)
+        self.held = False
+        self.last_setpoints: Any = None
+        self.ticks = 0
+
+    # -- one tick --------------------------------------------------------------------------
+
+    def snapshot(self, now_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Latest positions, velocities (n, 3) and ages (n,) in station seconds."""
+        for i, m in enumerate(self.members):
+            st = m.latest_state()
+            if st is None:
+                continue
+            p = np.asarray(st.pos_m, dtype=float)
+            v = np.asarray(st.vel_mps, dtype=float)
+            if np.isfinite(p).all() and np.isfinite(v).all():
+                self.last_pos[i] = p
+                self.last_vel[i] = v
+                self.last_age[i] = now_s - self.clock.from_monotonic(st.stamp_mono)
+                self._seen[i] = True
+            # A non-finite report keeps the previous one: it ages and goes stale if it persists.
+        age = np.where(self._seen, self.last_age, np.inf)
+        return self.last_pos.copy(), self.last_vel.copy(), age
+
+    def take_out(self, i: int, now_s: float, why: str) -> None:
+        """Remove member ``i`` from the formation, hold the formation, tell the station."""
+        if not self.active[i]:
+            return
+        self.active[i] = False
+        self.streaming[i] = False
+        self.events.append(LoopEvent(now_s, self.members[i].name, "stale", why))
+        self.hold_formation(f"{self.members[i].name} out of the formation: {why}")
+        if self.on_stale is not None:
+            self.on_stale(i)
+
+    def hold_formation(self, reason: str) -> None:
+        if not self.held:
+            self.held = True
+            self.controller.hold()
+            if self.on_hold is not None:
+                self.on_hold(reason)
+
+    def resume_formation(self) -> None:
+        self.held = False
+        self.controller.resume()
+
+    def tick(self, now_s: float) -> Any:
+        pos, vel, age = self.snapshot(now_s)
+        stale = self.active & (age > self.stale_after_s)
+        for i in np.flatnonzero(stale):
+            a = age[i]
+            why = ("no telemetry yet" if not np.isfinite(a)
+                   else f"telemetry {a:.2f} s old > {self.stale_after_s:g} s")
+            self.take_out(int(i), now_s, why)
+        if not self.active.any():
+            return None
+        # Inactive members' ages may be inf; the controller ignores them but wants finite input.
+        use_age = np.where(self.active, age, 0.0)
+        sp = self.controller.tick(now_s, pos, vel, use_age, self.active.copy())
+        self.ages.add(age[self.active])
+        self.last_setpoints = sp
+        for i, m in enumerate(self.members):
+            if not (self.active[i] and self.streaming[i]):
+                continue
+            has_pos, has_vel = FORM_FIELDS[m.setpoint_form]
+            p = sp.pos_m[i] if (has_pos and sp.pos_m is not None) else None
+            v = sp.vel_mps[i] if (has_vel and sp.vel_mps is not None) else None
+            a = sp.accel_mps2[i]
+            try:
+                if self.safety_fn is not None:
+                    p, v, a = self.safety_fn(i, p, v, a)
+                _refuse_nan(m.name, p, v, a)
+            except SafetyError as exc:
+                # Never send it; hold the formation and this vehicle stays where it is.
+                self.events.append(LoopEvent(now_s, m.name, "refused", str(exc)))
+                self.hold_formation(f"{m.name}: setpoint refused: {exc}")
+                continue
+            m.send_setpoint_enu(pos_m=p, vel_mps=v, accel_mps2=a)
+        if self.recorder is not None:
+            self.recorder(now_s, pos, vel, self.active.copy(), sp)
+        self.last_age = age
+        self.ticks += 1
+        return sp
+
+    # -- the fixed-rate task ---------------------------------------------------------------
+
+    async def run(self, stop: asyncio.Event | None = None) -> None:
+        """Tick until ``stop`` is set or the task is cancelled."""
+        stats = self.scheduler.stats
+        async for tk in self.scheduler.ticks():
+            if stop is not None and stop.is_set():
+                return
+            c0 = time.perf_counter()
+            self.tick(tk.started_s)
+            stats.record_busy((time.perf_counter() - c0) * self.clock.speedup)
+            # Let readers run even when a tick overran (sleep_until returns at once then).
+            await asyncio.sleep(0)
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = dict(self.scheduler.stats.summary())
+        out.update(self.ages.summary())
+        out["stale_events"] = [e.__dict__ for e in self.events if e.kind == "stale"]
+        out["refused_setpoints"] = sum(1 for e in self.events if e.kind == "refused")
+        return out
+
+
+def _refuse_nan(name: str, *arrays: np.ndarray | None) -> None:
+    for a in arrays:
+        if a is not None and not np.isfinite(np.asarray(a, dtype=float)).all():
+            raise SafetyError(f"{name}: non-finite setpoint refused")

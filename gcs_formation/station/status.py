@@ -1,0 +1,87 @@
+"""The status table: one row per vehicle (link, mode, armed, GPS/EKF, battery, age, formation).
+
+Shared by the live table that ``fly`` / ``run`` show while connecting and by the ``status``
+operator command, so both read the same. Rows are plain dicts (they travel as JSON over the
+control socket): keys ``vehicle, link, mode, armed, gps, ekf, battery, age_s, in_formation,
+state``; a missing key prints as ``-``.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from typing import Any, TextIO
+
+COLUMNS: tuple[tuple[str, str], ...] = (
+    ("vehicle", "VEHICLE"),
+    ("link", "LINK"),
+    ("mode", "MODE"),
+    ("armed", "ARMED"),
+    ("gps", "GPS"),
+    ("ekf", "EKF"),
+    ("battery", "BATT"),
+    ("age_s", "AGE"),
+    ("in_formation", "FORM"),
+    ("state", "STATE"),
+)
+
+
+def _cell(key: str, value: Any) -> str:
+    if value is None:
+        return "-"
+    if key == "armed" or key == "in_formation":
+        return "yes" if value else "no"
+    if key == "age_s":
+        return f"{value:.2f}s" if isinstance(value, int | float) else str(value)
+    if key == "battery" and isinstance(value, int | float):
+        return f"{value:.0f}%"
+    return str(value)
+
+
+def format_table(rows: Sequence[dict[str, Any]]) -> str:
+    """Fixed-width text table of ``rows`` (no trailing newline)."""
+    cells = [[_cell(k, row.get(k)) for k, _ in COLUMNS] for row in rows]
+    heads = [h for _, h in COLUMNS]
+    widths = [max([len(h)] + [len(c[i]) for c in cells]) for i, h in enumerate(heads)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(heads, widths, strict=True)).rstrip()]
+    for c in cells:
+        lines.append("  ".join(x.ljust(w) for x, w in zip(c, widths, strict=True)).rstrip())
+    return "\n".join(lines)
+
+
+class LiveTable:
+    """Shows the table while vehicles connect.
+
+    On a terminal it redraws in place (ANSI cursor-up); otherwise (a log file, a pipe, a test)
+    it prints a vehicle's row as a plain line only when that row changed, so logs stay short
+    and readable.
+    """
+
+    def __init__(self, stream: TextIO | None = None, *, tty: bool | None = None):
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = self.stream.isatty() if tty is None else tty
+        self._drawn_lines = 0
+        self._last: dict[str, str] = {}
+
+    def update(self, rows: Sequence[dict[str, Any]]) -> None:
+        if self.tty:
+            text = format_table(rows)
+            if self._drawn_lines:
+                self.stream.write(f"\x1b[{self._drawn_lines}F\x1b[J")
+            self.stream.write(text + "\n")
+            self._drawn_lines = text.count("\n") + 1
+        else:
+            for row in rows:
+                # Age changes every redraw: leave it out of the change test.
+                key = str(row.get("vehicle"))
+                line = "  ".join(
+                    f"{h.lower()}={_cell(k, row.get(k))}" for k, h in COLUMNS if k != "age_s"
+                )
+                if self._last.get(key) != line:
+                    self._last[key] = line
+                    self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        """Stop redrawing: later output goes below the table."""
+        self._drawn_lines = 0
