@@ -1,0 +1,678 @@
+"""Emulator physics: a pure, NED, per-vehicle ``step(state, command, dt, model, env)``.
+
+No sockets, no clock, no global state: ``step`` returns a new :class:`VehicleState`. The
+MAVLink layer (personalities) decides *which* :class:`Command` applies (OFFBOARD/GUIDED rules,
+takeoff, land, RTL, hold) and calls ``step`` at its own rate; this module decides how the
+airframe responds, through a :class:`~sim_bridge.models.ResponseModel`.
+
+Signal chain of one step (per sub-step of at most ``model.max_substep_s``)::
+
+    command --autopilot loop (model.family)--> a_des --caps--> delay stage --lag tau-->
+        thrust (gravity-compensated rotor acceleration, what the tilt shows)
+    dv/dt = plant_gain*thrust + disturbance + drag*(wind - v)        (semi-implicit drag)
+    then speed caps, ground contact, yaw.
+
+Conventions: NED, metres, seconds; vectors in the state are ``(3,)`` tuples of floats (the hot
+path stays in Python floats, ~10x cheaper than 3-element numpy arrays); the ``*_ned_*``
+properties give fresh ``np.ndarray`` copies. ``z`` grows downwards; the ground is at
+``env.ground_down_m`` (0 = the home altitude).
+
+Autopilot loops by command kind (details per family in ``models.py`` and docs/emulator-models.md):
+
+* ``idle``: motors off. On the ground: stays put, controller state reset. In the air: free fall
+  with drag (the personality should never do this on purpose).
+* ``accel``: acceleration-only setpoint (ideal: passes through; ardupilot: jerk-limited
+  kinematic target tracked in closed loop; px4: open-loop tilt).
+* ``vel`` / ``vel_accel``: velocity (+ feed-forward acceleration) setpoint.
+* ``pos`` (+ ``max_speed_mps`` for takeoff/land/RTL/hold) and ``pos_vel_accel``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from sim_bridge.models import ResponseModel
+
+Vec3 = tuple[float, float, float]
+CommandKind = Literal["idle", "accel", "vel", "vel_accel", "pos", "pos_vel_accel"]
+COMMAND_KINDS = ("idle", "accel", "vel", "vel_accel", "pos", "pos_vel_accel")
+GRAVITY_MPS2 = 9.80665
+ZERO: Vec3 = (0.0, 0.0, 0.0)
+# Within this height of the ground, not climbing, counts as touched down (a P or sqrt position
+# loop aimed exactly at the ground would otherwise approach it asymptotically).
+TOUCHDOWN_HEIGHT_M = 0.02
+
+_REQUIRED = {
+    "idle": (),
+    "accel": ("acc_ned_mps2",),
+    "vel": ("vel_ned_mps",),
+    "vel_accel": ("vel_ned_mps", "acc_ned_mps2"),
+    "pos": ("pos_ned_m",),
+    "pos_vel_accel": ("pos_ned_m", "vel_ned_mps"),
+}
+
+
+class PhysicsError(ValueError):
+    """Bad input to the physics (non-finite setpoint, wrong shape, unknown kind, dt < 0)."""
+
+
+def _vec3(value: object, name: str) -> Vec3 | None:
+    if value is None:
+        return None
+    try:
+        seq = value.tolist() if isinstance(value, np.ndarray) else list(value)  # type: ignore[attr-defined]
+        x, y, z = (float(v) for v in seq)
+    except (TypeError, ValueError) as exc:
+        raise PhysicsError(f"{name}: expected 3 numbers (got {value!r})") from exc
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise PhysicsError(f"{name}: expected finite numbers (got {value!r})")
+    return (x, y, z)
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """What the autopilot layer asks the airframe to do (NED; SI units).
+
+    Validated on construction: the kind must be known, the fields it needs present, every
+    number finite (a NaN setpoint is refused with :class:`PhysicsError`). Fields a kind does
+    not use are ignored. ``pos_vel_accel`` without ``acc_ned_mps2`` means zero feed-forward.
+    ``yaw_rad`` (optional) is a heading target; ``None`` = yaw not commanded.
+    """
+
+    kind: CommandKind
+    pos_ned_m: np.ndarray | Sequence[float] | None = None
+    vel_ned_mps: np.ndarray | Sequence[float] | None = None
+    acc_ned_mps2: np.ndarray | Sequence[float] | None = None
+    max_speed_mps: float | None = None
+    yaw_rad: float | None = None
+    _pos: Vec3 | None = field(init=False, repr=False, compare=False, default=None)
+    _vel: Vec3 | None = field(init=False, repr=False, compare=False, default=None)
+    _acc: Vec3 | None = field(init=False, repr=False, compare=False, default=None)
+
+    def __post_init__(self) -> None:
+        if self.kind not in _REQUIRED:
+            raise PhysicsError(f"command kind: expected one of {', '.join(COMMAND_KINDS)} "
+                               f"(got {self.kind!r})")
+        object.__setattr__(self, "_pos", _vec3(self.pos_ned_m, "pos_ned_m"))
+        object.__setattr__(self, "_vel", _vec3(self.vel_ned_mps, "vel_ned_mps"))
+        object.__setattr__(self, "_acc", _vec3(self.acc_ned_mps2, "acc_ned_mps2"))
+        for name in _REQUIRED[self.kind]:
+            if getattr(self, name) is None:
+                raise PhysicsError(f"command {self.kind}: {name} is required")
+        for name in ("max_speed_mps", "yaw_rad"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise PhysicsError(f"command {self.kind}: {name}: expected a finite number "
+                                   f"(got {v!r})")
+        if self.max_speed_mps is not None and self.max_speed_mps <= 0:
+            raise PhysicsError(f"command {self.kind}: max_speed_mps: expected > 0 "
+                               f"(got {self.max_speed_mps!r})")
+
+
+IDLE = Command("idle")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """True state of one airframe plus its autopilot's internal controller state.
+
+    Public: ``time_s``, ``pos``/``vel``/``acc`` (true NED position m, velocity m/s, net
+    acceleration dv/dt m/s²), ``thrust`` (rotor acceleration with gravity compensated, NED
+    m/s²: what the attitude shows, see :func:`attitude`), ``yaw_rad``, ``on_ground``.
+    ``delay``/``lag``/``integ``/``kin_*``/``mode`` are the model's internal state; treat them
+    as opaque. Build with :func:`initial_state`.
+    """
+
+    time_s: float = 0.0
+    pos: Vec3 = ZERO
+    vel: Vec3 = ZERO
+    acc: Vec3 = ZERO
+    thrust: Vec3 = ZERO
+    yaw_rad: float = 0.0
+    on_ground: bool = True
+    delay: Vec3 = ZERO
+    lag: Vec3 = ZERO
+    integ: Vec3 = ZERO
+    kin_valid: bool = False
+    kin_pos: Vec3 = ZERO
+    kin_vel: Vec3 = ZERO
+    kin_acc: Vec3 = ZERO
+    mode: str = "idle"
+
+    @property
+    def pos_ned_m(self) -> np.ndarray:
+        """True position, NED m, a fresh (3,) array."""
+        return np.array(self.pos)
+
+    @property
+    def vel_ned_mps(self) -> np.ndarray:
+        """True velocity, NED m/s, a fresh (3,) array."""
+        return np.array(self.vel)
+
+    @property
+    def acc_ned_mps2(self) -> np.ndarray:
+        """Net acceleration dv/dt over the last step, NED m/s², a fresh (3,) array."""
+        return np.array(self.acc)
+
+    @property
+    def thrust_acc_ned_mps2(self) -> np.ndarray:
+        """Gravity-compensated rotor acceleration, NED m/s² (hover = 0), a fresh (3,) array."""
+        return np.array(self.thrust)
+
+
+def initial_state(pos_ned_m: Sequence[float] | np.ndarray = ZERO,
+                  vel_ned_mps: Sequence[float] | np.ndarray = ZERO, *, yaw_rad: float = 0.0,
+                  on_ground: bool | None = None, time_s: float = 0.0,
+                  model: ResponseModel | None = None,
+                  env: Environment | None = None) -> VehicleState:
+    """A state at ``pos_ned_m`` moving at ``vel_ned_mps``.
+
+    ``on_ground`` defaults to "at (or below) the ground and not moving". An airborne state is
+    trimmed for ``model``: the velocity integrator already cancels the airframe disturbance and
+    the rotors produce it, so a hover stays a hover (as after a real take-off).
+    """
+    pos = _vec3(pos_ned_m, "pos_ned_m")
+    vel = _vec3(vel_ned_mps, "vel_ned_mps")
+    assert pos is not None and vel is not None
+    ground = (env or DEFAULT_ENV).ground_down_m
+    if on_ground is None:
+        on_ground = pos[2] >= ground - 1e-6 and vel == ZERO
+    if on_ground:
+        return VehicleState(time_s=time_s, pos=(pos[0], pos[1], max(pos[2], ground)),
+                            yaw_rad=yaw_rad, on_ground=True)
+    dist = model.disturbance_mps2 if model is not None else ZERO
+    gain = model.plant_gain if model is not None and model.plant_gain > 0 else 1.0
+    trim = (-dist[0], -dist[1], -dist[2])
+    lag = (trim[0] / gain, trim[1] / gain, trim[2] / gain)
+    return VehicleState(time_s=time_s, pos=pos, vel=vel, thrust=trim, yaw_rad=yaw_rad,
+                        on_ground=False, delay=lag, lag=lag, integ=trim, mode="vel")
+
+
+# ---------------------------------------------------------------------------------------------
+# Environment: wind and gusts, deterministic functions of time (so step stays pure).
+
+
+class _Sines:
+    """Sum of K seeded sinusoids per axis: a smooth, reproducible noise of given rms."""
+
+    __slots__ = ("amps", "omegas", "phases")
+
+    def __init__(self, std: Vec3, period_s: float, seed: int, k: int = 5) -> None:
+        rng = np.random.default_rng(seed)
+        self.omegas = (2 * math.pi / period_s * rng.uniform(0.3, 3.0, (3, k))).tolist()
+        self.phases = rng.uniform(0.0, 2 * math.pi, (3, k)).tolist()
+        # Each sine has variance A²/2, K of them sum to std².
+        self.amps = [s * math.sqrt(2.0 / k) for s in std]
+
+    def at(self, t: float) -> Vec3:
+        out = []
+        for axis in range(3):
+            a = self.amps[axis]
+            if a == 0.0:
+                out.append(0.0)
+                continue
+            out.append(a * sum(math.sin(w * t + p)
+                               for w, p in zip(self.omegas[axis], self.phases[axis],
+                                               strict=True)))
+        return (out[0], out[1], out[2])
+
+
+@dataclass(frozen=True)
+class Environment:
+    """World around the airframe.
+
+    ``wind_ned_mps`` steady wind (the air's velocity); ``gust_std_mps`` rms of gusts on each
+    horizontal axis (half of it vertically), band-limited around ``gust_period_s``, seeded by
+    ``seed`` (give each vehicle its own seed). Wind acts through the model's ``drag_per_s``,
+    so it does nothing to a drag-free model. ``ground_down_m``: NED z of the ground.
+    """
+
+    wind_ned_mps: Vec3 = ZERO
+    gust_std_mps: float = 0.0
+    gust_period_s: float = 5.0
+    seed: int = 0
+    ground_down_m: float = 0.0
+    gravity_mps2: float = GRAVITY_MPS2
+    _gusts: _Sines | None = field(init=False, repr=False, compare=False, default=None)
+
+    def __post_init__(self) -> None:
+        wind = _vec3(self.wind_ned_mps, "wind_ned_mps")
+        object.__setattr__(self, "wind_ned_mps", wind)
+        for name in ("gust_std_mps", "gust_period_s", "ground_down_m", "gravity_mps2"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise PhysicsError(f"environment {name}: expected a finite number (got {v!r})")
+        if self.gust_std_mps < 0 or self.gust_period_s <= 0:
+            raise PhysicsError("environment: gust_std_mps must be >= 0, gust_period_s > 0")
+        if self.gust_std_mps > 0:
+            s = self.gust_std_mps
+            object.__setattr__(self, "_gusts",
+                               _Sines((s, s, 0.5 * s), self.gust_period_s, self.seed))
+
+    def wind_at(self, t_s: float) -> Vec3:
+        """Air velocity (NED m/s) at time ``t_s``: steady wind plus gusts."""
+        w = self.wind_ned_mps
+        if self._gusts is None:
+            return w
+        g = self._gusts.at(t_s)
+        return (w[0] + g[0], w[1] + g[1], w[2] + g[2])
+
+
+DEFAULT_ENV = Environment()
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Sensor/estimator error added by :func:`estimate` (what the autopilot reports).
+
+    White parts (``pos_std_m``, ``vel_std_mps``) are drawn from the caller's generator; the
+    slow parts (``pos_walk_std_m``, ``vel_walk_std_mps``, period ``walk_period_s``) are seeded
+    smooth functions of time, like an EKF's wandering error. The PX4 SIH reference shows an
+    EKF velocity error of 0.24/0.31/0.23 m/s rms (N/E/D) and position within ±0.6 m:
+    :meth:`px4_sih` reproduces that order.
+    """
+
+    pos_std_m: float = 0.0
+    vel_std_mps: float = 0.0
+    pos_walk_std_m: float = 0.0
+    vel_walk_std_mps: float = 0.0
+    walk_period_s: float = 8.0
+    seed: int = 0
+    _pos_walk: _Sines | None = field(init=False, repr=False, compare=False, default=None)
+    _vel_walk: _Sines | None = field(init=False, repr=False, compare=False, default=None)
+
+    def __post_init__(self) -> None:
+        for name in ("pos_std_m", "vel_std_mps", "pos_walk_std_m", "vel_walk_std_mps",
+                     "walk_period_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise PhysicsError(f"noise {name}: expected a finite number >= 0 (got {v!r})")
+        if self.walk_period_s <= 0:
+            raise PhysicsError("noise walk_period_s: expected > 0")
+        if self.pos_walk_std_m > 0:
+            s = self.pos_walk_std_m
+            object.__setattr__(self, "_pos_walk",
+                               _Sines((s, s, s), self.walk_period_s, self.seed + 7919))
+        if self.vel_walk_std_mps > 0:
+            s = self.vel_walk_std_mps
+            object.__setattr__(self, "_vel_walk",
+                               _Sines((s, s, s), self.walk_period_s / 2, self.seed + 104729))
+
+    @classmethod
+    def none(cls) -> NoiseModel:
+        """No error: the estimate is the truth."""
+        return cls()
+
+    @classmethod
+    def px4_sih(cls, seed: int = 0) -> NoiseModel:
+        """About the EKF-vs-truth error of the PX4 SIH reference (≈0.25 m/s, ≈0.4 m rms)."""
+        return cls(pos_std_m=0.01, vel_std_mps=0.03, pos_walk_std_m=0.35,
+                   vel_walk_std_mps=0.24, seed=seed)
+
+    @classmethod
+    def ardupilot_sitl(cls, seed: int = 0) -> NoiseModel:
+        """ArduPilot SITL's estimate is close to the truth (small white error only)."""
+        return cls(pos_std_m=0.005, vel_std_mps=0.01, seed=seed)
+
+
+def estimate(state: VehicleState, noise: NoiseModel,
+             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """What the autopilot reports: ``(pos_ned_m (3,), vel_ned_mps (3,))`` = truth + error.
+
+    ``rng`` supplies the white part (seed it for reproducible runs); the slow part depends on
+    ``state.time_s`` and ``noise.seed`` only.
+    """
+    pos = np.array(state.pos)
+    vel = np.array(state.vel)
+    if noise.pos_std_m > 0:
+        pos += rng.normal(0.0, noise.pos_std_m, 3)
+    if noise.vel_std_mps > 0:
+        vel += rng.normal(0.0, noise.vel_std_mps, 3)
+    if noise._pos_walk is not None:
+        pos += noise._pos_walk.at(state.time_s)
+    if noise._vel_walk is not None:
+        vel += noise._vel_walk.at(state.time_s)
+    return pos, vel
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers of the autopilot loops.
+
+
+def sqrt_controller(error: float, p: float, accel_limit: float, dt: float) -> float:
+    """ArduPilot's sqrt controller: linear (gain ``p``) near zero, ``sqrt(2 a |e|)`` far away.
+
+    Gives the velocity that brings ``error`` to zero without exceeding ``accel_limit``; never
+    more than ``|error|/dt`` so it does not step past the target in one sample.
+    """
+    if accel_limit <= 0:
+        out = error * p
+    elif p <= 0:
+        out = math.copysign(math.sqrt(2.0 * accel_limit * abs(error)), error)
+    else:
+        linear = accel_limit / (p * p)
+        if error > linear:
+            out = math.sqrt(2.0 * accel_limit * (error - 0.5 * linear))
+        elif error < -linear:
+            out = -math.sqrt(2.0 * accel_limit * (-error - 0.5 * linear))
+        else:
+            out = error * p
+    if dt > 0:
+        lim = abs(error) / dt
+        out = max(-lim, min(lim, out))
+    return out
+
+
+def _clip_xy(x: float, y: float, limit: float) -> tuple[float, float]:
+    n2 = x * x + y * y
+    if n2 > limit * limit and n2 > 0:
+        s = limit / math.sqrt(n2)
+        return x * s, y * s
+    return x, y
+
+
+def _speed_limits(model: ResponseModel, cmd: Command) -> tuple[float, float, float]:
+    """(horizontal, up, down) speed limits for position commands."""
+    h, up, down = model.max_speed_xy_mps, model.max_speed_up_mps, model.max_speed_down_mps
+    if cmd.max_speed_mps is not None:
+        m = cmd.max_speed_mps
+        h, up, down = min(h, m), min(up, m), min(down, m)
+    return h, up, down
+
+
+def _pos_to_vel(model: ResponseModel, cmd: Command, pos: Vec3, h: float,
+                use_sqrt: bool) -> Vec3:
+    """Velocity setpoint from a position setpoint (+ its velocity feed-forward), limited."""
+    p = cmd._pos
+    assert p is not None
+    ex, ey, ez = p[0] - pos[0], p[1] - pos[1], p[2] - pos[2]
+    if use_sqrt:
+        vx = sqrt_controller(ex, model.pos_p_xy, model.shape_accel_xy_mps2, h)
+        vy = sqrt_controller(ey, model.pos_p_xy, model.shape_accel_xy_mps2, h)
+        vz = sqrt_controller(ez, model.pos_p_z, model.shape_accel_z_mps2, h)
+    else:
+        vx, vy, vz = model.pos_p_xy * ex, model.pos_p_xy * ey, model.pos_p_z * ez
+    vmax, up, down = _speed_limits(model, cmd)
+    vx, vy = _clip_xy(vx, vy, vmax)
+    vz = max(-up, min(down, vz))
+    if cmd.kind == "pos_vel_accel" and cmd._vel is not None:
+        vx, vy, vz = vx + cmd._vel[0], vy + cmd._vel[1], vz + cmd._vel[2]
+    return (vx, vy, vz)
+
+
+def _move_toward(value: float, target: float, max_delta: float) -> float:
+    d = target - value
+    if d > max_delta:
+        return value + max_delta
+    if d < -max_delta:
+        return value - max_delta
+    return target
+
+
+def _clamp_integ(i: float, lim: float) -> float:
+    return max(-lim, min(lim, i))
+
+
+# ---------------------------------------------------------------------------------------------
+# Autopilot families: each returns (a_des, integ, kin_valid, kin_pos, kin_vel, kin_acc).
+
+_Ctl = tuple[Vec3, Vec3, bool, Vec3, Vec3, Vec3]
+
+
+def _ctl_ideal(s: VehicleState, cmd: Command, h: float, m: ResponseModel) -> _Ctl:
+    kind = cmd.kind
+    if kind == "accel":
+        a = cmd._acc
+        assert a is not None
+        return a, s.integ, False, ZERO, ZERO, ZERO
+    if kind in ("pos", "pos_vel_accel"):
+        vsp = _pos_to_vel(m, cmd, s.pos, h, use_sqrt=(kind == "pos"))
+    else:
+        vsp = cmd._vel  # type: ignore[assignment]
+    ff = cmd._acc if (kind in ("vel_accel", "pos_vel_accel") and cmd._acc is not None) else ZERO
+    v = s.vel
+    a = (ff[0] + m.vel_p_xy * (vsp[0] - v[0]),
+         ff[1] + m.vel_p_xy * (vsp[1] - v[1]),
+         ff[2] + m.vel_p_z * (vsp[2] - v[2]))
+    return a, s.integ, False, ZERO, ZERO, ZERO
+
+
+def _ctl_px4(s: VehicleState, cmd: Command, h: float, m: ResponseModel) -> _Ctl:
+    kind = cmd.kind
+    integ = s.integ
+    if kind == "accel":
+        a = cmd._acc
+        assert a is not None
+        if m.integrator_in_accel == "reset":
+            integ = ZERO
+        elif m.integrator_in_accel == "keep":
+            a = (a[0] + integ[0], a[1] + integ[1], a[2] + integ[2])
+        return a, integ, False, ZERO, ZERO, ZERO
+    if kind in ("pos", "pos_vel_accel"):
+        vsp = _pos_to_vel(m, cmd, s.pos, h, use_sqrt=False)
+    else:
+        vsp = cmd._vel  # type: ignore[assignment]
+    ff = cmd._acc if (kind in ("vel_accel", "pos_vel_accel") and cmd._acc is not None) else ZERO
+    v, acc = s.vel, s.acc
+    lim = m.integ_limit_mps2
+    ex, ey, ez = vsp[0] - v[0], vsp[1] - v[1], vsp[2] - v[2]
+    ix = _clamp_integ(integ[0] + m.vel_i_xy * ex * h, lim)
+    iy = _clamp_integ(integ[1] + m.vel_i_xy * ey * h, lim)
+    iz = _clamp_integ(integ[2] + m.vel_i_z * ez * h, lim)
+    a = (ff[0] + m.vel_p_xy * ex + ix - m.vel_d_xy * acc[0],
+         ff[1] + m.vel_p_xy * ey + iy - m.vel_d_xy * acc[1],
+         ff[2] + m.vel_p_z * ez + iz - m.vel_d_z * acc[2])
+    return a, (ix, iy, iz), False, ZERO, ZERO, ZERO
+
+
+def _ctl_ardupilot(s: VehicleState, cmd: Command, h: float, m: ResponseModel) -> _Ctl:
+    kind = cmd.kind
+    integ = s.integ
+    if not s.kin_valid or (m.reinit_on_kind_change and kind != s.mode):
+        # AC_PosControl::init_*_controller: target = current state, desired accel zero, the
+        # velocity integrator takes over the current rotor acceleration (no jump).
+        kp, kv, ka = s.pos, s.vel, ZERO
+        integ = s.thrust
+    else:
+        kp, kv, ka = s.kin_pos, s.kin_vel, s.kin_acc
+    jx, jz = m.jerk_xy_mps3 * h, m.jerk_z_mps3 * h
+    if kind == "accel":
+        a_in = cmd._acc
+        assert a_in is not None
+        ka = (_move_toward(ka[0], a_in[0], jx), _move_toward(ka[1], a_in[1], jx),
+              _move_toward(ka[2], a_in[2], jz))
+    else:
+        if kind in ("pos", "pos_vel_accel"):
+            vin = _pos_to_vel(m, cmd, kp, h, use_sqrt=True)
+        else:
+            vin = cmd._vel  # type: ignore[assignment]
+        ff = cmd._acc if (kind != "pos" and cmd._acc is not None) else ZERO
+        axy, az = m.shape_accel_xy_mps2, m.shape_accel_z_mps2
+        kxy = m.jerk_xy_mps3 / axy if axy > 0 else 0.0
+        kz = m.jerk_z_mps3 / az if az > 0 else 0.0
+        new = []
+        for i in range(3):
+            amax, k, jd = (az, kz, jz) if i == 2 else (axy, kxy, jx)
+            tgt = sqrt_controller(vin[i] - kv[i], k, m.jerk_z_mps3 if i == 2 else m.jerk_xy_mps3,
+                                  h)
+            tgt = max(-amax, min(amax, tgt)) + ff[i]
+            new.append(_move_toward(ka[i], tgt, jd))
+        ka = (new[0], new[1], new[2])
+    hh = 0.5 * h * h
+    kp = (kp[0] + kv[0] * h + ka[0] * hh, kp[1] + kv[1] * h + ka[1] * hh,
+          kp[2] + kv[2] * h + ka[2] * hh)
+    kv = (kv[0] + ka[0] * h, kv[1] + ka[1] * h, kv[2] + ka[2] * h)
+    # Tracking loop: position P (into a velocity correction), velocity PID, accel feed-forward.
+    p, v, acc = s.pos, s.vel, s.acc
+    lim = m.integ_limit_mps2
+    out = []
+    ints = []
+    for i in range(3):
+        pp, vp, vi, vd = ((m.pos_p_z, m.vel_p_z, m.vel_i_z, m.vel_d_z) if i == 2 else
+                          (m.pos_p_xy, m.vel_p_xy, m.vel_i_xy, m.vel_d_xy))
+        ev = kv[i] + pp * (kp[i] - p[i]) - v[i]
+        ii = _clamp_integ(integ[i] + vi * ev * h, lim)
+        ints.append(ii)
+        out.append(m.accel_ff_gain * ka[i] + vp * ev + ii + vd * (ka[i] - acc[i]))
+    return ((out[0], out[1], out[2]), (ints[0], ints[1], ints[2]), True, kp, kv, ka)
+
+
+_CONTROLLERS = {"ideal": _ctl_ideal, "px4": _ctl_px4, "ardupilot": _ctl_ardupilot}
+
+
+# ---------------------------------------------------------------------------------------------
+# The step.
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _substep(s: VehicleState, cmd: Command, h: float, m: ResponseModel,
+             env: Environment) -> VehicleState:
+    ground = env.ground_down_m
+    t_next = s.time_s + h
+    if cmd.kind == "idle":
+        if s.on_ground:
+            return VehicleState(time_s=t_next, pos=s.pos, yaw_rad=s.yaw_rad, on_ground=True)
+        # Motors off in the air: ballistic with drag.
+        a_des = ZERO
+        integ, kin_valid, kp, kv, ka = ZERO, False, ZERO, ZERO, ZERO
+        d = lag = thrust = (0.0, 0.0, env.gravity_mps2)
+        force = thrust
+    else:
+        a_des, integ, kin_valid, kp, kv, ka = _CONTROLLERS[m.family](s, cmd, h, m)
+        ax, ay = _clip_xy(a_des[0], a_des[1], m.max_accel_xy_mps2)
+        az = max(-m.max_accel_z_mps2, min(m.max_accel_z_mps2, a_des[2]))
+        if m.delay_s > 0:
+            e = math.exp(-h / m.delay_s)
+            d0 = s.delay
+            d = (ax + (d0[0] - ax) * e, ay + (d0[1] - ay) * e, az + (d0[2] - az) * e)
+        else:
+            d = (ax, ay, az)
+        l0 = s.lag
+        if m.tau_s > 0:
+            e = math.exp(-h / m.tau_s)
+            c = m.tau_s / h * (1.0 - e)  # mean of the exponential over the step (exact)
+            lag = (d[0] + (l0[0] - d[0]) * e, d[1] + (l0[1] - d[1]) * e,
+                   d[2] + (l0[2] - d[2]) * e)
+            mean = (d[0] + (l0[0] - d[0]) * c, d[1] + (l0[1] - d[1]) * c,
+                    d[2] + (l0[2] - d[2]) * c)
+        else:
+            lag = mean = d
+        g = m.plant_gain
+        thrust = (g * lag[0], g * lag[1], g * lag[2])
+        dist = m.disturbance_mps2
+        force = (g * mean[0] + dist[0], g * mean[1] + dist[1], g * mean[2] + dist[2])
+    # Plant: semi-implicit linear drag relative to the air.
+    k = m.drag_per_s
+    v0, p0 = s.vel, s.pos
+    if k > 0:
+        w = env.wind_at(s.time_s)
+        den = 1.0 + k * h
+        vx = (v0[0] + h * (force[0] + k * w[0])) / den
+        vy = (v0[1] + h * (force[1] + k * w[1])) / den
+        vz = (v0[2] + h * (force[2] + k * w[2])) / den
+    else:
+        vx, vy, vz = v0[0] + h * force[0], v0[1] + h * force[1], v0[2] + h * force[2]
+    # Speed caps.
+    vx, vy = _clip_xy(vx, vy, m.max_speed_xy_mps)
+    if cmd.kind != "idle":
+        vz = max(-m.max_speed_up_mps, min(m.max_speed_down_mps, vz))
+    px = p0[0] + 0.5 * (v0[0] + vx) * h
+    py = p0[1] + 0.5 * (v0[1] + vy) * h
+    pz = p0[2] + 0.5 * (v0[2] + vz) * h
+    acc = ((vx - v0[0]) / h, (vy - v0[1]) / h, (vz - v0[2]) / h)
+    # Ground contact: cannot go below; on the ground everything stops.
+    on_ground = False
+    if pz >= ground or (pz >= ground - TOUCHDOWN_HEIGHT_M and vz >= 0.0
+                        and (s.on_ground or force[2] >= 0.0)):
+        on_ground = True
+        pz = ground
+        vx = vy = vz = 0.0
+        acc = ZERO
+        # Standing on the ground the airframe is level whatever the loops ask.
+        thrust = d = lag = ZERO
+        # A vehicle standing on the ground neither winds up its integrators nor keeps a
+        # kinematic target running away from it.
+        integ, kin_valid = ZERO, False
+    # Yaw.
+    yaw = s.yaw_rad
+    target = cmd.yaw_rad
+    if target is None and m.yaw_follows_travel and not on_ground:
+        if vx * vx + vy * vy > m.yaw_follow_min_speed_mps ** 2:
+            target = math.atan2(vy, vx)
+    if target is not None and not on_ground:
+        err = _wrap_pi(target - yaw)
+        r = m.yaw_rate_max_radps * h
+        yaw = _wrap_pi(yaw + max(-r, min(r, err)))
+    return VehicleState(time_s=t_next, pos=(px, py, pz), vel=(vx, vy, vz), acc=acc,
+                        thrust=thrust, yaw_rad=yaw, on_ground=on_ground, delay=d, lag=lag,
+                        integ=integ, kin_valid=kin_valid, kin_pos=kp, kin_vel=kv,
+                        kin_acc=ka, mode=cmd.kind)
+
+
+def step(state: VehicleState, command: Command, dt: float, model: ResponseModel,
+         env: Environment = DEFAULT_ENV) -> VehicleState:
+    """Advance ``state`` by ``dt`` seconds under ``command``; returns a new state.
+
+    ``dt`` is split into equal sub-steps of at most ``model.max_substep_s`` (the command is
+    held over ``dt``). Pure: same inputs, same output. Raises :class:`PhysicsError` for a
+    negative or non-finite ``dt``.
+    """
+    if not (dt >= 0.0 and math.isfinite(dt)):
+        raise PhysicsError(f"dt: expected a finite number >= 0 (got {dt!r})")
+    if dt == 0.0:
+        return state
+    n = 1 if dt <= model.max_substep_s else math.ceil(dt / model.max_substep_s - 1e-9)
+    h = dt / n
+    for _ in range(n):
+        state = _substep(state, command, h, model, env)
+    return state
+
+
+def attitude(state: VehicleState, gravity_mps2: float = GRAVITY_MPS2) -> tuple[float, float,
+                                                                               float]:
+    """(roll, pitch, yaw) in rad, ZYX Euler, consistent with the rotor acceleration.
+
+    The thrust axis points along ``(0, 0, -g) + thrust`` (NED); seen in the heading frame
+    (forward, right), pitch = atan2(-a_fwd, g - a_down) and roll = asin(a_right / |f|), so
+    that ``tilt-implied a = -g (R e_z)_NE / (R e_z)_D`` gives back the horizontal thrust
+    acceleration exactly (as the reference README computes it).
+    """
+    ax, ay, az = state.thrust
+    yaw = state.yaw_rad
+    c, s = math.cos(yaw), math.sin(yaw)
+    fwd = c * ax + s * ay
+    right = -s * ax + c * ay
+    down = gravity_mps2 - az
+    n = math.sqrt(fwd * fwd + right * right + down * down)
+    if n < 1e-9:
+        return 0.0, 0.0, yaw
+    return math.asin(max(-1.0, min(1.0, right / n))), math.atan2(-fwd, down), yaw
+
+
+def height_m(state: VehicleState, env: Environment = DEFAULT_ENV) -> float:
+    """Height above the ground, m (positive up)."""
+    return env.ground_down_m - state.pos[2]
+
+
+def is_landed(state: VehicleState, env: Environment = DEFAULT_ENV, *,
+              height_tol_m: float = 0.05, speed_tol_mps: float = 0.2) -> bool:
+    """Landed detector for the personalities (auto-disarm, EXTENDED_SYS_STATE landed_state):
+    on the ground, or within ``height_tol_m`` of it and slower than ``speed_tol_mps``."""
+    if state.on_ground:
+        return True
+    v = state.vel
+    return (height_m(state, env) <= height_tol_m
+            and v[0] * v[0] + v[1] * v[1] + v[2] * v[2] < speed_tol_mps ** 2)
+
+
+def replace_state(state: VehicleState, **changes: object) -> VehicleState:
+    """A copy of ``state`` with fields changed (e.g. teleport for tests or --offset)."""
+    return replace(state, **changes)  # type: ignore[arg-type]
