@@ -1,0 +1,377 @@
+"""The one implementation of a control tick, shared by the station and the offline simulator.
+
+``FormationController.tick`` is everything that happens between "the latest telemetry of every
+vehicle" and "the setpoints to send", so the MAVLink path and the simulator's sampled loop run
+the same numbers (docs/contracts.md "Sampled loop", docs/loop-design.md):
+
+1. **Leader reference.** (x_d, v_d) is a state of the ground station, integrated under
+   ``FormationLaw.leader`` by semi-implicit Euler at a fixed fine step (``internal_step_s``,
+   default 1 ms) on a grid anchored at the first tick. ``leader`` is called exactly once per
+   fine step, so the reference path and the loop-closure generator's draws do not depend on
+   the tick rate. The reference at ``now_s`` is the committed fine-grid state extrapolated
+   over the remainder (< one fine step). The operator can ``hold`` (the reference brakes at
+   ``hold_decel_mps2`` to rest and stays), ``resume`` and ``retarget``. A geofence clips the
+   reference so that every slot x_d + δ_i stays inside it.
+2. **Age compensation** (``predict``): each measurement is moved forward by its age with the
+   last commanded acceleration: x̂ = x + v·age + ½·u_prev·age², v̂ = v + u_prev·age.
+3. **The law** over active vehicles only (inactive ones leave the graph and the repulsion).
+4. **Integral action** (optional, ``integral_gain_s3`` > 0): u −= k_i·∫E_x dt, integrated only
+   while a vehicle's slot error is inside ``integral_band_m`` and clamped to
+   ``integral_limit_mps2``. It removes the steady error left by a steady disturbance (drag,
+   wind, trim), which a proportional loop leaves at disturbance / k_p.
+5. **Safety** (gcs_formation.safety, in this order): geofence push, speed limit (the velocity
+   one period ahead), acceleration norm cap, NaN/inf refusal (``SafetyError``; never emitted).
+6. **Setpoint form.** ``accel``: acceleration only. ``vel_accel`` / ``pos_vel_accel``: the
+   velocity / position a vehicle would have if it followed the commanded accelerations
+   exactly, i.e. a per-vehicle double-integrator *model* driven by the same commands, started
+   at the measurement and never allowed to diverge from the (predicted) measurement by more
+   than ``model_radius_m`` / ``model_radius_mps``. The autopilot's own fast loop then makes
+   the airframe behave like that ideal double integrator: it removes drag and trim errors the
+   ground-station loop would otherwise see as disturbances. ``model_radius_* = 0`` gives the
+   one-period prediction (x̂, v̂), with nothing for the autopilot to correct.
+
+Inactive vehicles get a hold: acceleration 0, velocity 0, position latched where the vehicle
+was (predicted) when it left the formation. The station should also switch them to their
+autopilot's own hold; they are not in the loop any more.
+
+Arrays: ENU, (n, 3), m / m/s / m/s², relative to the formation origin.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from gcs_formation import safety
+from gcs_formation.errors import SafetyError
+
+from .law import FormationLaw
+
+__all__ = [
+    "DEFAULT_INTERNAL_STEP_S",
+    "SETPOINT_FORMS",
+    "FormationController",
+    "LoopSettings",
+    "Setpoints",
+]
+
+SetpointForm = Literal["accel", "vel_accel", "pos_vel_accel"]
+SETPOINT_FORMS: tuple[str, ...] = ("accel", "vel_accel", "pos_vel_accel")
+#: Fine step of the leader reference between ticks (s): the paper reproduction's dt.
+DEFAULT_INTERNAL_STEP_S = 0.001
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoopSettings:
+    """How a tick is computed (units in the names; see the module docstring).
+
+    The first six fields are the contract's. The rest are documented extensions, all with
+    defaults that leave the contract's behaviour unchanged.
+    """
+
+    period_s: float = 0.02
+    predict: bool = True
+    setpoint_form: SetpointForm = "accel"
+    accel_limit_mps2: float | None = None
+    speed_limit_mps: float | None = None
+    internal_step_s: float | None = None
+    integral_gain_s3: float = 0.0
+    integral_band_m: float = 0.3
+    integral_limit_mps2: float = 1.0
+    model_radius_m: float = 0.5
+    model_radius_mps: float = 0.5
+    geofence: Any = None
+    fence_margin_m: float = 1.0
+    fence_push_mps2: float = 2.0
+    hold_decel_mps2: float = 1.0
+
+    def __post_init__(self) -> None:
+        def positive(name: str, value: float | None, allow_none: bool = False) -> None:
+            if value is None and allow_none:
+                return
+            if (value is None or isinstance(value, bool) or not math.isfinite(float(value))
+                    or not value > 0):
+                raise SafetyError(f"loop settings: {name}: expected a number > 0 (got {value!r})")
+
+        def non_negative(name: str, value: float) -> None:
+            if isinstance(value, bool) or not math.isfinite(float(value)) or value < 0:
+                raise SafetyError(f"loop settings: {name}: expected a number >= 0 "
+                                  f"(got {value!r})")
+
+        positive("period_s", self.period_s)
+        positive("accel_limit_mps2", self.accel_limit_mps2, allow_none=True)
+        positive("speed_limit_mps", self.speed_limit_mps, allow_none=True)
+        positive("internal_step_s", self.internal_step_s, allow_none=True)
+        for name in ("integral_gain_s3", "integral_band_m", "integral_limit_mps2",
+                     "model_radius_m", "model_radius_mps", "fence_push_mps2"):
+            non_negative(name, getattr(self, name))
+        positive("fence_margin_m", self.fence_margin_m)
+        positive("hold_decel_mps2", self.hold_decel_mps2)
+        if self.setpoint_form not in SETPOINT_FORMS:
+            raise SafetyError(f"loop settings: setpoint_form: expected one of "
+                              f"{', '.join(SETPOINT_FORMS)} (got {self.setpoint_form!r})")
+
+    def replace(self, **changes: Any) -> LoopSettings:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class Setpoints:
+    """What one tick produces (ENU, per vehicle).
+
+    ``accel_mps2`` (n, 3) always finite and within the limits; ``vel_mps`` / ``pos_m`` (n, 3)
+    when the form carries them, else None; ``leader_pos_m`` / ``leader_vel_mps`` (3,) the
+    reference at ``now_s``; ``loop_closure_active`` the leader's loop-closure flag;
+    ``leader_accel_mps2`` (3,) the reference's acceleration; ``held`` the operator's hold.
+    """
+
+    accel_mps2: np.ndarray
+    vel_mps: np.ndarray | None
+    pos_m: np.ndarray | None
+    leader_pos_m: np.ndarray
+    leader_vel_mps: np.ndarray
+    loop_closure_active: bool
+    leader_accel_mps2: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    held: bool = False
+
+
+def _clip_norm(d: np.ndarray, radius: float) -> np.ndarray:
+    """Rows of d scaled down to at most ``radius`` in norm."""
+    if radius <= 0:
+        return np.zeros_like(d)
+    norm = np.linalg.norm(d, axis=1)
+    over = norm > radius
+    out = d.copy()
+    out[over] *= (radius / norm[over])[:, None]
+    return out
+
+
+class FormationController:
+    """The sampled formation loop: call ``tick`` once per period with the latest telemetry.
+
+    ``law``: the formation (its gains should be stable at ``settings.period_s``: see
+    ``tuning.check_stability``). ``leader_start_m`` (3,): the leader reference's start.
+    ``seed``: the loop-closure generator. Not thread-safe; one instance per flight.
+    """
+
+    def __init__(self, law: FormationLaw, *, leader_start_m: np.ndarray,
+                 settings: LoopSettings | None = None, seed: int = 0):
+        if not isinstance(law, FormationLaw):
+            raise SafetyError(f"controller: expected a FormationLaw, got {type(law).__name__}")
+        self.settings = LoopSettings() if settings is None else settings
+        self.law = law
+        self.n = law.n
+        self.rng = np.random.default_rng(seed)
+        self.h = float(self.settings.internal_step_s or DEFAULT_INTERNAL_STEP_S)
+        x0 = np.array(leader_start_m, dtype=np.float64).reshape(3)
+        safety.refuse_non_finite("leader_start_m", x0)
+        self._xd = x0
+        self._vd = np.zeros(3)
+        self._t_ref: float | None = None     # time of the committed fine-grid state
+        self._steps = 0                      # fine steps committed since the first tick
+        self._t0 = 0.0
+        self._ad = np.zeros(3)               # acceleration at the committed state
+        self._lc = False
+        self._held = False
+        self._u_prev = np.zeros((self.n, 3))
+        self._integ = np.zeros((self.n, 3))
+        self._model_x: np.ndarray | None = None
+        self._model_v: np.ndarray | None = None
+        self._was_active = np.ones(self.n, dtype=bool)
+        self._hold_pos = np.zeros((self.n, 3))
+        self._last_now: float | None = None
+        self.ticks = 0
+
+    # -- the operator's reference -------------------------------------------------------------
+
+    @property
+    def held(self) -> bool:
+        """True while the operator holds the reference."""
+        return self._held
+
+    @property
+    def leader_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x_d, v_d) (3,) of the committed fine-grid reference state (copies)."""
+        return self._xd.copy(), self._vd.copy()
+
+    def hold(self) -> None:
+        """Brake the reference to rest (``hold_decel_mps2``) and keep it there."""
+        self._held = True
+        self._ad = self._reference_accel()
+
+    def resume(self) -> None:
+        """Let the reference fly on under the law from where it is."""
+        self._held = False
+        self._ad = self._reference_accel()
+
+    def retarget(self, target_m: np.ndarray) -> None:
+        """Send the reference to a new target (3,) ENU m; keeps a hold in force."""
+        target = np.array(target_m, dtype=np.float64).reshape(3)
+        safety.refuse_non_finite("target_m", target)
+        self.law = self.law.with_target(target)
+        self._ad = self._reference_accel()
+
+    def _reference_accel(self) -> np.ndarray:
+        if self._held:
+            speed = float(np.linalg.norm(self._vd))
+            if speed <= 0:
+                return np.zeros(3)
+            # Never reverse within one fine step: the last step lands exactly on zero.
+            mag = min(self.settings.hold_decel_mps2, speed / self.h)
+            self._lc = False
+            return -mag * self._vd / speed
+        out = self.law.leader(self._xd, self._vd, self.rng)
+        self._lc = bool(out.loop_closure_active)
+        return np.array(out.accel_mps2, dtype=np.float64)
+
+    def _advance_reference(self, now_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Commit fine steps up to ``now_s``; return (x_d, v_d) at ``now_s`` exactly."""
+        if self._t_ref is None:
+            self._t0 = now_s
+            self._t_ref = now_s
+            self._ad = self._reference_accel()
+        h = self.h
+        fence = self.settings.geofence
+        # The grid is t0 + k·h: count steps instead of summing h so it does not drift.
+        target_steps = math.floor((now_s - self._t0) / h + 1e-9)
+        while self._steps < target_steps:
+            self._vd = self._vd + self._ad * h
+            self._xd = self._xd + self._vd * h
+            if fence is not None:
+                self._xd, self._vd, _ = safety.clip_reference(
+                    self._xd, self._vd, self.law.offsets_m, fence,
+                    margin_m=self.settings.fence_margin_m)
+            self._steps += 1
+            self._ad = self._reference_accel()
+        self._t_ref = self._t0 + self._steps * h
+        r = max(0.0, now_s - self._t_ref)
+        return self._xd + self._vd * r + 0.5 * self._ad * r * r, self._vd + self._ad * r
+
+    # -- the tick -----------------------------------------------------------------------------
+
+    def _inputs(self, pos_m: Any, vel_mps: Any, age_s: Any, active: Any
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        n = self.n
+        x = np.array(pos_m, dtype=np.float64)
+        v = np.array(vel_mps, dtype=np.float64)
+        if x.shape != (n, 3) or v.shape != (n, 3):
+            raise SafetyError(f"tick: expected pos_m and vel_mps of shape ({n}, 3), got "
+                              f"{x.shape} and {v.shape}")
+        age = np.broadcast_to(np.array(age_s, dtype=np.float64), (n,)).copy()
+        act = np.broadcast_to(np.array(active, dtype=bool), (n,)).copy()
+        # A vehicle in the loop must have a usable state; an inactive one may be anything.
+        for name, arr in (("pos_m", x), ("vel_mps", v)):
+            bad = act & ~np.isfinite(arr).all(axis=1)
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise SafetyError(f"tick: {name}: non-finite telemetry for active vehicle {i}; "
+                                  "take it out of the formation")
+        bad_age = act & ~(np.isfinite(age) & (age >= 0))
+        if bad_age.any():
+            i = int(np.argmax(bad_age))
+            raise SafetyError(f"tick: age_s: expected a finite age >= 0 s for vehicle {i} "
+                              f"(got {age[i]!r})")
+        return x, v, np.where(act, age, 0.0), act
+
+    def tick(self, now_s: float, pos_m: np.ndarray, vel_mps: np.ndarray, age_s: np.ndarray,
+             active: np.ndarray) -> Setpoints:
+        """Setpoints for ``now_s`` (monotonic s) from each vehicle's last measurement.
+
+        ``pos_m``/``vel_mps`` (n, 3) ENU as last measured; ``age_s`` (n,) how old each
+        measurement is at ``now_s``; ``active`` (n,) bool. Raises ``SafetyError`` (and emits
+        nothing) on a non-finite input of an active vehicle or a non-finite result.
+        """
+        s = self.settings
+        if not math.isfinite(now_s):
+            raise SafetyError(f"tick: now_s: expected a finite time (got {now_s!r})")
+        if self._last_now is not None and now_s < self._last_now:
+            raise SafetyError(f"tick: time went backwards ({now_s} < {self._last_now})")
+        x, v, age, act = self._inputs(pos_m, vel_mps, age_s, active)
+        xd, vd = self._advance_reference(now_s)
+        ad = self._ad.copy()
+        dt = s.period_s if self._last_now is None else max(now_s - self._last_now, 0.0)
+
+        slots = xd + self.law.offsets_m
+        if s.predict:
+            a2 = age[:, None]
+            x = x + v * a2 + 0.5 * self._u_prev * a2 * a2
+            v = v + self._u_prev * a2
+        x_meas = x
+        # Rows of inactive vehicles must still be finite for the law; they are excluded anyway.
+        x = np.where(act[:, None], x, slots)
+        v = np.where(act[:, None], v, vd)
+
+        u = self.law.vehicles(x, v, xd, vd, ad, active=act)
+        if s.integral_gain_s3 > 0:
+            u = u - self._integral(x - slots, act, dt)
+        u[~act] = 0.0
+        u = self._clamp(u, x, v)
+
+        vel_sp = pos_sp = None
+        if s.setpoint_form != "accel":
+            pos_sp, vel_sp = self._model(x, v, u, act)
+        # Latch a hold position for vehicles leaving the formation.
+        leaving = self._was_active & ~act
+        latch = np.where(np.isfinite(x_meas).all(axis=1)[:, None], x_meas, slots)
+        self._hold_pos[leaving] = latch[leaving]
+        self._was_active = act
+        if pos_sp is not None:
+            pos_sp[~act] = self._hold_pos[~act]
+            pos_sp = safety.clip_to_fence(pos_sp, s.geofence)
+        if vel_sp is not None:
+            vel_sp[~act] = 0.0
+            if s.speed_limit_mps is not None:
+                vel_sp = _clip_norm(vel_sp, s.speed_limit_mps)
+
+        safety.refuse_non_finite("accel setpoint", u)
+        safety.refuse_non_finite("velocity setpoint", vel_sp)
+        safety.refuse_non_finite("position setpoint", pos_sp)
+        safety.refuse_non_finite("leader reference", xd)
+        self._u_prev = u.copy()
+        self._last_now = now_s
+        self.ticks += 1
+        return Setpoints(accel_mps2=u, vel_mps=vel_sp, pos_m=pos_sp, leader_pos_m=xd,
+                         leader_vel_mps=vd, loop_closure_active=self._lc,
+                         leader_accel_mps2=ad, held=self._held)
+
+    def _integral(self, err: np.ndarray, act: np.ndarray, dt: float) -> np.ndarray:
+        s = self.settings
+        inside = act[:, None] & (np.abs(err) <= s.integral_band_m)
+        self._integ = np.where(inside, self._integ + err * dt, self._integ)
+        self._integ[~act] = 0.0
+        # Anti-windup: the integrator never asks for more than its limit.
+        cap = s.integral_limit_mps2 / s.integral_gain_s3
+        self._integ = np.clip(self._integ, -cap, cap)
+        return s.integral_gain_s3 * self._integ
+
+    def _clamp(self, u: np.ndarray, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        s = self.settings
+        if s.geofence is not None:
+            u = safety.fence_push(u, x, v, s.geofence, margin_m=s.fence_margin_m,
+                                  push_mps2=s.fence_push_mps2)
+        u = safety.limit_speed(u, v, s.period_s, s.speed_limit_mps)
+        return safety.clamp_accel_norm(u, s.accel_limit_mps2)
+
+    def _model(self, x: np.ndarray, v: np.ndarray, u: np.ndarray, act: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The ideal double integrator the autopilot is asked to follow (see the docstring)."""
+        s = self.settings
+        if self._model_x is None or self._model_v is None:
+            mx, mv = x.copy(), v.copy()
+        else:
+            mx, mv = self._model_x, self._model_v
+            # A vehicle that (re)joins starts its model at its measurement.
+            joined = act & ~self._was_active
+            mx[joined], mv[joined] = x[joined], v[joined]
+        mx = x + _clip_norm(mx - x, s.model_radius_m)
+        mv = v + _clip_norm(mv - v, s.model_radius_mps)
+        pos_sp, vel_sp = mx.copy(), mv.copy()
+        T = s.period_s
+        self._model_x = mx + mv * T + 0.5 * u * T * T
+        self._model_v = mv + u * T
+        return pos_sp, vel_sp

@@ -1,0 +1,425 @@
+"""Gains for closing the loop at the link rate, and the stability check of the sampled loop.
+
+Why this module exists (ERRATA.md §1, DESIGN.md "Closing the loop at the link rate"): in sal's
+linear zone the paper's gains give each follower a position gain of ≈ 1131 s⁻² and a velocity
+gain of ≈ 1943 s⁻¹. Sampled every 20 ms, delayed by tens of ms and fed to a vehicle that lags
+its acceleration command by ≈ 0.05 s, that loop is violently unstable. The flight path
+therefore uses its own gain set, derived here from the loop period T, the telemetry latency L
+and the vehicle's lag τ (never hand-picked), and the operator is told the spectral radius of
+the linearised sampled loop before take-off.
+
+**The follower's linearised error loop.** Per axis, for one follower in sal's linear zone
+(|E_x| ≤ δ, |E_v| ≤ δ) and one Laplacian mode λ (λ = 0 is the whole formation moving together,
+the common mode)::
+
+    ë = −k_p·e − k_v·ė        k_p = pinning·α/δ^(1−a) + k1·α2 + λ
+                              k_v = pinning·α·γ/δ^(1−a) + k4·α5 + γ·λ
+
+(sal's slope p/δ^(1−a); F_b = α2·d·n toward the slot is −α2·e outside its d_bmin dead zone;
+the damping k4·F_k is −k4·α5·ė with relative damping and a loop gain of k4·α5 either way;
+the consensus sum is L ⊗ (e + γė)). ``follower_loop_gains`` returns (k_p, k_v) for a gain set.
+
+**The sampled loop** (``spectral_radius``): the plant is a double integrator behind one or more
+first-order lags (the vehicle's acceleration response, τ); every T the controller reads a state
+that is L old, optionally predicts it forward by its age with the last command
+(x + v·L + ½·u_prev·L², v + u_prev·L, exactly what ``FormationController`` does), computes
+u = −k_p·ê − k_v·ê̇ and holds it (ZOH) until the next tick. The loop is lifted onto a fine grid
+(h ≤ 1 ms, the latency rounded to it) so a latency that is not a multiple of T is exact to h;
+the state is the plant, a delay line of the measured (e, ė) and the held command. ρ < 1 means
+the error decays, ρ ≥ 1 that it does not.
+
+**The flight profile** (``flight_gains``): the targets for the common mode are
+
+    k_v* = min(KV_T_PRODUCT / T, k_v,max(T, L, τ) / GAIN_MARGIN)
+    k_p* = k_v*² / (4·ζ²)  with ζ = DAMPING_RATIO
+
+where k_v,max is the largest stable velocity gain of the sampled loop (bisection on ρ). At
+T = 0.02 s that is k_v* = 12 s⁻¹ and k_p* = 9 s⁻² (the DESIGN.md study's 8–12 s⁻¹ and 6–10 s⁻²,
+k_v·T = 0.24). They are then split between the paper's terms: a share ``SAL_SHARE`` goes to
+sal (bounded beyond δ, so large errors do not saturate the cap), the rest to the linear F_b
+(k1·α2) and the relative damping (k4·α5). δ is chosen so that sal's position term reaches
+half the acceleration cap at the edge of its linear zone. The leader reference's gains
+(α1, α4, α5, α6, d_tmin, d_o, η, r_goal) stay the paper's: the reference is integrated at a
+fine internal step, so the reference path is the paper's at any loop rate. The avoidance
+weights k2, k3 are scaled by the ratio of the flight to the paper restoring force at a 1 m
+deformation (the paper's deformation while avoiding is ≈ 1.4 m), which keeps the avoidance
+geometry (force balance) of the paper.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from gcs_formation.errors import SafetyError
+
+from .gains import PAPER_GAINS, Gains
+
+__all__ = [
+    "DAMPING_RATIO",
+    "DEFAULT_ACCEL_LIMIT_MPS2",
+    "FLIGHT_PROFILE",
+    "GAIN_MARGIN",
+    "KV_T_PRODUCT",
+    "SAL_SHARE",
+    "FlightProfile",
+    "StabilityReport",
+    "check_stability",
+    "flight_gains",
+    "follower_loop_gains",
+    "gains_for_config",
+    "laplacian_modes",
+    "max_stable_kv",
+    "sampled_loop_matrix",
+    "spectral_radius",
+    "spectral_radius_kpkv",
+]
+
+#: Velocity gain × period of the flight profile (a discrete velocity-loop pole at 1 − 0.24).
+KV_T_PRODUCT = 0.24
+#: The flight velocity gain is at most the stability limit divided by this (≈ 8 dB).
+GAIN_MARGIN = 2.5
+#: Damping ratio of ë + k_v ė + k_p e = 0 that fixes k_p from k_v (k_p = k_v²/(4ζ²)).
+DAMPING_RATIO = 2.0
+#: Share of k_p and k_v carried by the (bounded) sal terms; the rest is linear (F_b, damping).
+SAL_SHARE = 0.5
+#: Acceleration cap assumed when sizing δ if the config gives none (m/s²).
+DEFAULT_ACCEL_LIMIT_MPS2 = 5.0
+#: Fine step (s) of the lifted sampled-loop model.
+_FINE_STEP_S = 1e-3
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlightProfile:
+    """The constants of the flight gain profile (see the module docstring); all documented."""
+
+    name: str = "flight"
+    kv_t_product: float = KV_T_PRODUCT
+    gain_margin: float = GAIN_MARGIN
+    damping_ratio: float = DAMPING_RATIO
+    sal_share: float = SAL_SHARE
+    deformation_ref_m: float = 1.0
+
+
+FLIGHT_PROFILE = FlightProfile()
+
+
+# ---------------------------------------------------------------------------------------------
+# Linearisation of the law
+# ---------------------------------------------------------------------------------------------
+
+def follower_loop_gains(gains: Gains, *, pinning: float = 1.0, laplacian_eig: float = 0.0
+                        ) -> tuple[float, float]:
+    """(k_p s⁻², k_v s⁻¹) of one follower's linearised error loop in sal's linear zone.
+
+    ``pinning`` is the vehicle's link weight to the leader reference, ``laplacian_eig`` the
+    Laplacian mode (0 = the common mode). See the module docstring for the formula.
+    """
+    slope = gains.delta ** (gains.a - 1.0)
+    kp = pinning * gains.alpha * slope + gains.k1 * gains.alpha2 + laplacian_eig
+    kv = pinning * gains.alpha * gains.gamma * slope + gains.k4 * gains.alpha5 \
+        + gains.gamma * laplacian_eig
+    return float(kp), float(kv)
+
+
+def laplacian_modes(adjacency: np.ndarray | None) -> tuple[float, ...]:
+    """Distinct real parts of the Laplacian's eigenvalues (0 always included), ascending.
+
+    With every vehicle pinned equally the error dynamics decouple into these modes; the largest
+    one is the stiffest.
+    """
+    if adjacency is None:
+        return (0.0,)
+    a = np.array(adjacency, dtype=np.float64)
+    np.fill_diagonal(a, 0.0)
+    lap = np.diag(a.sum(axis=1)) - a
+    eig = np.linalg.eigvals(lap).real if lap.size else np.zeros(0)
+    vals = sorted({0.0, *(round(float(e), 9) for e in eig)})
+    return tuple(vals)
+
+
+# ---------------------------------------------------------------------------------------------
+# The sampled loop
+# ---------------------------------------------------------------------------------------------
+
+def _expm(m: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring a Taylor series (small matrices only)."""
+    norm = float(np.abs(m).sum(axis=1).max()) if m.size else 0.0
+    s = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
+    a = m / (2.0**s)
+    term = np.eye(m.shape[0])
+    out = term.copy()
+    for k in range(1, 20):
+        term = term @ a / k
+        out = out + term
+    for _ in range(s):
+        out = out @ out
+    return out
+
+
+def _plant(lags_s: Sequence[float], h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation over h of e'' = a_n, a_k' = (a_{k-1} − a_k)/τ_k, a_0 = u."""
+    lags = [float(t) for t in lags_s if t > 0]
+    ns = 2 + len(lags)
+    a = np.zeros((ns, ns))
+    b = np.zeros(ns)
+    a[0, 1] = 1.0
+    if not lags:
+        b[1] = 1.0
+    else:
+        a[1, 2] = 1.0
+        for k, tau in enumerate(lags):
+            row = 2 + k
+            a[row, row] = -1.0 / tau
+            if k == len(lags) - 1:
+                b[row] = 1.0 / tau
+            else:
+                a[row, row + 1] = 1.0 / tau
+    # The lag chain is ordered output-first: a[2] drives ė, a[last] receives u.
+    aug = np.zeros((ns + 1, ns + 1))
+    aug[:ns, :ns] = a * h
+    aug[:ns, ns] = b * h
+    e = _expm(aug)
+    return e[:ns, :ns], e[:ns, ns]
+
+
+def _lags(lag_s: float | Sequence[float]) -> tuple[float, ...]:
+    if isinstance(lag_s, (int, float)):
+        return (float(lag_s),)
+    return tuple(float(t) for t in lag_s)
+
+
+def sampled_loop_matrix(kp: float, kv: float, period_s: float, latency_s: float,
+                        lag_s: float | Sequence[float], *, predict: bool = True,
+                        fine_step_s: float = _FINE_STEP_S) -> np.ndarray:
+    """The one-period transition matrix of the linearised sampled error loop (per axis).
+
+    State: plant (e, ė, lag states), a delay line of the (e, ė) measured over the last
+    ``latency_s`` on a fine grid, and the held command. The tick reads the sample that is
+    ``latency_s`` old, predicts it forward when ``predict``, sets u = −kp·ê − kv·ê̇, then the
+    plant runs one period under that held command.
+    """
+    if not period_s > 0:
+        raise ValueError(f"period_s: expected > 0, got {period_s}")
+    if latency_s < 0:
+        raise ValueError(f"latency_s: expected >= 0, got {latency_s}")
+    steps = max(1, math.ceil(period_s / fine_step_s - 1e-9))
+    h = period_s / steps
+    delay = round(latency_s / h)
+    lat = delay * h
+    phi, gam = _plant(_lags(lag_s), h)
+    ns = phi.shape[0]
+    dim = ns + 2 * delay + 1
+    iu = dim - 1
+
+    # The tick: u = −kp·ê − kv·ê̇ from the oldest stored sample (or the plant now).
+    tick = np.eye(dim)
+    tick[iu, :] = 0.0
+    ie, iv = (ns + 2 * (delay - 1), ns + 2 * (delay - 1) + 1) if delay else (0, 1)
+    age = lat if predict else 0.0
+    # ê = e + ė·age + ½·u_prev·age²,  ê̇ = ė + u_prev·age
+    tick[iu, ie] += -kp
+    tick[iu, iv] += -kp * age - kv
+    tick[iu, iu] += -kp * 0.5 * age * age - kv * age
+
+    # A fine step: plant under the held command; the delay line shifts by one.
+    step = np.zeros((dim, dim))
+    step[:ns, :ns] = phi
+    step[:ns, iu] = gam
+    if delay:
+        step[ns, 0] = 1.0
+        step[ns + 1, 1] = 1.0
+        for k in range(1, delay):
+            step[ns + 2 * k, ns + 2 * (k - 1)] = 1.0
+            step[ns + 2 * k + 1, ns + 2 * (k - 1) + 1] = 1.0
+    step[iu, iu] = 1.0
+    return np.linalg.matrix_power(step, steps) @ tick
+
+
+def spectral_radius_kpkv(kp: float, kv: float, period_s: float, latency_s: float,
+                         lag_s: float | Sequence[float], *, predict: bool = True,
+                         fine_step_s: float = _FINE_STEP_S) -> float:
+    """Spectral radius of the sampled loop for explicit loop gains (k_p s⁻², k_v s⁻¹)."""
+    m = sampled_loop_matrix(kp, kv, period_s, latency_s, lag_s, predict=predict,
+                            fine_step_s=fine_step_s)
+    return float(np.max(np.abs(np.linalg.eigvals(m))))
+
+
+def spectral_radius(gains: Gains, period_s: float, latency_s: float,
+                    lag_s: float | Sequence[float], *, predict: bool = True,
+                    pinning: float = 1.0, adjacency: np.ndarray | None = None,
+                    fine_step_s: float = _FINE_STEP_S) -> float:
+    """Spectral radius of the linearised sampled error dynamics of ``gains`` (< 1 is stable).
+
+    ``period_s`` T, ``latency_s`` L (the telemetry age at use), ``lag_s`` the vehicle's
+    acceleration lag τ (or several cascaded lags, s). The worst of the Laplacian modes of
+    ``adjacency`` (default: the common mode only) is returned.
+    """
+    worst = 0.0
+    for lam in laplacian_modes(adjacency):
+        kp, kv = follower_loop_gains(gains, pinning=pinning, laplacian_eig=lam)
+        worst = max(worst, spectral_radius_kpkv(kp, kv, period_s, latency_s, lag_s,
+                                                predict=predict, fine_step_s=fine_step_s))
+    return worst
+
+
+def max_stable_kv(period_s: float, latency_s: float, lag_s: float | Sequence[float], *,
+                  predict: bool = True, damping_ratio: float = DAMPING_RATIO,
+                  kv_hi: float = 2000.0) -> float:
+    """Largest k_v (with k_p = k_v²/(4ζ²)) for which the sampled loop is stable (bisection)."""
+    def rho(kv: float) -> float:
+        return spectral_radius_kpkv(kv * kv / (4 * damping_ratio**2), kv, period_s, latency_s,
+                                    lag_s, predict=predict)
+
+    lo, hi = 0.0, 1.0
+    while rho(hi) < 1.0 and hi < kv_hi:
+        lo, hi = hi, hi * 2.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if rho(mid) < 1.0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-3 * max(hi, 1.0):
+            break
+    return lo
+
+
+# ---------------------------------------------------------------------------------------------
+# The flight profile
+# ---------------------------------------------------------------------------------------------
+
+def _sal_shape(x: float, a: float, delta: float) -> float:
+    """sal(x, 1, a, δ) for x >= 0."""
+    return x * delta ** (a - 1.0) if x <= delta else x**a
+
+
+def flight_gains(period_s: float, latency_s: float, lag_s: float | Sequence[float], *,
+                 predict: bool = True, accel_limit_mps2: float | None = None,
+                 relative_damping: bool = True, base: Gains = PAPER_GAINS,
+                 profile: FlightProfile = FLIGHT_PROFILE) -> Gains:
+    """The flight gain set for a loop of period T, latency L and vehicle lag τ.
+
+    Derivation in the module docstring. ``base`` supplies the leader reference's gains and the
+    thresholds (d_tmin, d_bmin, d_safe, d_o, η, r_goal, a), kept as they are. With
+    ``relative_damping`` False (the paper's −α5·v_i, which fights tracking) the damping share
+    goes to sal so the follower's damping term does not drag every vehicle behind its slot.
+    """
+    if not period_s > 0:
+        raise SafetyError(f"control.loop_period_s: expected > 0 s, got {period_s}")
+    kv_cap = profile.kv_t_product / period_s
+    kv_max = max_stable_kv(period_s, latency_s, lag_s, predict=predict,
+                           damping_ratio=profile.damping_ratio)
+    kv = min(kv_cap, kv_max / profile.gain_margin)
+    kp = kv * kv / (4.0 * profile.damping_ratio**2)
+    share_p = profile.sal_share
+    share_v = profile.sal_share if relative_damping else 1.0
+    kp_sal, kv_sal = share_p * kp, share_v * kv
+    limit = DEFAULT_ACCEL_LIMIT_MPS2 if accel_limit_mps2 is None else accel_limit_mps2
+    a = base.a
+    # sal's position term is kp_sal·δ at the edge of its linear zone: make that half the cap.
+    delta = 0.5 * limit / kp_sal
+    alpha = kp_sal * delta ** (1.0 - a)
+    gamma = kv_sal / kp_sal
+    k1 = (1.0 - share_p) * kp / base.alpha2
+    k4 = (1.0 - share_v) * kv / base.alpha5
+    e_ref = profile.deformation_ref_m
+    paper_restoring = base.k1 * base.alpha2 * e_ref + base.alpha * _sal_shape(e_ref, base.a,
+                                                                           base.delta)
+    flight_restoring = k1 * base.alpha2 * e_ref + alpha * _sal_shape(e_ref, a, delta)
+    scale = flight_restoring / paper_restoring
+    return dataclasses.replace(base, alpha=alpha, gamma=gamma, sal_delta=delta, k1=k1, k4=k4,
+                               k2=base.k2 * scale, k3=base.k3 * scale)
+
+
+def gains_for_config(config: object) -> Gains:
+    """The Gains a flight should use: the config's own, or the flight profile for its loop.
+
+    ``config`` is a ``FlightConfig``: when ``config.control.gain_profile == "flight"`` the
+    gains come from ``flight_gains(loop_period_s, latency_s, plant_lag_s, predict=...,
+    accel_limit_mps2=limits.accel_mps2, relative_damping=switches.relative_damping,
+    base=config.gains)``; otherwise ``config.gains`` unchanged.
+    """
+    effective = getattr(config, "effective_gains", None)
+    if callable(effective):
+        # One source of truth: the config layer applies the profile (and sal_threshold).
+        return effective()
+    control = config.control  # type: ignore[attr-defined]
+    if getattr(control, "gain_profile", "config") != "flight":
+        return config.gains  # type: ignore[attr-defined]
+    period = control.loop_period_s
+    if period is None:
+        raise SafetyError("control.gain_profile: 'flight' needs control.loop_period_s "
+                          "(the flight profile is derived from the loop period)")
+    limits = getattr(config, "limits", None)
+    return flight_gains(period, control.latency_s, control.plant_lag_s,
+                        predict=bool(getattr(control, "predict", True)),
+                        accel_limit_mps2=getattr(limits, "accel_mps2", None),
+                        relative_damping=bool(config.switches.relative_damping),  # type: ignore[attr-defined]
+                        base=config.gains)  # type: ignore[attr-defined]
+
+
+# ---------------------------------------------------------------------------------------------
+# The pre-flight check
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class StabilityReport:
+    """What the station prints before take-off.
+
+    ``spectral_radius`` of the worst Laplacian mode; ``kp``/``kv`` the common-mode loop gains;
+    ``kv_max`` the largest stable velocity gain at this T, L, τ (same k_p/k_v law);
+    ``gain_margin`` = kv_max / kv (> 1 stable); ``stable`` ρ < 1; ``verdict`` one line.
+    """
+
+    spectral_radius: float
+    kp: float
+    kv: float
+    kv_max: float
+    gain_margin: float
+    period_s: float
+    latency_s: float
+    lag_s: float
+    predict: bool
+    stable: bool
+    verdict: str
+
+
+def check_stability(config: object, *, gains: Gains | None = None, force: bool = False
+                    ) -> StabilityReport:
+    """Pre-flight check of a ``FlightConfig``'s sampled loop; raises SafetyError if ρ ≥ 1.
+
+    ``gains`` defaults to ``gains_for_config(config)``. ``force`` returns the (unstable) report
+    instead of raising, for an operator who insists. A continuous (offline) config has no
+    sampled loop and is reported stable with ρ = 0.
+    """
+    control = config.control  # type: ignore[attr-defined]
+    g = gains_for_config(config) if gains is None else gains
+    period = control.loop_period_s
+    latency = float(control.latency_s)
+    lag = float(control.plant_lag_s)
+    predict = bool(getattr(control, "predict", True))
+    kp, kv = follower_loop_gains(g)
+    if period is None:
+        return StabilityReport(0.0, kp, kv, math.inf, math.inf, 0.0, latency, lag, predict, True,
+                               "continuous loop (offline): no sampled-loop check")
+    adjacency = getattr(config, "adjacency", None)
+    rho = spectral_radius(g, period, latency, lag, predict=predict, adjacency=adjacency)
+    ratio = kp / kv**2 if kv > 0 else 0.0
+    zeta = 1.0 / math.sqrt(4 * ratio) if ratio > 0 else DAMPING_RATIO
+    kv_max = max_stable_kv(period, latency, lag, predict=predict, damping_ratio=zeta)
+    margin = kv_max / kv if kv > 0 else math.inf
+    stable = rho < 1.0
+    word = "stable" if stable else "UNSTABLE"
+    verdict = (f"sampled loop {word}: spectral radius {rho:.3f} at T={period:g} s, "
+               f"L={latency:g} s, lag={lag:g} s (k_p={kp:.3g} s^-2, k_v={kv:.3g} s^-1, "
+               f"gain margin {margin:.2f}x)")
+    report = StabilityReport(rho, kp, kv, kv_max, margin, float(period), latency, lag, predict,
+                             stable, verdict)
+    if not stable and not force:
+        raise SafetyError(f"{verdict}; refusing to fly (use gain_profile: flight, or force)")
+    return report
