@@ -1,0 +1,304 @@
+"""``gcs-formation fly FILE``: connect, arm, take off, fly the formation to the target, land.
+
+Writes the same report JSON keys as ``simulate`` (the metrics, ``variant``, ``settings``,
+``run``) plus ``link`` (telemetry age at use, loop jitter, overruns, packets lost...), and the
+same plot, from the telemetry the station received. Ctrl-C at any point: every vehicle holds,
+then lands (a second Ctrl-C lands at once without waiting).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import math
+import sys
+from pathlib import Path
+from typing import Any, TextIO
+
+from gcs_formation.config import FlightConfig, load_config
+from gcs_formation.errors import GcsError, SafetyError
+from gcs_formation.station.clock import StationClock
+from gcs_formation.station.core import DEFAULT_START_ALT_M, Station, flight_config
+from gcs_formation.station.flightlog import write_json
+from gcs_formation.station.mission import FlyOptions, abort, fly_mission, safe_end, wait_landed
+
+
+def add_flight_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags shared by ``fly``, ``run`` and ``demo``."""
+    p.add_argument("--start-alt", metavar="M", type=float, default=DEFAULT_START_ALT_M,
+                   help="fly the scenario this many metres up (its z=0 is the ground; "
+                        f"default {DEFAULT_START_ALT_M:g})")
+    p.add_argument("--speedup", metavar="K", type=float, default=1.0,
+                   help="run the station clock K times faster than real time (only with an "
+                        "emulator started with the same --speedup; default 1)")
+    p.add_argument("--force", action="store_true",
+                   help="fly even if the pre-flight stability check says the loop is unstable")
+    p.add_argument("--no-table", action="store_true",
+                   help="no live status table while connecting")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser("fly", help="fly a formation mission (connect, arm, take off, "
+                              "fly to the target, land) and write a report",
+                              description=__doc__)
+    p.add_argument("file", metavar="FILE", help="flight YAML (vehicles with url/sysid)")
+    add_flight_arguments(p)
+    p.add_argument("--report", metavar="PATH", default=None, help="write the report JSON here")
+    p.add_argument("--plot", metavar="PATH", default=None, help="write the plot (PNG) here")
+    p.add_argument("--log", metavar="PATH", default=None,
+                   help="write the raw flight log (npz) here")
+    p.add_argument("--duration", metavar="S", type=float, default=None,
+                   help="fly the formation for S seconds, then land (default: until arrived "
+                        "and held for --hold)")
+    p.add_argument("--hold", metavar="S", type=float, default=5.0,
+                   help="hold at the target this long before landing (default 5)")
+    p.add_argument("--max-duration", metavar="S", type=float, default=400.0,
+                   help="land anyway after S seconds of formation flight (default 400)")
+    p.set_defaults(func=run_fly)
+
+
+def check_numbers(args: argparse.Namespace) -> None:
+    for flag in ("start_alt", "speedup", "duration", "hold", "max_duration"):
+        value = getattr(args, flag, None)
+        if value is None:
+            continue
+        if not math.isfinite(value) or value < 0 or (flag == "speedup" and value <= 0):
+            raise GcsError(f"--{flag.replace('_', '-')}: expected a finite number "
+                           f"{'> 0' if flag == 'speedup' else '>= 0'} (got {value:g})")
+
+
+def preflight(config: FlightConfig, *, force: bool, out: TextIO) -> Any:
+    """The stability check of the sampled loop the station will run; prints the verdict."""
+    from gcs_formation.control.tuning import check_stability
+
+    report = check_stability(flight_config(config), force=force)
+    print(f"gcs-formation: pre-flight: {report.verdict}", file=out, flush=True)
+    if not report.stable:
+        print("gcs-formation: WARNING: flying an unstable loop because --force was given",
+              file=out, flush=True)
+    return report
+
+
+def run_fly(args: argparse.Namespace) -> int:
+    check_numbers(args)
+    config = load_config(args.file)
+    opts = FlyOptions(duration_s=args.duration, hold_s=args.hold,
+                      max_duration_s=args.max_duration)
+    outcome = asyncio.run(fly(config, opts, start_alt_m=args.start_alt, speedup=args.speedup,
+                              force=args.force, live_table=not args.no_table))
+    write_outputs(outcome, report=args.report, plot=args.plot, log=args.log)
+    if outcome.get("interrupted"):
+        print("gcs-formation: interrupted: vehicles held, then landed", file=sys.stderr)
+        return 130
+    print_metrics(outcome.get("report", {}))
+    return 0
+
+
+async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, speedup: float,
+              force: bool = False, live_table: bool = True,
+              out: TextIO | None = None) -> dict[str, Any]:
+    """The whole mission; returns ``{"report": ..., "station": Station, "interrupted": bool}``.
+
+    SIGINT/SIGTERM cancel the mission; the cleanup holds, then lands every airborne vehicle.
+    """
+    out = out if out is not None else sys.stderr
+    preflight(config, force=force, out=out)
+    me = asyncio.current_task()
+    assert me is not None
+    loop = asyncio.get_running_loop()
+    signals = _Signals(loop, me)
+    outcome: dict[str, Any] = {"interrupted": False}
+    try:
+        async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
+                           out=out, live_table=live_table) as st:
+            outcome["station"] = st
+            try:
+                summary = await fly_mission(st, opts)
+                outcome["summary"] = summary
+            except (asyncio.CancelledError, GcsError) as exc:
+                interrupted = isinstance(exc, asyncio.CancelledError)
+                if interrupted:
+                    if me.uncancel() > 0 and not signals.count:
+                        raise  # cancelled by someone else: not ours to handle
+                    outcome["interrupted"] = True
+                    st.note("interrupted: every vehicle holds, then lands")
+                else:
+                    st.note(f"mission failed: {exc}; holding, then landing")
+                await _cleanup(st, signals)
+                if not interrupted:
+                    raise
+            finally:
+                st.log.stop()
+            outcome["report"] = build_report(st, outcome.get("summary", {}))
+    finally:
+        signals.remove()
+    return outcome
+
+
+async def _cleanup(st: Station, signals: _Signals) -> None:
+    """Hold, then land; a second Ctrl-C skips the wait and lands at once."""
+    try:
+        await safe_end(st)
+        await wait_landed(st, timeout_s=120.0)
+    except asyncio.CancelledError:
+        asyncio.current_task().uncancel()  # type: ignore[union-attr]
+        st.note("second interrupt: landing now, not waiting")
+        with contextlib.suppress(GcsError, TimeoutError):
+            await asyncio.wait_for(abort(st), timeout=10)
+    except GcsError as exc:
+        st.note(f"while landing: {exc}")
+
+
+class _Signals:
+    """SIGINT/SIGTERM → cancel the mission task (its cleanup holds and lands)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, task: asyncio.Task[Any]):
+        import signal
+
+        self.loop = loop
+        self.task = task
+        self.count = 0
+        self._installed: list[int] = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, self._handler)
+                self._installed.append(sig)
+
+    def _handler(self) -> None:
+        self.count += 1
+        self.task.cancel()
+
+    def remove(self) -> None:
+        for sig in self._installed:
+            with contextlib.suppress(Exception):
+                self.loop.remove_signal_handler(sig)
+
+
+# ---------------------------------------------------------------------------- report
+
+
+def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
+    """The report: ``simulate``'s keys (metrics, variant, settings, run) plus ``link``."""
+    from gcs_formation.report import compute_metrics
+
+    cfg = st.config
+    report: dict[str, Any] = {}
+    traj = None
+    if len(st.log):
+        traj = st.log.trajectory()
+        report.update(compute_metrics(
+            traj, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
+            obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
+            influence_m=cfg.gains.d_o, collision_distance_m=cfg.limits.collision_distance_m))
+    report["variant"] = cfg.variant
+    loop = st.loop
+    report["settings"] = {
+        "source": str(cfg.source), "path": "mavlink", "rate_hz": cfg.station.rate_hz,
+        "period_s": 1.0 / cfg.station.rate_hz, "speedup": st.clock.speedup,
+        "start_alt_m": st.start_alt_m, "stale_after_s": cfg.station.stale_after_s,
+        "accel_limit_mps2": cfg.limits.accel_mps2, "speed_limit_mps": cfg.limits.speed_mps,
+        "gain_profile": cfg.control.gain_profile, "predict": cfg.control.predict,
+        "setpoint_forms": {m.name: m.setpoint_form for m in st.members},
+        "autopilots": {m.name: m.autopilot for m in st.members},
+    }
+    report["run"] = {
+        "samples": len(st.log),
+        "formation_time_s": summary.get("formation_time_s"),
+        "completed": bool(summary.get("completed", False)),
+        "lost": summary.get("lost", []),
+        "final_state": st.state,
+        "vehicles": st.status_rows(),
+        "events": st.events,
+    }
+    link: dict[str, Any] = {}
+    if loop is not None:
+        link.update(loop.stats())
+    link["links"] = st.link_stats()
+    link["packets_lost"] = sum(v.get("packets_lost", 0) for v in link["links"].values())
+    link["setpoints_sent"] = sum(m.sent for m in st.members)
+    link["setpoints_dropped"] = sum(m.send_failures for m in st.members)
+    report["link"] = link
+    st.trajectory = traj  # type: ignore[attr-defined]
+    return report
+
+
+def write_outputs(outcome: dict[str, Any], *, report: str | None, plot: str | None,
+                  log: str | None) -> None:
+    st = outcome.get("station")
+    rep = outcome.get("report")
+    if report and rep is not None:
+        write_json(report, rep)
+        print(f"gcs-formation: report written to {report}", file=sys.stderr)
+    traj = getattr(st, "trajectory", None) if st is not None else None
+    if plot and traj is not None and st is not None:
+        if plot_flight(st, traj, Path(plot)):
+            print(f"gcs-formation: plot written to {plot}", file=sys.stderr)
+    if log and st is not None and len(st.log):
+        Path(log).parent.mkdir(parents=True, exist_ok=True)
+        st.log.save_npz(log)
+
+
+def plot_flight(st: Station, traj: Any, path: Path) -> bool:
+    """The same plot as ``simulate`` (``gcs_formation.report.plot``), when it is available."""
+    try:
+        from gcs_formation.report import plot as plotmod
+    except ImportError:
+        print("gcs-formation: plot not written: gcs_formation.report.plot is missing",
+              file=sys.stderr)
+        return False
+    cfg = st.config
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fn = getattr(plotmod, "plot_trajectory", None) or getattr(plotmod, "plot_flight", None)
+    if fn is None:
+        return False
+    fn(traj, path, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
+       obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
+       names=cfg.names, title=f"{cfg.name} (MAVLink)")
+    return True
+
+
+def print_metrics(report: dict[str, Any], out: TextIO | None = None,
+                  other: dict[str, Any] | None = None, labels: tuple[str, str] = ("flight", "")
+                  ) -> None:
+    """The metrics table (optionally beside another report's, e.g. the offline run)."""
+    from gcs_formation.report import METRIC_KEYS
+
+    out = out if out is not None else sys.stdout
+    width = max(len(k) for k in METRIC_KEYS)
+    head = f"{'metric':<{width}}  {labels[0]:>12}"
+    if other is not None:
+        head += f"  {labels[1]:>12}  {'diff':>7}"
+    print(head, file=out)
+    for k in METRIC_KEYS:
+        line = f"{k:<{width}}  {_fmt(report.get(k)):>12}"
+        if other is not None:
+            line += f"  {_fmt(other.get(k)):>12}  {_rel(report.get(k), other.get(k)):>7}"
+        print(line, file=out)
+    link = report.get("link")
+    if link:
+        print(f"loop: {link.get('achieved_rate_hz', 0):.1f} Hz achieved, "
+              f"{link.get('overruns', 0)} overruns, jitter p99 "
+              f"{1000 * link.get('jitter_p99_s', 0):.1f} ms, telemetry age p99 "
+              f"{1000 * link.get('telemetry_age_p99_s', 0):.1f} ms, packets lost "
+              f"{link.get('packets_lost', 0)} (station time)", file=out)
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool | int):
+        return str(int(v))
+    return f"{v:.4g}"
+
+
+def _rel(a: Any, b: Any) -> str:
+    if not isinstance(a, int | float) or not isinstance(b, int | float):
+        return "-"
+    if b == 0:
+        return "0%" if a == 0 else "inf"
+    return f"{100 * (a - b) / abs(b):+.0f}%"
+
+
+__all__ = ["SafetyError", "add_flight_arguments", "build_report", "fly", "print_metrics",
+           "register", "run_fly"]

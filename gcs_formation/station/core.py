@@ -1,0 +1,475 @@
+"""The station: links, vehicles, the common frame, the formation loop and the operator's steps.
+
+``Station`` is an async context manager. On enter it opens one ``Link`` per distinct URL,
+one ``Vehicle`` per configured vehicle (the whole set in one ``asyncio.TaskGroup`` owned by an
+``AsyncExitStack``), waits until every vehicle is heard and placed in the common frame (a live
+status table meanwhile; a vehicle not heard within ``station.connect_timeout_s`` raises a
+``VehicleTimeout`` naming it), and builds the ``FormationController``. The formation loop task
+starts with ``start()`` and runs until ``land()``/``abort()`` or exit.
+
+Operator steps (``arm``, ``takeoff``, ``start``, ``stop``, ``land``, ``rtl``, ``abort``) each
+return one :class:`Result` per vehicle; a refusal carries its reason (``str`` of the
+``CommandRejected`` / ``CommandTimeout``). They are what both ``fly`` (in sequence) and ``run``
+(on request over the control socket) call. The per-autopilot sequencing lives in
+``mission.py``; this module owns the state.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import sys
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+import numpy as np
+
+from gcs_formation.config import FlightConfig
+from gcs_formation.errors import GcsError, SafetyError, VehicleError, VehicleTimeout
+from gcs_formation.station.clock import StationClock
+from gcs_formation.station.fleet import Member
+from gcs_formation.station.flightlog import FlightLog
+from gcs_formation.station.loop import FormationLoop
+from gcs_formation.station.status import LiveTable
+
+
+@dataclass
+class Result:
+    """One vehicle's outcome of an operator step."""
+
+    vehicle: str
+    ok: bool
+    detail: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"vehicle": self.vehicle, "ok": self.ok, "detail": self.detail}
+
+
+def results_ok(results: Sequence[Result]) -> bool:
+    return all(r.ok for r in results)
+
+
+DEFAULT_START_ALT_M = 5.0
+"""Start altitude: how far above the ground the scenario is flown (see ``scenario_shift``)."""
+
+
+def scenario_shift(start_alt_m: float) -> np.ndarray:
+    """The ENU vector the whole scenario is moved by for flight: ``(0, 0, start_alt_m)``.
+
+    The paper's scenario starts on the ground (z = 0). Vehicles, leader reference, target and
+    obstacles all move up by the same vector, so the relative geometry — and every metric —
+    is unchanged (the law is translation invariant); the report shifts back down.
+    """
+    return np.array([0.0, 0.0, float(start_alt_m)])
+
+
+class Station:
+    """See the module docstring. Not re-entrant.
+
+    ``config``: the validated flight file. ``clock``: the station clock (speedup for the
+    emulator). ``start_alt_m``: the start altitude. ``out``: where the live table and the
+    progress lines go (stderr by default).
+    """
+
+    def __init__(self, config: FlightConfig, *, clock: StationClock | None = None,
+                 start_alt_m: float = DEFAULT_START_ALT_M, out: TextIO | None = None,
+                 live_table: bool = True):
+        self.config = config
+        self.clock = clock or StationClock()
+        self.start_alt_m = float(start_alt_m)
+        self.shift_m = scenario_shift(start_alt_m)
+        self.out = out if out is not None else sys.stderr
+        self.live_table = live_table
+        self.names = config.names
+        self.members: list[Member] = []
+        self.links: dict[str, Any] = {}
+        self.state = "idle"
+        self.loop: FormationLoop | None = None
+        self.controller: Any = None
+        self.log = FlightLog(self.names, shift_m=self.shift_m)
+        self.events: list[str] = []
+        self.formation_started = asyncio.Event()
+        self.lost = asyncio.Event()
+        self._stack: contextlib.AsyncExitStack | None = None
+        self._tg: asyncio.TaskGroup | None = None
+        self._loop_task: asyncio.Task[None] | None = None
+        self._loop_stop = asyncio.Event()
+        self._frame: Any = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def __aenter__(self) -> Station:
+        if self._stack is not None:
+            raise RuntimeError("Station is not re-entrant")
+        check_fleet(self.config)
+        self._stack = contextlib.AsyncExitStack()
+        try:
+            await self._open()
+        except BaseException:
+            await self._stack.aclose()
+            raise
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.stop_loop()
+        if self._stack is not None:
+            await self._stack.aclose()
+
+    async def _open(self) -> None:
+        from gcs_formation.mavlink import Link, Vehicle
+
+        assert self._stack is not None
+        st = self.config.station
+        self.state = "connecting"
+        for v in self.config.vehicles:
+            assert v.url is not None
+            if v.url not in self.links:
+                self.links[v.url] = await self._stack.enter_async_context(
+                    Link(v.url, sysid=st.sysid, compid=st.compid))
+        self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
+        forms = setpoint_forms(self.config)
+        for i, v in enumerate(self.config.vehicles):
+            assert v.url is not None and v.sysid is not None
+            autopilot = v.autopilot or "px4"
+            vehicle = await self._stack.enter_async_context(
+                Vehicle(self.links[v.url], v.sysid, name=v.name, compid=v.compid,
+                        autopilot=autopilot, telemetry_rate_hz=st.rate_hz))
+            self.members.append(Member(i, v.name, vehicle, autopilot, forms[autopilot]))
+        await self._wait_connected(st.connect_timeout_s)
+        self._place_in_frame()
+        self._build_controller()
+        self.state = "connected"
+
+    async def _wait_connected(self, timeout_s: float) -> None:
+        """Connect every vehicle at once (HEARTBEAT, streams, EKF origin, first position),
+        showing the live status table meanwhile. ``timeout_s`` is real (wall) seconds."""
+        table = LiveTable(self.out) if self.live_table else None
+
+        async def one(m: Member) -> None:
+            url = self.config.vehicles[m.index].url
+            v = m.vehicle
+            await v.connect(timeout_s)
+            m.state = "streams"
+            try:
+                await v.wait_for(lambda t: t.local_position is not None, timeout_s,
+                                 "LOCAL_POSITION_NED")
+                await v.wait_origin(timeout_s)
+            except VehicleTimeout as exc:
+                raise VehicleTimeout(f"{str(exc).removeprefix(m.name + ': ')} on {url}",
+                                     vehicle=m.name) from None
+            m.state = "ready"
+
+        tasks = [asyncio.ensure_future(one(m)) for m in self.members]
+        try:
+            while True:
+                if table is not None:
+                    table.update(self.status_rows())
+                done = [t for t in tasks if t.done()]
+                for t in done:
+                    if t.exception() is not None:
+                        raise t.exception()  # type: ignore[misc]
+                if len(done) == len(tasks):
+                    break
+                await asyncio.wait(tasks, timeout=0.25, return_when=asyncio.FIRST_EXCEPTION)
+            if table is not None:
+                table.update(self.status_rows())
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            if table is not None:
+                table.finish()
+
+    @staticmethod
+    def _ready(m: Member) -> bool:
+        tel = m.telemetry
+        return (tel.status is not None and tel.local_position is not None
+                and tel.origin is not None)
+
+    def _place_in_frame(self) -> None:
+        origin = self.config.origin
+        if origin is None:
+            o = self.members[0].telemetry.origin
+            ref = (o.lat_deg, o.lon_deg, o.alt_m)
+        else:
+            ref = (origin.lat_deg, origin.lon_deg, origin.alt_m)
+        self.frame_origin = ref
+        for m in self.members:
+            o = m.telemetry.origin
+            m.origin_offset_m = origin_offset_enu(ref, (o.lat_deg, o.lon_deg, o.alt_m))
+            m.state = "connected"
+
+    def _build_controller(self) -> None:
+        from gcs_formation.control.controller import FormationController
+
+        cfg = self.config
+        law = shifted_law(cfg, self.shift_m)
+        settings = loop_settings(cfg, richest_form([m.setpoint_form for m in self.members]),
+                                 self.shift_m)
+        self.controller = FormationController(law, leader_start_m=cfg.leader_start_m
+                                              + self.shift_m, settings=settings,
+                                              seed=cfg.control.seed)
+        self.controller.hold()  # the reference waits at the start until `start`
+        period = 1.0 / cfg.station.rate_hz
+        self.loop = FormationLoop(
+            self.members, self.controller, clock=self.clock, period_s=period,
+            stale_after_s=cfg.station.stale_after_s, safety_fn=self._safety,
+            recorder=self.log, on_stale=self._on_stale, on_hold=self._on_hold)
+
+    # ------------------------------------------------------------------ safety hooks
+
+    def _safety(self, i: int, p: Any, v: Any, a: Any) -> tuple[Any, Any, Any]:
+        from gcs_formation import safety
+
+        cfg = self.config
+        safety.refuse_non_finite(f"{self.names[i]} acceleration", a)
+        safety.refuse_non_finite(f"{self.names[i]} velocity", v)
+        safety.refuse_non_finite(f"{self.names[i]} position", p)
+        a = safety.clamp_accel_norm(np.asarray(a)[None, :], cfg.limits.accel_mps2)[0]
+        if v is not None and cfg.limits.speed_mps is not None:
+            sp = float(np.linalg.norm(v))
+            if sp > cfg.limits.speed_mps:
+                v = np.asarray(v) * (cfg.limits.speed_mps / sp)
+        if p is not None and cfg.geofence is not None:
+            p = safety.clip_to_fence(np.asarray(p)[None, :], cfg.geofence)[0]
+        return p, v, a
+
+    def _on_stale(self, i: int) -> None:
+        m = self.members[i]
+        m.state = "lost"
+        self.note(f"{m.name}: out of the formation (telemetry older than "
+                  f"{self.config.station.stale_after_s:g} s); commanding hold")
+        self.lost.set()
+        if self._tg is not None:
+            self._tg.create_task(self._quiet(m, "hold", m.vehicle.hold()), name=f"hold {m.name}")
+
+    def _on_hold(self, reason: str) -> None:
+        self.note(f"formation holding: {reason}")
+        if self.state == "formation":
+            self.state = "holding"
+
+    async def _quiet(self, m: Member, what: str, aw: Awaitable[Any]) -> None:
+        try:
+            await asyncio.wait_for(aw, timeout=self.clock.to_wall_s(5.0) + 5.0)
+        except (GcsError, TimeoutError) as exc:
+            self.note(f"{m.name}: {what} failed: {exc}")
+
+    def note(self, text: str) -> None:
+        """A progress line for the operator (and the report's event list)."""
+        self.events.append(f"t={self.clock.now_s():.2f}s {text}")
+        print(f"gcs-formation: {text}", file=self.out, flush=True)
+
+    # ------------------------------------------------------------------ the loop task
+
+    def start_loop(self) -> None:
+        if self._loop_task is not None and not self._loop_task.done():
+            return
+        assert self._tg is not None and self.loop is not None
+        self._loop_stop = asyncio.Event()
+        self._loop_task = self._tg.create_task(self.loop.run(self._loop_stop),
+                                               name="formation loop")
+
+    async def stop_loop(self) -> None:
+        if self._loop_task is None:
+            return
+        self._loop_stop.set()
+        self._loop_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._loop_task
+        self._loop_task = None
+
+    @property
+    def loop_running(self) -> bool:
+        return self._loop_task is not None and not self._loop_task.done()
+
+    # ------------------------------------------------------------------ helpers for steps
+
+    def select(self, vehicle: str | None) -> list[Member]:
+        if vehicle is None:
+            return list(self.members)
+        for m in self.members:
+            if m.name == vehicle:
+                return [m]
+        raise GcsError(f"no vehicle named {vehicle!r} (vehicles: {', '.join(self.names)})")
+
+    async def each(self, members: Sequence[Member],
+                   fn: Callable[[Member], Awaitable[str | None]]) -> list[Result]:
+        """Run ``fn`` on every member at once; a ``GcsError`` becomes that member's refusal."""
+        async def one(m: Member) -> Result:
+            try:
+                detail = await fn(m)
+                return Result(m.name, True, detail or "")
+            except GcsError as exc:
+                text = str(exc)
+                prefix = f"{m.name}: "
+                return Result(m.name, False, text[len(prefix):] if text.startswith(prefix)
+                              else text)
+        return list(await asyncio.gather(*(one(m) for m in members)))
+
+    def slots_m(self) -> np.ndarray:
+        """(n, 3) where every vehicle should be now: leader reference + offsets (flight frame)."""
+        xd = self.controller_leader_pos()
+        return xd + self.config.offsets_m
+
+    def controller_leader_pos(self) -> np.ndarray:
+        sp = self.loop.last_setpoints if self.loop is not None else None
+        if sp is not None:
+            return np.asarray(sp.leader_pos_m, dtype=float)
+        return self.config.leader_start_m + self.shift_m
+
+    def positions_m(self) -> np.ndarray:
+        """(n, 3) latest common-frame positions (NaN where unknown)."""
+        out = np.full((len(self.members), 3), np.nan)
+        for i, m in enumerate(self.members):
+            s = m.latest_state()
+            if s is not None:
+                out[i] = s.pos_m
+        return out
+
+    def age_s(self, m: Member) -> float | None:
+        lp = m.telemetry.local_position
+        if lp is None:
+            return None
+        return self.clock.now_s() - self.clock.from_monotonic(lp.received_s)
+
+    async def wait_for(self, what: str, cond: Callable[[], bool], timeout_s: float,
+                       members: Sequence[Member] | None = None) -> None:
+        """Poll ``cond`` every 50 ms (station time) until true or ``timeout_s`` station s."""
+        deadline = self.clock.now_s() + timeout_s
+        while not cond():
+            if self.clock.now_s() > deadline:
+                who = ", ".join(m.name for m in members) if members else "the fleet"
+                raise VehicleTimeout(f"{what}: not done after {timeout_s:g} s",
+                                     vehicle=who)
+            await self.clock.sleep(0.05)
+
+    # ------------------------------------------------------------------ status
+
+    def status_rows(self) -> list[dict[str, Any]]:
+        rows = []
+        for i, m in enumerate(self.members):
+            tel = m.telemetry
+            age = self.age_s(m)
+            hb_age = (None if tel.status is None else
+                      self.clock.now_s() - self.clock.from_monotonic(tel.status.received_s))
+            link = ("waiting" if tel.status is None else
+                    "lost" if hb_age is not None and hb_age > 3.0 * self.clock.speedup else "ok")
+            gps = None
+            if tel.health is not None and tel.health.gps_ok is not None:
+                gps = "ok" if tel.health.gps_ok else "bad"
+            ekf = "origin" if tel.origin is not None else ("no-origin" if tel.status else None)
+            batt = tel.battery.remaining_pct if tel.battery is not None else None
+            active = bool(self.loop.active[i]) if self.loop is not None else None
+            rows.append({"vehicle": m.name, "link": link, "mode": tel.mode, "armed": tel.armed,
+                         "gps": gps, "ekf": ekf, "battery": batt, "age_s": age,
+                         "in_formation": active, "state": m.state,
+                         "landed": tel.landed.state if tel.landed is not None else None})
+        return rows
+
+    def status(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"state": self.state, "vehicles": self.status_rows(),
+                               "events": self.events[-20:]}
+        if self.loop is not None and self.loop_running:
+            out["loop"] = self.loop.scheduler.stats.summary()
+        return out
+
+    def link_stats(self) -> dict[str, Any]:
+        """Packets received / lost / dropped per link, for the report."""
+        out = {}
+        for url, link in self.links.items():
+            s = link.stats()
+            out[url] = dataclasses.asdict(s) if dataclasses.is_dataclass(s) else dict(s)
+        return out
+
+
+# ---------------------------------------------------------------------- config → station
+
+
+def origin_offset_enu(ref: tuple[float, float, float],
+                      point: tuple[float, float, float]) -> np.ndarray:
+    """(3,) ENU metres of geodetic ``point`` (lat, lon, alt) from ``ref`` (WGS-84)."""
+    try:
+        from gcs_formation.frames import geodetic_to_enu  # gcs-mavlink's frames
+    except ImportError:
+        import pymap3d
+
+        e, n, u = pymap3d.geodetic2enu(point[0], point[1], point[2], ref[0], ref[1], ref[2])
+        return np.array([e, n, u], dtype=float)
+    return np.asarray(geodetic_to_enu(point, ref), dtype=float)
+
+
+def check_fleet(config: FlightConfig) -> None:
+    """Refuse, before opening anything, what cannot fly: no URL, or two vehicles with one
+    sysid on one link."""
+    seen: dict[tuple[str, int], str] = {}
+    for v in config.vehicles:
+        if v.url is None or v.sysid is None:
+            raise GcsError(f"{config.source}: vehicles: {v.name} has no url/sysid "
+                           "(needed to fly; `simulate` does not need them)")
+        key = (v.url, v.sysid)
+        if key in seen:
+            raise GcsError(f"{config.source}: vehicles: {seen[key]} and {v.name} both use "
+                           f"sysid {v.sysid} on {v.url}; give each vehicle its own sysid")
+        seen[key] = v.name
+
+
+def setpoint_forms(config: FlightConfig) -> dict[str, str]:
+    """The setpoint form per autopilot: loop-design's choice (``tuning.SETPOINT_FORMS``) when
+    the config asks for the flight profile, else ``control.setpoint_form``."""
+    forms = {"px4": config.control.setpoint_form, "ardupilot": config.control.setpoint_form}
+    try:
+        from gcs_formation.control import tuning
+
+        chosen = getattr(tuning, "SETPOINT_FORMS", None)
+    except ImportError:
+        chosen = None
+    if chosen and config.control.gain_profile == "flight":
+        forms.update({k: v for k, v in chosen.items() if k in forms})
+    return forms
+
+
+def richest_form(forms: Sequence[str]) -> str:
+    order = ["accel", "vel_accel", "pos_vel_accel"]
+    return max(forms, key=order.index) if forms else "accel"
+
+
+def flight_config(config: FlightConfig) -> FlightConfig:
+    """The config as the station flies it: a sampled loop at ``station.rate_hz`` (the file's
+    ``control.loop_period_s`` when given must match it)."""
+    period = 1.0 / config.station.rate_hz
+    lp = config.control.loop_period_s
+    if lp is not None and abs(lp - period) > 1e-9:
+        raise GcsError(f"{config.source}: control.loop_period_s ({lp:g} s) and station.rate_hz "
+                       f"({config.station.rate_hz:g} Hz) disagree; the station loop runs at "
+                       "station.rate_hz")
+    return dataclasses.replace(
+        config, control=dataclasses.replace(config.control, loop_period_s=period))
+
+
+def loop_settings(config: FlightConfig, form: str, shift_m: np.ndarray | None = None) -> Any:
+    """The controller's ``LoopSettings`` for flight: period 1/rate, the limits, the form, and
+    the geofence (which is in the flight frame: not shifted)."""
+    from gcs_formation.control.controller import LoopSettings
+
+    period = 1.0 / config.station.rate_hz
+    return LoopSettings(period_s=period, predict=config.control.predict, setpoint_form=form,
+                        accel_limit_mps2=config.limits.accel_mps2,
+                        speed_limit_mps=config.limits.speed_mps, geofence=config.geofence)
+
+
+def shifted_law(config: FlightConfig, shift_m: np.ndarray) -> Any:
+    """The config's law with obstacles and target moved up by the start altitude."""
+    from gcs_formation.control import Obstacles
+    from gcs_formation.control.tuning import gains_for_config
+
+    law = config.law(gains=gains_for_config(flight_config(config)))
+    obs = law.obstacles
+    moved = Obstacles(centers_m=np.asarray(obs.centers_m, dtype=float).reshape(-1, 3) + shift_m,
+                      radii_m=np.asarray(obs.radii_m, dtype=float))
+    return dataclasses.replace(law, obstacles=moved, target_m=np.asarray(law.target_m) + shift_m)
+
+
+__all__ = ["DEFAULT_START_ALT_M", "Result", "SafetyError", "Station", "VehicleError",
+           "check_fleet", "results_ok", "scenario_shift"]

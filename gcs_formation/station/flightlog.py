@@ -1,0 +1,107 @@
+"""Flight log: what the loop saw and sent, tick by tick → trajectories for the report.
+
+Why from the loop's own snapshots: the report must describe the flight as the station measured
+it (telemetry in the common frame), with the same definitions as the offline simulator
+(``gcs_formation.report``), so that the two can be compared number for number. The positions
+recorded are the latest telemetry at each tick (not the predicted ones), the leader reference
+and the commanded acceleration are what the controller produced at that tick.
+
+A flight is flown ``shift_m`` above the scenario (the *start altitude*: the paper's scenario
+starts at z = 0, on the ground); :meth:`FlightLog.trajectory` shifts everything back down so
+the metrics and the plot are in the scenario's own frame (the law is translation invariant: the
+obstacles and the target were shifted up by the same vector).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs_formation.report import Trajectory
+
+
+class FlightLog:
+    """Append-only record of the formation phase. ``n`` vehicles; ENU common frame."""
+
+    def __init__(self, names: tuple[str, ...] | list[str], *, shift_m: np.ndarray | None = None,
+                 every: int = 1):
+        self.names = tuple(names)
+        self.shift_m = np.zeros(3) if shift_m is None else np.asarray(shift_m, dtype=float)
+        self.every = max(1, int(every))
+        self._count = 0
+        self.t: list[float] = []
+        self.pos: list[np.ndarray] = []
+        self.vel: list[np.ndarray] = []
+        self.acc: list[np.ndarray] = []
+        self.leader: list[np.ndarray] = []
+        self.active: list[np.ndarray] = []
+        self.loop_closure: list[bool] = []
+        self.t0: float | None = None
+        self.recording = False
+
+    def start(self, now_s: float) -> None:
+        """Begin recording; times in the trajectory are relative to this instant."""
+        self.t0 = now_s
+        self.recording = True
+
+    def stop(self) -> None:
+        self.recording = False
+
+    def __call__(self, now_s: float, pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
+                 sp: Any) -> None:
+        """The loop's recorder hook (see ``FormationLoop``)."""
+        if not self.recording or sp is None:
+            return
+        self._count += 1
+        if (self._count - 1) % self.every:
+            return
+        self.t.append(now_s)
+        self.pos.append(np.array(pos, dtype=float))
+        self.vel.append(np.array(vel, dtype=float))
+        self.acc.append(np.array(sp.accel_mps2, dtype=float))
+        self.leader.append(np.array(sp.leader_pos_m, dtype=float))
+        self.active.append(np.array(active, dtype=bool))
+        self.loop_closure.append(bool(sp.loop_closure_active))
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def trajectory(self) -> Trajectory:
+        """The recorded flight in the scenario frame, times from :meth:`start`."""
+        if not self.t:
+            raise ValueError("flight log is empty: the formation never flew")
+        t0 = self.t0 if self.t0 is not None else self.t[0]
+        return Trajectory(
+            times_s=np.asarray(self.t) - t0,
+            positions_m=np.stack(self.pos) - self.shift_m,
+            leader_pos_m=np.stack(self.leader) - self.shift_m,
+            velocities_mps=np.stack(self.vel),
+            accels_mps2=np.stack(self.acc),
+            loop_closure=np.asarray(self.loop_closure, dtype=bool),
+        )
+
+    def save_npz(self, path: str | Path) -> None:
+        """Raw arrays (scenario frame) for later analysis."""
+        tr = self.trajectory()
+        np.savez_compressed(path, names=np.array(self.names), times_s=tr.times_s,
+                            positions_m=tr.positions_m, leader_pos_m=tr.leader_pos_m,
+                            velocities_mps=tr.velocities_mps, accels_mps2=tr.accels_mps2,
+                            active=np.stack(self.active), loop_closure=tr.loop_closure)
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Write ``obj`` as indented JSON (numpy values converted), creating parent folders."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+
+    def conv(o: Any) -> Any:
+        if hasattr(o, "tolist"):
+            return o.tolist()
+        if hasattr(o, "item"):
+            return o.item()
+        return str(o)
+
+    p.write_text(json.dumps(obj, indent=2, default=conv) + "\n")

@@ -1,0 +1,385 @@
+"""Mission steps per autopilot, and the ``fly`` sequence built from them.
+
+Steps (each returns one ``Result`` per vehicle; ``fly`` runs them in order, ``run`` on the
+operator's request):
+
+``arm``
+    ``MAV_CMD_COMPONENT_ARM_DISARM``; refused on the ground (prearm) with its reason.
+``takeoff``
+    to each vehicle's start slot (scenario start + start altitude), or ``alt_m`` above home.
+    PX4: ``MAV_CMD_NAV_TAKEOFF`` (AUTO.TAKEOFF, then it loiters). ArduPilot: GUIDED +
+    ``NAV_TAKEOFF`` (param 7 = relative altitude); **no setpoint until the climb is done** (a
+    setpoint aborts ArduPilot's takeoff). Waits until every vehicle is within
+    ``CLIMB_TOL_M`` of its altitude.
+``start``
+    the formation: stream setpoints first, then switch (PX4: OFFBOARD is refused without a
+    stream; ArduPilot: GUIDED); the law pulls every vehicle onto its slot with the reference
+    held (*assembly*), then the reference is released toward the target. After ``stop`` it
+    only releases the reference.
+``stop``
+    the reference stops: the formation holds in place, setpoints keep streaming.
+``land`` / ``rtl``
+    the mode command first, then that vehicle leaves the formation and stops receiving
+    setpoints (stopping the stream first would trigger PX4's offboard-loss failsafe).
+``abort``
+    ``land`` for everything at once, then the loop stops; a vehicle that refuses LAND is
+    sent to hold so that no vehicle is left in OFFBOARD/GUIDED without a stream.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import signal
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from gcs_formation.errors import GcsError, SafetyError
+from gcs_formation.station.core import Result, Station, results_ok
+from gcs_formation.station.fleet import Member
+
+CLIMB_TOL_M = 0.3
+"""A takeoff is done when the vehicle is this close to its takeoff altitude."""
+ASSEMBLE_TOL_M = 0.05
+"""Assembly is done when every vehicle is this close to its slot (and slower than 0.1 m/s)."""
+STREAM_BEFORE_SWITCH_S = 0.5
+"""PX4 refuses OFFBOARD without a setpoint stream: stream this long (station s) first."""
+
+
+# ---------------------------------------------------------------------------- steps
+
+
+async def arm(st: Station, vehicle: str | None = None) -> list[Result]:
+    async def one(m: Member) -> str:
+        if m.telemetry.armed:
+            return "already armed"
+        await m.vehicle.arm()
+        m.state = "armed"
+        return "armed"
+    results = await st.each(st.select(vehicle), one)
+    if st.state == "connected" and results_ok(results):
+        st.state = "armed"
+    return results
+
+
+def takeoff_altitudes(st: Station, members: Sequence[Member],
+                      alt_m: float | None) -> dict[str, float]:
+    """Relative altitude (m above where the vehicle stands now) per vehicle."""
+    out = {}
+    pos = st.positions_m()
+    for m in members:
+        if alt_m is not None:
+            out[m.name] = float(alt_m)
+        else:
+            slot_up = float(st.config.vehicles[m.index].start_m[2] + st.shift_m[2])
+            out[m.name] = slot_up - float(pos[m.index, 2])
+    return out
+
+
+async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None = None,
+                  *, timeout_s: float = 90.0) -> list[Result]:
+    members = st.select(vehicle)
+    alts = takeoff_altitudes(st, members, alt_m)
+    pos0 = st.positions_m()
+    for m in members:
+        if not 0.5 <= alts[m.name] <= 120.0:
+            raise SafetyError(f"{m.name}: takeoff altitude {alts[m.name]:.2f} m out of "
+                              "0.5..120 m (is --start-alt / --alt right?)")
+
+    async def one(m: Member) -> str:
+        await m.vehicle.takeoff(alts[m.name])
+        m.state = "taking off"
+        goal = pos0[m.index, 2] + alts[m.name]
+        await st.wait_for(f"climb to {alts[m.name]:.2f} m",
+                          lambda: abs(st.positions_m()[m.index, 2] - goal) < CLIMB_TOL_M,
+                          timeout_s, [m])
+        m.state = "airborne"
+        return f"at {alts[m.name]:.2f} m above home"
+    results = await st.each(members, one)
+    if results_ok(results) and all(m.state == "airborne" for m in st.members):
+        st.state = "airborne"
+    return results
+
+
+async def start(st: Station, vehicle: str | None = None, *,
+                assemble_timeout_s: float = 30.0) -> list[Result]:
+    loop = st.loop
+    assert loop is not None
+    if vehicle is not None:
+        raise GcsError("start applies to the whole formation (no --vehicle)")
+    if st.state in ("formation", "holding") and st.loop_running:
+        loop.resume_formation()
+        st.state = "formation"
+        st.note("formation resumed")
+        return [Result(m.name, True, "formation resumed") for m in st.members
+                if loop.active[m.index]]
+    if st.state != "airborne":
+        raise GcsError(f"cannot start the formation while {st.state} "
+                       "(take off first: every vehicle must be airborne)")
+    for m in st.members:
+        loop.streaming[m.index] = bool(loop.active[m.index])
+    st.start_loop()
+    await st.clock.sleep(STREAM_BEFORE_SWITCH_S)
+
+    async def switch(m: Member) -> str:
+        if m.autopilot == "ardupilot":
+            await m.vehicle.start_guided()
+            m.state = "guided"
+            return "GUIDED, streaming"
+        await m.vehicle.start_offboard()
+        m.state = "offboard"
+        return "OFFBOARD, streaming"
+    results = await st.each([m for m in st.members if loop.active[m.index]], switch)
+    if not results_ok(results):
+        # Do not fly a partial formation: hold everything that did switch.
+        loop.hold_formation("not every vehicle accepted OFFBOARD/GUIDED")
+        st.state = "holding"
+        return results
+    st.state = "assembling"
+    try:
+        await st.wait_for("assemble on the start slots", lambda: assembled(st), assemble_timeout_s)
+    except GcsError as exc:
+        st.note(f"{exc}; starting anyway")
+    if loop.held and st.lost.is_set():
+        st.state = "holding"
+        return results
+    st.log.start(st.clock.now_s())
+    loop.resume_formation()
+    st.state = "formation"
+    st.formation_started.set()
+    st.note("formation started: leader reference released toward the target")
+    return results
+
+
+def assembled(st: Station) -> bool:
+    loop = st.loop
+    if loop is None or loop.last_setpoints is None:
+        return False
+    pos = st.positions_m()
+    err = np.linalg.norm(pos - st.slots_m(), axis=1)
+    vel = np.linalg.norm(loop.last_vel, axis=1)
+    act = loop.active
+    return bool(np.all(err[act] < ASSEMBLE_TOL_M) and np.all(vel[act] < 0.1))
+
+
+async def stop(st: Station, vehicle: str | None = None) -> list[Result]:
+    if vehicle is not None:
+        raise GcsError("stop holds the whole formation (no --vehicle)")
+    if st.loop is None or not st.loop_running:
+        raise GcsError(f"no formation to stop (station is {st.state})")
+    st.loop.hold_formation("operator stop")
+    st.state = "holding"
+    return [Result(m.name, True, "holding in formation") for m in st.members
+            if st.loop.active[m.index]]
+
+
+async def _leave(st: Station, vehicle: str | None, what: str) -> list[Result]:
+    members = st.select(vehicle)
+    loop = st.loop
+
+    async def one(m: Member) -> str:
+        await (m.vehicle.land() if what == "land" else m.vehicle.rtl())
+        # Only once the vehicle is out of OFFBOARD/GUIDED may its stream stop.
+        if loop is not None:
+            loop.streaming[m.index] = False
+            loop.active[m.index] = False
+        m.state = "landing" if what == "land" else "returning"
+        return "landing" if what == "land" else "returning to launch"
+    results = await st.each(members, one)
+    if loop is not None and not loop.active.any():
+        await st.stop_loop()
+    elif loop is not None and st.loop_running and any(r.ok for r in results):
+        loop.hold_formation(f"{what}: {', '.join(r.vehicle for r in results if r.ok)}")
+    if all(m.state in ("landing", "returning", "landed") for m in st.members):
+        st.state = "landing"
+    return results
+
+
+async def land(st: Station, vehicle: str | None = None) -> list[Result]:
+    return await _leave(st, vehicle, "land")
+
+
+async def rtl(st: Station, vehicle: str | None = None) -> list[Result]:
+    return await _leave(st, vehicle, "rtl")
+
+
+async def abort(st: Station, vehicle: str | None = None) -> list[Result]:
+    if vehicle is not None:
+        return await land(st, vehicle)
+    st.note("abort: landing every vehicle, then stopping the setpoint stream")
+    results = await st.each(st.members, _land_or_hold(st))
+    if st.loop is not None:
+        st.loop.streaming[:] = False
+        st.loop.active[:] = False
+    await st.stop_loop()
+    st.state = "aborted"
+    return results
+
+
+def _land_or_hold(st: Station) -> Any:
+    async def one(m: Member) -> str:
+        try:
+            await m.vehicle.land()
+            m.state = "landing"
+            return "landing"
+        except GcsError as exc:
+            # No vehicle may be left in OFFBOARD/GUIDED without its stream: try hold.
+            await m.vehicle.hold()
+            m.state = "holding"
+            return f"LAND refused ({exc}); holding instead"
+    return one
+
+
+async def wait_landed(st: Station, *, timeout_s: float = 120.0) -> list[Result]:
+    """Wait until every vehicle reports on the ground and disarmed (disarm if it lingers)."""
+    async def one(m: Member) -> str:
+        await st.wait_for("land", lambda: _on_ground(m), timeout_s, [m])
+        # Autopilots disarm by themselves a moment after touchdown; nudge if they do not.
+        with contextlib.suppress(GcsError):
+            await st.wait_for("auto-disarm", lambda: not m.telemetry.armed, 5.0, [m])
+        if m.telemetry.armed:
+            await m.vehicle.disarm()
+            await st.wait_for("disarm", lambda: not m.telemetry.armed, 5.0, [m])
+        m.state = "landed"
+        return "landed and disarmed"
+    results = await st.each(st.members, one)
+    if results_ok(results):
+        st.state = "landed"
+    return results
+
+
+def _on_ground(m: Member) -> bool:
+    landed = m.telemetry.landed
+    return landed is not None and landed.state == "on_ground"
+
+
+# ---------------------------------------------------------------------------- fly
+
+
+@dataclass
+class FlyOptions:
+    """``fly``'s knobs (station seconds)."""
+
+    duration_s: float | None = None   # formation phase length; None: until arrived + hold_s
+    hold_s: float = 3.0               # hold at the target before landing
+    max_duration_s: float = 400.0     # give up (hold, land) if not arrived by then
+    hold_on_loss_s: float = 5.0       # after a vehicle is lost: hold this long, then land
+    arrive_tol_m: float = 0.1
+
+
+async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
+    """Arm, take off, start, fly to the target, hold, land. Returns the mission summary.
+
+    Raises the first refusal as ``GcsError`` (the caller lands whatever flies).
+    """
+    summary: dict[str, Any] = {"lost": [], "completed": False}
+    _check(await arm(st), "arm")
+    _check(await takeoff(st), "takeoff")
+    _check(await start(st), "start")
+    t_start = st.clock.now_s()
+    target = st.config.leader_target_m + st.shift_m
+    arrived_at: float | None = None
+    while True:
+        now = st.clock.now_s()
+        if st.lost.is_set():
+            summary["lost"] = [e.vehicle for e in st.loop.events if e.kind == "stale"]
+            st.note(f"vehicle lost: holding {opts.hold_on_loss_s:g} s, then landing")
+            await st.clock.sleep(opts.hold_on_loss_s)
+            break
+        elapsed = now - t_start
+        if opts.duration_s is not None:
+            if elapsed >= opts.duration_s:
+                summary["completed"] = True
+                break
+        else:
+            if arrived_at is None and _arrived(st, target, opts.arrive_tol_m):
+                arrived_at = now
+                st.note(f"arrived at the target after {elapsed:.1f} s; holding {opts.hold_s:g} s")
+            if arrived_at is not None and now - arrived_at >= opts.hold_s:
+                summary["completed"] = True
+                break
+        if elapsed > opts.max_duration_s:
+            st.note(f"not arrived after {opts.max_duration_s:g} s: holding and landing")
+            break
+        await st.clock.sleep(0.1)
+    summary["formation_time_s"] = st.clock.now_s() - t_start
+    st.log.stop()
+    if st.loop is not None:
+        st.loop.hold_formation("mission: landing")
+    await land(st)
+    await wait_landed(st)
+    return summary
+
+
+def _arrived(st: Station, target: np.ndarray, tol: float) -> bool:
+    loop = st.loop
+    if loop is None or loop.last_setpoints is None:
+        return False
+    xd = np.asarray(loop.last_setpoints.leader_pos_m)
+    if np.linalg.norm(xd - target) > tol:
+        return False
+    err = np.linalg.norm(st.positions_m() - (target + st.config.offsets_m), axis=1)
+    return bool(np.all(err[loop.active] < tol))
+
+
+def _check(results: list[Result], step: str) -> None:
+    bad = [r for r in results if not r.ok]
+    if bad:
+        raise GcsError(f"{step} refused: " + "; ".join(f"{r.vehicle}: {r.detail}" for r in bad))
+
+
+async def safe_end(st: Station, *, hold_s: float = 1.0) -> None:
+    """What Ctrl-C (or any failure in flight) does: every vehicle holds, then lands.
+
+    Vehicles on the ground are left alone (disarmed if armed). Bounded in time; errors are
+    reported, not raised (this runs while unwinding).
+    """
+    airborne = [m for m in st.members if not _on_ground(m) and m.telemetry.armed]
+    if not airborne:
+        for m in st.members:
+            if m.telemetry.armed:
+                with contextlib.suppress(GcsError, TimeoutError):
+                    await asyncio.wait_for(m.vehicle.disarm(), timeout=10)
+        return
+    if st.loop is not None and st.loop_running:
+        st.loop.hold_formation("interrupted: holding, then landing")
+        await st.clock.sleep(hold_s)
+    else:
+        st.note("interrupted: vehicles hold, then land")
+        await st.each(airborne, _hold_one)
+        await st.clock.sleep(hold_s)
+    results = await st.each(airborne, _land_or_hold(st))
+    if st.loop is not None:
+        for m in airborne:
+            st.loop.streaming[m.index] = False
+            st.loop.active[m.index] = False
+    await st.stop_loop()
+    for r in results:
+        st.note(f"{r.vehicle}: {r.detail}")
+    st.state = "landing"
+
+
+async def _hold_one(m: Member) -> str:
+    await m.vehicle.hold()
+    return "holding"
+
+
+def install_sigint(loop: asyncio.AbstractEventLoop, task: asyncio.Task[Any],
+                   second: Any = None) -> None:
+    """First Ctrl-C cancels ``task`` (whose cleanup holds and lands); a second one calls
+    ``second`` (land now, do not wait)."""
+    count = {"n": 0}
+
+    def handler() -> None:
+        count["n"] += 1
+        if count["n"] == 1:
+            task.cancel()
+        elif second is not None:
+            second()
+
+    with contextlib.suppress(NotImplementedError, RuntimeError):
+        loop.add_signal_handler(signal.SIGINT, handler)
+        loop.add_signal_handler(signal.SIGTERM, handler)
