@@ -1,0 +1,119 @@
+"""pymavlink as a pure codec: bytes in, messages out; messages in, bytes out.
+
+pymavlink has no asyncio, so we use only its generated ``MAVLink`` class, one per peer (its parser
+keeps partial frames between calls and numbers outgoing packets). ``MAVLINK20=1`` must be set
+before pymavlink is first imported, otherwise its dialect modules speak MAVLink 1 without
+signing; this module is the only place in gcs_formation that imports pymavlink's dialect.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["MAVLINK20"] = "1"
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+# The dialect module: message constructors, enums and constants live here.
+mav = mavlink
+
+#: Seconds between the Unix epoch and MAVLink's signing epoch (2015-01-01T00:00:00Z).
+_SIGNING_EPOCH_S = 1420070400
+
+
+def enum_name(enum: str, value: int) -> str:
+    """Name of ``value`` in MAVLink enum ``enum`` (``MAV_RESULT``...), else ``ENUM(n)``."""
+    entry = mavlink.enums.get(enum, {}).get(int(value))
+    return entry.name if entry is not None else f"{enum}({int(value)})"
+
+
+def command_name(command: int) -> str:
+    """``MAV_CMD_*`` name of a command number."""
+    return enum_name("MAV_CMD", command)
+
+
+def result_name(result: int) -> str:
+    """``MAV_RESULT_*`` name of a result number."""
+    return enum_name("MAV_RESULT", result)
+
+
+@dataclass
+class CodecStats:
+    """Counters of one peer's codec (mutable, owned by the link)."""
+
+    packets_received: int = 0
+    bytes_received: int = 0
+    corrupt_frames: int = 0
+    packets_sent: int = 0
+    bytes_sent: int = 0
+    packets_lost: int = 0
+
+
+class PeerCodec:
+    """Encoder + decoder for one peer.
+
+    Two pymavlink objects: the decoder never has a signing key (we do not require signed input,
+    and pymavlink's check records a stream's timestamp before verifying the HMAC, so a forged
+    packet could block a stream); the encoder signs outgoing packets when a key is given.
+    Corrupt frames become ``MAVLink_bad_data`` (robust parsing) and are counted, never raised.
+    """
+
+    def __init__(self, src_system: int, src_component: int, signing_key: bytes | None = None,
+                 link_id: int = 0):
+        self._rx = mavlink.MAVLink(None, src_system, src_component)
+        self._rx.robust_parsing = True
+        self._tx = mavlink.MAVLink(None, src_system, src_component)
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError("a MAVLink 2 signing key is 32 bytes")
+            self._tx.signing.secret_key = signing_key
+            self._tx.signing.sign_outgoing = True
+            self._tx.signing.link_id = link_id & 0xFF
+            self._tx.signing.timestamp = int((time.time() - _SIGNING_EPOCH_S) * 100_000)
+        self.stats = CodecStats()
+        self._last_seq: dict[tuple[int, int], int] = {}
+
+    @property
+    def encoder(self) -> Any:
+        """The pymavlink object whose ``*_encode`` methods build messages for this peer."""
+        return self._tx
+
+    def decode(self, data: bytes) -> list[Any]:
+        """Feed received bytes; return the complete, valid messages they finish (maybe none)."""
+        self.stats.bytes_received += len(data)
+        try:
+            msgs = self._rx.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed headers even when robust
+            self.stats.corrupt_frames += 1
+            self._rx.buf = bytearray()
+            self._rx.buf_index = 0
+            return []
+        good = []
+        for m in msgs:
+            if m.get_type() in ("BAD_DATA", "UNKNOWN"):
+                if m.get_type() == "BAD_DATA":
+                    self.stats.corrupt_frames += 1
+                continue
+            self.stats.packets_received += 1
+            key = (m.get_srcSystem(), m.get_srcComponent())
+            seq = m.get_seq()
+            last = self._last_seq.get(key)
+            if last is not None:
+                gap = (seq - last - 1) % 256
+                if gap < 128:  # a larger "gap" is a reordering or a restart, not loss
+                    self.stats.packets_lost += gap
+            self._last_seq[key] = seq
+            good.append(m)
+        return good
+
+    def encode(self, msg: Any) -> bytes:
+        """Serialise one message built with :attr:`encoder`; advances the sequence number."""
+        buf = msg.pack(self._tx)
+        self._tx.seq = (self._tx.seq + 1) % 256
+        self.stats.packets_sent += 1
+        self.stats.bytes_sent += len(buf)
+        return bytes(buf)

@@ -1,0 +1,604 @@
+"""Links: one transport (UDP, TCP, serial) carrying MAVLink to and from one or more systems.
+
+A :class:`Link` is an async context manager. On enter it opens its transport (``LinkError`` if
+it cannot: port in use, no such device), and starts its background tasks (GCS HEARTBEAT at
+1 Hz to every peer; for ``tcp://`` a reconnecting client). On exit it closes everything and
+tells every attached listener that the link is gone.
+
+A *peer* is one remote endpoint (a UDP source address, one TCP connection, the serial line);
+each has its own codec, so partial frames from one never mix with another's. A *system* is a
+MAVLink sysid: it appears when its first message arrives, and outgoing messages for it go to
+the peer it was last heard on. One peer may carry several systems (a router, a radio); two
+peers both sending HEARTBEATs as the same sysid is a conflict that is reported to that sysid's
+listener as a ``VehicleError`` (two vehicles cannot share a sysid on one link).
+
+No threads: UDP and TCP use asyncio transports, serial a raw non-blocking fd with termios and
+``loop.add_reader``/``add_writer``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import logging
+import os
+import socket
+import termios
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from gcs_formation.errors import LinkError, VehicleError
+from gcs_formation.mavlink.codec import PeerCodec, mav
+from gcs_formation.mavlink.tasks import TaskSet
+from gcs_formation.mavlink.url import LinkSpec, parse_url
+
+log = logging.getLogger(__name__)
+
+#: Two peers claiming one sysid within this many seconds of each other is a conflict.
+CONFLICT_WINDOW_S = 3.0
+#: A UDP peer not heard for this long stops receiving our heartbeats.
+UDP_PEER_IDLE_S = 10.0
+#: Outgoing bytes buffered for a slow TCP/serial peer beyond which we drop (and count).
+MAX_WRITE_BUFFER = 256 * 1024
+
+
+class LinkListener(Protocol):
+    """What a link calls for the system attached to a sysid (a :class:`Vehicle`)."""
+
+    def on_message(self, msg: Any, received_s: float) -> None: ...
+    def on_link_error(self, exc: BaseException) -> None: ...
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """Counters of a link, summed over every peer it has had."""
+
+    url: str
+    peers: int
+    packets_received: int
+    bytes_received: int
+    corrupt_frames: int
+    packets_lost: int
+    packets_sent: int
+    bytes_sent: int
+    send_dropped: int
+    reconnects: int
+
+
+@dataclass(frozen=True)
+class SystemInfo:
+    """A sysid heard on the link (from its HEARTBEATs)."""
+
+    sysid: int
+    compid: int
+    peer: str
+    mav_type: int
+    autopilot: int
+    first_seen_s: float
+    last_heartbeat_s: float
+
+
+class _Peer:
+    """One remote endpoint with its codec and a way to write bytes to it."""
+
+    def __init__(self, label: str, codec: PeerCodec, write: Callable[[bytes], bool]):
+        self.label = label
+        self.codec = codec
+        self._write = write
+        self.last_rx_s = time.monotonic()
+        self.closed = False
+
+    def write(self, data: bytes) -> bool:
+        if self.closed:
+            return False
+        return self._write(data)
+
+
+class Link:
+    """A MAVLink transport by URL. See the module docstring; not re-entrant.
+
+    ``sysid``/``compid`` are the station's own ids (default 255/190, what ArduPilot's GCS
+    failsafe listens to). ``signing_key`` (32 bytes) signs every outgoing packet (MAVLink 2).
+    """
+
+    def __init__(self, url: str | LinkSpec, *, sysid: int = 255, compid: int = 190,
+                 heartbeat_hz: float = 1.0, signing_key: bytes | None = None,
+                 reconnect_max_s: float = 5.0):
+        self.spec = url if isinstance(url, LinkSpec) else parse_url(url)
+        if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
+            raise ValueError(f"station sysid/compid out of range: {sysid}/{compid}")
+        self.sysid = sysid
+        self.compid = compid
+        self.heartbeat_hz = heartbeat_hz
+        self.signing_key = signing_key
+        self.reconnect_max_s = reconnect_max_s
+        self._peers: dict[Any, _Peer] = {}
+        self._retired = PeerCodec(sysid, compid).stats  # counters of peers that went away
+        self._retired_peers = 0
+        self._send_dropped = 0
+        self._reconnects = 0
+        self._routes: dict[int, _Peer] = {}
+        self._systems: dict[int, SystemInfo] = {}
+        self._hb_peers: dict[int, dict[str, float]] = {}  # sysid -> peer label -> last HB
+        self._listeners: dict[int, tuple[str, LinkListener]] = {}
+        self._system_event = asyncio.Event()  # set (and replaced) when a new sysid appears
+        self._entered = False
+        self._closed = False
+        self._error: BaseException | None = None
+        self._tasks = TaskSet(f"link {self.spec.url}", self._fail)
+        self._transport: Any = None
+        self._server: asyncio.AbstractServer | None = None
+        self._serial_fd: int | None = None
+        self._serial_out = bytearray()
+        self._local_address: tuple[str, int] | None = None
+
+    # ----------------------------------------------------------------- lifecycle
+    async def __aenter__(self) -> Link:
+        if self._entered:
+            raise RuntimeError(f"link {self.spec.url} is not re-entrant")
+        self._entered = True
+        try:
+            await self._open()
+        except OSError as exc:
+            await self._close_transport()
+            raise LinkError(f"{self.spec.url}: cannot open: {exc.strerror or exc}") from exc
+        if self.heartbeat_hz > 0:
+            self._tasks.start(self._heartbeat_loop(), "heartbeat")
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        """Close the transport and end background tasks; listeners get a ``LinkError``."""
+        if self._closed:
+            return
+        self._closed = True
+        await self._tasks.aclose()
+        await self._close_transport()
+        err = self._error or LinkError(f"{self.spec.url}: link closed")
+        self._wake()
+        for _, listener in list(self._listeners.values()):
+            listener.on_link_error(err)
+
+    def _fail(self, exc: BaseException) -> None:
+        """A transport broke for good: remember why and tell every listener."""
+        if self._error is not None:
+            return
+        if not isinstance(exc, LinkError):
+            exc = LinkError(f"{self.spec.url}: {exc}")
+        self._error = exc
+        self._wake()
+        for _, listener in list(self._listeners.values()):
+            listener.on_link_error(exc)
+
+    @property
+    def closed(self) -> bool:
+        """True once the link was closed or failed for good."""
+        return self._closed or self._error is not None
+
+    @property
+    def error(self) -> BaseException | None:
+        """Why the link failed, if it did."""
+        return self._error
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """The bound (host, port) of a ``udpin``/``tcpin``/``udpout`` link (port 0 resolved)."""
+        return self._local_address
+
+    # ----------------------------------------------------------------- transports
+    async def _open(self) -> None:
+        spec = self.spec
+        loop = asyncio.get_running_loop()
+        if spec.kind == "udpin":
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _UdpProtocol(self), local_addr=(spec.host, spec.port),
+                reuse_port=False)
+            self._transport = transport
+            self._local_address = transport.get_extra_info("sockname")[:2]
+        elif spec.kind == "udpout":
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _UdpProtocol(self), remote_addr=(spec.host, spec.port))
+            self._transport = transport
+            self._local_address = transport.get_extra_info("sockname")[:2]
+            peer = self._new_peer(("udp", spec.host, spec.port), f"udp {spec.host}:{spec.port}",
+                                  lambda data: self._udp_send(data, None))
+            peer.fixed = True  # type: ignore[attr-defined]
+        elif spec.kind == "tcpin":
+            self._server = await asyncio.start_server(self._tcp_accept, spec.host, spec.port)
+            self._local_address = self._server.sockets[0].getsockname()[:2]
+        elif spec.kind == "tcp":
+            self._tasks.start(self._tcp_client_loop(), "tcp-client")
+        elif spec.kind == "serial":
+            self._open_serial()
+        else:  # pragma: no cover - parse_url guarantees the kind
+            raise LinkError(f"{spec.url}: unsupported link kind {spec.kind}")
+
+    async def _close_transport(self) -> None:
+        for peer in list(self._peers.values()):
+            self._retire(peer)
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        if self._server is not None:
+            self._server.close()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._server.wait_closed(), 2.0)
+            self._server = None
+        if self._serial_fd is not None:
+            loop = asyncio.get_running_loop()
+            loop.remove_reader(self._serial_fd)
+            loop.remove_writer(self._serial_fd)
+            os.close(self._serial_fd)
+            self._serial_fd = None
+
+    def _new_peer(self, key: Any, label: str, write: Callable[[bytes], bool]) -> _Peer:
+        link_id = len(self._peers) + self._retired_peers
+        peer = _Peer(label, PeerCodec(self.sysid, self.compid, self.signing_key, link_id), write)
+        self._peers[key] = peer
+        return peer
+
+    def _retire(self, peer: _Peer) -> None:
+        peer.closed = True
+        for key, p in list(self._peers.items()):
+            if p is peer:
+                del self._peers[key]
+        for sysid, p in list(self._routes.items()):
+            if p is peer:
+                del self._routes[sysid]
+        s, r = peer.codec.stats, self._retired
+        r.packets_received += s.packets_received
+        r.bytes_received += s.bytes_received
+        r.corrupt_frames += s.corrupt_frames
+        r.packets_lost += s.packets_lost
+        r.packets_sent += s.packets_sent
+        r.bytes_sent += s.bytes_sent
+        self._retired_peers += 1
+
+    # UDP
+    def _udp_send(self, data: bytes, addr: tuple[str, int] | None) -> bool:
+        if self._transport is None or self._transport.is_closing():
+            return False
+        if addr is None:
+            self._transport.sendto(data)
+        else:
+            self._transport.sendto(data, addr)
+        return True
+
+    def _udp_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        key = ("udp", addr[0], addr[1])
+        peer = self._peers.get(key)
+        if peer is None:
+            if self.spec.kind == "udpout":
+                # A connected UDP socket only receives from its remote; take the fixed peer.
+                peer = next(iter(self._peers.values()), None)
+            if peer is None:
+                peer = self._new_peer(key, f"udp {addr[0]}:{addr[1]}",
+                                      lambda d, a=addr: self._udp_send(d, a))
+        self._receive(peer, data)
+
+    # TCP server
+    async def _tcp_accept(self, reader: asyncio.StreamReader,
+                          writer: asyncio.StreamWriter) -> None:
+        addr = writer.get_extra_info("peername")
+        label = f"tcp {addr[0]}:{addr[1]}"
+        key = ("tcp", addr[0], addr[1])
+        peer = self._new_peer(key, label, lambda d: self._tcp_write(writer, d))
+        try:
+            await self._tcp_read(peer, reader)
+        finally:
+            self._retire(peer)
+            writer.close()
+            with contextlib.suppress(Exception):
+                await writer.wait_closed()
+
+    async def _tcp_read(self, peer: _Peer, reader: asyncio.StreamReader) -> None:
+        while True:
+            try:
+                data = await reader.read(65536)
+            except (ConnectionError, OSError):
+                return
+            if not data:
+                return
+            self._receive(peer, data)
+
+    def _tcp_write(self, writer: asyncio.StreamWriter, data: bytes) -> bool:
+        if writer.is_closing():
+            return False
+        if writer.transport.get_write_buffer_size() > MAX_WRITE_BUFFER:
+            return False
+        writer.write(data)
+        return True
+
+    # TCP client, reconnecting
+    async def _tcp_client_loop(self) -> None:
+        spec = self.spec
+        backoff = 0.1
+        first = True
+        while True:
+            try:
+                reader, writer = await asyncio.open_connection(spec.host, spec.port)
+            except OSError as exc:
+                log.info("%s: connect failed (%s), retrying in %.1f s", spec.url, exc, backoff)
+                await asyncio.sleep(backoff)
+                backoff = min(backoff * 2, self.reconnect_max_s)
+                continue
+            if not first:
+                self._reconnects += 1
+            first = False
+            backoff = 0.1
+            with contextlib.suppress(Exception):
+                writer.get_extra_info("socket").setsockopt(
+                    socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            peer = self._new_peer(("tcp", spec.host, spec.port), f"tcp {spec.host}:{spec.port}",
+                                  lambda d, w=writer: self._tcp_write(w, d))
+            self._local_address = writer.get_extra_info("sockname")[:2]
+            try:
+                await self._tcp_read(peer, reader)
+            finally:
+                self._retire(peer)
+                writer.close()
+                with contextlib.suppress(Exception):
+                    await writer.wait_closed()
+            log.info("%s: connection closed, reconnecting", spec.url)
+            await asyncio.sleep(backoff)
+
+    # Serial
+    def _open_serial(self) -> None:
+        spec = self.spec
+        assert spec.device is not None and spec.baud is not None
+        speed = getattr(termios, f"B{spec.baud}", None)
+        if speed is None:
+            raise LinkError(f"{spec.url}: baud rate {spec.baud} is not supported on this system")
+        fd = os.open(spec.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            iflag, oflag, cflag, lflag, _, _, cc = termios.tcgetattr(fd)
+            iflag &= ~(termios.IGNBRK | termios.BRKINT | termios.PARMRK | termios.ISTRIP
+                       | termios.INLCR | termios.IGNCR | termios.ICRNL | termios.IXON
+                       | termios.IXOFF | termios.IXANY)
+            oflag &= ~termios.OPOST
+            lflag &= ~(termios.ECHO | termios.ECHONL | termios.ICANON | termios.ISIG
+                       | termios.IEXTEN)
+            cflag &= ~(termios.CSIZE | termios.PARENB | termios.CSTOPB | termios.CRTSCTS)
+            cflag |= termios.CS8 | termios.CREAD | termios.CLOCAL
+            if spec.flow_control:
+                cflag |= termios.CRTSCTS
+            cc[termios.VMIN] = 0
+            cc[termios.VTIME] = 0
+            termios.tcsetattr(fd, termios.TCSANOW,
+                              [iflag, oflag, cflag, lflag, speed, speed, cc])
+        except termios.error as exc:
+            os.close(fd)
+            raise LinkError(f"{spec.url}: {spec.device} is not a serial port ({exc})") from exc
+        self._serial_fd = fd
+        self._new_peer(("serial", spec.device), f"serial {spec.device}", self._serial_write)
+        asyncio.get_running_loop().add_reader(fd, self._serial_readable)
+
+    def _serial_readable(self) -> None:
+        fd = self._serial_fd
+        if fd is None:
+            return
+        try:
+            data = os.read(fd, 65536)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            # EIO: the device went away (USB unplugged, pty master closed).
+            asyncio.get_running_loop().remove_reader(fd)
+            self._fail(LinkError(f"{self.spec.url}: read failed: {exc.strerror or exc}"))
+            return
+        if not data:
+            return
+        peer = next(iter(self._peers.values()), None)
+        if peer is not None:
+            self._receive(peer, data)
+
+    def _serial_write(self, data: bytes) -> bool:
+        fd = self._serial_fd
+        if fd is None:
+            return False
+        if self._serial_out:
+            if len(self._serial_out) + len(data) > MAX_WRITE_BUFFER:
+                return False
+            self._serial_out += data
+            return True
+        try:
+            n = os.write(fd, data)
+        except BlockingIOError:
+            n = 0
+        except OSError as exc:
+            if exc.errno in (errno.EIO, errno.ENXIO, errno.EBADF):
+                self._fail(LinkError(f"{self.spec.url}: write failed: {exc.strerror or exc}"))
+            return False
+        if n < len(data):
+            self._serial_out += data[n:]
+            asyncio.get_running_loop().add_writer(fd, self._serial_writable)
+        return True
+
+    def _serial_writable(self) -> None:
+        fd = self._serial_fd
+        if fd is None:
+            return
+        try:
+            n = os.write(fd, self._serial_out)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            asyncio.get_running_loop().remove_writer(fd)
+            self._fail(LinkError(f"{self.spec.url}: write failed: {exc.strerror or exc}"))
+            return
+        del self._serial_out[:n]
+        if not self._serial_out:
+            asyncio.get_running_loop().remove_writer(fd)
+
+    # ----------------------------------------------------------------- receive path
+    def _receive(self, peer: _Peer, data: bytes) -> None:
+        now = time.monotonic()
+        peer.last_rx_s = now
+        for msg in peer.codec.decode(data):
+            sysid = msg.get_srcSystem()
+            if sysid == self.sysid and msg.get_srcComponent() == self.compid:
+                continue  # our own packets echoed by a broadcast or a router
+            if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                self._heartbeat_seen(peer, msg, now)
+            elif sysid not in self._routes:
+                self._routes[sysid] = peer
+            entry = self._listeners.get(sysid)
+            if entry is None:
+                continue
+            if self._routes.get(sysid) is not peer:
+                continue  # a conflicting duplicate: never mix two vehicles' data
+            try:
+                entry[1].on_message(msg, now)
+            except Exception:
+                log.exception("%s: handler for sysid %d failed on %s", self.spec.url, sysid,
+                              msg.get_type())
+
+    def _heartbeat_seen(self, peer: _Peer, msg: Any, now: float) -> None:
+        sysid = msg.get_srcSystem()
+        compid = msg.get_srcComponent()
+        if msg.type == mav.MAV_TYPE_GCS:
+            return  # another ground station, not a vehicle
+        seen = self._hb_peers.setdefault(sysid, {})
+        seen[peer.label] = now
+        recent = [label for label, t in seen.items() if now - t <= CONFLICT_WINDOW_S]
+        if len(recent) > 1:
+            self._conflict(sysid, recent)
+        route = self._routes.get(sysid)
+        if route is None or route.closed or route.label not in recent:
+            self._routes[sysid] = peer
+        info = self._systems.get(sysid)
+        self._systems[sysid] = SystemInfo(
+            sysid=sysid, compid=compid, peer=peer.label, mav_type=msg.type,
+            autopilot=msg.autopilot, first_seen_s=info.first_seen_s if info else now,
+            last_heartbeat_s=now)
+        if info is None:
+            self._wake()
+
+    def _wake(self) -> None:
+        self._system_event.set()
+        self._system_event = asyncio.Event()
+
+    def _conflict(self, sysid: int, labels: list[str]) -> None:
+        entry = self._listeners.get(sysid)
+        if entry is None:
+            return
+        name, listener = entry
+        listener.on_link_error(VehicleError(
+            f"two vehicles send as sysid {sysid} on {self.spec.url} "
+            f"(from {' and '.join(sorted(labels))}); give each vehicle its own sysid",
+            vehicle=name))
+
+    # ----------------------------------------------------------------- public API
+    def attach(self, sysid: int, name: str, listener: LinkListener) -> None:
+        """Route every message from ``sysid`` to ``listener``; one listener per sysid.
+
+        Raises ``VehicleError`` when another vehicle already claimed this sysid on this link.
+        """
+        if not 1 <= sysid <= 254:
+            raise VehicleError(f"sysid {sysid} is not a vehicle sysid (1..254)", vehicle=name)
+        if sysid == self.sysid:
+            raise VehicleError(f"sysid {sysid} is the station's own sysid", vehicle=name)
+        other = self._listeners.get(sysid)
+        if other is not None and other[1] is not listener:
+            raise VehicleError(
+                f"sysid {sysid} on {self.spec.url} is already taken by vehicle {other[0]!r}; "
+                "two vehicles cannot share one sysid on one link", vehicle=name)
+        self._listeners[sysid] = (name, listener)
+        if self.closed:
+            listener.on_link_error(self._error or LinkError(f"{self.spec.url}: link closed"))
+
+    def detach(self, sysid: int, listener: LinkListener) -> None:
+        """Undo :meth:`attach`."""
+        entry = self._listeners.get(sysid)
+        if entry is not None and entry[1] is listener:
+            del self._listeners[sysid]
+
+    def systems(self) -> dict[int, SystemInfo]:
+        """Every non-GCS sysid that sent a HEARTBEAT on this link so far."""
+        return dict(self._systems)
+
+    async def wait_system(self, sysid: int | None = None, timeout_s: float = 10.0) -> SystemInfo:
+        """Wait until ``sysid`` (or any system) has sent a HEARTBEAT; ``TimeoutError`` if not."""
+        def found() -> SystemInfo | None:
+            if sysid is None:
+                return next(iter(self._systems.values()), None)
+            return self._systems.get(sysid)
+
+        async with asyncio.timeout(timeout_s):
+            while (info := found()) is None:
+                if self.closed:
+                    raise self._error or LinkError(f"{self.spec.url}: link closed")
+                await self._system_event.wait()
+            return info
+
+    def send(self, sysid: int | None, msg: Any) -> bool:
+        """Send one message towards ``sysid`` (``None``: every peer). False if it was dropped.
+
+        A message for a system goes to the peer it was last heard on; before it has been heard
+        it can only go where the link has a single fixed peer (udpout, tcp, serial).
+        """
+        if self.closed:
+            self._send_dropped += 1
+            return False
+        if sysid is None:
+            ok = False
+            for peer in list(self._peers.values()):
+                ok = peer.write(peer.codec.encode(msg)) or ok
+            return ok
+        peer = self._routes.get(sysid)
+        if peer is None and self.spec.kind in ("udpout", "tcp", "serial") and self._peers:
+            peer = next(iter(self._peers.values()))
+        if peer is None or not peer.write(peer.codec.encode(msg)):
+            self._send_dropped += 1
+            return False
+        return True
+
+    def stats(self) -> LinkStats:
+        """Counters so far (received, corrupt, lost by sequence gaps, sent, dropped)."""
+        s = [p.codec.stats for p in self._peers.values()] + [self._retired]
+        return LinkStats(
+            url=self.spec.url, peers=len(self._peers) + self._retired_peers,
+            packets_received=sum(x.packets_received for x in s),
+            bytes_received=sum(x.bytes_received for x in s),
+            corrupt_frames=sum(x.corrupt_frames for x in s),
+            packets_lost=sum(x.packets_lost for x in s),
+            packets_sent=sum(x.packets_sent for x in s),
+            bytes_sent=sum(x.bytes_sent for x in s),
+            send_dropped=self._send_dropped, reconnects=self._reconnects)
+
+    # ----------------------------------------------------------------- heartbeat
+    def heartbeat_message(self) -> Any:
+        """The station's HEARTBEAT: MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, state ACTIVE."""
+        return mav.MAVLink_heartbeat_message(
+            mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3)
+
+    async def _heartbeat_loop(self) -> None:
+        period = 1.0 / self.heartbeat_hz
+        start = time.monotonic()
+        n = 0
+        while True:
+            now = time.monotonic()
+            for peer in list(self._peers.values()):
+                if self.spec.kind == "udpin" and now - peer.last_rx_s > UDP_PEER_IDLE_S:
+                    continue
+                peer.write(peer.codec.encode(self.heartbeat_message()))
+            n += 1
+            # Scheduled against the start so that the rate does not drift.
+            await asyncio.sleep(max(0.0, start + n * period - time.monotonic()))
+
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: Link):
+        self._link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._link._udp_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable on udpout before the vehicle is up: not fatal.
+        log.debug("%s: %s", self._link.spec.url, exc)

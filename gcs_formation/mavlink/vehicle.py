@@ -1,0 +1,475 @@
+"""One vehicle (one sysid on one link): latest telemetry, streams, commands, setpoints.
+
+    async with Link("udpin://0.0.0.0:14540") as link:
+        async with Vehicle(link, sysid=1, name="uav1") as uav:
+            await uav.connect(timeout_s=30)          # VehicleTimeout names it if silent
+            print(uav.telemetry.local_position)      # frozen snapshot, receive times inside
+            await uav.takeoff(5.0)                   # the PX4 or the ArduPilot way
+            await uav.start_offboard()               # OFFBOARD / GUIDED
+            uav.send_setpoint(acc_ned_mps2=(0.0, 0.5, 0.0))
+            await uav.hold()                         # before the setpoint stream stops
+
+``Vehicle`` is an async context manager owning its liveness task. Telemetry iterators
+(:meth:`Vehicle.stream`) are bounded (the oldest item is dropped and counted) and raise when the
+link dies (``LinkError``), when the vehicle is lost (``VehicleTimeout``, heartbeat older than
+``lost_after_s``) or when another peer claims the same sysid (``VehicleError``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+from gcs_formation.errors import (
+    CommandRejected,
+    CommandTimeout,
+    SafetyError,
+    VehicleError,
+    VehicleTimeout,
+)
+from gcs_formation.mavlink import autopilots
+from gcs_formation.mavlink.autopilots import Autopilot
+from gcs_formation.mavlink.codec import mav
+from gcs_formation.mavlink.commands import CommandAck, CommandChannel
+from gcs_formation.mavlink.link import Link
+from gcs_formation.mavlink.tasks import TaskSet
+from gcs_formation.mavlink.telemetry import HANDLERS, PARTS, Status, Telemetry, Vec3
+
+log = logging.getLogger(__name__)
+
+_T0 = time.monotonic()
+
+
+@dataclass(frozen=True)
+class VehicleStats:
+    """Counters of one vehicle."""
+
+    messages: int
+    stream_dropped: int
+    setpoints_sent: int
+    setpoints_dropped: int
+    heartbeat_age_s: float | None
+
+
+class _Queue:
+    """A bounded queue that drops its oldest item (counted) and can be failed."""
+
+    def __init__(self, maxsize: int):
+        self.items: deque[Any] = deque(maxlen=maxsize)
+        self.dropped = 0
+        self.error: BaseException | None = None
+        self._waiter: asyncio.Future[None] | None = None
+
+    def push(self, item: Any) -> None:
+        if len(self.items) == self.items.maxlen:
+            self.dropped += 1
+        self.items.append(item)
+        self._wake()
+
+    def fail(self, exc: BaseException) -> None:
+        self.error = exc
+        self._wake()
+
+    def _wake(self) -> None:
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+    async def get(self) -> Any:
+        while not self.items:
+            if self.error is not None:
+                raise self.error
+            self._waiter = asyncio.get_running_loop().create_future()
+            await self._waiter
+        return self.items.popleft()
+
+
+class Vehicle:
+    """A vehicle on a :class:`Link` by sysid. See the module docstring.
+
+    ``autopilot``: ``"px4"``, ``"ardupilot"`` or ``None`` (from the HEARTBEAT). ``compid``: the
+    autopilot's component (1), the only one telemetry is read from and commands go to.
+    ``telemetry_rate_hz``: rate asked for LOCAL_POSITION_NED (the loop rate).
+    ``max_speed_mps``/``max_accel_mps2``: optional hard limits :meth:`send_setpoint` refuses
+    beyond (the station clamps before; this is the last line).
+    """
+
+    def __init__(self, link: Link, sysid: int, *, name: str | None = None, compid: int = 1,
+                 autopilot: str | None = None, lost_after_s: float = 3.0,
+                 command_timeout_s: float = 0.5, command_retries: int = 3,
+                 telemetry_rate_hz: float = 50.0, queue_size: int = 64,
+                 max_speed_mps: float | None = None, max_accel_mps2: float | None = None):
+        self.link = link
+        self.sysid = sysid
+        self.compid = compid
+        self.name = name or f"sysid {sysid} on {link.spec.url}"
+        self.lost_after_s = lost_after_s
+        self.telemetry_rate_hz = telemetry_rate_hz
+        self.queue_size = queue_size
+        self.max_speed_mps = max_speed_mps
+        self.max_accel_mps2 = max_accel_mps2
+        self._configured = autopilots.by_name(autopilot) if autopilot else None
+        self.autopilot: Autopilot = self._configured or Autopilot()
+        self._telemetry = Telemetry(sysid=sysid, compid=compid)
+        self._last_heartbeat_s: float | None = None
+        self._messages = 0
+        self._setpoints_sent = 0
+        self._setpoints_dropped = 0
+        self._dropped_closed = 0
+        self._subs: dict[str | None, list[_Queue]] = {}
+        self._update_waiters: list[asyncio.Future[None]] = []
+        self._fatal: BaseException | None = None     # link died / sysid conflict
+        self._lost: VehicleTimeout | None = None      # heartbeat too old (may come back)
+        self._entered = False
+        self._tasks = TaskSet(f"vehicle {self.name}")
+        self.warnings: list[str] = []
+        self.commands = CommandChannel(
+            self._send, vehicle=self.name, target_system=sysid, target_component=compid,
+            station_sysid=link.sysid, station_compid=link.compid,
+            timeout_s=command_timeout_s, retries=command_retries)
+
+    # ----------------------------------------------------------------- lifecycle
+    async def __aenter__(self) -> Vehicle:
+        if self._entered:
+            raise RuntimeError(f"vehicle {self.name} is not re-entrant")
+        self._entered = True
+        self.link.attach(self.sysid, self.name, self)
+        self._tasks.start(self._liveness_loop(), "liveness")
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        self.link.detach(self.sysid, self)
+        await self._tasks.aclose()
+        closed = VehicleError("vehicle closed", vehicle=self.name)
+        for queues in self._subs.values():
+            for q in queues:
+                q.fail(closed)
+        self.commands.fail(closed)
+
+    # ----------------------------------------------------------------- link callbacks
+    def on_message(self, msg: Any, received_s: float) -> None:
+        """Called by the link for every message from this sysid."""
+        if msg.get_srcComponent() != self.compid:
+            return
+        self._messages += 1
+        msg_id = msg.get_msgId()
+        if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            self._on_heartbeat(msg, received_s)
+            parts: tuple[str, ...] = ("status",)
+        elif msg_id == mav.MAVLINK_MSG_ID_COMMAND_ACK:
+            self.commands.on_ack(msg)
+            return
+        else:
+            entry = HANDLERS.get(msg_id)
+            if entry is None:
+                return
+            parts, update = entry
+            self._telemetry = update(self._telemetry, msg, received_s)
+        self._publish(parts)
+
+    def _on_heartbeat(self, msg: Any, now: float) -> None:
+        if self._last_heartbeat_s is None and self._configured is None:
+            self.autopilot = autopilots.for_heartbeat(msg.autopilot)
+        self._last_heartbeat_s = now
+        if self._lost is not None:
+            log.info("%s: heartbeat is back", self.name)
+            self._lost = None
+        armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        self._telemetry = replace(self._telemetry, status=Status(
+            mav_type=msg.type, autopilot=msg.autopilot, base_mode=msg.base_mode,
+            custom_mode=msg.custom_mode,
+            mode=self.autopilot.mode_name(msg.base_mode, msg.custom_mode),
+            armed=armed, system_status=msg.system_status, received_s=now))
+
+    def _publish(self, parts: tuple[str, ...]) -> None:
+        t = self._telemetry
+        for part in parts:
+            for q in self._subs.get(part, ()):
+                q.push(getattr(t, part))
+        for q in self._subs.get(None, ()):
+            q.push(t)
+        waiters, self._update_waiters = self._update_waiters, []
+        for f in waiters:
+            if not f.done():
+                f.set_result(None)
+
+    def on_link_error(self, exc: BaseException) -> None:
+        """Called by the link when it dies or sees a sysid conflict: permanent."""
+        if self._fatal is None:
+            self._fatal = exc
+        self._fail_all(exc)
+
+    def _fail_all(self, exc: BaseException) -> None:
+        for queues in self._subs.values():
+            for q in queues:
+                q.fail(exc)
+        if not isinstance(exc, VehicleTimeout):
+            self.commands.fail(exc)
+        waiters, self._update_waiters = self._update_waiters, []
+        for f in waiters:
+            if not f.done():
+                f.set_exception(exc)
+
+    async def _liveness_loop(self) -> None:
+        period = min(0.25, self.lost_after_s / 4)
+        while True:
+            await asyncio.sleep(period)
+            age = self.heartbeat_age_s()
+            if age is not None and age > self.lost_after_s and self._lost is None:
+                self._lost = VehicleTimeout(
+                    f"lost: no HEARTBEAT for {age:.1f} s on {self.link.spec.url}",
+                    vehicle=self.name)
+                log.warning("%s", self._lost)
+                self._fail_all(self._lost)
+
+    def _send(self, msg: Any) -> bool:
+        return self.link.send(self.sysid, msg)
+
+    # ----------------------------------------------------------------- telemetry
+    @property
+    def telemetry(self) -> Telemetry:
+        """The latest snapshot (frozen; replaced on every message)."""
+        return self._telemetry
+
+    def heartbeat_age_s(self, now: float | None = None) -> float | None:
+        """Seconds since the last HEARTBEAT (monotonic clock), ``None`` before the first."""
+        if self._last_heartbeat_s is None:
+            return None
+        return (time.monotonic() if now is None else now) - self._last_heartbeat_s
+
+    @property
+    def connected(self) -> bool:
+        """A HEARTBEAT arrived within ``lost_after_s`` and the link is alive."""
+        age = self.heartbeat_age_s()
+        return age is not None and age <= self.lost_after_s and self._fatal is None
+
+    def _raise_if_failed(self) -> None:
+        if self._fatal is not None:
+            raise self._fatal
+
+    async def wait_for(self, predicate: Callable[[Telemetry], bool], timeout_s: float,
+                       what: str) -> Telemetry:
+        """Wait until ``predicate(snapshot)`` holds; ``VehicleTimeout`` naming ``what`` if not."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self._raise_if_failed()
+            if predicate(self._telemetry):
+                return self._telemetry
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise VehicleTimeout(f"timed out after {timeout_s:g} s waiting for {what}",
+                                     vehicle=self.name)
+            fut = asyncio.get_running_loop().create_future()
+            self._update_waiters.append(fut)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(fut, remaining)
+
+    async def connect(self, timeout_s: float = 30.0, *, request_streams: bool = True) -> Telemetry:
+        """Wait for the first HEARTBEAT, pick the adapter, ask for the telemetry streams.
+
+        Raises ``VehicleTimeout`` naming the vehicle, sysid and URL when nothing arrives.
+        """
+        try:
+            await self.wait_for(lambda t: t.status is not None, timeout_s, "HEARTBEAT")
+        except VehicleTimeout:
+            raise VehicleTimeout(
+                f"no HEARTBEAT from sysid {self.sysid} (compid {self.compid}) on "
+                f"{self.link.spec.url} within {timeout_s:g} s", vehicle=self.name) from None
+        status = self._telemetry.status
+        assert status is not None
+        if self._configured is not None:
+            actual = autopilots.for_heartbeat(status.autopilot)
+            if actual.name not in ("generic", self._configured.name):
+                raise VehicleError(
+                    f"configured as {self._configured.name} but its HEARTBEAT says "
+                    f"{actual.name}", vehicle=self.name)
+        if request_streams:
+            await self.request_streams()
+        return self._telemetry
+
+    async def request_streams(self) -> None:
+        """Ask for the adapter's message intervals and one-shot messages (refusals logged)."""
+        for msg_id, rate in self.autopilot.intervals:
+            try:
+                await self.set_message_interval(msg_id, rate or self.telemetry_rate_hz)
+            except (CommandRejected, CommandTimeout) as exc:
+                self.warnings.append(str(exc))
+                log.warning("%s", exc)
+        for msg_id in self.autopilot.one_shot:
+            try:
+                await self.request_message(msg_id)
+            except (CommandRejected, CommandTimeout) as exc:
+                self.warnings.append(str(exc))
+                log.info("%s", exc)
+
+    async def wait_origin(self, timeout_s: float = 10.0) -> Telemetry:
+        """Wait until the EKF origin is known (GPS_GLOBAL_ORIGIN or HOME_POSITION)."""
+        return await self.wait_for(lambda t: t.origin is not None, timeout_s,
+                                   "the EKF origin (GPS_GLOBAL_ORIGIN / HOME_POSITION)")
+
+    async def stream(self, part: str | None = None, maxsize: int | None = None
+                     ) -> AsyncIterator[Any]:
+        """Yield every update of ``part`` (a :data:`PARTS` name) or, with ``None``, every new
+        :class:`Telemetry` snapshot. Bounded: when the consumer lags the oldest is dropped."""
+        if part is not None and part not in PARTS:
+            raise ValueError(f"unknown telemetry part {part!r} (one of {', '.join(PARTS)})")
+        self._raise_if_failed()
+        if self._lost is not None:
+            raise self._lost
+        q = _Queue(maxsize or self.queue_size)
+        self._subs.setdefault(part, []).append(q)
+        try:
+            while True:
+                yield await q.get()
+        finally:
+            self._subs[part].remove(q)
+            self._dropped_closed += q.dropped
+
+    def stats(self) -> VehicleStats:
+        """Counters so far."""
+        live = sum(q.dropped for qs in self._subs.values() for q in qs)
+        return VehicleStats(messages=self._messages, stream_dropped=live + self._dropped_closed,
+                            setpoints_sent=self._setpoints_sent,
+                            setpoints_dropped=self._setpoints_dropped,
+                            heartbeat_age_s=self.heartbeat_age_s())
+
+    def altitude_above_home_m(self) -> float | None:
+        """Height above home from LOCAL_POSITION_NED and HOME_POSITION (else relative alt)."""
+        t = self._telemetry
+        if t.local_position is not None:
+            home_d = t.home.pos_ned_m[2] if t.home is not None else 0.0
+            return home_d - t.local_position.pos_ned_m[2]
+        if t.global_position is not None:
+            return t.global_position.relative_alt_m
+        return None
+
+    def hold_setpoint_ned(self) -> Vec3:
+        """The current local position (NED m), for a hold target; ``VehicleError`` if unknown."""
+        lp = self._telemetry.local_position
+        if lp is None:
+            raise VehicleError("no LOCAL_POSITION_NED yet: cannot hold in place",
+                               vehicle=self.name)
+        return lp.pos_ned_m
+
+    # ----------------------------------------------------------------- commands
+    async def command(self, command: int, *params: float, timeout_s: float | None = None,
+                      retries: int | None = None) -> CommandAck:
+        """COMMAND_LONG to (sysid, compid 1) awaited on its COMMAND_ACK (with retries)."""
+        self._raise_if_failed()
+        return await self.commands.send(command, tuple(params), timeout_s=timeout_s,
+                                        retries=retries)
+
+    async def arm(self, *, force: bool = False) -> CommandAck:
+        """Arm (MAV_CMD_COMPONENT_ARM_DISARM 1; ``force`` adds the 21196 magic)."""
+        return await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0)
+
+    async def disarm(self, *, force: bool = False) -> CommandAck:
+        """Disarm (``force`` also in the air: the vehicle falls)."""
+        return await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196 if force else 0)
+
+    async def set_mode(self, name: str, *, wait_s: float | None = 3.0) -> CommandAck:
+        """DO_SET_MODE by the autopilot's mode name; waits for the HEARTBEAT to show it."""
+        params = self.autopilot.set_mode_params(name, self.name)
+        ack = await self.command(mav.MAV_CMD_DO_SET_MODE, *params)
+        if wait_s:
+            target = self.autopilot.canonical(name)
+            await self.wait_for(lambda t: t.mode == target, wait_s, f"mode {target}")
+        return ack
+
+    async def takeoff(self, alt_m: float, *, wait: bool = True, timeout_s: float = 60.0) -> None:
+        """Take off to ``alt_m`` above home, the adapter's way; with ``wait``, until there."""
+        if not (math.isfinite(alt_m) and alt_m > 0):
+            raise SafetyError(f"{self.name}: takeoff altitude must be a positive number "
+                              f"(got {alt_m})")
+        await self.autopilot.takeoff(self, alt_m, wait=wait, timeout_s=timeout_s)
+
+    async def land(self) -> CommandAck:
+        """MAV_CMD_NAV_LAND where the vehicle is."""
+        nan = float("nan")
+        return await self.command(mav.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan)
+
+    async def rtl(self) -> CommandAck:
+        """MAV_CMD_NAV_RETURN_TO_LAUNCH."""
+        return await self.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+
+    async def hold(self) -> None:
+        """Hold position; call this *before* stopping a setpoint stream (PX4: AUTO.LOITER;
+        ArduPilot: a GUIDED position target at the current position)."""
+        await self.autopilot.hold(self)
+
+    async def start_offboard(self, *, timeout_s: float = 3.0) -> None:
+        """Enter the mode in which setpoints are obeyed (PX4 OFFBOARD after priming the
+        stream; ArduPilot GUIDED). The caller must then stream at ≥ 2 Hz."""
+        await self.autopilot.start_offboard(self, timeout_s)
+
+    start_guided = start_offboard
+
+    @property
+    def in_offboard(self) -> bool:
+        """True when the last HEARTBEAT shows the mode in which setpoints are obeyed."""
+        return self.autopilot.is_offboard(self._telemetry.mode)
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> CommandAck:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0, 0 = default, < 0 = stop."""
+        interval_us = 1e6 / rate_hz if rate_hz > 0 else (0 if rate_hz == 0 else -1)
+        return await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
+
+    async def request_message(self, msg_id: int) -> CommandAck:
+        """MAV_CMD_REQUEST_MESSAGE: ask for one message now."""
+        return await self.command(mav.MAV_CMD_REQUEST_MESSAGE, msg_id)
+
+    # ----------------------------------------------------------------- setpoints
+    def send_setpoint(self, pos_ned_m: Vec3 | Any = None, vel_ned_mps: Vec3 | Any = None,
+                      acc_ned_mps2: Vec3 | Any = None) -> bool:
+        """Send one SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED, to compid 1).
+
+        Each argument is a 3-sequence in NED SI units or ``None`` (that group is ignored by the
+        type_mask; yaw is never commanded). Raises ``SafetyError`` and sends nothing on NaN/inf,
+        on a combination the autopilot mishandles, or beyond ``max_speed_mps``/``max_accel_mps2``.
+        Returns False if the link dropped it (no route yet, buffer full).
+        """
+        groups = []
+        for label, value in (("position", pos_ned_m), ("velocity", vel_ned_mps),
+                             ("acceleration", acc_ned_mps2)):
+            if value is None:
+                groups.append(None)
+                continue
+            try:
+                vec = tuple(float(x) for x in value)
+            except (TypeError, ValueError):
+                raise SafetyError(f"{self.name}: setpoint {label} {value!r} is not 3 numbers") \
+                    from None
+            if len(vec) != 3 or not all(math.isfinite(x) for x in vec):
+                raise SafetyError(f"{self.name}: refusing setpoint with {label} {vec} "
+                                  "(not 3 finite numbers)")
+            groups.append(vec)
+        pos, vel, acc = groups
+        self.autopilot.check_setpoint(pos is not None, vel is not None, acc is not None,
+                                      self.name)
+        if vel is not None and self.max_speed_mps is not None:
+            speed = math.hypot(*vel)
+            if speed > self.max_speed_mps * (1 + 1e-9):
+                raise SafetyError(f"{self.name}: refusing setpoint speed {speed:.3f} m/s "
+                                  f"> limit {self.max_speed_mps:g} m/s")
+        if acc is not None and self.max_accel_mps2 is not None:
+            norm = math.hypot(*acc)
+            if norm > self.max_accel_mps2 * (1 + 1e-9):
+                raise SafetyError(f"{self.name}: refusing setpoint acceleration {norm:.3f} "
+                                  f"m/s² > limit {self.max_accel_mps2:g} m/s²")
+        mask = autopilots.type_mask(pos is not None, vel is not None, acc is not None)
+        z = (0.0, 0.0, 0.0)
+        msg = mav.MAVLink_set_position_target_local_ned_message(
+            int((time.monotonic() - _T0) * 1000) & 0xFFFFFFFF, self.sysid, self.compid,
+            mav.MAV_FRAME_LOCAL_NED, mask, *(pos or z), *(vel or z), *(acc or z), 0.0, 0.0)
+        if self.link.send(self.sysid, msg):
+            self._setpoints_sent += 1
+            return True
+        self._setpoints_dropped += 1
+        return False
+
