@@ -135,7 +135,7 @@ class Gains:
 
 
 #: The loop-closure trigger we chose (m/s^2); see docs/control.md, "Choosing eta".
-PAPER_ETA = 1.0
+PAPER_ETA = 0.5
 
 #: Table 1 of the paper exactly, plus our documented ``eta`` and ``r_goal = 0.5`` m.
 PAPER_GAINS = Gains(
@@ -149,7 +149,7 @@ PAPER_GAINS = Gains(
 
 @dataclass(frozen=True, kw_only=True)
 class Switches:
-    """Each ERRATA.md improvement as a named switch (False/0 = the paper as printed).
+    """Each ERRATA.md improvement as a named switch (False/0 = the formula as printed).
 
     ``target_near_scaled``: the near-target branch alpha1*d_tmin*n is multiplied by
     min(1, d/r_goal) so the leader settles instead of chattering at the target.
@@ -186,9 +186,26 @@ class Switches:
                 raise ControlInputError(f"switches.{f.name}: expected true/false, got {value!r}")
 
     @classmethod
-    def for_variant(cls, variant: Literal["paper", "improved"]) -> Switches:
-        """The switch set of a named variant: ``paper`` (as printed) or ``improved`` (default)."""
+    def for_variant(cls, variant: Literal["paper", "improved", "printed"]) -> Switches:
+        """The switch set of a named variant.
+
+        ``improved`` (the default everywhere): every ERRATA improvement on.
+        ``paper``: the paper's behaviour as ERRATA.md §6 reproduces it (constant near-target
+        branch, absolute damping, the printed trigger, M in [0, 1]^3, d_safe = 0.05 m), with its
+        potentials read correctly: the obstacle force is the gradient of the printed potential
+        and the inter-vehicle force the corrected (non-inverted) one, which with d_safe = 0.05 m
+        never activates in the paper's scenario. These two are corrections of misprints, not
+        changes of method, and the §6 figures (0.078 m separation, 1.37 m deformation) are only
+        obtained with them.
+        ``printed``: every formula literally as printed (for study only: in the paper's
+        scenario the printed inter-vehicle force pulls two vehicles together and blows up).
+        """
         if variant == "paper":
+            return cls(target_near_scaled=False, obstacle_gradient=True,
+                       repulsion_corrected=True, relative_damping=False,
+                       loop_trigger_excludes_damping=False, signed_loop_noise=False,
+                       min_d_safe=0.0)
+        if variant == "printed":
             return cls(target_near_scaled=False, obstacle_gradient=False,
                        repulsion_corrected=False, relative_damping=False,
                        loop_trigger_excludes_damping=False, signed_loop_noise=False,
@@ -198,4 +215,5 @@ class Switches:
                        repulsion_corrected=True, relative_damping=True,
                        loop_trigger_excludes_damping=True, signed_loop_noise=True,
                        min_d_safe=0.5)
-        raise ControlInputError(f"variant: expected 'paper' or 'improved', got {variant!r}")
+        raise ControlInputError(
+            f"variant: expected 'paper', 'improved' or 'printed', got {variant!r}")
