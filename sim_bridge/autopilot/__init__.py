@@ -1,0 +1,1 @@
+"""Autopilot personalities: PX4 and ArduPilot Copter behind one interface (base.Autopilot)."""

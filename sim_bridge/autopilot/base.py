@@ -1,0 +1,538 @@
+"""What PX4 and ArduPilot personalities share: arming, flight behaviours, services, streams.
+
+A personality decides *what* the vehicle does (mode rules, result codes, setpoint rules); this
+base class decides *how* it flies each behaviour, by turning it into a physics ``Command``:
+
+* ``hold``: a position target at the point where the behaviour started (on the ground: idle).
+* ``takeoff``: climb to a target height above home at the takeoff speed, then ``on_takeoff_done``.
+* ``land``: descend at the landing speed over the current horizontal point until on the ground.
+* ``rtl``: climb to the return height, fly home at the cruise speed, then ``land``.
+* ``setpoint``: the latest accepted external setpoint (OFFBOARD / GUIDED).
+
+All times are sim seconds; positions NED metres around the vehicle's own EKF origin (= home).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from sim_bridge.codec import mavlink
+from sim_bridge.params import ParamStore
+from sim_bridge.plant import IDLE, Command
+
+if TYPE_CHECKING:
+    from sim_bridge.vehicle import Vehicle
+
+log = logging.getLogger(__name__)
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+TEMP_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+DENIED = mavlink.MAV_RESULT_DENIED
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+FAILED = mavlink.MAV_RESULT_FAILED
+
+# type_mask bits of SET_POSITION_TARGET_LOCAL_NED
+POS_BITS = 0x007
+VEL_BITS = 0x038
+ACC_BITS = 0x1C0
+FORCE_BIT = 0x200
+
+LANDED_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+LANDED_IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
+LANDED_TAKEOFF = mavlink.MAV_LANDED_STATE_TAKEOFF
+LANDED_LANDING = mavlink.MAV_LANDED_STATE_LANDING
+
+
+@dataclass(frozen=True)
+class Sender:
+    """Who sent a message: for acks (target the sender) and GCS-heartbeat accounting."""
+
+    sysid: int
+    compid: int
+
+
+@dataclass
+class Setpoint:
+    """An accepted external setpoint, NED; None for a group that was not given."""
+
+    pos: np.ndarray | None
+    vel: np.ndarray | None
+    acc: np.ndarray | None
+    type_mask: int
+    received_s: float
+
+    def command(self) -> Any:
+        p, v, a = self.pos, self.vel, self.acc
+        if p is not None and (v is not None or a is not None):
+            return Command(kind="pos_vel_accel", pos_ned_m=p,
+                           vel_ned_mps=v if v is not None else np.zeros(3),
+                           acc_ned_mps2=a if a is not None else np.zeros(3))
+        if p is not None:
+            return Command(kind="pos", pos_ned_m=p)
+        if v is not None and a is not None:
+            return Command(kind="vel_accel", vel_ned_mps=v, acc_ned_mps2=a)
+        if v is not None:
+            return Command(kind="vel", vel_ned_mps=v)
+        if a is not None:
+            return Command(kind="accel", acc_ned_mps2=a)
+        return None
+
+
+class Autopilot:
+    """Base personality. Subclasses set the class attributes and the ``pers_*`` hooks."""
+
+    name = "base"
+    mav_autopilot = mavlink.MAV_AUTOPILOT_GENERIC
+    param_defaults: ClassVar[list] = []
+    bytewise_params = False
+    sysid_param = "MAV_SYS_ID"
+    arm_refused_result = TEMP_REJECTED
+    mode_refused_result = TEMP_REJECTED
+    flight_sw_version = 0
+    capabilities = 0
+
+    def __init__(self, vehicle: Vehicle, *, ready_after_s: float) -> None:
+        self.v = vehicle
+        self.params = ParamStore(self.param_defaults, bytewise=self.bytewise_params)
+        self.params.set(self.sysid_param, vehicle.sysid)
+        self.ready_after_s = ready_after_s
+        self.armed = False
+        self.armed_at_s = 0.0
+        self.airborne_since_arm = False
+        self.landed_at_s: float | None = None
+        self.behaviour = "idle"
+        self.hold_pos = np.zeros(3)
+        self.takeoff_alt_m = 0.0          # target height above home (positive up)
+        self.rtl_phase = "climb"
+        self.setpoint: Setpoint | None = None
+        self.last_setpoint_s = -math.inf  # any well-formed setpoint (PX4 proof of life)
+        self.last_gcs_heartbeat_s: float | None = None
+        self.failsafe = ""
+        self.target_for_report: Any = None
+        self.ready_announced = False
+        self._handlers: dict[str, Callable[[Any, Sender], None]] = {
+            "HEARTBEAT": self.on_heartbeat,
+            "COMMAND_LONG": self.on_command_long,
+            "COMMAND_INT": self.on_command_int,
+            "SET_MODE": self.on_set_mode_msg,
+            "SET_POSITION_TARGET_LOCAL_NED": self.on_set_position_target,
+            "PARAM_REQUEST_LIST": self.on_param_request_list,
+            "PARAM_REQUEST_READ": self.on_param_request_read,
+            "PARAM_SET": self.on_param_set,
+            "REQUEST_DATA_STREAM": self.on_request_data_stream,
+            "TIMESYNC": self.on_timesync,
+            "PING": self.on_ping,
+        }
+
+    # ---------------------------------------------------------------- identity (overridden)
+    def custom_mode(self) -> int:
+        return 0
+
+    def base_mode(self) -> int:
+        m = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        return m | mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else m
+
+    def system_status(self) -> int:
+        return mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+
+    def default_streams(self) -> dict[int, float]:
+        """msgid -> interval (s) streamed from boot."""
+        return {mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
+
+    # ---------------------------------------------------------------- state queries
+    def now(self) -> float:
+        return self.v.clock.now()
+
+    def is_ready(self) -> bool:
+        """Boot and GPS/EKF warm-up done: armable, position valid."""
+        return self.now() >= self.ready_after_s
+
+    def height_m(self) -> float:
+        return -float(self.v.plant.pos_ned_m[2])
+
+    def on_ground(self) -> bool:
+        return bool(self.v.plant.on_ground)
+
+    def landed_state(self) -> int:
+        if self.on_ground():
+            return LANDED_TAKEOFF if (self.armed and self.behaviour == "takeoff") \
+                else LANDED_ON_GROUND
+        if self.behaviour == "takeoff":
+            return LANDED_TAKEOFF
+        if self.behaviour == "land" or (self.behaviour == "rtl" and self.rtl_phase == "land"):
+            return LANDED_LANDING
+        return LANDED_IN_AIR
+
+    # ---------------------------------------------------------------- messages in
+    def handle(self, msg: Any, src: Sender) -> None:
+        """Dispatch one accepted message; messages without a handler are ignored."""
+        h = self._handlers.get(msg.get_type())
+        if h is not None:
+            h(msg, src)
+
+    def targets_me(self, target_system: int, target_component: int, *, command: int = -1) -> bool:
+        """Whether a message addressed to (system, component) is for this vehicle."""
+        return (target_system in (0, self.v.sysid)
+                and target_component in (0, mavlink.MAV_COMP_ID_AUTOPILOT1))
+
+    def on_heartbeat(self, msg: Any, src: Sender) -> None:
+        if msg.type == mavlink.MAV_TYPE_GCS:
+            self.gcs_heartbeat(src)
+
+    def gcs_heartbeat(self, src: Sender) -> None:
+        self.last_gcs_heartbeat_s = self.now()
+
+    def ack(self, src: Sender, command: int, result: int, progress: int = 0) -> None:
+        self.v.send(mavlink.MAVLink_command_ack_message(
+            command, result, progress, 0, src.sysid, src.compid))
+
+    def statustext(self, severity: int, text: str) -> None:
+        self.v.send(mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
+
+    def on_command_long(self, msg: Any, src: Sender) -> None:
+        if not self.targets_me(msg.target_system, msg.target_component, command=msg.command):
+            self.v.stats.reject("other_sysid")
+            return
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                  msg.param7)
+        self.dispatch_command(msg.command, params, src)
+
+    def on_command_int(self, msg: Any, src: Sender) -> None:
+        if not self.targets_me(msg.target_system, msg.target_component, command=msg.command):
+            self.v.stats.reject("other_sysid")
+            return
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7,
+                  msg.z)
+        self.dispatch_command(msg.command, params, src)
+
+    def dispatch_command(self, cmd: int, p: tuple, src: Sender) -> None:
+        C = mavlink
+        if cmd == C.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = self.cmd_arm(p, src)
+        elif cmd == C.MAV_CMD_NAV_TAKEOFF:
+            result = self.cmd_takeoff(p, src)
+        elif cmd == C.MAV_CMD_NAV_LAND:
+            result = self.cmd_land(p, src)
+        elif cmd == C.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = self.cmd_rtl(p, src)
+        elif cmd == C.MAV_CMD_DO_SET_MODE:
+            result = self.cmd_set_mode(p, src)
+        elif cmd == C.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self.cmd_set_message_interval(p)
+        elif cmd == C.MAV_CMD_REQUEST_MESSAGE:
+            result = self.cmd_request_message(p, src)
+        elif cmd == C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self.v.send_now(C.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            result = ACCEPTED
+        else:
+            result = self.pers_command(cmd, p, src)
+        if result is not None:
+            self.ack(src, cmd, result)
+
+    # ---------------------------------------------------------------- commands
+    def cmd_arm(self, p: tuple, src: Sender) -> int:
+        if p[0] >= 0.5:
+            if self.armed:
+                return ACCEPTED
+            reason = self.arm_refusal(forced=pint(p[1]) == 21196)
+            if reason:
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, reason)
+                return self.arm_refused_result
+            self.arm()
+            return ACCEPTED
+        if not self.armed:
+            return ACCEPTED
+        if not self.on_ground() and pint(p[1]) != 21196:
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, self.disarm_in_air_text())
+            return self.arm_refused_result
+        self.disarm("command")
+        return ACCEPTED
+
+    def disarm_in_air_text(self) -> str:
+        return "Disarming denied: not landed"
+
+    def arm_refusal(self, *, forced: bool) -> str | None:
+        """A STATUSTEXT line saying why arming is refused now, or None."""
+        return None
+
+    def arm(self) -> None:
+        self.armed = True
+        self.armed_at_s = self.now()
+        self.airborne_since_arm = False
+        self.landed_at_s = None
+        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.statustext(mavlink.MAV_SEVERITY_INFO, self.armed_text())
+        self.on_armed()
+
+    def armed_text(self) -> str:
+        return "Armed by external command"
+
+    def on_armed(self) -> None:
+        pass
+
+    def disarm(self, why: str) -> None:
+        self.armed = False
+        self.behaviour = "idle"
+        self.setpoint = None
+        self.statustext(mavlink.MAV_SEVERITY_INFO, f"Disarmed by {why}")
+        self.on_disarmed()
+
+    def on_disarmed(self) -> None:
+        pass
+
+    def cmd_takeoff(self, p: tuple, src: Sender) -> int:
+        return UNSUPPORTED
+
+    def cmd_land(self, p: tuple, src: Sender) -> int:
+        return UNSUPPORTED
+
+    def cmd_rtl(self, p: tuple, src: Sender) -> int:
+        return UNSUPPORTED
+
+    def cmd_set_mode(self, p: tuple, src: Sender) -> int:
+        return UNSUPPORTED
+
+    def pers_command(self, cmd: int, p: tuple, src: Sender) -> int | None:
+        return UNSUPPORTED
+
+    def on_set_mode_msg(self, msg: Any, src: Sender) -> None:
+        """SET_MODE (id 11), used by pymavlink's set_mode paths; no ack is defined for it."""
+        if msg.target_system != self.v.sysid:
+            self.v.stats.reject("other_sysid")
+            return
+        self.pers_set_mode_msg(msg.base_mode, msg.custom_mode, src)
+
+    def pers_set_mode_msg(self, base_mode: int, custom_mode: int, src: Sender) -> None:
+        pass
+
+    def cmd_set_message_interval(self, p: tuple) -> int:
+        msgid = pint(p[0])
+        interval_us = p[1]
+        if not self.v.can_stream(msgid):
+            return UNSUPPORTED
+        if interval_us < 0:
+            self.v.set_stream(msgid, None)
+        elif interval_us == 0:
+            self.v.set_stream(msgid, self.default_interval(msgid))
+        else:
+            self.v.set_stream(msgid, interval_us * 1e-6)
+        return ACCEPTED
+
+    def default_interval(self, msgid: int) -> float | None:
+        return None
+
+    def cmd_request_message(self, p: tuple, src: Sender) -> int:
+        msgid = pint(p[0])
+        if msgid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
+            return UNSUPPORTED
+        if not self.v.can_send(msgid):
+            return UNSUPPORTED
+        self.ack(src, mavlink.MAV_CMD_REQUEST_MESSAGE, ACCEPTED)
+        self.v.send_now(msgid)
+        return None
+
+    # ---------------------------------------------------------------- setpoints
+    def on_set_position_target(self, msg: Any, src: Sender) -> None:
+        if msg.target_system not in (0, self.v.sysid):
+            self.v.stats.reject("other_sysid")
+            return
+        self.pers_setpoint(msg, src)
+
+    def pers_setpoint(self, msg: Any, src: Sender) -> None:
+        pass
+
+    @staticmethod
+    def groups(msg: Any) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """The position/velocity/acceleration groups a type_mask uses (any clear bit = used)."""
+        tm = msg.type_mask
+        pos = None if (tm & POS_BITS) == POS_BITS else np.array([msg.x, msg.y, msg.z], float)
+        vel = None if (tm & VEL_BITS) == VEL_BITS else np.array([msg.vx, msg.vy, msg.vz], float)
+        acc = None if (tm & ACC_BITS) == ACC_BITS else np.array([msg.afx, msg.afy, msg.afz], float)
+        return pos, vel, acc
+
+    # ---------------------------------------------------------------- parameters
+    def on_param_request_list(self, msg: Any, src: Sender) -> None:
+        if msg.target_system != self.v.sysid:
+            return
+        for p in self.params:
+            self.v.send(self.params.value_message(p))
+
+    def on_param_request_read(self, msg: Any, src: Sender) -> None:
+        if msg.target_system != self.v.sysid:
+            return
+        if msg.param_index >= 0:
+            p = self.params.by_index(msg.param_index)
+        else:
+            p = self.params.lookup(_param_name(msg.param_id))
+        if p is not None:
+            self.v.send(self.params.value_message(p))
+
+    def on_param_set(self, msg: Any, src: Sender) -> None:
+        if msg.target_system != self.v.sysid:
+            return
+        name = _param_name(msg.param_id)
+        p = self.params.lookup(name)
+        if p is None:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"Unknown parameter {name}")
+            return
+        value = self.params.from_wire(p, msg.param_value, msg.param_type)
+        if value is None:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"Invalid value for {name}")
+        else:
+            p.value = value
+        self.v.send(self.params.value_message(p))
+
+    # ---------------------------------------------------------------- streams / services
+    def on_request_data_stream(self, msg: Any, src: Sender) -> None:
+        pass
+
+    def on_timesync(self, msg: Any, src: Sender) -> None:
+        if msg.tc1 == 0:
+            self.v.send(mavlink.MAVLink_timesync_message(
+                int(self.now() * 1e9), msg.ts1, src.sysid, src.compid))
+
+    def on_ping(self, msg: Any, src: Sender) -> None:
+        if msg.target_system == 0:
+            self.v.send(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, src.sysid,
+                                                     src.compid))
+
+    # ---------------------------------------------------------------- flying
+    def start_hold(self) -> None:
+        self.behaviour = "hold"
+        self.hold_pos = self.v.plant.pos_ned_m.copy()
+
+    def start_land(self) -> None:
+        self.behaviour = "land"
+        self.hold_pos = self.v.plant.pos_ned_m.copy()
+
+    def start_rtl(self) -> None:
+        self.behaviour = "rtl"
+        self.rtl_phase = "climb"
+        self.hold_pos = self.v.plant.pos_ned_m.copy()
+
+    def start_takeoff(self, height_m: float) -> None:
+        self.behaviour = "takeoff"
+        self.takeoff_alt_m = height_m
+        self.hold_pos = self.v.plant.pos_ned_m.copy()
+
+    # speeds (m/s), from parameters in the personality
+    def takeoff_speed(self) -> float:
+        return 1.5
+
+    def land_speed(self, height_m: float) -> float:
+        return 0.7
+
+    def cruise_speed(self) -> float:
+        return 5.0
+
+    def rtl_height(self) -> float:
+        return 15.0
+
+    def on_takeoff_done(self) -> None:
+        self.start_hold()
+
+    def on_landed(self) -> None:
+        """Touchdown in land/rtl: the personality decides when to disarm."""
+
+    def update(self) -> Any:
+        """One control step: run the rules (failsafes, timers), return the physics Command."""
+        now = self.now()
+        if not self.ready_announced and self.is_ready():
+            self.ready_announced = True
+            self.on_ready()
+        self.pers_update(now)
+        if not self.armed:
+            self.target_for_report = None
+            return IDLE
+        if not self.on_ground():
+            self.airborne_since_arm = True
+            self.landed_at_s = None
+        elif self.airborne_since_arm and self.landed_at_s is None:
+            self.landed_at_s = now
+        self.auto_disarm(now)
+        if not self.armed:
+            return IDLE
+        cmd = self.behaviour_command()
+        self.target_for_report = cmd
+        return cmd
+
+    def on_ready(self) -> None:
+        pass
+
+    def pers_update(self, now: float) -> None:
+        pass
+
+    def auto_disarm(self, now: float) -> None:
+        pass
+
+    def behaviour_command(self) -> Any:
+        b = self.behaviour
+        pos = self.v.plant.pos_ned_m
+        if b == "setpoint":
+            return self.setpoint_command()
+        if b == "takeoff":
+            target = np.array([self.hold_pos[0], self.hold_pos[1], -self.takeoff_alt_m])
+            if abs(pos[2] - target[2]) < 0.1 and abs(self.v.plant.vel_ned_mps[2]) < 0.3:
+                self.on_takeoff_done()
+                return self.behaviour_command()
+            return Command(kind="pos", pos_ned_m=target, max_speed_mps=self.takeoff_speed())
+        if b == "land":
+            return self._descend_over(self.hold_pos)
+        if b == "rtl":
+            return self._rtl_command(pos)
+        if b == "hold":
+            if self.on_ground():
+                return IDLE
+            return Command(kind="pos", pos_ned_m=self.hold_pos, max_speed_mps=self.cruise_speed())
+        return IDLE
+
+    def setpoint_command(self) -> Any:
+        if self.setpoint is None:
+            return Command(kind="pos", pos_ned_m=self.hold_pos) if not self.on_ground() else IDLE
+        return self.setpoint.command()
+
+    def _descend_over(self, xy: np.ndarray) -> Any:
+        if self.on_ground():
+            self.on_landed()
+            return IDLE
+        # Aim 1 m below the ground at the landing speed; physics detects the touchdown.
+        h = self.height_m()
+        return Command(kind="pos", pos_ned_m=np.array([xy[0], xy[1], 1.0]),
+                       max_speed_mps=self.land_speed(h))
+
+    def _rtl_command(self, pos: np.ndarray) -> Any:
+        ret_h = max(self.rtl_height(), self.hold_pos_height())
+        if self.rtl_phase == "climb":
+            if -pos[2] >= ret_h - 0.2 or (self.on_ground() and not self.airborne_since_arm):
+                self.rtl_phase = "return"
+            else:
+                return Command(kind="pos", pos_ned_m=np.array([self.hold_pos[0],
+                               self.hold_pos[1], -ret_h]), max_speed_mps=self.takeoff_speed()
+                               * 2)
+        if self.rtl_phase == "return":
+            home = np.array([0.0, 0.0, -ret_h])
+            if math.hypot(pos[0], pos[1]) < 0.3:
+                self.rtl_phase = "land"
+            else:
+                return Command(kind="pos", pos_ned_m=home, max_speed_mps=self.cruise_speed())
+        return self._descend_over(np.zeros(3))
+
+    def hold_pos_height(self) -> float:
+        return -float(self.hold_pos[2])
+
+
+def pint(x: float) -> int:
+    """A command parameter as an int; NaN/inf (MAVSDK's "unused") become 0."""
+    return int(x) if isinstance(x, (int, float)) and math.isfinite(x) else 0
+
+
+def _param_name(raw: Any) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).rstrip("\x00")

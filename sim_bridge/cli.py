@@ -1,0 +1,121 @@
+"""``sim-bridge``: run N emulated PX4 / ArduPilot multicopters speaking MAVLink.
+
+Bad flags or fleet files print one line ``sim-bridge: error: ...`` and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+import sys
+
+from sim_bridge.errors import SimBridgeError
+from sim_bridge.fleet import build_fleet, load_yaml
+
+FAULT_FLAGS = {
+    "loss_in": ("--loss-in", "probability of dropping each frame sent to the vehicle"),
+    "loss_out": ("--loss-out", "probability of dropping each frame the vehicle sends"),
+    "latency_s": ("--latency", "added one-way delay, sim seconds (both directions)"),
+    "jitter_s": ("--jitter", "uniform +- spread of the delay, sim seconds (order is kept)"),
+    "cut_at_s": ("--cut-at", "sim time at which the link goes dead"),
+    "restore_at_s": ("--restore-at", "sim time at which a cut link comes back"),
+    "freeze_at_s": ("--freeze-at", "sim time at which the position estimate freezes"),
+    "freeze_for_s": ("--freeze-for", "how long the estimate stays frozen (default: for ever)"),
+}
+
+
+def make_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sim-bridge", description=__doc__.splitlines()[0])
+    p.add_argument("--vehicles", type=int, help="number of vehicles (default 1)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), help="personality (default px4)")
+    p.add_argument("--link", choices=("udp", "tcp"),
+                   help="endpoint style (default: udp for px4, tcp for ardupilot)")
+    p.add_argument("--home", help="LAT,LON,ALT of vehicle 0's home (default: the SITL default)")
+    p.add_argument("--offset-step", type=float, dest="offset_step_m",
+                   help="metres east between consecutive vehicles' homes (default 2)")
+    p.add_argument("--fleet", help="fleet YAML (flags override its top-level keys)")
+    p.add_argument("--speedup", type=float, help="simulated time runs K x wall time (default 1)")
+    p.add_argument("--model", choices=("calibrated", "ideal"), help="physics response model")
+    p.add_argument("--udp-base", type=int, help="PX4 style: vehicle i sends to udp_base+i")
+    p.add_argument("--tcp-base", type=int, help="ArduPilot style: vehicle i listens on "
+                   "tcp_base+10*i")
+    p.add_argument("--host", help="bind address (default 127.0.0.1)")
+    p.add_argument("--target-host", help="UDP destination host (default 127.0.0.1)")
+    p.add_argument("--ready-after", type=float, dest="ready_after_s",
+                   help="sim seconds of boot + GPS/EKF warm-up before arming (default 5)")
+    p.add_argument("--physics-hz", type=float, help="internal physics rate (default 100)")
+    p.add_argument("--max-stream-hz", type=float,
+                   help="cap every telemetry stream at this rate (default: autopilot's rates)")
+    p.add_argument("--truth", help="record true states to FILE (.csv or .npz)")
+    p.add_argument("--signing-key", help="MAVLink 2 signing key, 64 hex digits")
+    p.add_argument("--seed", type=int, help="seed for faults and sensor noise (default 0)")
+    p.add_argument("--duration", type=float, help="stop after this many sim seconds")
+    p.add_argument("--fault-vehicles", help="comma-separated sysids the fault flags apply to "
+                   "(default: all)")
+    for key, (flag, text) in FAULT_FLAGS.items():
+        p.add_argument(flag, type=float, dest=key, help=text)
+    p.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> tuple[dict, str | None]:
+    cfg: dict = {}
+    file = None
+    if args.fleet:
+        file = args.fleet
+        cfg = load_yaml(args.fleet)
+    simple = {"vehicles": "count", "autopilot": "autopilot", "link": "link", "home": "home",
+              "offset_step_m": "offset_step_m", "speedup": "speedup", "model": "model",
+              "udp_base": "udp_base", "tcp_base": "tcp_base", "host": "host",
+              "target_host": "target_host", "ready_after_s": "ready_after_s",
+              "physics_hz": "physics_hz", "max_stream_hz": "max_stream_hz",
+              "signing_key": "signing_key", "seed": "seed"}
+    for attr, key in simple.items():
+        val = getattr(args, attr)
+        if val is not None:
+            cfg[key] = val
+    if args.vehicles is not None:
+        cfg.pop("vehicles", None)
+    faults = {k: getattr(args, k) for k in FAULT_FLAGS if getattr(args, k) is not None}
+    if faults:
+        if args.fault_vehicles:
+            try:
+                ids = {int(x) for x in args.fault_vehicles.split(",") if x.strip()}
+            except ValueError:
+                raise SimBridgeError(f"--fault-vehicles: expected sysids like 1,3 "
+                                     f"(got {args.fault_vehicles!r})") from None
+            n = cfg.get("count", 1) if "vehicles" not in cfg else len(cfg["vehicles"])
+            entries = cfg.get("vehicles") or [{} for _ in range(int(n))]
+            for i, e in enumerate(entries):
+                e = dict(e or {})
+                if int(e.get("sysid", i + 1)) in ids:
+                    e["faults"] = {**(e.get("faults") or {}), **faults}
+                entries[i] = e
+            cfg["vehicles"] = entries
+        else:
+            cfg["faults"] = {**(cfg.get("faults") or {}), **faults}
+    return cfg, file
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = make_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        stream=sys.stderr, format="sim-bridge: %(levelname)s %(message)s")
+    try:
+        cfg, file = config_from_args(args)
+        fleet = build_fleet(cfg, file)
+        if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+            raise SimBridgeError(f"--duration: expected a positive number (got {args.duration})")
+        from sim_bridge.server import serve
+        return asyncio.run(serve(fleet, truth_path=args.truth, duration_s=args.duration))
+    except SimBridgeError as exc:
+        print(f"sim-bridge: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

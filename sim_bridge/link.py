@@ -1,0 +1,229 @@
+"""MAVLink endpoints of one vehicle (asyncio), and the fault wrapper around them.
+
+* ``UdpEndpoint`` (PX4 style): binds its own UDP port and sends to a target address
+  (127.0.0.1:udp_base+i); it also answers every peer that sent it a valid message.
+* ``TcpEndpoint`` (ArduPilot style): a TCP server; every connected client gets the stream.
+* ``FaultyEndpoint``: loss, latency/jitter and link cuts (sim_bridge.faults) wrapped around
+  either, so the vehicle code never knows about faults.
+
+Each peer (UDP address or TCP connection) has its own parsing codec, so interleaved streams
+never corrupt each other. Parsed items go to ``sink(msg, peer)``; the vehicle validates them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+from sim_bridge.clock import SimClock
+from sim_bridge.codec import make_parser
+from sim_bridge.errors import EndpointError
+from sim_bridge.faults import FaultInjector
+from sim_bridge.stats import VehicleStats
+
+log = logging.getLogger(__name__)
+
+Sink = Callable[[Any, Any], None]
+MAX_UDP_PEERS = 16          # parsers kept for distinct source addresses (LRU)
+MAX_TCP_BACKLOG = 1 << 20   # bytes queued for a slow TCP client before frames are dropped
+
+
+def _reset_parser(mav: Any) -> None:
+    """Forget partial bytes: a UDP datagram is self-contained, so leftovers are garbage."""
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = 8
+
+
+class UdpEndpoint(asyncio.DatagramProtocol):
+    """PX4-style UDP endpoint: own port, default target, replies to senders."""
+
+    def __init__(self, bind: tuple[str, int], target: tuple[str, int] | None) -> None:
+        self.bind = bind
+        self.target = target
+        self.sink: Sink = lambda msg, peer: None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._parsers: OrderedDict[Any, Any] = OrderedDict()
+        self._reply: OrderedDict[Any, None] = OrderedDict()
+        if target is not None:
+            self._reply[target] = None
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            self._transport, _ = await loop.create_datagram_endpoint(lambda: self,
+                                                                     local_addr=self.bind)
+        except OSError as exc:
+            raise EndpointError(f"cannot bind UDP {self.bind[0]}:{self.bind[1]}: {exc}") from exc
+
+    @property
+    def local_port(self) -> int:
+        assert self._transport is not None
+        return self._transport.get_extra_info("sockname")[1]
+
+    def describe(self) -> str:
+        tgt = f"{self.target[0]}:{self.target[1]}" if self.target else "-"
+        return f"udp {self.bind[0]}:{self.local_port} -> {tgt}"
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        parser = self._parsers.get(addr)
+        if parser is None:
+            parser = make_parser()
+            self._parsers[addr] = parser
+            if len(self._parsers) > MAX_UDP_PEERS:
+                self._parsers.popitem(last=False)
+        else:
+            self._parsers.move_to_end(addr)
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception:
+            log.exception("parser failed on a datagram from %s", addr)
+            msgs = []
+        _reset_parser(parser)
+        for m in msgs:
+            self.sink(m, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable when nobody listens on the target: normal for UDP.
+        log.debug("udp error %s", exc)
+
+    def confirm_peer(self, peer: Any) -> None:
+        """A valid message came from ``peer``: send to it from now on."""
+        if peer not in self._reply:
+            self._reply[peer] = None
+            while len(self._reply) > MAX_UDP_PEERS:
+                self._reply.popitem(last=False)
+
+    def send(self, buf: bytes) -> None:
+        if self._transport is None or self._transport.is_closing():
+            return
+        for addr in self._reply:
+            self._transport.sendto(buf, addr)
+
+    def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+
+
+class _TcpConn(asyncio.Protocol):
+    def __init__(self, owner: TcpEndpoint) -> None:
+        self.owner = owner
+        self.parser = make_parser()
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+        self.owner.conns.add(self)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.owner.conns.discard(self)
+
+    def data_received(self, data: bytes) -> None:
+        try:
+            msgs = self.parser.parse_buffer(data) or []
+        except Exception:
+            log.exception("parser failed on TCP data")
+            _reset_parser(self.parser)
+            msgs = []
+        for m in msgs:
+            self.owner.sink(m, self)
+
+
+class TcpEndpoint:
+    """ArduPilot-style TCP server (SITL SERIAL0): every client gets the vehicle's stream."""
+
+    def __init__(self, bind: tuple[str, int]) -> None:
+        self.bind = bind
+        self.sink: Sink = lambda msg, peer: None
+        self.conns: set[_TcpConn] = set()
+        self._server: asyncio.AbstractServer | None = None
+        self.dropped_backlog = 0
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            self._server = await loop.create_server(lambda: _TcpConn(self), *self.bind)
+        except OSError as exc:
+            raise EndpointError(f"cannot listen on TCP {self.bind[0]}:{self.bind[1]}: {exc}") \
+                from exc
+
+    @property
+    def local_port(self) -> int:
+        assert self._server is not None
+        return self._server.sockets[0].getsockname()[1]
+
+    def describe(self) -> str:
+        return f"tcp server {self.bind[0]}:{self.local_port}"
+
+    def confirm_peer(self, peer: Any) -> None:
+        pass
+
+    def send(self, buf: bytes) -> None:
+        for c in list(self.conns):
+            t = c.transport
+            if t is None or t.is_closing():
+                continue
+            if t.get_write_buffer_size() > MAX_TCP_BACKLOG:
+                self.dropped_backlog += 1
+                continue
+            t.write(buf)
+
+    def close(self) -> None:
+        for c in list(self.conns):
+            if c.transport is not None:
+                c.transport.close()
+        if self._server is not None:
+            self._server.close()
+
+
+class FaultyEndpoint:
+    """Wraps an endpoint with a FaultInjector: drops and delays frames in both directions."""
+
+    def __init__(self, inner: Any, injector: FaultInjector, clock: SimClock,
+                 stats: VehicleStats) -> None:
+        self.inner = inner
+        self.injector = injector
+        self.clock = clock
+        self.stats = stats
+        self.sink: Sink = lambda msg, peer: None
+        inner.sink = self._incoming
+
+    async def start(self) -> None:
+        await self.inner.start()
+
+    @property
+    def local_port(self) -> int:
+        return self.inner.local_port
+
+    def describe(self) -> str:
+        return self.inner.describe() + " (faults)"
+
+    def confirm_peer(self, peer: Any) -> None:
+        self.inner.confirm_peer(peer)
+
+    def _incoming(self, msg: Any, peer: Any) -> None:
+        d = self.injector.delay_or_drop("in", self.clock.now())
+        if d is None:
+            self.stats.fault_dropped_in += 1
+        elif d <= 0.0:
+            self.sink(msg, peer)
+        else:
+            asyncio.get_running_loop().call_later(self.clock.to_wall(d), self._deliver, msg, peer)
+
+    def _deliver(self, msg: Any, peer: Any) -> None:
+        self.sink(msg, peer)
+
+    def send(self, buf: bytes) -> None:
+        d = self.injector.delay_or_drop("out", self.clock.now())
+        if d is None:
+            self.stats.fault_dropped_out += 1
+        elif d <= 0.0:
+            self.inner.send(buf)
+        else:
+            asyncio.get_running_loop().call_later(self.clock.to_wall(d), self.inner.send, buf)
+
+    def close(self) -> None:
+        self.inner.close()

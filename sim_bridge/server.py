@@ -1,0 +1,110 @@
+"""The sim-bridge process: all vehicles in one asyncio loop, one fixed-rate physics loop.
+
+The loop advances simulated time in fixed steps of 1/physics_hz sim seconds, paced against the
+wall clock times the speed-up. When the machine cannot keep up it runs slower rather than
+jumping (sim time never skips), so timeouts and rates stay consistent in sim time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+import time
+from typing import TextIO
+
+from sim_bridge.clock import SimClock
+from sim_bridge.fleet import Fleet
+from sim_bridge.link import FaultyEndpoint, TcpEndpoint, UdpEndpoint
+from sim_bridge.signing import parse_key
+from sim_bridge.stats import format_table
+from sim_bridge.truth import TruthRecorder
+from sim_bridge.vehicle import Vehicle, VehicleSpec
+
+log = logging.getLogger(__name__)
+MAX_CATCHUP_STEPS = 25
+MIN_SLEEP_WALL_S = 0.002
+
+
+def _endpoint(spec: VehicleSpec) -> UdpEndpoint | TcpEndpoint:
+    if spec.link == "udp":
+        return UdpEndpoint((spec.bind_host, spec.bind_port), spec.target)
+    return TcpEndpoint((spec.bind_host, spec.bind_port))
+
+
+def build_vehicles(fleet: Fleet, clock: SimClock) -> list[Vehicle]:
+    key = parse_key(fleet.signing_key) if fleet.signing_key else None
+    vehicles = []
+    for spec in fleet.vehicles:
+        ep = _endpoint(spec)
+        v = Vehicle(spec, clock, signing_key=key, endpoint=ep)
+        if spec.faults.active:
+            # The wrapper needs the vehicle's stats; swap it in front of the raw endpoint.
+            wrapped = FaultyEndpoint(ep, v.faults, clock, v.stats)
+            wrapped.sink = v.on_frame
+            v.endpoint = wrapped
+        vehicles.append(v)
+    return vehicles
+
+
+async def serve(fleet: Fleet, *, truth_path: str | None = None, out: TextIO = sys.stdout,
+                stop: asyncio.Event | None = None, duration_s: float | None = None) -> int:
+    """Run until SIGINT/SIGTERM (or ``stop`` is set, or ``duration_s`` sim seconds); print stats."""
+    clock = SimClock(fleet.speedup)
+    vehicles = build_vehicles(fleet, clock)
+    stop = stop or asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    truth = TruthRecorder(truth_path) if truth_path else None
+    started: list[Vehicle] = []
+    try:
+        for v in vehicles:
+            await v.start()
+            started.append(v)
+            log.info("%s", v.describe())
+        for v in vehicles:
+            print(f"sim-bridge: {v.describe()}", file=out)
+        print("sim-bridge: ready", file=out, flush=True)
+        await _physics_loop(vehicles, clock, fleet.physics_hz, stop, truth, duration_s)
+    finally:
+        for v in started:
+            v.close()
+        if truth is not None:
+            truth.close()
+        rows = [(v.sysid, v.name, v.stats) for v in vehicles]
+        print(format_table(rows), file=out, flush=True)
+    return 0
+
+
+async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: float,
+                        stop: asyncio.Event, truth: TruthRecorder | None,
+                        duration_s: float | None) -> None:
+    dt = 1.0 / physics_hz
+    max_lag_s = MAX_CATCHUP_STEPS * dt
+    while not stop.is_set():
+        target = clock.wall_target_s()
+        if target - clock.sim_s > max_lag_s:
+            # Behind (loaded machine): slow down instead of skipping sim time.
+            clock._t0 += (target - clock.sim_s - dt) / clock.speedup
+            target = clock.wall_target_s()
+        while clock.sim_s + dt <= target + 1e-12:
+            clock.sim_s += dt
+            for v in vehicles:
+                try:
+                    v.tick(dt)
+                except Exception:
+                    v._log_error("tick failed")
+                    v.stats.reject("handler_error")
+            if truth is not None:
+                truth.sample(clock.sim_s, vehicles)
+            if duration_s is not None and clock.sim_s >= duration_s:
+                stop.set()
+                break
+        wake = clock.wall_of(clock.sim_s + dt)
+        delay = max(MIN_SLEEP_WALL_S, wake - time.monotonic())
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), timeout=delay)
