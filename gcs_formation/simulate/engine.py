@@ -1,0 +1,445 @@
+"""The simulator's integrator: continuous loop or sampled loop, one plant model.
+
+Plant (every vehicle, every step ``dt``): a commanded acceleration ``u`` (capped in norm if an
+acceleration limit is set) goes through an optional first-order lag of time constant
+``plant_lag_s`` (discretised exactly, ``a += (u − a)(1 − e^(−dt/τ))``), then semi-implicit Euler:
+``v += a·dt; x += v·dt``. The leader reference (x_d, v_d) is integrated the same way under
+``FormationLaw.leader`` (no cap, no lag: it is a state of the ground station, not an airframe).
+
+Continuous loop: the law is evaluated at every step. Sampled loop (:class:`SampledLoop`): a
+controller ticks every ``period_s``, sees each vehicle's state as it was ``latency_s`` earlier
+(the whole link latency is modelled as measurement age, the part a controller can predict
+away), and its setpoint is held (zero-order hold) until the next tick. Velocity / position
+setpoints are tracked by an autopilot model ``a = a_sp + k_v (v_sp − v) + k_p (x_sp − x)`` with
+PX4's default gains, evaluated every step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import EllipsisType
+from typing import Any, Literal
+
+import numpy as np
+
+from gcs_formation.config import FlightConfig
+from gcs_formation.control import FormationLaw, Gains
+from gcs_formation.errors import ConfigError
+from gcs_formation.report.metrics import Trajectory, compute_metrics
+from gcs_formation.simulate.sampled import make_controller
+
+__all__ = ["PX4_POS_GAIN", "PX4_VEL_GAIN", "SampledLoop", "SimResult", "run_simulation"]
+
+#: PX4 multicopter position-controller defaults (MPC_XY_P, MPC_XY_VEL_P_ACC), s^-1: the
+#: autopilot model that tracks velocity / position setpoints in the sampled loop.
+PX4_POS_GAIN = 0.95
+PX4_VEL_GAIN = 1.8
+
+#: A state beyond this (m or m/s) is taken as divergence and ends the run.
+DIVERGENCE_BOUND = 1e6
+#: Settling / divergence are checked every this many seconds of simulated time.
+CHECK_EVERY_S = 0.1
+
+ProgressFn = Callable[[float, float], None]  # (simulated_s, duration_s)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SampledLoop:
+    """A discrete control loop: tick every ``period_s``, measurements ``latency_s`` old,
+    zero-order hold. ``predict``: the controller moves each measurement forward by its age.
+    ``setpoint_form``: what is sent (acceleration only, or with velocity / position).
+    ``internal_step_s``: the controller's integration step of the leader reference between
+    ticks (None: the controller's default)."""
+
+    period_s: float
+    latency_s: float = 0.0
+    predict: bool = True
+    setpoint_form: Literal["accel", "vel_accel", "pos_vel_accel"] = "accel"
+    internal_step_s: float | None = None
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class SimResult:
+    """Recorded trajectories (every ``record_every``-th step) and what produced them.
+
+    ``times_s`` (T,); ``positions_m``, ``velocities_mps`` (T, n, 3) true plant states;
+    ``accels_mps2`` (T, n, 3) the acceleration commanded to the plant (after the cap, before
+    the lag); ``leader_pos_m``, ``leader_vel_mps`` (T, 3) the leader reference;
+    ``loop_closure`` (T,) whether the leader's loop-closure force was active. ``diverged``:
+    the run was stopped because a state left ±1e6 or became non-finite.
+    """
+
+    times_s: np.ndarray
+    positions_m: np.ndarray
+    velocities_mps: np.ndarray
+    accels_mps2: np.ndarray
+    leader_pos_m: np.ndarray
+    leader_vel_mps: np.ndarray
+    loop_closure: np.ndarray
+    names: tuple[str, ...]
+    offsets_m: np.ndarray
+    target_m: np.ndarray
+    obstacle_centers_m: np.ndarray
+    obstacle_radii_m: np.ndarray
+    influence_m: float
+    collision_distance_m: float
+    variant: str
+    settings: dict[str, Any]
+    steps: int
+    simulated_s: float
+    stopped_early: bool
+    diverged: bool
+    wall_s: float
+    _metrics: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def trajectory(self) -> Trajectory:
+        """The record as a :class:`~gcs_formation.report.metrics.Trajectory`."""
+        return Trajectory(times_s=self.times_s, positions_m=self.positions_m,
+                          leader_pos_m=self.leader_pos_m, velocities_mps=self.velocities_mps,
+                          accels_mps2=self.accels_mps2, loop_closure=self.loop_closure)
+
+    def metrics(self) -> dict[str, Any]:
+        """The report metrics (computed once, then cached)."""
+        if not self._metrics:
+            self._metrics.update(compute_metrics(
+                self.trajectory(), offsets_m=self.offsets_m, target_m=self.target_m,
+                obstacle_centers_m=self.obstacle_centers_m,
+                obstacle_radii_m=self.obstacle_radii_m, influence_m=self.influence_m,
+                collision_distance_m=self.collision_distance_m))
+        return dict(self._metrics)
+
+    @property
+    def final_leader_distance_m(self) -> float:
+        """|x_d − target| at the end of the run (how far short a stalled leader is)."""
+        return float(np.linalg.norm(self.leader_pos_m[-1] - self.target_m))
+
+    def report(self) -> dict[str, Any]:
+        """The JSON report: metrics, then ``variant``, ``settings`` (echo) and ``run``."""
+        out: dict[str, Any] = self.metrics()
+        out["variant"] = self.variant
+        out["settings"] = dict(self.settings)
+        out["run"] = {
+            "steps": self.steps,
+            "simulated_s": self.simulated_s,
+            "stopped_early": self.stopped_early,
+            "diverged": self.diverged,
+            "final_leader_distance_m": self.final_leader_distance_m,
+            "wall_s": self.wall_s,
+        }
+        return out
+
+
+class _Recorder:
+    """Preallocated record of every ``every``-th step (no per-step allocation)."""
+
+    def __init__(self, n_steps: int, n: int, every: int):
+        size = n_steps // every + 1
+        self.every = every
+        self.k = 0
+        self.t = np.empty(size)
+        self.x = np.empty((size, n, 3))
+        self.v = np.empty((size, n, 3))
+        self.u = np.empty((size, n, 3))
+        self.xd = np.empty((size, 3))
+        self.vd = np.empty((size, 3))
+        self.lc = np.zeros(size, dtype=bool)
+
+    def put(self, t: float, x: np.ndarray, v: np.ndarray, u: np.ndarray, xd: np.ndarray,
+            vd: np.ndarray, lc: bool) -> None:
+        k = self.k
+        self.t[k] = t
+        self.x[k] = x
+        self.v[k] = v
+        self.u[k] = u
+        self.xd[k] = xd
+        self.vd[k] = vd
+        self.lc[k] = lc
+        self.k = k + 1
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        k = self.k
+        return (self.t[:k], self.x[:k], self.v[:k], self.u[:k], self.xd[:k], self.vd[:k],
+                self.lc[:k])
+
+
+def _cap(u: np.ndarray, limit: float | None) -> np.ndarray:
+    if limit is None:
+        return u
+    norm = np.sqrt(np.einsum("ij,ij->i", u, u))
+    over = norm > limit
+    if over.any():
+        u = u.copy()
+        u[over] *= (limit / norm[over])[:, None]
+    return u
+
+
+def _steps(value_s: float, dt_s: float, what: str) -> int:
+    """``value_s`` as a whole number of simulator steps (the sampled loop lives on the grid)."""
+    k = round(value_s / dt_s)
+    if abs(k * dt_s - value_s) > 1e-9 * max(1.0, value_s):
+        raise ConfigError(f"expected a multiple of dt = {dt_s:g} s (got {value_s:g} s)",
+                          key_path=what)
+    return int(k)
+
+
+def run_simulation(
+    config: FlightConfig,
+    *,
+    variant: Literal["paper", "improved"] | None = None,
+    dt_s: float = 0.001,
+    duration_s: float = 300.0,
+    loop: SampledLoop | EllipsisType | None = ...,
+    accel_limit_mps2: float | EllipsisType | None = ...,
+    speed_limit_mps: float | EllipsisType | None = ...,
+    plant_lag_s: float | None = None,
+    loop_closure: bool = True,
+    gains: Gains | None = None,
+    law: FormationLaw | None = None,
+    controller_factory: Callable[..., Any] | None = None,
+    stop_when_settled: bool = True,
+    settle_hold_s: float = 5.0,
+    tolerance_m: float = 0.1,
+    record_every: int = 1,
+    seed: int | None = None,
+    progress: ProgressFn | None = None,
+) -> SimResult:
+    """Fly ``config`` offline and return the recorded trajectories.
+
+    ``variant`` overrides the file's (its switch overrides still apply). ``dt_s``: plant and
+    (continuous) law step, s. ``duration_s``: upper bound of simulated time. ``loop``: a
+    :class:`SampledLoop`, None for the continuous loop, or ``...`` to use the file's
+    ``control:`` settings (sampled iff ``loop_period_s`` is set). ``accel_limit_mps2`` /
+    ``speed_limit_mps``: ``...`` = the file's ``limits:``; the acceleration cap applies to the
+    plant's command in both loops, the speed limit only to a sampled loop's controller.
+    ``plant_lag_s``: first-order acceleration lag (None = the file's ``control.plant_lag_s``).
+    ``loop_closure`` False sets eta = 0 (the leader's loop-closure force never fires).
+    ``gains`` replaces the file's effective gains (e.g. a flight profile); ``law`` replaces the
+    whole law. ``controller_factory(law, leader_start_m=, settings=, seed=)`` builds the
+    sampled-loop controller (default: ``gcs_formation.control.controller.FormationController``
+    when present, else the simulator's own equivalent). ``stop_when_settled``: end the run once
+    the leader reference and every vehicle have stayed within ``tolerance_m`` of the target /
+    their final slots for ``settle_hold_s`` (checked every 0.1 s). ``record_every``: keep every
+    k-th step. ``seed``: the loop-closure generator (None = ``control.seed``). ``progress``
+    is called as ``progress(simulated_s, duration_s)`` about 200 times per run.
+    """
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise ConfigError(f"expected a positive number of seconds (got {dt_s!r})", key_path="dt")
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ConfigError(f"expected a positive number of seconds (got {duration_s!r})",
+                          key_path="duration")
+    if variant is not None:
+        config = config.with_variant(variant)
+    ctl = config.control
+    if loop is ...:
+        loop = (None if ctl.loop_period_s is None else
+                SampledLoop(period_s=ctl.loop_period_s, latency_s=ctl.latency_s,
+                            predict=ctl.predict, setpoint_form=ctl.setpoint_form))
+    accel_limit = config.limits.accel_mps2 if accel_limit_mps2 is ... else accel_limit_mps2
+    speed_limit = config.limits.speed_mps if speed_limit_mps is ... else speed_limit_mps
+    lag = ctl.plant_lag_s if plant_lag_s is None else plant_lag_s
+    if law is None:
+        g = gains if gains is not None else config.effective_gains()
+        if not loop_closure:
+            g = dataclasses.replace(g, eta=0.0)
+        law = config.law(gains=g)
+    elif not loop_closure:
+        law = dataclasses.replace(law, gains=dataclasses.replace(law.gains, eta=0.0))
+    rng_seed = ctl.seed if seed is None else seed
+
+    n_steps = max(1, math.ceil(duration_s / dt_s - 1e-9))
+    settings: dict[str, Any] = {
+        "dt_s": dt_s, "duration_s": duration_s,
+        "loop": "continuous" if loop is None else "sampled",
+        "loop_period_s": None if loop is None else loop.period_s,
+        "latency_s": 0.0 if loop is None else loop.latency_s,
+        "predict": None if loop is None else loop.predict,
+        "setpoint_form": "accel" if loop is None else loop.setpoint_form,
+        "accel_limit_mps2": accel_limit, "speed_limit_mps": speed_limit,
+        "plant_lag_s": lag, "loop_closure": loop_closure, "seed": rng_seed,
+        "stop_when_settled": stop_when_settled, "settle_hold_s": settle_hold_s,
+        "record_every": record_every, "sal_delta_m": law.gains.delta,
+        "d_safe_m": law.d_safe_m, "controller": None,
+    }
+    ctx = _Run(config=config, law=law, dt=dt_s, n_steps=n_steps, accel_limit=accel_limit,
+               lag=lag, stop=stop_when_settled, hold=settle_hold_s, tol=tolerance_m,
+               record_every=max(1, int(record_every)), progress=progress,
+               duration=duration_s)
+    wall0 = time.perf_counter()
+    if loop is None:
+        ctx.run_continuous(np.random.default_rng(rng_seed))
+    else:
+        every = _steps(loop.period_s, dt_s, "loop_period")
+        if every < 1:
+            raise ConfigError(f"expected a period >= dt = {dt_s:g} s (got {loop.period_s:g} s)",
+                              key_path="loop_period")
+        delay = _steps(loop.latency_s, dt_s, "latency")
+        controller, name = make_controller(
+            law, leader_start_m=config.leader_start_m, loop=loop, accel_limit_mps2=accel_limit,
+            speed_limit_mps=speed_limit, seed=rng_seed, factory=controller_factory)
+        settings["controller"] = name
+        ctx.run_sampled(controller, every=every, delay=delay, form=loop.setpoint_form)
+    wall = time.perf_counter() - wall0
+    t, x, v, u, xd, vd, lc = ctx.rec.arrays()
+    obstacles = law.obstacles
+    return SimResult(
+        times_s=t, positions_m=x, velocities_mps=v, accels_mps2=u, leader_pos_m=xd,
+        leader_vel_mps=vd, loop_closure=lc, names=config.names,
+        offsets_m=np.array(law.offsets_m), target_m=np.array(law.target_m),
+        obstacle_centers_m=np.array(obstacles.centers_m),
+        obstacle_radii_m=np.array(obstacles.radii_m), influence_m=float(law.gains.d_o),
+        collision_distance_m=config.limits.collision_distance_m,
+        variant=config.variant, settings=settings, steps=ctx.steps_done,
+        simulated_s=ctx.steps_done * dt_s, stopped_early=ctx.stopped_early,
+        diverged=ctx.diverged, wall_s=wall)
+
+
+@dataclass(kw_only=True)
+class _Run:
+    """The mutable state of one run (kept out of the public API)."""
+
+    config: FlightConfig
+    law: FormationLaw
+    dt: float
+    n_steps: int
+    accel_limit: float | None
+    lag: float
+    stop: bool
+    hold: float
+    tol: float
+    record_every: int
+    progress: ProgressFn | None
+    duration: float
+    steps_done: int = 0
+    stopped_early: bool = False
+    diverged: bool = False
+    rec: _Recorder = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.rec = _Recorder(self.n_steps, self.law.n, self.record_every)
+        self.check_every = max(1, round(CHECK_EVERY_S / self.dt))
+        self.progress_every = max(self.check_every, self.n_steps // 200)
+        self.lag_gain = 1.0 if self.lag <= 0 else -math.expm1(-self.dt / self.lag)
+        self.slots = self.law.target_m + self.law.offsets_m
+        self.settled_since: float | None = None
+
+    def _check(self, k: int, x: np.ndarray, v: np.ndarray, xd: np.ndarray) -> bool:
+        """Every CHECK_EVERY_S: divergence, settling, progress. True means stop now."""
+        if not (np.isfinite(x).all() and np.isfinite(v).all()
+                and np.abs(x).max() < DIVERGENCE_BOUND and np.abs(v).max() < DIVERGENCE_BOUND):
+            self.diverged = True
+            return True
+        t = k * self.dt
+        if self.progress is not None and k % self.progress_every == 0:
+            self.progress(t, self.duration)
+        if self.stop:
+            d_lead = float(np.linalg.norm(xd - self.law.target_m))
+            d_slot = float(np.sqrt(((x - self.slots) ** 2).sum(axis=1)).max())
+            if d_lead <= self.tol and d_slot <= self.tol:
+                if self.settled_since is None:
+                    self.settled_since = t
+                elif t - self.settled_since >= self.hold:
+                    self.stopped_early = True
+                    return True
+            else:
+                self.settled_since = None
+        return False
+
+    def run_continuous(self, rng: np.random.Generator) -> None:
+        law, dt, rec = self.law, self.dt, self.rec
+        leader, vehicles = law.leader, law.vehicles
+        x = self.config.starts_m.copy()
+        v = np.zeros_like(x)
+        a = np.zeros_like(x)
+        xd = self.config.leader_start_m.copy()
+        vd = np.zeros(3)
+        limit, lag_gain, ideal = self.accel_limit, self.lag_gain, self.lag <= 0
+        every, check = rec.every, self.check_every
+        k = 0
+        try:
+            for k in range(self.n_steps):
+                out = leader(xd, vd, rng)
+                ad = out.accel_mps2
+                u = vehicles(x, v, xd, vd, ad)
+                if limit is not None:
+                    u = _cap(u, limit)
+                if k % every == 0:
+                    rec.put(k * dt, x, v, u, xd, vd, out.loop_closure_active)
+                if k % check == 0 and self._check(k, x, v, xd):
+                    break
+                if ideal:
+                    a = u
+                else:
+                    a = a + (u - a) * lag_gain
+                v += a * dt
+                x += v * dt
+                vd += ad * dt
+                xd += vd * dt
+            else:
+                k = self.n_steps
+        except ValueError:  # the law refuses a non-finite state: the loop has blown up
+            self.diverged = True
+        self.steps_done = k
+        if self.progress is not None:
+            self.progress(k * dt, self.duration)
+
+    def run_sampled(self, controller: Any, *, every: int, delay: int, form: str) -> None:
+        law, dt, rec = self.law, self.dt, self.rec
+        n = law.n
+        x = self.config.starts_m.copy()
+        v = np.zeros_like(x)
+        a = np.zeros_like(x)
+        limit, lag_gain, ideal = self.accel_limit, self.lag_gain, self.lag <= 0
+        check = self.check_every
+        # Ring buffer of past true states: the controller sees them ``delay`` steps late.
+        size = delay + 1
+        hist_x = np.repeat(x[None], size, axis=0)
+        hist_v = np.zeros_like(hist_x)
+        age = np.full(n, delay * dt)
+        active = np.ones(n, dtype=bool)
+        sp = None
+        t_tick = 0.0
+        k = 0
+        try:
+            for k in range(self.n_steps):
+                t = k * dt
+                hist_x[k % size] = x
+                hist_v[k % size] = v
+                if k % every == 0:
+                    # Slot (k + 1) % size holds the state of step k - delay (or the start).
+                    old = (k + 1) % size
+                    sp = controller.tick(t, hist_x[old].copy(), hist_v[old].copy(),
+                                         age.copy(), active)
+                    t_tick = t
+                assert sp is not None
+                u = sp.accel_mps2
+                if form != "accel":
+                    if sp.vel_mps is not None:
+                        u = u + PX4_VEL_GAIN * (sp.vel_mps - v)
+                    if sp.pos_m is not None:
+                        u = u + PX4_POS_GAIN * (sp.pos_m - x)
+                if limit is not None:
+                    u = _cap(u, limit)
+                # The reference between ticks, extrapolated, so that the formation error is
+                # not polluted by the hold of x_d itself.
+                xd = sp.leader_pos_m + sp.leader_vel_mps * (t - t_tick)
+                if k % rec.every == 0:
+                    rec.put(t, x, v, u, xd, sp.leader_vel_mps, sp.loop_closure_active)
+                if k % check == 0 and self._check(k, x, v, xd):
+                    break
+                if ideal:
+                    a = u
+                else:
+                    a = a + (u - a) * lag_gain
+                v += a * dt
+                x += v * dt
+            else:
+                k = self.n_steps
+        except ValueError:
+            self.diverged = True
+        self.steps_done = k
+        if self.progress is not None:
+            self.progress(k * dt, self.duration)

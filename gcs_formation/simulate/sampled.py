@@ -1,0 +1,163 @@
+"""Which controller runs the simulator's sampled loop.
+
+The sampled loop must be the station's own tick (``gcs_formation.control.controller.
+FormationController``, owned by loop-design) so that the offline and MAVLink paths can be
+compared number for number. Until that module exists, :class:`ReferenceController` stands in:
+the same ``tick(now_s, pos_m, vel_mps, age_s, active) -> setpoints`` interface, acceleration
+setpoints only, the leader reference integrated between ticks at a fine internal step.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from gcs_formation.control import FormationLaw
+from gcs_formation.errors import ConfigError
+
+if TYPE_CHECKING:
+    from gcs_formation.simulate.engine import SampledLoop
+
+__all__ = ["ReferenceController", "ReferenceSetpoints", "make_controller"]
+
+#: The reference controller integrates the leader reference at this step between ticks (s).
+DEFAULT_INTERNAL_STEP_S = 0.001
+
+
+@dataclass(frozen=True)
+class ReferenceSetpoints:
+    """Same fields as the contract's ``Setpoints`` (ENU, per vehicle)."""
+
+    accel_mps2: np.ndarray
+    vel_mps: np.ndarray | None
+    pos_m: np.ndarray | None
+    leader_pos_m: np.ndarray
+    leader_vel_mps: np.ndarray
+    loop_closure_active: bool
+
+
+class ReferenceController:
+    """A minimal sampled-loop controller with the contract's ``tick`` interface.
+
+    Each tick: integrate the leader reference from the previous tick to ``now_s`` (semi-implicit
+    Euler at ``internal_step_s``), optionally predict each measurement forward by its age with
+    the last command (x += v·age + ½·u·age², v += u·age), evaluate the law, cap the
+    acceleration norm, and, with a speed limit, drop the component that would speed up a
+    vehicle already at the limit.
+    """
+
+    def __init__(self, law: FormationLaw, *, leader_start_m: np.ndarray, period_s: float,
+                 predict: bool = True, accel_limit_mps2: float | None = None,
+                 speed_limit_mps: float | None = None, internal_step_s: float | None = None,
+                 seed: int = 0):
+        self.law = law
+        self.period_s = period_s
+        self.predict = predict
+        self.accel_limit = accel_limit_mps2
+        self.speed_limit = speed_limit_mps
+        self.h = internal_step_s or DEFAULT_INTERNAL_STEP_S
+        self.rng = np.random.default_rng(seed)
+        self.xd = np.array(leader_start_m, dtype=float)
+        self.vd = np.zeros(3)
+        self.t: float | None = None
+        self.last_u = np.zeros((law.n, 3))
+
+    def _advance(self, now_s: float) -> None:
+        if self.t is None:
+            self.t = now_s
+            return
+        span = now_s - self.t
+        steps = max(1, math.ceil(span / self.h - 1e-9)) if span > 0 else 0
+        if steps:
+            h = span / steps
+            for _ in range(steps):
+                self.vd += self.law.leader(self.xd, self.vd, self.rng).accel_mps2 * h
+                self.xd += self.vd * h
+        self.t = now_s
+
+    def tick(self, now_s: float, pos_m: np.ndarray, vel_mps: np.ndarray, age_s: np.ndarray,
+             active: np.ndarray) -> ReferenceSetpoints:
+        """Setpoints for ``now_s`` from measurements ``age_s`` old (see the class docstring)."""
+        self._advance(now_s)
+        out = self.law.leader(self.xd, self.vd, self.rng)
+        x, v = pos_m, vel_mps
+        if self.predict:
+            age = np.asarray(age_s, dtype=float)[:, None]
+            x = x + v * age + 0.5 * self.last_u * age**2
+            v = v + self.last_u * age
+        u = self.law.vehicles(x, v, self.xd, self.vd, out.accel_mps2, active=active)
+        if not np.isfinite(u).all():
+            raise ValueError("non-finite acceleration")
+        if self.speed_limit is not None:
+            speed = np.linalg.norm(v, axis=1)
+            at_limit = speed >= self.speed_limit
+            if at_limit.any():
+                unit = v[at_limit] / speed[at_limit, None]
+                along = np.einsum("ij,ij->i", u[at_limit], unit)
+                u[at_limit] -= np.maximum(along, 0.0)[:, None] * unit
+        if self.accel_limit is not None:
+            norm = np.linalg.norm(u, axis=1)
+            over = norm > self.accel_limit
+            u[over] *= (self.accel_limit / norm[over])[:, None]
+        self.last_u = u
+        return ReferenceSetpoints(accel_mps2=u, vel_mps=None, pos_m=None,
+                                  leader_pos_m=self.xd.copy(), leader_vel_mps=self.vd.copy(),
+                                  loop_closure_active=out.loop_closure_active)
+
+
+def _project_controller() -> tuple[Any, Any] | None:
+    """(FormationController, LoopSettings) from the control package, or None if not there yet."""
+    try:
+        mod = importlib.import_module("gcs_formation.control.controller")
+    except ModuleNotFoundError as exc:
+        if exc.name == "gcs_formation.control.controller":
+            return None
+        raise
+    cls = getattr(mod, "FormationController", None)
+    settings = getattr(mod, "LoopSettings", None)
+    if cls is None or settings is None:
+        return None
+    return cls, settings
+
+
+def make_controller(law: FormationLaw, *, leader_start_m: np.ndarray, loop: SampledLoop,
+                    accel_limit_mps2: float | None, speed_limit_mps: float | None, seed: int,
+                    factory: Callable[..., Any] | None = None,
+                    prefer: str = "project") -> tuple[Any, str]:
+    """Build the sampled loop's controller; returns (controller, a name for the report).
+
+    ``factory`` (if given) is called as ``factory(law, leader_start_m=, settings=, seed=)``
+    with the contract's ``LoopSettings`` (or the :class:`SampledLoop` when that class does not
+    exist yet). Otherwise ``FormationController`` if present (``prefer="project"``), else
+    :class:`ReferenceController`; ``prefer="reference"`` forces the latter.
+    """
+    found = _project_controller() if prefer == "project" or factory is not None else None
+    if found is not None:
+        _, settings_cls = found
+        settings: Any = settings_cls(
+            period_s=loop.period_s, predict=loop.predict, setpoint_form=loop.setpoint_form,
+            accel_limit_mps2=accel_limit_mps2, speed_limit_mps=speed_limit_mps,
+            internal_step_s=loop.internal_step_s)
+    else:
+        settings = loop
+    if factory is not None:
+        return (factory(law, leader_start_m=leader_start_m, settings=settings, seed=seed),
+                getattr(factory, "__qualname__", "custom"))
+    if found is not None:
+        cls, _ = found
+        return (cls(law, leader_start_m=leader_start_m, settings=settings, seed=seed),
+                "FormationController")
+    if loop.setpoint_form != "accel":
+        raise ConfigError(
+            f"expected setpoint form accel until gcs_formation.control.controller exists "
+            f"(got {loop.setpoint_form})", key_path="control.setpoint_form")
+    return (ReferenceController(law, leader_start_m=leader_start_m, period_s=loop.period_s,
+                                predict=loop.predict, accel_limit_mps2=accel_limit_mps2,
+                                speed_limit_mps=speed_limit_mps,
+                                internal_step_s=loop.internal_step_s, seed=seed),
+            "ReferenceController")
