@@ -264,6 +264,13 @@ class Client:
                 return m
         raise TimeoutError(f"no {kinds} within {timeout_s} s")
 
+    def wait_text(self, fragment: str, timeout_s: float = 5.0) -> str:
+        """A STATUSTEXT containing ``fragment``, already received or arriving within timeout."""
+        for t in self.statustexts:
+            if fragment in t:
+                return t
+        return self.recv("STATUSTEXT", timeout_s, lambda m: fragment in m.text).text
+
     def pump(self, wall_s: float) -> None:
         """Read (and keep the latest of) everything for ``wall_s`` seconds."""
         deadline = time.monotonic() + wall_s

@@ -394,8 +394,7 @@ class Autopilot:
 
     def on_timesync(self, msg: Any, src: Sender) -> None:
         if msg.tc1 == 0:
-            self.v.send(mavlink.MAVLink_timesync_message(
-                int(self.now() * 1e9), msg.ts1, src.sysid, src.compid))
+            self.v.send(mavlink.MAVLink_timesync_message(int(self.now() * 1e9), msg.ts1))
 
     def on_ping(self, msg: Any, src: Sender) -> None:
         if msg.target_system == 0:
