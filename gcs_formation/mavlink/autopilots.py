@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from gcs_formation.errors import SafetyError, VehicleError
 from gcs_formation.mavlink.codec import mav
@@ -122,12 +122,15 @@ class Autopilot:
 
 
 async def _wait_climb(v: Vehicle, alt_m: float, timeout_s: float) -> None:
-    """Wait until the vehicle is within 5 % (min 0.2 m) of ``alt_m`` above home."""
+    """Wait until the vehicle is within 5 % (min 0.2 m) of ``alt_m`` above home and, where it
+    reports EXTENDED_SYS_STATE, its landed state is IN_AIR (the takeoff phase is over: a
+    setpoint sent earlier would abort ArduPilot's takeoff)."""
     tol = max(0.2, 0.05 * alt_m)
 
-    def reached(t: object) -> bool:
+    def reached(t: Any) -> bool:
         alt = v.altitude_above_home_m()
-        return alt is not None and alt >= alt_m - tol
+        climbed = alt is not None and alt >= alt_m - tol
+        return climbed and (t.landed is None or t.landed.state == "in_air")
 
     await v.wait_for(reached, timeout_s, f"climb to {alt_m:g} m above home")
 
@@ -162,7 +165,12 @@ class PX4(Autopilot):
         return self._names.get((main, sub), f"PX4({main}.{sub})")
 
     async def takeoff(self, v: Vehicle, alt_m: float, *, wait: bool, timeout_s: float) -> None:
-        # PX4's NAV_TAKEOFF param7 is an AMSL altitude (NaN would mean MIS_TAKEOFF_ALT).
+        # PX4 climbs to max(param7 (AMSL), home + MIS_TAKEOFF_ALT): set the parameter too
+        # (as MAVSDK does), or a takeoff lower than its default (2.5 m) would overshoot.
+        try:
+            await v.set_param("MIS_TAKEOFF_ALT", float(alt_m))
+        except VehicleError as exc:  # includes VehicleTimeout
+            log.warning("%s: MIS_TAKEOFF_ALT not set (%s); relying on param7", v.name, exc)
         home = v.telemetry.home
         if home is None:
             await v.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION)

@@ -222,8 +222,12 @@ class Link:
         for peer in list(self._peers.values()):
             self._retire(peer)
         if self._transport is not None:
+            protocol = self._transport.get_protocol()
             self._transport.close()
             self._transport = None
+            # The socket closes on a later loop iteration: wait, so the port is free on return.
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(asyncio.shield(protocol.closed), 2.0)
         if self._server is not None:
             self._server.close()
             with contextlib.suppress(Exception):
@@ -595,6 +599,11 @@ class Link:
 class _UdpProtocol(asyncio.DatagramProtocol):
     def __init__(self, link: Link):
         self._link = link
+        self.closed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.closed.done():
+            self.closed.set_result(None)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         self._link._udp_datagram(data, addr)

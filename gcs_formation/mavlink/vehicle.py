@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import struct
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable
@@ -129,6 +130,7 @@ class Vehicle:
         self._entered = False
         self._tasks = TaskSet(f"vehicle {self.name}")
         self.warnings: list[str] = []
+        self._param_waiters: dict[str, list[asyncio.Future[tuple[float, int]]]] = {}
         self.commands = CommandChannel(
             self._send, vehicle=self.name, target_system=sysid, target_component=compid,
             station_sysid=link.sysid, station_compid=link.compid,
@@ -164,6 +166,9 @@ class Vehicle:
             parts: tuple[str, ...] = ("status",)
         elif msg_id == mav.MAVLINK_MSG_ID_COMMAND_ACK:
             self.commands.on_ack(msg)
+            return
+        elif msg_id == mav.MAVLINK_MSG_ID_PARAM_VALUE:
+            self._on_param(msg)
             return
         else:
             entry = HANDLERS.get(msg_id)
@@ -423,6 +428,67 @@ class Vehicle:
     async def request_message(self, msg_id: int) -> CommandAck:
         """MAV_CMD_REQUEST_MESSAGE: ask for one message now."""
         return await self.command(mav.MAV_CMD_REQUEST_MESSAGE, msg_id)
+
+    # ----------------------------------------------------------------- parameters
+    def _on_param(self, msg: Any) -> None:
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+        name = name.rstrip("\x00")
+        for fut in self._param_waiters.pop(name, []):
+            if not fut.done():
+                fut.set_result((msg.param_value, msg.param_type))
+
+    def _decode_param(self, value: float, ptype: int) -> float | int:
+        if ptype == mav.MAV_PARAM_TYPE_REAL32:
+            return float(value)
+        if self.autopilot.name == "px4":  # PX4 sends integer bits inside the float field
+            return int(struct.unpack("<i", struct.pack("<f", value))[0])
+        return int(value)
+
+    async def _param_exchange(self, name: str, build: Callable[[], Any], timeout_s: float,
+                              retries: int) -> tuple[float, int]:
+        if len(name) > 16:
+            raise VehicleError(f"parameter name {name!r} is longer than 16 characters",
+                               vehicle=self.name)
+        for _ in range(retries + 1):
+            self._raise_if_failed()
+            fut: asyncio.Future[tuple[float, int]] = asyncio.get_running_loop().create_future()
+            self._param_waiters.setdefault(name, []).append(fut)  # before sending
+            self._send(build())
+            try:
+                return await asyncio.wait_for(fut, timeout_s)
+            except TimeoutError:
+                continue
+        raise VehicleTimeout(f"parameter {name}: no PARAM_VALUE after {retries + 1} attempts",
+                             vehicle=self.name)
+
+    async def get_param(self, name: str, *, timeout_s: float = 1.0,
+                        retries: int = 3) -> float | int:
+        """Read one parameter (PARAM_REQUEST_READ → PARAM_VALUE)."""
+        value, ptype = await self._param_exchange(
+            name, lambda: mav.MAVLink_param_request_read_message(
+                self.sysid, self.compid, name.encode(), -1), timeout_s, retries)
+        return self._decode_param(value, ptype)
+
+    async def set_param(self, name: str, value: float | int, *, timeout_s: float = 1.0,
+                        retries: int = 3) -> float | int:
+        """Write one parameter (PARAM_SET, REAL32 for a float, INT32 for an int) and return
+        the value the vehicle echoes; ``VehicleError`` if the echo differs."""
+        if isinstance(value, float):
+            ptype, wire = mav.MAV_PARAM_TYPE_REAL32, value
+            if not math.isfinite(value):
+                raise SafetyError(f"{self.name}: parameter {name} = {value} is not finite")
+        else:
+            ptype = mav.MAV_PARAM_TYPE_INT32
+            wire = (struct.unpack("<f", struct.pack("<i", int(value)))[0]
+                    if self.autopilot.name == "px4" else float(value))
+        got, gtype = await self._param_exchange(
+            name, lambda: mav.MAVLink_param_set_message(
+                self.sysid, self.compid, name.encode(), wire, ptype), timeout_s, retries)
+        echoed = self._decode_param(got, gtype)
+        if (abs(float(echoed) - float(value)) > 1e-6 * max(1.0, abs(float(value)))):
+            raise VehicleError(f"parameter {name}: set {value}, vehicle kept {echoed}",
+                               vehicle=self.name)
+        return echoed
 
     # ----------------------------------------------------------------- setpoints
     def send_setpoint(self, pos_ned_m: Vec3 | Any = None, vel_ned_mps: Vec3 | Any = None,

@@ -1,0 +1,249 @@
+"""The MAVLink layer against real ``sim-bridge`` processes (PX4 personality).
+
+Each test starts its own emulator on free ports (tests/emulator_process.py) and kills it at the
+end. Simulated time runs 4x wall time to keep the suite short; every wait is on a condition.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+sys.path.insert(0, str(Path(__file__).parent))
+from emulator_process import free_udp_base, running_sim_bridge
+from test_mavlink_peer import aio
+
+from gcs_formation.errors import (
+    CommandRejected,
+    CommandTimeout,
+    VehicleError,
+    VehicleTimeout,
+)
+from gcs_formation.frames import CommonFrame
+from gcs_formation.mavlink import Link, Vehicle
+from gcs_formation.mavlink.codec import mav
+
+pytestmark = pytest.mark.timeout(120)
+SPEEDUP = 4.0
+KEY_HEX = "42" * 32
+
+
+def _prearm(t) -> bool:
+    return t.health is not None and bool(t.health.prearm_ok)
+
+
+@aio
+async def test_px4_arm_refused_during_warmup_then_flies() -> None:
+    with running_sim_bridge(vehicles=1, autopilot="px4", speedup=SPEEDUP,
+                            ready_after_s=12.0) as sb:
+        async with Link(sb.url(0)) as link, Vehicle(link, 1, name="uav1") as v:
+            await v.connect(timeout_s=20)
+            assert v.autopilot.name == "px4"
+            # EKF still warming up: the vehicle refuses, and we surface its MAV_RESULT.
+            with pytest.raises(CommandRejected) as err:
+                await v.arm()
+            e = err.value
+            assert e.result == mav.MAV_RESULT_TEMPORARILY_REJECTED
+            assert e.result_name == "MAV_RESULT_TEMPORARILY_REJECTED"
+            assert e.command == mav.MAV_CMD_COMPONENT_ARM_DISARM and e.vehicle == "uav1"
+            assert str(e).startswith("uav1: MAV_CMD_COMPONENT_ARM_DISARM (400) refused")
+
+            await v.wait_for(_prearm, 30, "pre-arm checks")
+            await v.wait_origin(10)
+            await v.takeoff(2.0, timeout_s=30)
+            assert v.telemetry.armed
+            assert v.altitude_above_home_m() == pytest.approx(2.0, abs=0.3)
+            assert v.telemetry.landed.state == "in_air"
+
+            await v.start_offboard()
+            assert v.telemetry.mode == "OFFBOARD" and v.in_offboard
+            north0 = v.telemetry.local_position.pos_ned_m[0]
+            for _ in range(40):  # 0.8 s wall = 3.2 s sim of 1 m/s north
+                assert v.send_setpoint(vel_ned_mps=(1.0, 0.0, 0.0), acc_ned_mps2=(0, 0, 0))
+                await asyncio.sleep(0.02)
+            assert v.telemetry.local_position.pos_ned_m[0] > north0 + 0.5
+
+            await v.hold()  # before the stream stops
+            assert v.telemetry.mode == "AUTO.LOITER"
+            await v.land()
+            await v.wait_for(lambda t: t.landed.state == "on_ground", 60, "landing")
+            assert link.stats().corrupt_frames == 0
+    assert sb.stats[1]["sp_applied"] >= 30
+
+
+@contextlib.asynccontextmanager
+async def _fleet_emulator(fleet: Path, n: int):
+    """``sim-bridge --fleet FILE`` on free ports (the shared helper always passes --vehicles,
+    which replaces a fleet's vehicle list). Yields the UDP base port; always stopped."""
+    base = free_udp_base(n)
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "sim_bridge", "--fleet", str(fleet), "--udp-base", str(base),
+        "--speedup", str(SPEEDUP), "--ready-after", "1", stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.DEVNULL)
+    try:
+        async with asyncio.timeout(60):
+            while (line := await proc.stdout.readline()) != b"sim-bridge: ready\n":
+                if not line:
+                    raise RuntimeError("sim-bridge exited before it was ready")
+        yield base
+    finally:
+        if proc.returncode is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                async with asyncio.timeout(20):
+                    await proc.communicate()
+            except TimeoutError:
+                proc.kill()
+                await proc.wait()
+
+
+@aio
+async def test_different_homes_land_in_the_right_common_frame_positions(tmp_path) -> None:
+    offsets = [(0.0, 0.0), (10.0, 0.0), (-7.0, 25.0)]  # north, east of vehicle 1's home
+    fleet = tmp_path / "fleet.yaml"
+    fleet.write_text(yaml.safe_dump({
+        "autopilot": "px4",
+        "home": [60.1699, 24.9384, 20.0],  # high latitude: east/north scales differ a lot
+        "vehicles": [{"offset_m": list(o)} for o in offsets]}))
+    async with _fleet_emulator(fleet, 3) as base:
+        async with contextlib.AsyncExitStack() as stack:
+            vs = []
+            for i in range(3):
+                link = await stack.enter_async_context(Link(f"udpin://127.0.0.1:{base + i}"))
+                vs.append(await stack.enter_async_context(Vehicle(link, i + 1)))
+            await asyncio.gather(*(v.connect(20) for v in vs))
+            await asyncio.gather(*(v.wait_origin(20) for v in vs))
+            frame = CommonFrame(vs[0].telemetry.origin)
+            # The origins sit where the fleet put them, up to MAVLink's 1e-7 deg quantisation
+            # of GPS_GLOBAL_ORIGIN (±0.56 cm north per origin, so ±1.12 cm between two).
+            for v, (n, e) in zip(vs, offsets, strict=True):
+                off = frame.place(v.telemetry.origin).offset_m
+                assert np.allclose(off, [e, n, 0.0], atol=0.0112), (v.name, off)
+            # Each LOCAL_POSITION_NED placed through its own origin equals the absolute
+            # GLOBAL_POSITION_INT of the same estimate (same time_boot_ms): <= 0.01 m.
+            for v in vs:
+                checked = 0
+                async with asyncio.timeout(20):
+                    async for t in v.stream():
+                        lp, gp = t.local_position, t.global_position
+                        if lp is None or gp is None or lp.time_boot_ms != gp.time_boot_ms:
+                            continue
+                        common = frame.to_common(lp.pos_ned_m, t.origin)
+                        absolute = frame.geodetic_to_enu((gp.lat_deg, gp.lon_deg, gp.alt_amsl_m))
+                        assert np.linalg.norm(common - absolute) <= 0.01, (v.name, common,
+                                                                           absolute)
+                        checked += 1
+                        if checked >= 5:
+                            break
+            # Without the per-vehicle origin the third vehicle would be ~26 m off.
+            naive = frame.to_common(vs[2].telemetry.local_position.pos_ned_m,
+                                    vs[0].telemetry.origin)
+            right = frame.to_common(vs[2].telemetry.local_position.pos_ned_m,
+                                    vs[2].telemetry.origin)
+            assert np.linalg.norm(right - naive) > 25.0
+
+
+@aio
+async def test_two_emulated_vehicles_with_one_sysid_on_one_link() -> None:
+    with running_sim_bridge(vehicles=1, autopilot="px4", speedup=SPEEDUP) as first, \
+            running_sim_bridge("--udp-base", str(first.udp_base), vehicles=1, autopilot="px4",
+                               speedup=SPEEDUP):
+        async with Link(first.url(0)) as link, Vehicle(link, 1, name="uav1") as v:
+            with pytest.raises(VehicleError, match=r"uav1: two vehicles send as sysid 1 on "
+                                                   r"udpin://127\.0\.0\.1:\d+"):
+                await v.connect(20, request_streams=False)
+                await v.wait_for(lambda t: False, 20, "the duplicate to show up")
+
+
+@aio
+async def test_unreachable_vehicle_is_a_timeout_naming_it() -> None:
+    with running_sim_bridge(vehicles=1, autopilot="px4", speedup=SPEEDUP) as sb:
+        async with Link(sb.url(0)) as link:
+            async with Vehicle(link, 1, name="present") as ok:
+                await ok.connect(20, request_streams=False)
+            async with Vehicle(link, 9, name="ghost") as ghost:
+                with pytest.raises(VehicleTimeout, match=r"^ghost: no HEARTBEAT from sysid 9 "
+                                                         r"\(compid 1\) on udpin://"):
+                    await ghost.connect(timeout_s=1.0)
+            assert set(link.systems()) == {1}
+
+
+@aio
+async def test_tcp_url_against_the_emulator() -> None:
+    with running_sim_bridge(vehicles=1, autopilot="px4", link="tcp", speedup=SPEEDUP,
+                            ready_after_s=1.0) as sb:
+        assert sb.url(0).startswith("tcp://")
+        async with Link(sb.url(0)) as link, Vehicle(link, 1) as v:
+            await v.connect(20)
+            await v.wait_for(_prearm, 30, "pre-arm")
+            await v.arm()
+            await v.wait_for(lambda t: t.armed, 10, "armed")
+            await v.disarm()
+            await v.wait_for(lambda t: not t.armed, 10, "disarmed")
+
+
+@aio
+async def test_serial_through_a_pty_pair_to_the_emulator() -> None:
+    """pty master <-> the emulator's UDP endpoint: the station opens the pty slave as serial."""
+    with running_sim_bridge(vehicles=1, autopilot="px4", speedup=SPEEDUP,
+                            ready_after_s=1.0) as sb:
+        loop = asyncio.get_running_loop()
+        master, slave = os.openpty()
+        os.set_blocking(master, False)
+        remote: list[tuple[str, int]] = []
+
+        class Relay(asyncio.DatagramProtocol):
+            def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+                remote[:] = [addr]
+                with contextlib.suppress(BlockingIOError):
+                    os.write(master, data)
+
+        transport, _ = await loop.create_datagram_endpoint(
+            Relay, local_addr=("127.0.0.1", sb.udp_port(0)))
+
+        def from_pty() -> None:
+            with contextlib.suppress(OSError):
+                data = os.read(master, 4096)
+                if remote:
+                    transport.sendto(data, remote[0])
+
+        loop.add_reader(master, from_pty)
+        try:
+            async with Link(f"serial://{os.ttyname(slave)}?baud=921600") as link, \
+                    Vehicle(link, 1) as v:
+                await v.connect(20)
+                await v.wait_for(_prearm, 30, "pre-arm")
+                await v.arm()
+                await v.wait_for(lambda t: t.armed, 10, "armed over serial")
+                assert link.stats().corrupt_frames == 0
+        finally:
+            loop.remove_reader(master)
+            transport.close()
+            os.close(master)
+            os.close(slave)
+
+
+@aio
+async def test_signed_link_is_accepted_and_unsigned_is_not() -> None:
+    with running_sim_bridge("--signing-key", KEY_HEX, vehicles=1, autopilot="px4",
+                            speedup=SPEEDUP, ready_after_s=1.0) as sb:
+        async with Link(sb.url(0), signing_key=bytes.fromhex(KEY_HEX)) as link, \
+                Vehicle(link, 1) as v:
+            await v.connect(20, request_streams=False)
+            await v.wait_for(_prearm, 30, "pre-arm")
+            ack = await v.arm()
+            assert ack.result == mav.MAV_RESULT_ACCEPTED
+            await v.disarm()
+        async with Link(sb.url(0)) as link, Vehicle(link, 1, command_retries=1) as v:
+            await v.connect(20, request_streams=False)  # its telemetry still reaches us
+            with pytest.raises(CommandTimeout, match="not acknowledged after 2 attempts"):
+                await v.arm()
+    assert sb.stats[1]["reasons"]  # the unsigned commands were counted as rejected
