@@ -40,31 +40,37 @@ def _prearm(t) -> bool:
     return t.health is not None and bool(t.health.prearm_ok)
 
 
+REFUSAL = {"px4": mav.MAV_RESULT_TEMPORARILY_REJECTED, "ardupilot": mav.MAV_RESULT_FAILED}
+OFFBOARD = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
+HOLD = {"px4": "AUTO.LOITER", "ardupilot": "GUIDED"}
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 @aio
-async def test_px4_arm_refused_during_warmup_then_flies() -> None:
-    with running_sim_bridge(vehicles=1, autopilot="px4", speedup=SPEEDUP,
+async def test_arm_refused_during_warmup_then_takeoff_offboard_hold_land(autopilot) -> None:
+    with running_sim_bridge(vehicles=1, autopilot=autopilot, speedup=SPEEDUP,
                             ready_after_s=12.0) as sb:
         async with Link(sb.url(0)) as link, Vehicle(link, 1, name="uav1") as v:
             await v.connect(timeout_s=20)
-            assert v.autopilot.name == "px4"
+            assert v.autopilot.name == autopilot
             # EKF still warming up: the vehicle refuses, and we surface its MAV_RESULT.
             with pytest.raises(CommandRejected) as err:
                 await v.arm()
             e = err.value
-            assert e.result == mav.MAV_RESULT_TEMPORARILY_REJECTED
-            assert e.result_name == "MAV_RESULT_TEMPORARILY_REJECTED"
+            assert e.result == REFUSAL[autopilot]
+            assert e.result_name == mav.enums["MAV_RESULT"][REFUSAL[autopilot]].name
             assert e.command == mav.MAV_CMD_COMPONENT_ARM_DISARM and e.vehicle == "uav1"
             assert str(e).startswith("uav1: MAV_CMD_COMPONENT_ARM_DISARM (400) refused")
 
             await v.wait_for(_prearm, 30, "pre-arm checks")
             await v.wait_origin(10)
-            await v.takeoff(2.0, timeout_s=30)
+            await v.takeoff(2.0, timeout_s=30)  # PX4: AUTO.TAKEOFF; ArduPilot: GUIDED + climb
             assert v.telemetry.armed
             assert v.altitude_above_home_m() == pytest.approx(2.0, abs=0.3)
             assert v.telemetry.landed.state == "in_air"
 
             await v.start_offboard()
-            assert v.telemetry.mode == "OFFBOARD" and v.in_offboard
+            assert v.telemetry.mode == OFFBOARD[autopilot] and v.in_offboard
             north0 = v.telemetry.local_position.pos_ned_m[0]
             for _ in range(40):  # 0.8 s wall = 3.2 s sim of 1 m/s north
                 assert v.send_setpoint(vel_ned_mps=(1.0, 0.0, 0.0), acc_ned_mps2=(0, 0, 0))
@@ -72,7 +78,7 @@ async def test_px4_arm_refused_during_warmup_then_flies() -> None:
             assert v.telemetry.local_position.pos_ned_m[0] > north0 + 0.5
 
             await v.hold()  # before the stream stops
-            assert v.telemetry.mode == "AUTO.LOITER"
+            assert v.telemetry.mode == HOLD[autopilot]
             await v.land()
             await v.wait_for(lambda t: t.landed.state == "on_ground", 60, "landing")
             assert link.stats().corrupt_frames == 0
