@@ -28,8 +28,9 @@ topology:
   kind: ring
   leader_links: all
 
-# Table 1. eta (the loop-closure trigger, m/s^2) and r_goal are not in the paper: the control
-# law's documented choices (docs/control.md).
+# Table 1. eta (the loop-closure trigger, m/s^2) and r_goal (improved near-target radius, m)
+# are not in the paper: left out here so that the control law's documented choices apply
+# (PAPER_GAINS, docs/control.md).
 gains:
   alpha: 10
   gamma: 3
@@ -49,8 +50,6 @@ gains:
   k2: 10
   k3: 100
   k4: 1
-  eta: 1.0
-  r_goal: 0.5
 
 # Table 3.
 obstacles:

@@ -28,7 +28,7 @@ import numpy as np
 
 from gcs_formation.config import FlightConfig
 from gcs_formation.control import FormationLaw, Gains
-from gcs_formation.errors import ConfigError
+from gcs_formation.errors import ConfigError, SafetyError
 from gcs_formation.report.metrics import Trajectory, compute_metrics
 from gcs_formation.simulate.sampled import make_controller
 
@@ -438,7 +438,7 @@ class _Run:
                 x += v * dt
             else:
                 k = self.n_steps
-        except ValueError:
+        except (ValueError, SafetyError):  # the controller refuses a non-finite result
             self.diverged = True
         self.steps_done = k
         if self.progress is not None:

@@ -68,23 +68,27 @@ class ReferenceController:
         self.last_u = np.zeros((law.n, 3))
 
     def _advance(self, now_s: float) -> None:
+        """Integrate the reference to ``now_s``; F_l is evaluated once per fine step (at the
+        step's start, as the continuous loop does), so loop-closure draws match it too."""
         if self.t is None:
             self.t = now_s
+            self.out = self.law.leader(self.xd, self.vd, self.rng)
             return
         span = now_s - self.t
         steps = max(1, math.ceil(span / self.h - 1e-9)) if span > 0 else 0
         if steps:
             h = span / steps
             for _ in range(steps):
-                self.vd += self.law.leader(self.xd, self.vd, self.rng).accel_mps2 * h
+                self.vd += self.out.accel_mps2 * h
                 self.xd += self.vd * h
+                self.out = self.law.leader(self.xd, self.vd, self.rng)
         self.t = now_s
 
     def tick(self, now_s: float, pos_m: np.ndarray, vel_mps: np.ndarray, age_s: np.ndarray,
              active: np.ndarray) -> ReferenceSetpoints:
         """Setpoints for ``now_s`` from measurements ``age_s`` old (see the class docstring)."""
         self._advance(now_s)
-        out = self.law.leader(self.xd, self.vd, self.rng)
+        out = self.out
         x, v = pos_m, vel_mps
         if self.predict:
             age = np.asarray(age_s, dtype=float)[:, None]
