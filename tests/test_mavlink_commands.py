@@ -279,11 +279,13 @@ async def test_bounded_stream_drops_the_oldest_and_counts() -> None:
 async def test_snapshot_parts_carry_receive_and_boot_times() -> None:
     core = PeerCore()
     async with _Station(core) as (_, v):
-        t = await v.wait_for(lambda t: t.local_position is not None, 10, "position")
+        t = await v.wait_for(lambda t: t.local_position is not None
+                             and t.local_position.time_boot_ms > 200, 10, "position")
         lp = t.local_position
         now = time.monotonic()
         assert 0 <= now - lp.received_s < 5 and 0 <= now - t.status.received_s < 5
-        assert lp.time_boot_ms > 0  # the peer's own clock, carried separately
+        # time_boot_ms is the peer's own clock, carried beside our receive time.
+        assert abs(lp.time_boot_ms / 1000 - (lp.received_s - core.t0)) < 1.0
         with pytest.raises(AttributeError):
             lp.pos_ned_m = (0, 0, 0)  # frozen
 
