@@ -202,7 +202,8 @@ def vehicle_repulsion_magnitude(d: np.ndarray, *, alpha3: float, d_safe: float,
     at least 1e-9 away from zero so it stays finite. Zero for d >= d_safe.
     """
     d = np.asarray(d, dtype=np.float64)
-    dd = np.maximum(d, VEHICLE_MIN_DISTANCE_M)
+    # Clipped at d_safe too: beyond it the value is discarded, and exp must not overflow.
+    dd = np.clip(d, VEHICLE_MIN_DISTANCE_M, max(d_safe, VEHICLE_MIN_DISTANCE_M))
     if corrected:
         mag = alpha3 * (np.exp(d_safe) - np.exp(dd)) / np.expm1(dd)
     else:
@@ -231,48 +232,84 @@ def vehicle_repulsion_potential(x: np.ndarray, *, alpha3: float, d_safe: float) 
 
 
 def _pairs_dense(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray]:
-    """Every ordered pair (i, j), i != j, closer than d_safe: O(n²), for small fleets."""
+    """Every unordered pair (i < j) closer than d_safe: O(n²), for small fleets."""
     diff = x[:, None, :] - x[None, :, :]
     d2 = np.einsum("ijk,ijk->ij", diff, diff)
-    np.fill_diagonal(d2, np.inf)
-    i, j = np.nonzero(d2 < d_safe * d_safe)
+    i, j = np.nonzero(np.triu(d2 < d_safe * d_safe, k=1))
     return i, j
 
 
+#: A cell table up to this size (or this many cells per vehicle) beats binary search.
+_DENSE_CELLS_MIN = 1 << 16
+_DENSE_CELLS_PER_VEHICLE = 64
+#: More vehicles than this in one cell: the table would be mostly padding; use the runs.
+_TABLE_MAX_PER_CELL = 8
 _OFFSETS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)],
                     dtype=np.int64)
+#: The own cell first, then the 13 neighbours lexicographically after it: each unordered pair
+#: of different cells is met exactly once.
+_HALF_OFFSETS = np.vstack([np.zeros((1, 3), np.int64),
+                           _OFFSETS[[tuple(o) > (0, 0, 0) for o in _OFFSETS]]])
 
 
 def _pairs_grid(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """Ordered pairs closer than d_safe found through a cell grid of side d_safe.
+    """Unordered pairs (each once) closer than d_safe, found through a cell grid of side d_safe.
 
-    Each vehicle looks only into its own and the 26 neighbouring cells, so the cost is
-    O(27·n·log n) instead of O(n²). Returns None if the cell keys would overflow int64
-    (a fleet spread over > ~2e6 cells per axis), in which case the caller goes dense.
+    A vehicle can only be within d_safe of vehicles in its own or the 26 neighbouring cells, so
+    the cost is O(n·k) for k vehicles per neighbourhood instead of O(n²). Returns None if the
+    cell keys would overflow int64 (a fleet spread over > ~2e6 cells per axis); the caller then
+    goes dense.
     """
-    cells = np.floor(x / d_safe)
+    n = x.shape[0]
+    cells = np.floor(x * (1.0 / d_safe))
     lo = cells.min(axis=0) - 1.0
     span = cells.max(axis=0) - lo + 2.0
-    if float(np.prod(span)) >= 2.0**62:
+    n_cells = float(np.prod(span))
+    if n_cells >= 2.0**52:          # keys are built in float64: exact below 2^53
         return None
-    c = (cells - lo).astype(np.int64)
-    sy, sz = int(span[1]), int(span[2])
-    mult = np.array([sy * sz, sz, 1], dtype=np.int64)
-    keys = c @ mult
+    mult = np.array([span[1] * span[2], span[2], 1.0])
+    keys = ((cells - lo) @ mult).astype(np.int64)
+    imult = mult.astype(np.int64)
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
-    probe = (keys[None, :] + (_OFFSETS @ mult)[:, None]).ravel()       # (27·n,)
+    if n_cells <= max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_VEHICLE * n):
+        per_cell = np.bincount(keys, minlength=int(n_cells))
+        cmax = int(per_cell.max())
+        if cmax <= _TABLE_MAX_PER_CELL:
+            # table[cell, r] = the r-th vehicle of that cell (−1 = none): O(1) lookups, no runs.
+            first = np.cumsum(per_cell) - per_cell
+            table = np.full((int(n_cells), cmax), -1, dtype=np.int64)
+            table[sorted_keys, np.arange(n) - first[sorted_keys]] = order
+            cand = table[keys[None, :] + (_HALF_OFFSETS @ imult)[:, None]]   # (14, n, cmax)
+            # own cell: each pair once (j > i), never a vehicle with itself
+            cand[0] = np.where(cand[0] > np.arange(n)[:, None], cand[0], -1)
+            flat = np.flatnonzero(cand >= 0)
+            j = cand.ravel()[flat]
+            i = (flat // cmax) % n
+            return _within(x, i, j, d_safe)
+    # Runs of equal keys found by binary search, all 27 cells, then i < j.
+    probe = (keys[None, :] + (_OFFSETS @ imult)[:, None]).ravel()       # (27·n,)
     start = np.searchsorted(sorted_keys, probe, side="left")
     count = np.searchsorted(sorted_keys, probe, side="right") - start
     total = int(count.sum())
-    n = x.shape[0]
     owner = np.repeat(np.tile(np.arange(n), _OFFSETS.shape[0]), count)
     # Position of each candidate inside its run: a global arange minus the run's first index.
     run_first = np.repeat(np.cumsum(count) - count, count)
     j = order[np.repeat(start, count) + (np.arange(total) - run_first)]
-    diff = x[owner] - x[j]
-    keep = (np.einsum("ij,ij->i", diff, diff) < d_safe * d_safe) & (owner != j)
-    return owner[keep], j[keep]
+    upper = owner < j
+    return _within(x, owner[upper], j[upper], d_safe)
+
+
+def _within(x: np.ndarray, i: np.ndarray, j: np.ndarray,
+            d_safe: float) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate pairs (i, j) that are really closer than d_safe (1-D takes: fastest)."""
+    d2 = np.zeros(i.shape[0])
+    for k in range(3):
+        col = np.ascontiguousarray(x[:, k])
+        dk = col[i] - col[j]
+        d2 += dk * dk
+    keep = d2 < d_safe * d_safe
+    return i[keep], j[keep]
 
 
 #: Up to this many vehicles the O(n²) pair search is cheaper than the grid.
@@ -297,9 +334,10 @@ def vehicle_repulsion(x: np.ndarray, *, alpha3: float, d_safe: float, corrected:
         xs = x[idx]
     else:
         xs = x
-    if xs.shape[0] < 2:
+    m = xs.shape[0]
+    if m < 2:
         return out
-    found = None if xs.shape[0] <= DENSE_PAIRS_MAX else _pairs_grid(xs, d_safe)
+    found = None if m <= DENSE_PAIRS_MAX else _pairs_grid(xs, d_safe)
     i, j = found if found is not None else _pairs_dense(xs, d_safe)
     if i.size == 0:
         return out
@@ -308,9 +346,10 @@ def vehicle_repulsion(x: np.ndarray, *, alpha3: float, d_safe: float, corrected:
     mag = vehicle_repulsion_magnitude(d, alpha3=alpha3, d_safe=d_safe, corrected=corrected)
     scale = np.where(d > _COINCIDENT_M, mag / np.where(d > _COINCIDENT_M, d, 1.0), 0.0)
     contrib = diff * scale[:, None]
-    m = xs.shape[0]
-    acc = np.stack([np.bincount(i, weights=contrib[:, k], minlength=m) for k in range(3)],
-                   axis=1)
+    # The pair force is equal and opposite: +contrib on i, −contrib on j.
+    both = np.concatenate([i, j])
+    acc = np.stack([np.bincount(both, weights=np.concatenate([contrib[:, k], -contrib[:, k]]),
+                                minlength=m) for k in range(3)], axis=1)
     if idx is None:
         return acc
     out[idx] = acc
