@@ -198,7 +198,7 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
         if sysid >= 255:
             raise FleetError(f"a vehicle sysid must be 1..254 (got {sysid})", file=file,
                              key_path=f"{kp}.sysid")
-        base_home = home0 or DEFAULT_HOME[ap]
+        base_home = home0 or DEFAULT_HOME[autopilot]   # one region for a mixed fleet
         if e.get("home") is not None:
             home = parse_home(e["home"], f"{kp}.home", file)
         elif e.get("offset_m") is not None:

@@ -98,7 +98,8 @@ def test_px4_takeoff_land_autodisarm_and_loss_action_land():
         nan = math.nan
         assert c.command(mavlink.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan,
                          nan) == mavlink.MAV_RESULT_ACCEPTED
-        c.recv("EXTENDED_SYS_STATE", 5, lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_TAKEOFF)
+        c.recv("EXTENDED_SYS_STATE", 5,
+               lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_TAKEOFF)
         hb = c.recv("HEARTBEAT", 30, lambda m: (main_mode(m), sub_mode(m)) == (AUTO, LOITER))
         gp = c.recv("GLOBAL_POSITION_INT", 5)
         assert 3.5 < gp.relative_alt / 1000 < 4.6
