@@ -189,16 +189,14 @@ class Station:
                 and tel.origin is not None)
 
     def _place_in_frame(self) -> None:
-        origin = self.config.origin
-        if origin is None:
-            o = self.members[0].telemetry.origin
-            ref = (o.lat_deg, o.lon_deg, o.alt_m)
-        else:
-            ref = (origin.lat_deg, origin.lon_deg, origin.alt_m)
-        self.frame_origin = ref
+        """The common frame: the config's origin, else the first vehicle's EKF origin."""
+        from gcs_formation.frames import CommonFrame
+
+        origin = self.config.origin or self.members[0].telemetry.origin
+        self.frame = CommonFrame(origin)
         for m in self.members:
-            o = m.telemetry.origin
-            m.origin_offset_m = origin_offset_enu(ref, (o.lat_deg, o.lon_deg, o.alt_m))
+            m.placement = self.frame.place(m.telemetry.origin)
+            m.origin_offset_m = np.asarray(m.placement.offset_m, dtype=float)
             m.state = "connected"
 
     def _build_controller(self) -> None:
@@ -385,19 +383,6 @@ class Station:
 
 
 # ---------------------------------------------------------------------- config → station
-
-
-def origin_offset_enu(ref: tuple[float, float, float],
-                      point: tuple[float, float, float]) -> np.ndarray:
-    """(3,) ENU metres of geodetic ``point`` (lat, lon, alt) from ``ref`` (WGS-84)."""
-    try:
-        from gcs_formation.frames import geodetic_to_enu  # gcs-mavlink's frames
-    except ImportError:
-        import pymap3d
-
-        e, n, u = pymap3d.geodetic2enu(point[0], point[1], point[2], ref[0], ref[1], ref[2])
-        return np.array([e, n, u], dtype=float)
-    return np.asarray(geodetic_to_enu(point, ref), dtype=float)
 
 
 def check_fleet(config: FlightConfig) -> None:

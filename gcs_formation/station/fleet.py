@@ -4,10 +4,9 @@ The one place where the station touches ``gcs_formation.mavlink``'s ``Vehicle`` 
 ``gcs_formation.frames``: everything else in the station sees :class:`Member`.
 
 Frames: a vehicle reports ``LOCAL_POSITION_NED`` relative to its own EKF origin
-(``GPS_GLOBAL_ORIGIN``). Its common-frame position is ``enu(local) + origin_offset`` where
-``origin_offset`` is its EKF origin in the formation's ENU frame (``frames.CommonFrame``).
-Setpoints go back the other way: position minus the offset, then ENU → NED; velocities and
-accelerations only swap axes (translation invariance).
+(``GPS_GLOBAL_ORIGIN``). ``frames.CommonFrame.place(origin)`` gives its ``Placement``:
+common ENU = R·enu(local) + offset. Setpoints go back the other way (``from_common``);
+velocities and accelerations only rotate (translation invariance).
 """
 
 from __future__ import annotations
@@ -19,20 +18,11 @@ import numpy as np
 from gcs_formation.station.loop import MemberState
 
 
-def enu_to_ned(v: np.ndarray) -> np.ndarray:
-    """(…, 3) ENU → NED: (north, east, down) = (y, x, −z)."""
-    a = np.asarray(v, dtype=float)
-    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
-
-
-ned_to_enu = enu_to_ned  # the swap is its own inverse
-
-
 class Member:
     """One vehicle of the formation: its MAVLink ``Vehicle`` plus its place in the frame.
 
-    ``origin_offset_m`` (3,) ENU: the vehicle's EKF origin in the common frame (set once the
-    origin is known; until then the vehicle cannot join the formation).
+    ``placement``: its ``frames.Placement`` (set once the EKF origin is known; until then the
+    vehicle cannot join the formation); ``origin_offset_m`` (3,) its origin in the common frame.
     """
 
     def __init__(self, index: int, name: str, vehicle: Any, autopilot: str,
@@ -42,6 +32,7 @@ class Member:
         self.vehicle = vehicle
         self.autopilot = autopilot
         self.setpoint_form = setpoint_form
+        self.placement: Any = None
         self.origin_offset_m: np.ndarray | None = None
         self.sent = 0
         self.send_failures = 0
@@ -54,25 +45,26 @@ class Member:
         return self.vehicle.telemetry
 
     def latest_state(self) -> MemberState | None:
-        if self.origin_offset_m is None:
+        pl = self.placement
+        if pl is None:
             return None
         lp = self.vehicle.telemetry.local_position
         if lp is None:
             return None
-        return MemberState(pos_m=ned_to_enu(np.asarray(lp.pos_ned_m)) + self.origin_offset_m,
-                           vel_mps=ned_to_enu(np.asarray(lp.vel_ned_mps)),
-                           stamp_mono=lp.received_s)
+        return MemberState(pos_m=pl.to_common(lp.pos_ned_m), vel_mps=pl.vec_to_common(
+            lp.vel_ned_mps), stamp_mono=lp.received_s)
 
     # -- setpoints -------------------------------------------------------------------------
 
     def send_setpoint_enu(self, *, pos_m: np.ndarray | None, vel_mps: np.ndarray | None,
                           accel_mps2: np.ndarray) -> None:
-        assert self.origin_offset_m is not None
-        pos_ned = None if pos_m is None else enu_to_ned(np.asarray(pos_m) - self.origin_offset_m)
-        vel_ned = None if vel_mps is None else enu_to_ned(vel_mps)
+        pl = self.placement
+        assert pl is not None
+        pos_ned = None if pos_m is None else pl.from_common(pos_m)
+        vel_ned = None if vel_mps is None else pl.vec_from_common(vel_mps)
         try:
             if self.vehicle.send_setpoint(pos_ned_m=pos_ned, vel_ned_mps=vel_ned,
-                                          acc_ned_mps2=enu_to_ned(accel_mps2)):
+                                          acc_ned_mps2=pl.vec_from_common(accel_mps2)):
                 self.sent += 1
             else:
                 self.send_failures += 1

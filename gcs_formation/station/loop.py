@@ -28,7 +28,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from gcs_formation.errors import SafetyError
+from gcs_formation.errors import GcsError, SafetyError
 from gcs_formation.station.clock import FixedRate, StationClock
 
 SetpointForm = str  # "accel" | "vel_accel" | "pos_vel_accel"
@@ -141,6 +141,7 @@ class FormationLoop:
         self.held = False
         self.last_setpoints: Any = None
         self.ticks = 0
+        self.tick_errors = 0
 
     # -- one tick --------------------------------------------------------------------------
 
@@ -155,7 +156,8 @@ class FormationLoop:
             if np.isfinite(p).all() and np.isfinite(v).all():
                 self.last_pos[i] = p
                 self.last_vel[i] = v
-                self.last_age[i] = now_s - self.clock.from_monotonic(st.stamp_mono)
+                # A packet read after ``now_s`` was taken is "fresh", not from the future.
+                self.last_age[i] = max(0.0, now_s - self.clock.from_monotonic(st.stamp_mono))
                 self._seen[i] = True
             # A non-finite report keeps the previous one: it ages and goes stale if it persists.
         age = np.where(self._seen, self.last_age, np.inf)
@@ -226,20 +228,45 @@ class FormationLoop:
     async def run(self, stop: asyncio.Event | None = None) -> None:
         """Tick until ``stop`` is set or the task is cancelled."""
         stats = self.scheduler.stats
-        async for tk in self.scheduler.ticks():
+        async for _tk in self.scheduler.ticks():
             if stop is not None and stop.is_set():
                 return
+            if self._any_newly_stale(self.clock.now_s()):
+                # After a stall of this process, datagrams wait in the socket buffer and
+                # asyncio reads one per loop iteration: let the readers catch up before
+                # calling a vehicle stale (a vehicle that really went silent stays stale).
+                for _ in range(20):
+                    await asyncio.sleep(0)
             c0 = time.perf_counter()
-            self.tick(tk.started_s)
+            try:
+                self.tick(self.clock.now_s())
+            except GcsError as exc:
+                # Nothing is sent this tick. The formation holds; the loop goes on so that the
+                # other vehicles keep their stream (PX4 leaves OFFBOARD after 1 s without one).
+                self.tick_errors += 1
+                now = self.clock.now_s()
+                if self.tick_errors <= 10 or self.tick_errors % 100 == 0:
+                    self.events.append(LoopEvent(now, "*", "tick_error", str(exc)))
+                self.hold_formation(f"tick failed: {exc}")
             stats.record_busy((time.perf_counter() - c0) * self.clock.speedup)
             # Let readers run even when a tick overran (sleep_until returns at once then).
             await asyncio.sleep(0)
+
+    def _any_newly_stale(self, now_s: float) -> bool:
+        for i, m in enumerate(self.members):
+            if not self.active[i]:
+                continue
+            st = m.latest_state()
+            if st is None or now_s - self.clock.from_monotonic(st.stamp_mono) > self.stale_after_s:
+                return True
+        return False
 
     def stats(self) -> dict[str, Any]:
         out: dict[str, Any] = dict(self.scheduler.stats.summary())
         out.update(self.ages.summary())
         out["stale_events"] = [e.__dict__ for e in self.events if e.kind == "stale"]
         out["refused_setpoints"] = sum(1 for e in self.events if e.kind == "refused")
+        out["tick_errors"] = self.tick_errors
         return out
 
 

@@ -43,8 +43,8 @@ from gcs_formation.station.fleet import Member
 
 CLIMB_TOL_M = 0.3
 """A takeoff is done when the vehicle is this close to its takeoff altitude."""
-ASSEMBLE_TOL_M = 0.05
-"""Assembly is done when every vehicle is this close to its slot (and slower than 0.1 m/s)."""
+ASSEMBLE_TOL_M = 0.1
+"""Assembly is done when every vehicle is this close to its slot (and slower than 0.2 m/s)."""
 STREAM_BEFORE_SWITCH_S = 0.5
 """PX4 refuses OFFBOARD without a setpoint stream: stream this long (station s) first."""
 
@@ -52,10 +52,22 @@ STREAM_BEFORE_SWITCH_S = 0.5
 # ---------------------------------------------------------------------------- steps
 
 
+PREARM_WAIT_S = 30.0
+"""How long ``arm`` waits for a vehicle's pre-arm checks (GPS/EKF warm-up) to pass."""
+
+
 async def arm(st: Station, vehicle: str | None = None) -> list[Result]:
     async def one(m: Member) -> str:
         if m.telemetry.armed:
             return "already armed"
+        health = m.telemetry.health
+        if health is not None and health.prearm_ok is False:
+            # Still warming up (GPS, EKF): arming now would only be refused.
+            try:
+                await st.wait_for("pre-arm checks", lambda: _prearm_ok(m), PREARM_WAIT_S, [m])
+            except GcsError:
+                raise GcsError(f"pre-arm checks not passing after {PREARM_WAIT_S:g} s "
+                               "(GPS/EKF not ready?)") from None
         await m.vehicle.arm()
         m.state = "armed"
         return "armed"
@@ -63,6 +75,11 @@ async def arm(st: Station, vehicle: str | None = None) -> list[Result]:
     if st.state == "connected" and results_ok(results):
         st.state = "armed"
     return results
+
+
+def _prearm_ok(m: Member) -> bool:
+    h = m.telemetry.health
+    return h is None or h.prearm_ok is not False
 
 
 def takeoff_altitudes(st: Station, members: Sequence[Member],
@@ -105,7 +122,7 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
 
 
 async def start(st: Station, vehicle: str | None = None, *,
-                assemble_timeout_s: float = 30.0) -> list[Result]:
+                assemble_timeout_s: float = 15.0) -> list[Result]:
     loop = st.loop
     assert loop is not None
     if vehicle is not None:
@@ -162,7 +179,7 @@ def assembled(st: Station) -> bool:
     err = np.linalg.norm(pos - st.slots_m(), axis=1)
     vel = np.linalg.norm(loop.last_vel, axis=1)
     act = loop.active
-    return bool(np.all(err[act] < ASSEMBLE_TOL_M) and np.all(vel[act] < 0.1))
+    return bool(np.all(err[act] < ASSEMBLE_TOL_M) and np.all(vel[act] < 0.2))
 
 
 async def stop(st: Station, vehicle: str | None = None) -> list[Result]:
@@ -276,8 +293,13 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
     Raises the first refusal as ``GcsError`` (the caller lands whatever flies).
     """
     summary: dict[str, Any] = {"lost": [], "completed": False}
+    st.note("arming")
     _check(await arm(st), "arm")
+    alts = takeoff_altitudes(st, st.members, None)
+    st.note("taking off to the start slots: " +
+            ", ".join(f"{k} {v:.2f} m" for k, v in alts.items()))
     _check(await takeoff(st), "takeoff")
+    st.note("airborne; starting the formation (stream, then OFFBOARD/GUIDED, assembly)")
     _check(await start(st), "start")
     t_start = st.clock.now_s()
     target = st.config.leader_target_m + st.shift_m
