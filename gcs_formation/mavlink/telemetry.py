@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from gcs_formation.mavlink.codec import mav
@@ -211,75 +211,71 @@ def _origin_from_home(home: Home) -> Origin:
                   source="home_position", received_s=home.received_s, time_usec=home.time_usec)
 
 
-Update = Callable[[Telemetry, Any, float], Telemetry]
+#: A handler stores the parts one message updates into the vehicle's part dict (mutated in
+#: place: the vehicle then builds one new frozen :class:`Telemetry` lazily, when read).
+Update = Callable[[dict[str, Any], Any, float], None]
 
 
-def _local(t: Telemetry, m: Any, now: float) -> Telemetry:
-    return replace(t, local_position=LocalPosition(
-        pos_ned_m=(m.x, m.y, m.z), vel_ned_mps=(m.vx, m.vy, m.vz),
-        time_boot_ms=m.time_boot_ms, received_s=now))
+def _local(p: dict[str, Any], m: Any, now: float) -> None:
+    p["local_position"] = LocalPosition((m.x, m.y, m.z), (m.vx, m.vy, m.vz), m.time_boot_ms, now)
 
 
-def _global(t: Telemetry, m: Any, now: float) -> Telemetry:
-    return replace(t, global_position=GlobalPosition(
+def _global(p: dict[str, Any], m: Any, now: float) -> None:
+    p["global_position"] = GlobalPosition(
         lat_deg=m.lat * 1e-7, lon_deg=m.lon * 1e-7, alt_amsl_m=m.alt * 1e-3,
         relative_alt_m=m.relative_alt * 1e-3,
         vel_ned_mps=(m.vx * 0.01, m.vy * 0.01, m.vz * 0.01),
         heading_deg=None if m.hdg == 65535 else m.hdg * 0.01,
-        time_boot_ms=m.time_boot_ms, received_s=now))
+        time_boot_ms=m.time_boot_ms, received_s=now)
 
 
-def _attitude(t: Telemetry, m: Any, now: float) -> Telemetry:
-    return replace(t, attitude=Attitude(
-        roll_rad=m.roll, pitch_rad=m.pitch, yaw_rad=m.yaw,
-        rates_radps=(m.rollspeed, m.pitchspeed, m.yawspeed),
-        time_boot_ms=m.time_boot_ms, received_s=now))
+def _attitude(p: dict[str, Any], m: Any, now: float) -> None:
+    p["attitude"] = Attitude(m.roll, m.pitch, m.yaw, (m.rollspeed, m.pitchspeed, m.yawspeed),
+                             m.time_boot_ms, now)
 
 
-def _ext_state(t: Telemetry, m: Any, now: float) -> Telemetry:
-    return replace(t, landed=Landed(state=LANDED_STATES.get(m.landed_state, "undefined"),
-                                    received_s=now))
+def _ext_state(p: dict[str, Any], m: Any, now: float) -> None:
+    p["landed"] = Landed(state=LANDED_STATES.get(m.landed_state, "undefined"), received_s=now)
 
 
-def _sys_status(t: Telemetry, m: Any, now: float) -> Telemetry:
-    p, e, h = (m.onboard_control_sensors_present, m.onboard_control_sensors_enabled,
-               m.onboard_control_sensors_health)
-    health = Health(
-        present=p, enabled=e, healthy=h,
-        gyro_ok=_bit(p, h, SENSOR_GYRO), accel_ok=_bit(p, h, SENSOR_ACCEL),
-        mag_ok=_bit(p, h, SENSOR_MAG), gps_ok=_bit(p, h, SENSOR_GPS),
-        prearm_ok=_bit(p, h, SENSOR_PREARM), load_pct=m.load * 0.1,
+def _sys_status(p: dict[str, Any], m: Any, now: float) -> None:
+    pr, e, h = (m.onboard_control_sensors_present, m.onboard_control_sensors_enabled,
+                m.onboard_control_sensors_health)
+    p["health"] = Health(
+        present=pr, enabled=e, healthy=h,
+        gyro_ok=_bit(pr, h, SENSOR_GYRO), accel_ok=_bit(pr, h, SENSOR_ACCEL),
+        mag_ok=_bit(pr, h, SENSOR_MAG), gps_ok=_bit(pr, h, SENSOR_GPS),
+        prearm_ok=_bit(pr, h, SENSOR_PREARM), load_pct=m.load * 0.1,
         drop_rate_comm_pct=m.drop_rate_comm * 0.01, received_s=now)
-    battery = Battery(
-        voltage_v=None if m.voltage_battery in (0xFFFF,) else m.voltage_battery * 1e-3,
+    p["battery"] = Battery(
+        voltage_v=None if m.voltage_battery == 0xFFFF else m.voltage_battery * 1e-3,
         current_a=None if m.current_battery == -1 else m.current_battery * 0.01,
         remaining_pct=None if m.battery_remaining == -1 else float(m.battery_remaining),
         received_s=now)
-    return replace(t, health=health, battery=battery)
 
 
-def _gps_origin(t: Telemetry, m: Any, now: float) -> Telemetry:
-    return replace(t, origin=Origin(
+def _gps_origin(p: dict[str, Any], m: Any, now: float) -> None:
+    p["origin"] = Origin(
         lat_deg=m.latitude * 1e-7, lon_deg=m.longitude * 1e-7, alt_m=m.altitude * 1e-3,
-        source="gps_global_origin", received_s=now, time_usec=getattr(m, "time_usec", None)))
+        source="gps_global_origin", received_s=now, time_usec=getattr(m, "time_usec", None))
 
 
-def _home(t: Telemetry, m: Any, now: float) -> Telemetry:
+def _home(p: dict[str, Any], m: Any, now: float) -> None:
+    local = (m.x, m.y, m.z)
+    if not all(math.isfinite(v) for v in local):
+        local = (0.0, 0.0, 0.0)
     home = Home(lat_deg=m.latitude * 1e-7, lon_deg=m.longitude * 1e-7, alt_m=m.altitude * 1e-3,
-                pos_ned_m=(m.x, m.y, m.z), received_s=now,
-                time_usec=getattr(m, "time_usec", None))
-    if not all(math.isfinite(v) for v in home.pos_ned_m):
-        home = replace(home, pos_ned_m=(0.0, 0.0, 0.0))
-    origin = t.origin
+                pos_ned_m=local, received_s=now, time_usec=getattr(m, "time_usec", None))
+    p["home"] = home
+    origin = p.get("origin")
     if origin is None or origin.source == "home_position":
-        origin = _origin_from_home(home)  # GPS_GLOBAL_ORIGIN, once heard, wins
-    return replace(t, home=home, origin=origin)
+        p["origin"] = _origin_from_home(home)  # GPS_GLOBAL_ORIGIN, once heard, wins
 
 
-def _text(t: Telemetry, m: Any, now: float) -> Telemetry:
+def _text(p: dict[str, Any], m: Any, now: float) -> None:
     text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
-    return replace(t, status_text=StatusText(severity=m.severity, text=text.rstrip("\x00"),
-                                             received_s=now))
+    p["status_text"] = StatusText(severity=m.severity, text=text.rstrip("\x00"),
+                                  received_s=now)
 
 
 #: Message id -> (part names it updates, update function). HEARTBEAT is handled by the

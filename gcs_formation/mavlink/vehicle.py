@@ -25,7 +25,7 @@ import struct
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from gcs_formation.errors import (
@@ -117,7 +117,8 @@ class Vehicle:
         self.max_accel_mps2 = max_accel_mps2
         self._configured = autopilots.by_name(autopilot) if autopilot else None
         self.autopilot: Autopilot = self._configured or Autopilot()
-        self._telemetry = Telemetry(sysid=sysid, compid=compid)
+        self._parts: dict[str, Any] = dict.fromkeys(PARTS)
+        self._snapshot: Telemetry | None = Telemetry(sysid=sysid, compid=compid)
         self._last_heartbeat_s: float | None = None
         self._messages = 0
         self._setpoints_sent = 0
@@ -175,7 +176,8 @@ class Vehicle:
             if entry is None:
                 return
             parts, update = entry
-            self._telemetry = update(self._telemetry, msg, received_s)
+            update(self._parts, msg, received_s)
+        self._snapshot = None  # rebuilt on the next read
         self._publish(parts)
 
     def _on_heartbeat(self, msg: Any, now: float) -> None:
@@ -186,19 +188,23 @@ class Vehicle:
             log.info("%s: heartbeat is back", self.name)
             self._lost = None
         armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-        self._telemetry = replace(self._telemetry, status=Status(
+        self._parts["status"] = Status(
             mav_type=msg.type, autopilot=msg.autopilot, base_mode=msg.base_mode,
             custom_mode=msg.custom_mode,
             mode=self.autopilot.mode_name(msg.base_mode, msg.custom_mode),
-            armed=armed, system_status=msg.system_status, received_s=now))
+            armed=armed, system_status=msg.system_status, received_s=now)
 
     def _publish(self, parts: tuple[str, ...]) -> None:
-        t = self._telemetry
+        if not self._subs and not self._update_waiters:
+            return
         for part in parts:
             for q in self._subs.get(part, ()):
-                q.push(getattr(t, part))
-        for q in self._subs.get(None, ()):
-            q.push(t)
+                q.push(self._parts[part])
+        full = self._subs.get(None)
+        if full:
+            t = self.telemetry
+            for q in full:
+                q.push(t)
         waiters, self._update_waiters = self._update_waiters, []
         for f in waiters:
             if not f.done():
@@ -239,8 +245,11 @@ class Vehicle:
     # ----------------------------------------------------------------- telemetry
     @property
     def telemetry(self) -> Telemetry:
-        """The latest snapshot (frozen; replaced on every message)."""
-        return self._telemetry
+        """The latest snapshot (frozen; a new one after every message, built when read)."""
+        snap = self._snapshot
+        if snap is None:
+            snap = self._snapshot = Telemetry(self.sysid, self.compid, **self._parts)
+        return snap
 
     def heartbeat_age_s(self, now: float | None = None) -> float | None:
         """Seconds since the last HEARTBEAT (monotonic clock), ``None`` before the first."""
@@ -264,8 +273,8 @@ class Vehicle:
         deadline = time.monotonic() + timeout_s
         while True:
             self._raise_if_failed()
-            if predicate(self._telemetry):
-                return self._telemetry
+            if predicate(self.telemetry):
+                return self.telemetry
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise VehicleTimeout(f"timed out after {timeout_s:g} s waiting for {what}",
@@ -286,7 +295,7 @@ class Vehicle:
             raise VehicleTimeout(
                 f"no HEARTBEAT from sysid {self.sysid} (compid {self.compid}) on "
                 f"{self.link.spec.url} within {timeout_s:g} s", vehicle=self.name) from None
-        status = self._telemetry.status
+        status = self.telemetry.status
         assert status is not None
         if self._configured is not None:
             actual = autopilots.for_heartbeat(status.autopilot)
@@ -296,7 +305,7 @@ class Vehicle:
                     f"{actual.name}", vehicle=self.name)
         if request_streams:
             await self.request_streams()
-        return self._telemetry
+        return self.telemetry
 
     async def request_streams(self) -> None:
         """Ask for the adapter's message intervals and one-shot messages (refusals logged)."""
@@ -346,7 +355,7 @@ class Vehicle:
 
     def altitude_above_home_m(self) -> float | None:
         """Height above home from LOCAL_POSITION_NED and HOME_POSITION (else relative alt)."""
-        t = self._telemetry
+        t = self.telemetry
         if t.local_position is not None:
             home_d = t.home.pos_ned_m[2] if t.home is not None else 0.0
             return home_d - t.local_position.pos_ned_m[2]
@@ -356,7 +365,7 @@ class Vehicle:
 
     def hold_setpoint_ned(self) -> Vec3:
         """The current local position (NED m), for a hold target; ``VehicleError`` if unknown."""
-        lp = self._telemetry.local_position
+        lp = self.telemetry.local_position
         if lp is None:
             raise VehicleError("no LOCAL_POSITION_NED yet: cannot hold in place",
                                vehicle=self.name)
@@ -418,7 +427,7 @@ class Vehicle:
     @property
     def in_offboard(self) -> bool:
         """True when the last HEARTBEAT shows the mode in which setpoints are obeyed."""
-        return self.autopilot.is_offboard(self._telemetry.mode)
+        return self.autopilot.is_offboard(self.telemetry.mode)
 
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> CommandAck:
         """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0, 0 = default, < 0 = stop."""
