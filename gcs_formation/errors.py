@@ -6,7 +6,7 @@ exits with ``error.exit_status`` (2 for bad input), never a traceback. Foreign e
 (``raise ConfigError(...) from exc``).
 
     GcsError
-     ├── ConfigError          a flight file is malformed: names the file, the key path, the expectation
+     ├── ConfigError          a flight file is malformed: names file, key path, expectation
      ├── UrlError             a link URL cannot be parsed or has an unknown scheme
      ├── LinkError            a socket / serial port failed or closed
      ├── VehicleError         something about one vehicle (carries ``vehicle``)
