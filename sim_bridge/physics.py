@@ -30,7 +30,7 @@ Autopilot loops by command kind (details per family in ``models.py`` and docs/em
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -230,6 +230,14 @@ class Environment:
     horizontal axis (half of it vertically), band-limited around ``gust_period_s``, seeded by
     ``seed`` (give each vehicle its own seed). Wind acts through the model's ``drag_per_s``,
     so it does nothing to a drag-free model. ``ground_down_m``: NED z of the ground.
+
+    ``estimator_error`` (optional) makes the autopilot fly on a wrong estimate, as real ones do:
+    a function of time returning ``(pos_err_m, vel_err_mps, thrust_err_mps2)`` (NED tuples):
+    the loops see ``pos + pos_err`` and ``vel + vel_err``, and the rotors deliver
+    ``thrust_err`` more than the autopilot believes (its attitude estimate is off). PX4 SIH's
+    EKF is off by ≈0.25 m/s and 2° of pitch, so in velocity holds the true vehicle drifts while
+    the reported velocity is zero. :meth:`NoiseModel.estimator_error` gives a matching one, and
+    the replay test injects the recorded EKF error this way.
     """
 
     wind_ned_mps: Vec3 = ZERO
@@ -238,6 +246,8 @@ class Environment:
     seed: int = 0
     ground_down_m: float = 0.0
     gravity_mps2: float = GRAVITY_MPS2
+    estimator_error: Callable[[float], tuple[Vec3, Vec3, Vec3]] | None = field(
+        default=None, compare=False)
     _gusts: _Sines | None = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
@@ -285,6 +295,14 @@ class NoiseModel:
     seed: int = 0
     _pos_walk: _Sines | None = field(init=False, repr=False, compare=False, default=None)
     _vel_walk: _Sines | None = field(init=False, repr=False, compare=False, default=None)
+
+    def estimator_error(self, t_s: float) -> tuple[Vec3, Vec3, Vec3]:
+        """The slow (walk) part of the error at ``t_s`` as ``Environment.estimator_error``
+        wants it: ``(pos_err, vel_err, (0, 0, 0))``. Pass ``Environment(estimator_error=
+        noise.estimator_error)`` so the true vehicle drifts the way the reported one does not."""
+        pe = self._pos_walk.at(t_s) if self._pos_walk is not None else ZERO
+        ve = self._vel_walk.at(t_s) if self._vel_walk is not None else ZERO
+        return pe, ve, ZERO
 
     def __post_init__(self) -> None:
         for name in ("pos_std_m", "vel_std_mps", "pos_walk_std_m", "vel_walk_std_mps",
@@ -546,7 +564,14 @@ def _substep(s: VehicleState, cmd: Command, h: float, m: ResponseModel,
         d = lag = thrust = (0.0, 0.0, env.gravity_mps2)
         force = thrust
     else:
-        a_des, integ, kin_valid, kp, kv, ka = _CONTROLLERS[m.family](s, cmd, h, m)
+        est = env.estimator_error
+        if est is not None:
+            pe, ve, te = est(s.time_s)
+            seen = replace(s, pos=(s.pos[0] + pe[0], s.pos[1] + pe[1], s.pos[2] + pe[2]),
+                           vel=(s.vel[0] + ve[0], s.vel[1] + ve[1], s.vel[2] + ve[2]))
+        else:
+            seen, te = s, ZERO
+        a_des, integ, kin_valid, kp, kv, ka = _CONTROLLERS[m.family](seen, cmd, h, m)
         ax, ay = _clip_xy(a_des[0], a_des[1], m.max_accel_xy_mps2)
         az = max(-m.max_accel_z_mps2, min(m.max_accel_z_mps2, a_des[2]))
         if m.delay_s > 0:
@@ -568,7 +593,13 @@ def _substep(s: VehicleState, cmd: Command, h: float, m: ResponseModel,
         g = m.plant_gain
         thrust = (g * lag[0], g * lag[1], g * lag[2])
         dist = m.disturbance_mps2
-        force = (g * mean[0] + dist[0], g * mean[1] + dist[1], g * mean[2] + dist[2])
+        if s.on_ground and mean[2] >= 0.0:
+            # Rotors not lifting: trim errors and estimator errors cannot move a vehicle
+            # that stands on the ground.
+            force = ZERO
+        else:
+            force = (g * mean[0] + dist[0] + te[0], g * mean[1] + dist[1] + te[1],
+                     g * mean[2] + dist[2] + te[2])
     # Plant: semi-implicit linear drag relative to the air.
     k = m.drag_per_s
     v0, p0 = s.vel, s.pos

@@ -1,0 +1,71 @@
+"""Replay of the recorded PX4 SIH / ArduCopter SITL step responses through the emulator.
+
+What is compared (see sim_bridge/fit.py for the protocol): the whole recorded setpoint
+sequence (settle + segments a-g, 59 s) is replayed continuously through ``step()`` from the
+first row's state, each row's command held until the next row; per segment, the rms over its
+rows of the 3-D velocity error norm |v_emulator - v_recorded| must be <= 0.10 m/s
+(ArduPilot, against its LOCAL_POSITION_NED) and <= 0.25 m/s (PX4, against SIH ground truth,
+with the recorded EKF error injected as the estimate the autopilot flew on).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim_bridge import fit
+from sim_bridge.models import get_model
+from sim_bridge.physics import DEFAULT_ENV
+
+
+def reference_dir() -> Path:
+    for d in (Path("/work/shared/reference"),
+              Path(__file__).resolve().parents[1].parent / "shared" / "reference"):
+        if (d / fit.FILES["px4"]).is_file():
+            return d
+    pytest.fail("shared/reference not found at /work/shared/reference or "
+                "<repo>/../shared/reference (CI copies shared/ beside the clone)")
+
+
+@pytest.fixture(scope="module")
+def ref() -> Path:
+    return reference_dir()
+
+
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_calibrated_model_reproduces_recorded_velocity(personality: str, ref: Path) -> None:
+    rec = fit.load_reference(personality, ref)
+    env = fit.replay_env(personality, ref)
+    tol = fit.TOLERANCE_MPS[personality]
+    sim, _ = fit.replay(get_model(personality, "calibrated"), rec, env)
+    rms = fit.segment_rms(rec, sim)
+    assert len(rms) == 20
+    table = fit.rms_table(rec, sim, tol)
+    print(f"\n{personality} calibrated, per-segment velocity rms (tolerance {tol} m/s)\n{table}")
+    bad = {k: round(v, 3) for k, v in rms.items() if not v <= tol}
+    assert not bad, f"{personality}: segments over {tol} m/s: {bad}\n{table}"
+
+
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_ideal_model_does_not_pass_the_replay(personality: str, ref: Path) -> None:
+    # The replay must be able to tell models apart: the ideal double integrator fails it.
+    rec = fit.load_reference(personality, ref)
+    sim, _ = fit.replay(get_model(personality, "ideal"), rec, fit.replay_env(personality, ref))
+    rms = fit.segment_rms(rec, sim)
+    assert max(rms.values()) > 2 * fit.TOLERANCE_MPS[personality]
+
+
+def test_px4_without_the_recorded_estimator_error(ref: Path) -> None:
+    # Documented, not a target: without the EKF error the emulator's truth differs from SIH's
+    # truth by the EKF error itself in the velocity holds (the controller zeroes the estimate).
+    rec = fit.load_reference("px4", ref)
+    est = fit.load_reference("px4", ref, estimate=True)
+    sim, _ = fit.replay(get_model("px4", "calibrated"), rec, DEFAULT_ENV)
+    ekf_rms = float(np.sqrt(np.mean(np.sum((est.vel - rec.vel) ** 2, axis=1))))
+    print(f"\npx4 vs ground truth, no EKF error injected:\n{fit.rms_table(rec, sim)}")
+    print(f"EKF estimate vs ground truth, rms |dv| over the recording: {ekf_rms:.3f} m/s")
+    print(f"\npx4 vs LOCAL_POSITION_NED estimate, no EKF error injected:\n"
+          f"{fit.rms_table(est, sim)}")
+    assert 0.3 < ekf_rms < 0.6
