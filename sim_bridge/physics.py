@@ -204,22 +204,14 @@ class _Sines:
 
     def __init__(self, std: Vec3, period_s: float, seed: int, k: int = 5) -> None:
         rng = np.random.default_rng(seed)
-        self.omegas = (2 * math.pi / period_s * rng.uniform(0.3, 3.0, (3, k))).tolist()
-        self.phases = rng.uniform(0.0, 2 * math.pi, (3, k)).tolist()
+        self.omegas = 2 * math.pi / period_s * rng.uniform(0.3, 3.0, (3, k))
+        self.phases = rng.uniform(0.0, 2 * math.pi, (3, k))
         # Each sine has variance A²/2, K of them sum to std².
-        self.amps = [s * math.sqrt(2.0 / k) for s in std]
+        self.amps = np.array(std, dtype=float)[:, None] * math.sqrt(2.0 / k)
 
     def at(self, t: float) -> Vec3:
-        out = []
-        for axis in range(3):
-            a = self.amps[axis]
-            if a == 0.0:
-                out.append(0.0)
-                continue
-            out.append(a * sum(math.sin(w * t + p)
-                               for w, p in zip(self.omegas[axis], self.phases[axis],
-                                               strict=True)))
-        return (out[0], out[1], out[2])
+        x, y, z = (self.amps * np.sin(self.omegas * t + self.phases)).sum(axis=1).tolist()
+        return (x, y, z)
 
 
 @dataclass(frozen=True)
@@ -295,6 +287,7 @@ class NoiseModel:
     seed: int = 0
     _pos_walk: _Sines | None = field(init=False, repr=False, compare=False, default=None)
     _vel_walk: _Sines | None = field(init=False, repr=False, compare=False, default=None)
+    _white: np.ndarray | None = field(init=False, repr=False, compare=False, default=None)
 
     def estimator_error(self, t_s: float) -> tuple[Vec3, Vec3, Vec3]:
         """The slow (walk) part of the error at ``t_s`` as ``Environment.estimator_error``
@@ -312,6 +305,8 @@ class NoiseModel:
                 raise PhysicsError(f"noise {name}: expected a finite number >= 0 (got {v!r})")
         if self.walk_period_s <= 0:
             raise PhysicsError("noise walk_period_s: expected > 0")
+        object.__setattr__(self, "_white", np.array([[self.pos_std_m] * 3,
+                                                     [self.vel_std_mps] * 3]))
         if self.pos_walk_std_m > 0:
             s = self.pos_walk_std_m
             object.__setattr__(self, "_pos_walk",
@@ -345,17 +340,14 @@ def estimate(state: VehicleState, noise: NoiseModel,
     ``rng`` supplies the white part (seed it for reproducible runs); the slow part depends on
     ``state.time_s`` and ``noise.seed`` only.
     """
-    pos = np.array(state.pos)
-    vel = np.array(state.vel)
-    if noise.pos_std_m > 0:
-        pos += rng.normal(0.0, noise.pos_std_m, 3)
-    if noise.vel_std_mps > 0:
-        vel += rng.normal(0.0, noise.vel_std_mps, 3)
+    out = np.array((state.pos, state.vel))
+    if noise.pos_std_m > 0 or noise.vel_std_mps > 0:
+        out += rng.standard_normal((2, 3)) * noise._white
     if noise._pos_walk is not None:
-        pos += noise._pos_walk.at(state.time_s)
+        out[0] += noise._pos_walk.at(state.time_s)
     if noise._vel_walk is not None:
-        vel += noise._vel_walk.at(state.time_s)
-    return pos, vel
+        out[1] += noise._vel_walk.at(state.time_s)
+    return out[0], out[1]
 
 
 # ---------------------------------------------------------------------------------------------
