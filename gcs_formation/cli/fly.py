@@ -240,21 +240,17 @@ def write_outputs(outcome: dict[str, Any], *, report: str | None, plot: str | No
 
 
 def plot_flight(st: Station, traj: Any, path: Path) -> bool:
-    """The same plot as ``simulate`` (``gcs_formation.report.plot``), when it is available."""
-    try:
-        from gcs_formation.report import plot as plotmod
-    except ImportError:
-        print("gcs-formation: plot not written: gcs_formation.report.plot is missing",
-              file=sys.stderr)
-        return False
+    """The same plot as ``simulate`` (``gcs_formation.report.plot.plot_flight``)."""
+    from gcs_formation.report.plot import plot_flight as draw
+
     cfg = st.config
+    autopilots = {m.autopilot for m in st.members}
     path.parent.mkdir(parents=True, exist_ok=True)
-    fn = getattr(plotmod, "plot_trajectory", None) or getattr(plotmod, "plot_flight", None)
-    if fn is None:
-        return False
-    fn(traj, path, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
-       obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
-       names=cfg.names, title=f"{cfg.name} (MAVLink)")
+    draw(traj, path, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
+         obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
+         influence_m=cfg.gains.d_o, names=cfg.names,
+         title=f"{cfg.name}: MAVLink flight ({', '.join(sorted(autopilots))})",
+         collision_distance_m=cfg.limits.collision_distance_m)
     return True
 
 

@@ -400,19 +400,23 @@ def check_fleet(config: FlightConfig) -> None:
         seen[key] = v.name
 
 
-def setpoint_forms(config: FlightConfig) -> dict[str, str]:
-    """The setpoint form per autopilot: loop-design's choice (``tuning.SETPOINT_FORMS``) when
-    the config asks for the flight profile, else ``control.setpoint_form``."""
-    forms = {"px4": config.control.setpoint_form, "ardupilot": config.control.setpoint_form}
-    try:
-        from gcs_formation.control import tuning
+def loop_profile(config: FlightConfig, autopilot: str) -> dict[str, Any]:
+    """loop-design's per-autopilot loop (``tuning.LOOP_PROFILES``) when the config flies the
+    flight gain profile; else the config's own ``control.setpoint_form``."""
+    profile: dict[str, Any] = {"setpoint_form": config.control.setpoint_form}
+    if config.control.gain_profile != "flight":
+        return profile
+    from gcs_formation.control import tuning
 
-        chosen = getattr(tuning, "SETPOINT_FORMS", None)
-    except ImportError:
-        chosen = None
-    if chosen and config.control.gain_profile == "flight":
-        forms.update({k: v for k, v in chosen.items() if k in forms})
-    return forms
+    chosen = getattr(tuning, "LOOP_PROFILES", {}).get(autopilot)
+    if chosen:
+        profile.update(chosen)
+    return profile
+
+
+def setpoint_forms(config: FlightConfig) -> dict[str, str]:
+    """The setpoint form per autopilot (see :func:`loop_profile`)."""
+    return {ap: loop_profile(config, ap)["setpoint_form"] for ap in ("px4", "ardupilot")}
 
 
 def richest_form(forms: Sequence[str]) -> str:
@@ -439,9 +443,15 @@ def loop_settings(config: FlightConfig, form: str, shift_m: np.ndarray | None = 
     from gcs_formation.control.controller import LoopSettings
 
     period = 1.0 / config.station.rate_hz
+    autopilot = config.vehicles[0].autopilot or "px4"
+    extra: dict[str, Any] = {}
+    law_input = loop_profile(config, autopilot).get("law_input")
+    if law_input is not None and "law_input" in {f.name for f in dataclasses.fields(LoopSettings)}:
+        extra["law_input"] = law_input
     return LoopSettings(period_s=period, predict=config.control.predict, setpoint_form=form,
                         accel_limit_mps2=config.limits.accel_mps2,
-                        speed_limit_mps=config.limits.speed_mps, geofence=config.geofence)
+                        speed_limit_mps=config.limits.speed_mps, geofence=config.geofence,
+                        **extra)
 
 
 def shifted_law(config: FlightConfig, shift_m: np.ndarray) -> Any:

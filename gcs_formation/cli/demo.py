@@ -1,0 +1,169 @@
+"""``gcs-formation demo``: the paper's five-vehicle formation, flown through MAVLink.
+
+Starts the bundled emulator (``sim-bridge``, a separate process) with the paper's five vehicles
+standing on their start slots, flies the paper scenario (``vehicles/paper-five.yaml``) with the
+station's flight gain profile at 50 Hz and a 5 m/s² acceleration cap, lands, stops the
+emulator, prints the metrics table and writes ``report.json``, ``plot.png`` and the flight file
+it flew (``flight.yaml``) to ``./demo-output/``. ``--compare`` also runs the offline simulator
+with the same loop settings and prints both columns (``offline-report.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+import gcs_formation
+from gcs_formation.cli.fly import (
+    add_flight_arguments,
+    check_numbers,
+    fly,
+    print_metrics,
+    write_outputs,
+)
+from gcs_formation.config import load_config
+from gcs_formation.errors import GcsError
+from gcs_formation.station.emulator import (
+    EmulatorProcess,
+    fleet_for,
+    free_tcp_base,
+    free_udp_ports,
+    station_urls,
+)
+from gcs_formation.station.flightlog import write_json
+from gcs_formation.station.mission import FlyOptions
+
+#: What the demo flies: the station's loop (DESIGN.md "Closing the loop at the link rate").
+DEMO_RATE_HZ = 50.0
+DEMO_ACCEL_LIMIT_MPS2 = 5.0
+#: Latency and vehicle lag the flight profile is derived for (what the emulator shows:
+#: telemetry ≈ 20 ms old at use, a ≈ 0.05 s acceleration lag).
+DEMO_LATENCY_S = 0.02
+DEMO_PLANT_LAG_S = 0.05
+
+
+def scenario_file() -> Path:
+    """``vehicles/paper-five.yaml`` next to the package (an editable or source install)."""
+    root = Path(gcs_formation.__file__).resolve().parent.parent
+    path = root / "vehicles" / "paper-five.yaml"
+    if not path.is_file():
+        raise GcsError(f"demo scenario not found: {path} (run from a source checkout with "
+                       "`pip install -e .`)")
+    return path
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser("demo", help="fly the paper's five-vehicle formation through "
+                              "MAVLink against the bundled emulator", description=__doc__)
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                   help="emulator personality (default px4)")
+    p.add_argument("--model", choices=("calibrated", "ideal"), default="calibrated",
+                   help="emulator response model (default calibrated)")
+    p.add_argument("--output", metavar="DIR", default="demo-output",
+                   help="where report.json, plot.png and flight.yaml go (default ./demo-output)")
+    p.add_argument("--default-ports", action="store_true",
+                   help="use PX4 SITL's / ArduPilot SITL's default ports (14540+i / 5760+10i) "
+                        "instead of free ones")
+    p.add_argument("--compare", action="store_true",
+                   help="also run the offline simulator with the same loop and print both")
+    p.add_argument("--scenario", metavar="FILE", default=None,
+                   help="another scenario YAML instead of vehicles/paper-five.yaml")
+    add_flight_arguments(p)
+    p.set_defaults(func=run_demo, speedup=1.0)
+
+
+def demo_flight_yaml(src: Path, *, autopilot: str, urls: list[str]) -> dict[str, Any]:
+    """The scenario as the demo flies it: urls, autopilot, the flight loop settings."""
+    raw = yaml.safe_load(src.read_text(encoding="utf-8"))
+    for v, url in zip(raw["vehicles"], urls, strict=True):
+        v["url"] = url
+        v["sysid"] = raw["vehicles"].index(v) + 1
+        v["autopilot"] = autopilot
+    control = dict(raw.get("control") or {})
+    control.update(gain_profile="flight", loop_period_s=1.0 / DEMO_RATE_HZ,
+                   latency_s=DEMO_LATENCY_S, plant_lag_s=DEMO_PLANT_LAG_S)
+    raw["control"] = control
+    limits = dict(raw.get("limits") or {})
+    limits["accel_mps2"] = DEMO_ACCEL_LIMIT_MPS2
+    raw["limits"] = limits
+    station = dict(raw.get("station") or {})
+    station["rate_hz"] = DEMO_RATE_HZ
+    raw["station"] = station
+    raw["name"] = f"{raw.get('name', 'demo')}-{autopilot}"
+    return raw
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    check_numbers(args)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    src = Path(args.scenario) if args.scenario else scenario_file()
+    n = len((yaml.safe_load(src.read_text(encoding="utf-8")) or {}).get("vehicles") or [])
+    if n == 0:
+        raise GcsError(f"{src}: no vehicles")
+    if args.default_ports:
+        udp_ports, tcp_base = [14540 + i for i in range(n)], 5760
+    else:
+        udp_ports, tcp_base = free_udp_ports(n), free_tcp_base(n)
+    urls = station_urls(n, autopilot=args.autopilot, udp_ports=udp_ports, tcp_base=tcp_base)
+    flight_path = out / "flight.yaml"
+    flight_path.write_text(yaml.safe_dump(
+        demo_flight_yaml(src, autopilot=args.autopilot, urls=urls), sort_keys=False))
+    config = load_config(flight_path)
+    origin = config.origin
+    home = ((origin.lat_deg, origin.lon_deg, origin.alt_m) if origin is not None
+            else (47.397742, 8.545594, 488.0))
+    fleet = fleet_for(list(config.names), config.starts_m, autopilot=args.autopilot,
+                      home=home, udp_ports=udp_ports, tcp_base=tcp_base, speedup=args.speedup,
+                      model=args.model, extra={"ready_after_s": 2.0})
+    print(f"gcs-formation: demo: starting sim-bridge ({n} x {args.autopilot}, {args.model} "
+          f"model, speedup {args.speedup:g})", file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    with EmulatorProcess(fleet, workdir=out) as emu:
+        outcome = asyncio.run(fly(config, FlyOptions(hold_s=5.0), start_alt_m=args.start_alt,
+                                  speedup=args.speedup, force=args.force,
+                                  live_table=not args.no_table))
+    wall = time.monotonic() - t0
+    report = outcome.get("report", {})
+    report.setdefault("run", {})["wall_s"] = wall
+    report["emulator"] = {"autopilot": args.autopilot, "model": args.model,
+                          "speedup": args.speedup, "stats": emu.stats_text}
+    write_outputs(outcome, report=str(out / "report.json"), plot=str(out / "plot.png"),
+                  log=str(out / "flight-log.npz"))
+    if emu.stats_text:
+        print(emu.stats_text, file=sys.stderr)
+    offline = None
+    if args.compare:
+        offline = offline_report(config, args.autopilot)
+        write_json(out / "offline-report.json", offline)
+    print_metrics(report, other=offline, labels=("mavlink", "offline"))
+    landed = [r for r in report.get("run", {}).get("vehicles", [])
+              if r.get("landed") == "on_ground" and not r.get("armed")]
+    print(f"landed and disarmed: {len(landed)}/{n}; wall time {wall:.0f} s; outputs in {out}/")
+    if outcome.get("interrupted"):
+        return 130
+    return 0 if len(landed) == n and report.get("run", {}).get("completed") else 1
+
+
+def offline_report(config: Any, autopilot: str) -> dict[str, Any]:
+    """The offline simulator with the station's loop (period, latency, form, lag, cap)."""
+    from gcs_formation.control.tuning import gains_for_config
+    from gcs_formation.simulate import SampledLoop, run_simulation
+    from gcs_formation.station.core import flight_config, loop_profile
+
+    cfg = flight_config(config)
+    form = loop_profile(cfg, autopilot)["setpoint_form"]
+    print("gcs-formation: demo: running the offline simulator with the same loop...",
+          file=sys.stderr, flush=True)
+    result = run_simulation(cfg, dt_s=0.001, duration_s=400.0,
+                            loop=SampledLoop(period_s=cfg.control.loop_period_s,
+                                             latency_s=cfg.control.latency_s,
+                                             setpoint_form=form),
+                            gains=gains_for_config(cfg), settle_hold_s=5.0)
+    return result.report()
