@@ -164,16 +164,30 @@ def obstacle_repulsion(x: np.ndarray, obstacles: Obstacles, *, alpha4: float, d_
     printed text's "from the obstacle to the vehicle" would make it attract). d is the distance
     to the surface, floored at OBSTACLE_MIN_DISTANCE_M (inside the obstacle too).
     """
+    x = np.asarray(x, dtype=np.float64)
+    out = np.zeros(x.shape, dtype=np.float64)
     if len(obstacles) == 0:
-        return np.zeros(np.shape(x), dtype=np.float64)
-    n, d = _obstacle_geometry(x, obstacles)
-    dd = np.maximum(d, OBSTACLE_MIN_DISTANCE_M)
+        return out
+    flat = x.reshape(-1, 3)
+    # Only (vehicle, obstacle) pairs inside the influence range are worked on: usually few.
+    diff = flat[:, None, :] - obstacles.centers_m
+    dc = np.sqrt(np.einsum("nmi,nmi->nm", diff, diff))
+    d = dc - obstacles.radii_m
+    iv, io = np.nonzero(d < d_o)
+    if iv.size == 0:
+        return out
+    dd = np.maximum(d[iv, io], OBSTACLE_MIN_DISTANCE_M)
     if gradient:
         mag = alpha4 * (1.0 / dd - 1.0 / d_o) / (dd * dd)
     else:
         mag = alpha4 * (d_o - dd) / (dd * dd)
-    mag = np.where(d < d_o, mag, 0.0)
-    return np.einsum("...m,...mi->...i", mag, n)
+    dcs = dc[iv, io]
+    coincident = dcs <= _COINCIDENT_M
+    unit = np.where(coincident[:, None], _UP,
+                    diff[iv, io] / np.where(coincident, 1.0, dcs)[:, None])
+    acc = out.reshape(-1, 3)
+    np.add.at(acc, iv, unit * mag[:, None])
+    return out
 
 
 def obstacle_potential(x: np.ndarray, obstacles: Obstacles, *, alpha4: float,
