@@ -270,6 +270,9 @@ def fit(personality: str, reference: Path | None = None, *, start: ResponseModel
 
     rec = load_reference(personality, reference)
     env = replay_env(personality, reference)
+    if maxiter <= 0:  # evaluate only
+        v, _ = replay(start, rec, env)
+        return start, segment_rms(rec, v)
     names = list(FREE[personality])
     bounds = [FREE[personality][n] for n in names]
     best: tuple[float, ResponseModel] | None = None
@@ -299,6 +302,28 @@ def fit(personality: str, reference: Path | None = None, *, start: ResponseModel
     model = best[1]
     v, _ = replay(model, rec, env)
     return model, segment_rms(rec, v)
+
+
+def fit_yaw(model: ResponseModel, rec: Recording, log=print) -> ResponseModel:
+    """ArduPilot turns to face its travel when yaw is ignored: grid-fit the yaw slew rate and
+    the speed above which it turns, on the rms heading error (the heading does not feed back
+    into translation in the model, so it is fitted apart)."""
+    best: tuple[float, float, float] | None = None
+    for rate_dps in range(30, 181, 15):
+        for vmin in (0.25, 0.5, 0.75, 1.0, 1.25, 1.5):
+            m = model.replace(yaw_rate_max_radps=math.radians(rate_dps),
+                              yaw_follow_min_speed_mps=vmin)
+            _, states = replay(m, rec)
+            yaw = np.array([st.yaw_rad for st in states])
+            err = np.angle(np.exp(1j * (yaw - rec.att[:, 2])))
+            rms = math.degrees(float(np.sqrt((err ** 2).mean())))
+            if best is None or rms < best[0]:
+                best = (rms, rate_dps, vmin)
+    assert best is not None
+    log(f"{rec.personality}: yaw follows travel at {best[1]} deg/s above {best[2]} m/s: "
+        f"heading rms error {best[0]:.1f} deg")
+    return model.replace(yaw_rate_max_radps=math.radians(best[1]),
+                         yaw_follow_min_speed_mps=best[2])
 
 
 def _rounded(model: ResponseModel) -> ResponseModel:
@@ -341,9 +366,8 @@ def plot(personality: str, reference: Path | None, out: Path,
         t0 = rec.t_s[labels == name][0]
         for ax in axes:
             ax.axvline(t0, color="0.85", lw=0.6, zorder=0)
-        if not name.endswith("_stop"):
-            axes[0].text(t0, axes[0].get_ylim()[1], f"{name}\n{rms[name]:.2f}", fontsize=6,
-                         va="top")
+        axes[-1].text(t0 + 0.1, 0.02, f"{name} {rms[name]:.2f}", fontsize=6, rotation=90,
+                      va="bottom", transform=axes[-1].get_xaxis_transform(), color="0.4")
     axes[0].legend(fontsize=7, loc="lower right")
     axes[-1].set_xlabel("t (s) from segment a")
     fig.suptitle(f"{personality}: recorded vs emulator velocity (labels: segment, rms m/s); "
@@ -365,7 +389,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference", dest="reference_flag", type=Path, default=None)
     ap.add_argument("--only", choices=("px4", "ardupilot"), default=None)
     ap.add_argument("--no-write", action="store_true", help="print, do not write JSON")
-    ap.add_argument("--maxiter", type=int, default=3000, help="replays per choice (Powell)")
+    ap.add_argument("--maxiter", type=int, default=3000,
+                    help="replays per choice (Powell); 0 = keep the current parameters")
     ap.add_argument("--plot", type=Path, default=None, metavar="DIR",
                     help="also write DIR/replay-<personality>.png")
     ap.add_argument("--plot-only", action="store_true",
@@ -396,6 +421,8 @@ def main(argv: list[str] | None = None) -> int:
         if start is None or args.from_scratch:
             start = STARTS[personality]
         model, _ = fit(personality, reference, start=start, maxiter=args.maxiter)
+        if model.yaw_follows_travel:
+            model = fit_yaw(model, load_reference(personality, reference))
         model = _rounded(model).replace(
             notes=f"fitted by python -m sim_bridge.fit to {FILES[personality]}")
         rec = load_reference(personality, reference)
