@@ -44,6 +44,9 @@ __all__ = [
 ]
 
 _EPS = 1e-9
+#: The stopping deceleration is overestimated by this factor: the command is held for a
+#: whole period, so a braking profile computed exactly for continuous time overshoots.
+_BRAKE_MARGIN = 1.25
 
 
 class FenceLike(Protocol):
@@ -232,7 +235,7 @@ def fence_push(accel_mps2: np.ndarray, pos_m: np.ndarray, vel_mps: np.ndarray,
     """Push accelerations inward near the fence; returns a new (n, 3) array.
 
     For every face closer than ``margin_m`` (distance s, outward normal n̂): the outward
-    component a·n̂ is limited to ``−(push_mps2·(1 − s/margin) + v_out²/(2·max(s, 0.05)))``
+    component a·n̂ is limited to ``−(push_mps2·(1 − s/margin) + 1.25·v_out²/(2·max(s, 0.05)))``
     where v_out = max(v·n̂, 0): the first term is an inward spring across the band, the second
     the deceleration that stops the outward velocity before the face. Outside the fence
     (s ≤ 0) the full inward push applies. Faces farther than the margin are untouched, so a
@@ -254,7 +257,7 @@ def fence_push(accel_mps2: np.ndarray, pos_m: np.ndarray, vel_mps: np.ndarray,
         nk = normals[:, k]
         v_out = np.maximum(np.einsum("ij,ij->i", v, nk), 0.0)
         band = np.clip(1.0 - s / margin_m, 0.0, 1.0)
-        required = push_mps2 * band + v_out**2 / (2.0 * np.maximum(s, 0.05))
+        required = push_mps2 * band + _BRAKE_MARGIN * v_out**2 / (2.0 * np.maximum(s, 0.05))
         a_out = np.einsum("ij,ij->i", a, nk)
         excess = np.where(near, np.maximum(a_out + required, 0.0), 0.0)
         a -= excess[:, None] * nk

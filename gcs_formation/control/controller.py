@@ -30,6 +30,16 @@ the same numbers (docs/contracts.md "Sampled loop", docs/loop-design.md):
    ground-station loop would otherwise see as disturbances. ``model_radius_* = 0`` gives the
    one-period prediction (x̂, v̂), with nothing for the autopilot to correct.
 
+7. **What the law sees** (``law_input``). ``measured`` (default): the predicted measurements;
+   the ground station closes the formation loop through the link, so its gains must be
+   stable at T, L and the vehicle's lag (``tuning.check_stability``). ``model``: the law runs
+   on the per-vehicle ideal models above (no latency, no lag: the loop the offline continuous
+   simulator integrates, sampled at T), and the vehicles' autopilots close the loop onboard
+   by tracking the models' position and velocity. Use it with ``pos_vel_accel`` for an
+   autopilot whose acceleration response is slow or open-loop (PX4: docs/loop-design.md).
+   The measurement still bounds the model (``model_radius_*``), so a vehicle that cannot
+   follow pulls its model (and the formation's view of it) along.
+
 Inactive vehicles get a hold: acceleration 0, velocity 0, position latched where the vehicle
 was (predicted) when it left the formation. The station should also switch them to their
 autopilot's own hold; they are not in the loop any more.
@@ -84,6 +94,7 @@ class LoopSettings:
     integral_limit_mps2: float = 1.0
     model_radius_m: float = 0.5
     model_radius_mps: float = 0.5
+    law_input: Literal["measured", "model"] = "measured"
     geofence: Any = None
     fence_margin_m: float = 1.0
     fence_push_mps2: float = 2.0
@@ -111,6 +122,9 @@ class LoopSettings:
             non_negative(name, getattr(self, name))
         positive("fence_margin_m", self.fence_margin_m)
         positive("hold_decel_mps2", self.hold_decel_mps2)
+        if self.law_input not in ("measured", "model"):
+            raise SafetyError(f"loop settings: law_input: expected measured or model "
+                              f"(got {self.law_input!r})")
         if self.setpoint_form not in SETPOINT_FORMS:
             raise SafetyError(f"loop settings: setpoint_form: expected one of "
                               f"{', '.join(SETPOINT_FORMS)} (got {self.setpoint_form!r})")
@@ -184,6 +198,7 @@ class FormationController:
         self._model_v: np.ndarray | None = None
         self._was_active = np.ones(self.n, dtype=bool)
         self._hold_pos = np.zeros((self.n, 3))
+        self._last_seen = np.full((self.n, 3), np.nan)   # last finite predicted position
         self._last_now: float | None = None
         self.ticks = 0
 
@@ -306,22 +321,33 @@ class FormationController:
         x = np.where(act[:, None], x, slots)
         v = np.where(act[:, None], v, vd)
 
-        u = self.law.vehicles(x, v, xd, vd, ad, active=act)
+        use_model = s.setpoint_form != "accel" or s.law_input == "model"
+        mx = mv = None
+        if use_model:
+            mx, mv = self._model_state(x, v, act)
+        lx, lv = (mx, mv) if s.law_input == "model" else (x, v)
+        assert lx is not None and lv is not None
+        u = self.law.vehicles(lx, lv, xd, vd, ad, active=act)
         if s.integral_gain_s3 > 0:
-            u = u - self._integral(x - slots, act, dt)
+            u = u - self._integral(lx - slots, act, dt)
         u[~act] = 0.0
-        u = self._clamp(u, x, v)
+        u = self._clamp(u, lx, lv)
 
         vel_sp = pos_sp = None
         if s.setpoint_form != "accel":
-            pos_sp, vel_sp = self._model(x, v, u, act)
+            assert mx is not None and mv is not None
+            vel_sp = mv.copy()
+            if s.setpoint_form == "pos_vel_accel":
+                pos_sp = mx.copy()
         # Latch a hold position for vehicles leaving the formation.
         leaving = self._was_active & ~act
-        latch = np.where(np.isfinite(x_meas).all(axis=1)[:, None], x_meas, slots)
-        self._hold_pos[leaving] = latch[leaving]
-        self._was_active = act
+        good = np.isfinite(x_meas).all(axis=1)
+        seen = np.where(good[:, None], x_meas, self._last_seen)
+        latch = np.where(np.isfinite(seen).all(axis=1)[:, None], seen, slots)
+        hold_pos = self._hold_pos.copy()
+        hold_pos[leaving] = latch[leaving]
         if pos_sp is not None:
-            pos_sp[~act] = self._hold_pos[~act]
+            pos_sp[~act] = hold_pos[~act]
             pos_sp = safety.clip_to_fence(pos_sp, s.geofence)
         if vel_sp is not None:
             vel_sp[~act] = 0.0
@@ -332,7 +358,15 @@ class FormationController:
         safety.refuse_non_finite("velocity setpoint", vel_sp)
         safety.refuse_non_finite("position setpoint", pos_sp)
         safety.refuse_non_finite("leader reference", xd)
+        # Only a tick that emits commits its state.
         self._u_prev = u.copy()
+        self._hold_pos = hold_pos
+        self._last_seen = np.where((act & good)[:, None], x_meas, self._last_seen)
+        self._was_active = act
+        if mx is not None and mv is not None:
+            T = s.period_s
+            self._model_x = mx + mv * T + 0.5 * u * T * T
+            self._model_v = mv + u * T
         self._last_now = now_s
         self.ticks += 1
         return Setpoints(accel_mps2=u, vel_mps=vel_sp, pos_m=pos_sp, leader_pos_m=xd,
@@ -357,21 +391,17 @@ class FormationController:
         u = safety.limit_speed(u, v, s.period_s, s.speed_limit_mps)
         return safety.clamp_accel_norm(u, s.accel_limit_mps2)
 
-    def _model(self, x: np.ndarray, v: np.ndarray, u: np.ndarray, act: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """The ideal double integrator the autopilot is asked to follow (see the docstring)."""
+    def _model_state(self, x: np.ndarray, v: np.ndarray, act: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """The ideal double integrator's state now, kept within the radii of the measurement."""
         s = self.settings
         if self._model_x is None or self._model_v is None:
             mx, mv = x.copy(), v.copy()
         else:
-            mx, mv = self._model_x, self._model_v
+            mx, mv = self._model_x.copy(), self._model_v.copy()
             # A vehicle that (re)joins starts its model at its measurement.
             joined = act & ~self._was_active
             mx[joined], mv[joined] = x[joined], v[joined]
         mx = x + _clip_norm(mx - x, s.model_radius_m)
         mv = v + _clip_norm(mv - v, s.model_radius_mps)
-        pos_sp, vel_sp = mx.copy(), mv.copy()
-        T = s.period_s
-        self._model_x = mx + mv * T + 0.5 * u * T * T
-        self._model_v = mv + u * T
-        return pos_sp, vel_sp
+        return mx, mv

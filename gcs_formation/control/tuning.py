@@ -23,10 +23,10 @@ the consensus sum is L ⊗ (e + γė)). ``follower_loop_gains`` returns (k_p, k_
 first-order lags (the vehicle's acceleration response, τ); every T the controller reads a state
 that is L old, optionally predicts it forward by its age with the last command
 (x + v·L + ½·u_prev·L², v + u_prev·L, exactly what ``FormationController`` does), computes
-u = −k_p·ê − k_v·ê̇ and holds it (ZOH) until the next tick. The loop is lifted onto a fine grid
-(h ≤ 1 ms, the latency rounded to it) so a latency that is not a multiple of T is exact to h;
-the state is the plant, a delay line of the measured (e, ė) and the held command. ρ < 1 means
-the error decays, ρ ≥ 1 that it does not.
+u = −k_p·ê − k_v·ê̇ and holds it (ZOH) until the next tick. With L = m·T + r the state is the
+plant as it was L ago and the last m + 1 commands, and the map over one period is exact (ZOH
+discretisation by matrix exponential over r and T − r) for any L. ρ < 1 means the error
+decays, ρ ≥ 1 that it does not.
 
 **The flight profile** (``flight_gains``): the targets for the common mode are
 
@@ -40,10 +40,12 @@ sal (bounded beyond δ, so large errors do not saturate the cap), the rest to th
 (k1·α2) and the relative damping (k4·α5). δ is chosen so that sal's position term reaches
 half the acceleration cap at the edge of its linear zone. The leader reference's gains
 (α1, α4, α5, α6, d_tmin, d_o, η, r_goal) stay the paper's: the reference is integrated at a
-fine internal step, so the reference path is the paper's at any loop rate. The avoidance
-weights k2, k3 are scaled by the ratio of the flight to the paper restoring force at a 1 m
+fine internal step, so the reference path is the paper's at any loop rate. The obstacle
+weight k3 is scaled by the ratio of the flight to the paper restoring force at a 1 m
 deformation (the paper's deformation while avoiding is ≈ 1.4 m), which keeps the avoidance
-geometry (force balance) of the paper.
+geometry (force balance) of the paper. The inter-vehicle repulsion is set by
+k2·α3 = REPULSION_RATIO·k_p (the same geometric scaling gives a closest pair of 0.233 m,
+below the 0.25 m target; measured in docs/loop-design.md). d_bmin is 0 in flight.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -62,9 +65,13 @@ from .gains import PAPER_GAINS, Gains
 __all__ = [
     "DAMPING_RATIO",
     "DEFAULT_ACCEL_LIMIT_MPS2",
+    "DEFAULT_SETPOINT_FORM",
     "FLIGHT_PROFILE",
+    "FLIGHT_SETPOINT_FORMS",
     "GAIN_MARGIN",
     "KV_T_PRODUCT",
+    "LOOP_PROFILES",
+    "REPULSION_RATIO",
     "SAL_SHARE",
     "FlightProfile",
     "StabilityReport",
@@ -87,10 +94,12 @@ GAIN_MARGIN = 2.5
 DAMPING_RATIO = 2.0
 #: Share of k_p and k_v carried by the (bounded) sal terms; the rest is linear (F_b, damping).
 SAL_SHARE = 0.5
+#: k2·α3 = this × k_p: the inter-vehicle repulsion's scale (m/s²) in units of the position gain.
+#: Measured (docs/loop-design.md): the geometric scaling used for k3 would give k2·α3 ≈ 0.16·k_p
+#: and a closest pair of 0.233 m in the paper scenario; 1.0 gives ≈ 0.36 m.
+REPULSION_RATIO = 1.0
 #: Acceleration cap assumed when sizing δ if the config gives none (m/s²).
 DEFAULT_ACCEL_LIMIT_MPS2 = 5.0
-#: Fine step (s) of the lifted sampled-loop model.
-_FINE_STEP_S = 1e-3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -103,9 +112,23 @@ class FlightProfile:
     damping_ratio: float = DAMPING_RATIO
     sal_share: float = SAL_SHARE
     deformation_ref_m: float = 1.0
+    repulsion_ratio: float = REPULSION_RATIO
 
 
 FLIGHT_PROFILE = FlightProfile()
+
+
+#: The loop chosen per autopilot by measurement against the calibrated emulator models
+#: (docs/loop-design.md, ``python3 benchmarks/loop_design.py``): which setpoint form to send,
+#: what the law is evaluated on (``LoopSettings.law_input``) and whether the controller adds
+#: integral action. The station builds its ``LoopSettings`` from these (``loop_settings``).
+LOOP_PROFILES: dict[str, dict[str, Any]] = {
+    "px4": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False},
+    "ardupilot": {"setpoint_form": "accel", "law_input": "measured", "integral": False},
+}
+#: Setpoint form per autopilot (the station's ``FLIGHT_SETPOINT_FORMS`` lookup).
+DEFAULT_SETPOINT_FORM: dict[str, str] = {k: v["setpoint_form"] for k, v in LOOP_PROFILES.items()}
+FLIGHT_SETPOINT_FORMS = DEFAULT_SETPOINT_FORM
 
 
 # ---------------------------------------------------------------------------------------------
@@ -194,65 +217,58 @@ def _lags(lag_s: float | Sequence[float]) -> tuple[float, ...]:
 
 
 def sampled_loop_matrix(kp: float, kv: float, period_s: float, latency_s: float,
-                        lag_s: float | Sequence[float], *, predict: bool = True,
-                        fine_step_s: float = _FINE_STEP_S) -> np.ndarray:
+                        lag_s: float | Sequence[float], *, predict: bool = True) -> np.ndarray:
     """The one-period transition matrix of the linearised sampled error loop (per axis).
 
-    State: plant (e, ė, lag states), a delay line of the (e, ė) measured over the last
-    ``latency_s`` on a fine grid, and the held command. The tick reads the sample that is
-    ``latency_s`` old, predicts it forward when ``predict``, sets u = −kp·ê − kv·ê̇, then the
-    plant runs one period under that held command.
+    Latency L = m·T + r (0 <= r < T). State at tick k: the plant (e, ė, lag states) as it
+    was at t_k − L (what the tick measures) and the last m + 1 commands u_{k−1} … u_{k−m−1}.
+    The tick predicts the measurement forward by L when ``predict`` (with u_prev = u_{k−1}),
+    sets u_k = −kp·ê − kv·ê̇; the measured state then moves on by one period: r seconds under
+    u_{k−m−1} and T − r under u_{k−m} (commands are held between ticks). Exact for any L.
     """
     if not period_s > 0:
         raise ValueError(f"period_s: expected > 0, got {period_s}")
     if latency_s < 0:
         raise ValueError(f"latency_s: expected >= 0, got {latency_s}")
-    steps = max(1, math.ceil(period_s / fine_step_s - 1e-9))
-    h = period_s / steps
-    delay = round(latency_s / h)
-    lat = delay * h
-    phi, gam = _plant(_lags(lag_s), h)
-    ns = phi.shape[0]
-    dim = ns + 2 * delay + 1
-    iu = dim - 1
-
-    # The tick: u = −kp·ê − kv·ê̇ from the oldest stored sample (or the plant now).
-    tick = np.eye(dim)
-    tick[iu, :] = 0.0
-    ie, iv = (ns + 2 * (delay - 1), ns + 2 * (delay - 1) + 1) if delay else (0, 1)
-    age = lat if predict else 0.0
-    # ê = e + ė·age + ½·u_prev·age²,  ê̇ = ė + u_prev·age
-    tick[iu, ie] += -kp
-    tick[iu, iv] += -kp * age - kv
-    tick[iu, iu] += -kp * 0.5 * age * age - kv * age
-
-    # A fine step: plant under the held command; the delay line shifts by one.
-    step = np.zeros((dim, dim))
-    step[:ns, :ns] = phi
-    step[:ns, iu] = gam
-    if delay:
-        step[ns, 0] = 1.0
-        step[ns + 1, 1] = 1.0
-        for k in range(1, delay):
-            step[ns + 2 * k, ns + 2 * (k - 1)] = 1.0
-            step[ns + 2 * k + 1, ns + 2 * (k - 1) + 1] = 1.0
-    step[iu, iu] = 1.0
-    return np.linalg.matrix_power(step, steps) @ tick
+    T = float(period_s)
+    m = math.floor(latency_s / T + 1e-9)
+    r = max(0.0, latency_s - m * T)
+    lags = _lags(lag_s)
+    phi_r, gam_r = _plant(lags, r)
+    phi_q, gam_q = _plant(lags, T - r)
+    ns = phi_r.shape[0]
+    nu = m + 1
+    dim = ns + nu
+    age = float(latency_s) if predict else 0.0
+    # u_k as a row over z = [p, u_{k-1}, ..., u_{k-m-1}].
+    k_row = np.zeros(dim)
+    k_row[0] = -kp
+    k_row[1] = -kp * age - kv
+    k_row[ns] += -0.5 * kp * age * age - kv * age
+    out = np.zeros((dim, dim))
+    # Commands shift: new u_{k} on top.
+    out[ns, :] = k_row
+    for j in range(1, nu):
+        out[ns + j, ns + j - 1] = 1.0
+    # Measured plant state one period on.
+    u_old = np.zeros(dim)
+    u_old[ns + m] = 1.0                      # u_{k-m-1}
+    u_new = k_row if m == 0 else np.eye(dim)[ns + m - 1]   # u_{k-m}
+    out[:ns, :ns] = phi_q @ phi_r
+    out[:ns, :] += np.outer(phi_q @ gam_r, u_old) + np.outer(gam_q, u_new)
+    return out
 
 
 def spectral_radius_kpkv(kp: float, kv: float, period_s: float, latency_s: float,
-                         lag_s: float | Sequence[float], *, predict: bool = True,
-                         fine_step_s: float = _FINE_STEP_S) -> float:
+                         lag_s: float | Sequence[float], *, predict: bool = True) -> float:
     """Spectral radius of the sampled loop for explicit loop gains (k_p s⁻², k_v s⁻¹)."""
-    m = sampled_loop_matrix(kp, kv, period_s, latency_s, lag_s, predict=predict,
-                            fine_step_s=fine_step_s)
+    m = sampled_loop_matrix(kp, kv, period_s, latency_s, lag_s, predict=predict)
     return float(np.max(np.abs(np.linalg.eigvals(m))))
 
 
 def spectral_radius(gains: Gains, period_s: float, latency_s: float,
                     lag_s: float | Sequence[float], *, predict: bool = True,
-                    pinning: float = 1.0, adjacency: np.ndarray | None = None,
-                    fine_step_s: float = _FINE_STEP_S) -> float:
+                    pinning: float = 1.0, adjacency: np.ndarray | None = None) -> float:
     """Spectral radius of the linearised sampled error dynamics of ``gains`` (< 1 is stable).
 
     ``period_s`` T, ``latency_s`` L (the telemetry age at use), ``lag_s`` the vehicle's
@@ -263,7 +279,7 @@ def spectral_radius(gains: Gains, period_s: float, latency_s: float,
     for lam in laplacian_modes(adjacency):
         kp, kv = follower_loop_gains(gains, pinning=pinning, laplacian_eig=lam)
         worst = max(worst, spectral_radius_kpkv(kp, kv, period_s, latency_s, lag_s,
-                                                predict=predict, fine_step_s=fine_step_s))
+                                                predict=predict))
     return worst
 
 
@@ -332,8 +348,11 @@ def flight_gains(period_s: float, latency_s: float, lag_s: float | Sequence[floa
                                                                            base.delta)
     flight_restoring = k1 * base.alpha2 * e_ref + alpha * _sal_shape(e_ref, a, delta)
     scale = flight_restoring / paper_restoring
+    # d_bmin = 0: F_b's dead zone would drop half of k_p inside it (a slower, discontinuous
+    # loop right where the accuracy target lives).
     return dataclasses.replace(base, alpha=alpha, gamma=gamma, sal_delta=delta, k1=k1, k4=k4,
-                               k2=base.k2 * scale, k3=base.k3 * scale)
+                               d_bmin=0.0, k2=profile.repulsion_ratio * kp / base.alpha3,
+                               k3=base.k3 * scale)
 
 
 def gains_for_config(config: object) -> Gains:
