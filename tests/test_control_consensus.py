@@ -135,3 +135,15 @@ def test_pinning_and_duplicates():
         topo.pinning(["a"], ["q"])
     with pytest.raises(ValueError, match="duplicate vehicle name 'a'"):
         topo.adjacency(["a", "a"], "ring")
+
+
+@pytest.mark.parametrize("n", [6, 200])
+def test_operator_active_mask_dense_and_sparse(n):
+    rng = np.random.default_rng(n + 1)
+    a = topo.adjacency([str(i) for i in range(n)], "ring") * rng.uniform(0.5, 2, (n, n))
+    y = rng.normal(size=(n, 3))
+    active = rng.uniform(size=n) < 0.7
+    a2 = a * active[:, None] * active[None, :]
+    got = LaplacianOperator(a).apply(y, active)
+    np.testing.assert_allclose(got, laplacian(a2) @ y, atol=1e-12)
+    np.testing.assert_array_equal(got[~active], 0)

@@ -271,3 +271,10 @@ def test_switches_and_obstacles_reject_bad_values():
         Obstacles(centers_m=np.full((1, 3), np.nan), radii_m=np.zeros(1))
     assert isinstance(Gains(**{f.name: getattr(PAPER_GAINS, f.name)
                                for f in dataclasses.fields(Gains)}), Gains)
+
+
+def test_leader_rejects_a_missing_generator_and_numpy_gains_are_fine():
+    with pytest.raises(ControlInputError, match=r"rng: expected a numpy.random.Generator"):
+        paper_law().leader(np.zeros(3), np.zeros(3), None)  # type: ignore[arg-type]
+    g = dataclasses.replace(PAPER_GAINS, k1=np.int64(500), alpha=np.float64(10))
+    assert g.k1 == 500

@@ -56,16 +56,26 @@ class LaplacianOperator:
         self._w = a[rows, cols]
         self._deg = np.diag(self.matrix).copy()
 
-    def apply(self, y: np.ndarray) -> np.ndarray:
-        """Return L @ y for y of shape (n, 3)."""
-        if not self._sparse:
-            return self.matrix @ y
+    def apply(self, y: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+        """Return L @ y for y of shape (n, 3); with ``active`` (n,) bool, the Laplacian of the
+        graph with every inactive vehicle's row and column removed (their rows come out 0)."""
+        if active is None:
+            if not self._sparse:
+                return self.matrix @ y
+            w, deg = self._w, self._deg
+        else:
+            m = np.asarray(active, dtype=np.float64)
+            if not self._sparse:
+                a = self.adjacency * m[:, None] * m[None, :]
+                return a.sum(axis=1)[:, None] * y - a @ y
+            w = self._w * m[self._rows] * m[self._cols]
+            deg = np.bincount(self._rows, weights=w, minlength=self.n)
         if self._rows.size == 0:
             return np.zeros_like(y)
-        wy = y[self._cols] * self._w[:, None]
+        wy = y[self._cols] * w[:, None]
         nb = np.stack([np.bincount(self._rows, weights=wy[:, k], minlength=self.n)
                        for k in range(y.shape[1])], axis=1)
-        return self._deg[:, None] * y - nb
+        return deg[:, None] * y - nb
 
 
 def consensus_term(x: np.ndarray, v: np.ndarray, offsets: np.ndarray,
@@ -80,13 +90,8 @@ def consensus_term(x: np.ndarray, v: np.ndarray, offsets: np.ndarray,
     """
     y = np.asarray(x, dtype=np.float64) - np.asarray(offsets, dtype=np.float64) \
         + gamma * np.asarray(v, dtype=np.float64)
-    if active is not None:
-        mask = np.asarray(active, dtype=bool)
-        adj = graph.adjacency if isinstance(graph, LaplacianOperator) else np.asarray(graph)
-        adj = adj * mask[:, None] * mask[None, :]
-        return laplacian(adj) @ y
     op = graph if isinstance(graph, LaplacianOperator) else LaplacianOperator(graph)
-    return op.apply(y)
+    return op.apply(y, active)
 
 
 def tracking_term(e_x: np.ndarray, e_v: np.ndarray, pinning: np.ndarray, *, alpha: float,

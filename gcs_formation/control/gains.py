@@ -25,6 +25,9 @@ __all__ = [
 ]
 
 
+_NUMBER = (int, float, np.integer, np.floating)
+
+
 class ControlInputError(ValueError):
     """An array or gain handed to the control law has the wrong shape or a non-finite value.
 
@@ -114,7 +117,7 @@ class Gains:
             value = getattr(self, f.name)
             if value is None and f.name == "sal_delta":
                 continue
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+            if isinstance(value, bool) or not isinstance(value, _NUMBER):
                 raise ControlInputError(f"gains.{f.name}: expected a number, got {value!r}")
             if not math.isfinite(value):
                 raise ControlInputError(f"gains.{f.name}: expected a finite number, got {value}")
@@ -178,7 +181,7 @@ class Switches:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name == "min_d_safe":
-                if (isinstance(value, bool) or not isinstance(value, (int, float, np.floating))
+                if (isinstance(value, bool) or not isinstance(value, _NUMBER)
                         or not math.isfinite(value) or value < 0):
                     raise ControlInputError(
                         f"switches.min_d_safe: expected a finite number >= 0, got {value!r}")

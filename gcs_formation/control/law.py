@@ -102,6 +102,9 @@ class FormationLaw:
         """F_l at the leader reference (x_d m, v_d m/s, both (3,)); the caller integrates it."""
         x_d = check_vector("x_d", x_d)
         v_d = check_vector("v_d", v_d)
+        if not isinstance(rng, np.random.Generator):
+            raise ControlInputError(
+                f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
         return leader_accel(x_d, v_d, self.target_m, self.obstacles, self.gains,
                             self.switches, rng)
 
