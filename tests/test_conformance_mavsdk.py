@@ -30,9 +30,12 @@ from mavsdk.asyncio.plugins.telemetry import (  # noqa: E402
     FlightMode,
     LandedState,
     TelemetryAsync,
+    TelemetryError,
+    TelemetryResult,
 )
 
 HOME = (47.397742, 8.545594, 488.0)      # PX4 SITL's default home (lat, lon deg, alt m AMSL)
+APM_HOME = (-35.363261, 149.16523, 584.0)  # ArduPilot SITL's default home (CMAC)
 SPEEDUP = 2.0                             # sim seconds per wall second; MAVSDK tolerates it
 T = TypeVar("T")
 
@@ -190,3 +193,143 @@ def test_mavsdk_px4_full_flight(tmp_path: Path) -> None:
     dve = max(abs(r["ve_mps"] - off[0]["ve_mps"]) for r in off)
     assert dvn > 1.0 and dve < 0.5 * dvn, (dvn, dve)
     assert abs(rows[-1]["d_m"]) < 0.05 and rows[-1]["armed"] == 0
+
+
+# ----------------------------------------------------------------------------- ArduPilot
+#
+# What MAVSDK does differently for ArduPilot (mavlink/MAVSDK action_impl.cpp, system_impl.cpp,
+# offboard_impl.cpp), and so what this test checks instead of the PX4 steps:
+# * ArduPilot streams nothing but HEARTBEAT until asked: the application must call
+#   telemetry.set_rate_*() (SET_MESSAGE_INTERVAL); MAVSDK does not request streams itself.
+# * takeoff altitude is MAVSDK-local for ArduPilot (no MIS_TAKEOFF_ALT parameter): takeoff()
+#   switches to GUIDED and sends NAV_TAKEOFF with param7 = set_takeoff_altitude()'s value.
+# * FlightMode.OFFBOARD is how MAVSDK reports (and requests) GUIDED; HOLD is LOITER.
+# * MAVSDK sends no PING to ArduPilot.
+
+
+async def measured_rate_hz(subscribe: Callable[[], AsyncIterator[Any]], wall_s: float) -> float:
+    """Updates per second of emulator time over ``wall_s`` seconds of wall time."""
+    n = 0
+    agen = subscribe()
+    try:
+        async with asyncio.timeout(wall_s):
+            async for _ in agen:
+                n += 1
+    except TimeoutError:
+        pass
+    finally:
+        await agen.aclose()
+    return n / (wall_s * SPEEDUP)
+
+
+async def set_rate_health_or_known_gap(tel: TelemetryAsync) -> None:
+    """MAVSDK's set_rate_health asks for SYS_STATUS *and* EKF_STATUS_REPORT (193, an
+    ardupilotmega message); sim-bridge refuses 193 (UNSUPPORTED), so MAVSDK reports
+    UNSUPPORTED although SYS_STATUS is streaming. See test_mavsdk_ardupilot_set_rate_health."""
+    try:
+        await tel.set_rate_health(2.0)
+    except TelemetryError as exc:
+        assert exc.result == TelemetryResult.UNSUPPORTED, exc
+
+
+async def fly_ardupilot(url: str) -> None:
+    m, system = await connect(url)
+    try:
+        assert await system.autopilot_type() == Autopilot.ARDUPILOT
+        tel, action = TelemetryAsync(system), ActionAsync(system)
+        offboard, param = OffboardAsync(system), ParamAsync(system)
+
+        # Stream rates: nothing unasked, then what was asked for, at the asked rate.
+        assert await measured_rate_hz(tel.subscribe_position, 1.0) == 0.0
+        await tel.set_rate_position(10.0)
+        rate = await measured_rate_hz(tel.subscribe_position, 2.0)
+        assert 7.0 < rate < 13.0, f"GLOBAL_POSITION_INT at {rate:.1f} Hz, asked 10 Hz"
+        await set_rate_health_or_known_gap(tel)
+        for set_rate in (tel.set_rate_position_velocity_ned, tel.set_rate_landed_state,
+                         tel.set_rate_home, tel.set_rate_gps_info, tel.set_rate_battery,
+                         tel.set_rate_attitude_euler):
+            await set_rate(5.0)
+        await until(tel.subscribe_health_all_ok, bool, 60, "health_all_ok")
+        pos = await until(tel.subscribe_position, lambda p: not math.isnan(p.latitude_deg), 20,
+                          "position")
+        assert pos.latitude_deg == pytest.approx(APM_HOME[0], abs=1e-4)
+        assert pos.longitude_deg == pytest.approx(APM_HOME[1], abs=1e-4)
+
+        # Parameters through MAVSDK's client (ArduPilot's cast encoding of integers).
+        assert await param.get_param_float("GUID_TIMEOUT") == pytest.approx(3.0)
+        await param.set_param_int("DISARM_DELAY", 3)
+        assert await param.get_param_int("DISARM_DELAY") == 3
+
+        await action.set_takeoff_altitude(3.0)          # MAVSDK-local for ArduPilot
+        assert await action.get_takeoff_altitude() == pytest.approx(3.0)
+        await until(tel.subscribe_health, lambda h: h.is_armable, 60, "is_armable")
+        await action.arm()
+        await until(tel.subscribe_armed, bool, 10, "armed")
+        await action.takeoff()                          # GUIDED + NAV_TAKEOFF(param7 = 3 m)
+        await until(tel.subscribe_flight_mode, lambda f: f == FlightMode.OFFBOARD, 10,
+                    "GUIDED (MAVSDK: OFFBOARD)")
+        await until(tel.subscribe_position, lambda p: p.relative_altitude_m > 2.75, 60,
+                    "climb to 3 m")
+        await until(tel.subscribe_landed_state, lambda s: s == LandedState.IN_AIR, 30,
+                    "takeoff complete (IN_AIR)")
+
+        # Offboard = GUIDED setpoints (ArduPilot: no takeoff from setpoints, so after the climb).
+        await offboard.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
+        await offboard.start()
+        p0 = await local_ned(tel)
+        await offboard.set_acceleration_ned(AccelerationNed(0.0, 1.0, 0.0))   # 1 m/s^2 east
+        await sim_sleep(2.0)
+        p1 = await local_ned(tel)
+        dve = p1.velocity.east_m_s - p0.velocity.east_m_s
+        dvn = p1.velocity.north_m_s - p0.velocity.north_m_s
+        assert dve > 1.2 and abs(dvn) < 0.5 * dve, (_show(p0), _show(p1))
+        assert await offboard.is_active()
+        assert await tel.flight_mode() == FlightMode.OFFBOARD
+
+        await offboard.stop()                           # -> LOITER (MAVSDK: HOLD)
+        await until(tel.subscribe_flight_mode, lambda f: f == FlightMode.HOLD, 10, "LOITER")
+        await until(tel.subscribe_velocity_ned,
+                    lambda v: math.hypot(v.north_m_s, v.east_m_s) < 0.2, 30, "loiter stops")
+
+        await action.land()
+        await until(tel.subscribe_flight_mode, lambda f: f == FlightMode.LAND, 10, "LAND")
+        await until(tel.subscribe_landed_state, lambda s: s == LandedState.ON_GROUND, 60,
+                    "on ground")
+        await until(tel.subscribe_armed, lambda a: not a, 30, "disarmed after landing")
+    finally:
+        m.destroy()
+
+
+@pytest.mark.timeout(240)
+def test_mavsdk_ardupilot_flight(tmp_path: Path) -> None:
+    truth = tmp_path / "truth.csv"
+    with running_sim_bridge("--truth", str(truth), vehicles=1, autopilot="ardupilot",
+                            speedup=SPEEDUP) as sb:
+        try:
+            asyncio.run(fly_ardupilot(f"tcpout://127.0.0.1:{sb.tcp_port(0)}"))
+        except BaseException:
+            print("\n".join(sb.lines[-40:] + sb.stderr_lines[-40:]))
+            raise
+    assert sb.returncode == 0, sb.stderr_lines[-20:]
+    assert sb.stats[1]["sp_applied"] > 0
+    rows = truth_rows(truth)
+    assert max(-r["d_m"] for r in rows) == pytest.approx(3.0, abs=0.3)
+    assert max(r["ve_mps"] for r in rows) > 1.5          # the GUIDED acceleration happened
+    assert abs(rows[-1]["d_m"]) < 0.05 and rows[-1]["armed"] == 0
+
+
+async def rate_health(url: str) -> None:
+    m, system = await connect(url)
+    try:
+        await TelemetryAsync(system).set_rate_health(2.0)
+    finally:
+        m.destroy()
+
+
+@pytest.mark.xfail(strict=True, reason="MAVSDK's set_rate_health also requests "
+                   "EKF_STATUS_REPORT (193, ardupilotmega dialect) which sim-bridge answers "
+                   "UNSUPPORTED; see docs/notes/emu-protocol.md")
+@pytest.mark.timeout(60)
+def test_mavsdk_ardupilot_set_rate_health() -> None:
+    with running_sim_bridge(vehicles=1, autopilot="ardupilot", speedup=SPEEDUP) as sb:
+        asyncio.run(rate_health(f"tcpout://127.0.0.1:{sb.tcp_port(0)}"))
