@@ -198,7 +198,10 @@ class FlightConfig:
 
             period = self.control.loop_period_s or 1.0 / self.station.rate_hz
             gains = flight_gains(period_s=period, latency_s=self.control.latency_s,
-                                 lag_s=self.control.plant_lag_s)
+                                 lag_s=self.control.plant_lag_s, predict=self.control.predict,
+                                 accel_limit_mps2=self.limits.accel_mps2,
+                                 relative_damping=self.switches.relative_damping,
+                                 base=self.gains)
         if self.control.sal_threshold is not None:
             gains = dataclasses.replace(gains, sal_delta=self.control.sal_threshold)
         return gains

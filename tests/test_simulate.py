@@ -80,7 +80,7 @@ def test_trap_without_loop_closure_stalls(tmp_path: Path) -> None:
     assert r["arrival_time_s"] is None
     assert r["loop_closure_fraction"] == 0.0
     # Stopped on the start-target line, well short of the target (16 m away at the start).
-    assert r["run"]["final_leader_distance_m"] > 5.0
+    assert r["leader_reference"]["final_distance_m"] > 5.0
 
 
 @pytest.mark.slow

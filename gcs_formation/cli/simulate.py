@@ -55,6 +55,9 @@ def register(subparsers: Any) -> None:
                    help="longest simulated time in seconds (default 300)")
     p.add_argument("--no-early-stop", action="store_true",
                    help="run the whole duration even once the formation has settled")
+    p.add_argument("--settle-hold", type=_non_negative, default=20.0, metavar="S",
+                   help="stop this long after the leader reference and every vehicle are "
+                        "within 0.1 m of target and slots (default 20)")
     p.add_argument("--report", metavar="JSON", help="write the JSON report here")
     p.add_argument("--plot", metavar="PNG", help="write the PNG plot here")
     loop = p.add_mutually_exclusive_group()
@@ -207,6 +210,7 @@ def run(args: argparse.Namespace) -> int:
             config, variant=args.variant, dt_s=args.dt, duration_s=args.duration, loop=loop,
             accel_limit_mps2=(... if args.accel_limit is None else args.accel_limit),
             loop_closure=not args.no_loop_closure, stop_when_settled=not args.no_early_stop,
+            settle_hold_s=args.settle_hold,
             record_every=args.record_every, seed=args.seed, progress=bar)
     finally:
         if bar is not None:

@@ -32,7 +32,14 @@ from gcs_formation.errors import ConfigError, SafetyError
 from gcs_formation.report.metrics import Trajectory, compute_metrics
 from gcs_formation.simulate.sampled import make_controller
 
-__all__ = ["PX4_POS_GAIN", "PX4_VEL_GAIN", "SampledLoop", "SimResult", "run_simulation"]
+__all__ = [
+    "DEFAULT_SETTLE_HOLD_S",
+    "PX4_POS_GAIN",
+    "PX4_VEL_GAIN",
+    "SampledLoop",
+    "SimResult",
+    "run_simulation",
+]
 
 #: PX4 multicopter position-controller defaults (MPC_XY_P, MPC_XY_VEL_P_ACC), s^-1: the
 #: autopilot model that tracks velocity / position setpoints in the sampled loop.
@@ -41,6 +48,10 @@ PX4_VEL_GAIN = 1.8
 
 #: A state beyond this (m or m/s) is taken as divergence and ends the run.
 DIVERGENCE_BOUND = 1e6
+#: A run that stops when settled goes on for this long after settling (s). The post-avoidance
+#: mean error is a time average to the end of the run, so this choice moves it (docs/simulate.md
+#: gives the figures); 20 s puts the paper scenario's end near 137-144 s.
+DEFAULT_SETTLE_HOLD_S = 20.0
 #: Settling / divergence are checked every this many seconds of simulated time.
 CHECK_EVERY_S = 0.1
 
@@ -117,17 +128,30 @@ class SimResult:
         """|x_d − target| at the end of the run (how far short a stalled leader is)."""
         return float(np.linalg.norm(self.leader_pos_m[-1] - self.target_m))
 
+    @property
+    def leader_min_obstacle_clearance_m(self) -> float | None:
+        """Closest approach of the leader reference to an obstacle's surface (ERRATA §6's
+        "closest approach to an obstacle" is this one), None without obstacles."""
+        if len(self.obstacle_centers_m) == 0:
+            return None
+        d = np.linalg.norm(self.leader_pos_m[:, None, :] - self.obstacle_centers_m[None], axis=2)
+        return float((d - self.obstacle_radii_m).min())
+
     def report(self) -> dict[str, Any]:
-        """The JSON report: metrics, then ``variant``, ``settings`` (echo) and ``run``."""
+        """The JSON report: metrics, then ``variant``, ``settings`` (echo), ``leader_reference``
+        (its final distance to the target and closest approach to an obstacle) and ``run``."""
         out: dict[str, Any] = self.metrics()
         out["variant"] = self.variant
         out["settings"] = dict(self.settings)
+        out["leader_reference"] = {
+            "final_distance_m": self.final_leader_distance_m,
+            "min_obstacle_clearance_m": self.leader_min_obstacle_clearance_m,
+        }
         out["run"] = {
             "steps": self.steps,
             "simulated_s": self.simulated_s,
             "stopped_early": self.stopped_early,
             "diverged": self.diverged,
-            "final_leader_distance_m": self.final_leader_distance_m,
             "wall_s": self.wall_s,
         }
         return out
@@ -201,7 +225,7 @@ def run_simulation(
     law: FormationLaw | None = None,
     controller_factory: Callable[..., Any] | None = None,
     stop_when_settled: bool = True,
-    settle_hold_s: float = 5.0,
+    settle_hold_s: float = DEFAULT_SETTLE_HOLD_S,
     tolerance_m: float = 0.1,
     record_every: int = 1,
     seed: int | None = None,
