@@ -210,6 +210,10 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
             home = offset(base_home, n, ea)
         else:
             home = offset(base_home, 0.0, i * step) if i else base_home
+        # A real EKF origin comes from a GPS fix on the MAVLink grid (1e-7 deg, 1 mm): snap to
+        # it so that GPS_GLOBAL_ORIGIN/HOME_POSITION carry the origin exactly.
+        home = Geodetic(round(home.lat_deg * 1e7) / 1e7, round(home.lon_deg * 1e7) / 1e7,
+                        round(home.alt_m * 1000) / 1000)
         if "port" in e:
             port = int(_num(e["port"], f"{kp}.port", file, lo=0, integer=True))
         else:

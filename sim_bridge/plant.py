@@ -183,7 +183,10 @@ class _RealPhysics:
             self.noise = phys.NoiseModel.px4_sih(seed=seed)
         else:
             self.noise = phys.NoiseModel.ardupilot_sitl(seed=seed)
-        self.env = phys.DEFAULT_ENV
+        # The autopilot flies on its estimate (as real ones do): the loops see truth + the
+        # estimator's slow error, so the *reported* state follows the setpoints and the truth
+        # drifts by that error (the truth file shows it). Requested by station/emu-physics.
+        self.env = phys.Environment(estimator_error=self.noise.estimator_error)
         self.state = phys.initial_state((0.0, 0.0, 0.0), model=self.model)
 
     def step(self, cmd: Any, dt: float) -> None:

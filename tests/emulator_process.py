@@ -11,6 +11,9 @@ Reusable by any test (station, conformance, emulator behaviour)::
 
 ``running_sim_bridge(*extra_args, vehicles=1, autopilot="px4", speedup=1.0, ready_after_s=None,
 link=None, ready_timeout_s=60, stop_timeout_s=20)``:
+  * ``vehicles=None`` passes none of ``--vehicles/--autopilot/--link`` (use it with
+    ``"--fleet", FILE``, whose keys then decide; ``count=`` = ports to reserve, ``link=`` and
+    ``autopilot=`` only choose which base port is reserved and which URL ``url()`` gives);
   * picks free ports (PX4/UDP: ``udp_base`` with ``vehicles`` consecutive free UDP ports; the
     vehicle i sends to ``udp_base + i``; ArduPilot/TCP: ``tcp_base`` with ``tcp_base + 10*i``
     free) and passes ``--udp-base``/``--tcp-base``;
@@ -165,16 +168,20 @@ def _pump(stream: Any, sink: list[str], ready: threading.Event | None) -> None:
 
 
 @contextlib.contextmanager
-def running_sim_bridge(*extra_args: str, vehicles: int = 1, autopilot: str = "px4",
+def running_sim_bridge(*extra_args: str, vehicles: int | None = 1, autopilot: str = "px4",
                        speedup: float = 1.0, ready_after_s: float | None = None,
                        link: str | None = None, ready_timeout_s: float = 60.0,
-                       stop_timeout_s: float = 20.0) -> Iterator[SimBridge]:
+                       stop_timeout_s: float = 20.0, count: int | None = None
+                       ) -> Iterator[SimBridge]:
     """Run ``python -m sim_bridge`` on free ports for the duration of the block."""
     link = link or ("udp" if autopilot == "px4" else "tcp")
-    udp_base = free_udp_base(vehicles) if link == "udp" else 0
-    tcp_base = free_tcp_base(vehicles) if link == "tcp" else 0
-    args = [sys.executable, "-m", "sim_bridge", "--vehicles", str(vehicles), "--autopilot",
-            autopilot, "--link", link, "--speedup", str(speedup)]
+    n = vehicles if vehicles is not None else (count or 1)
+    udp_base = free_udp_base(n) if link == "udp" else 0
+    tcp_base = free_tcp_base(n) if link == "tcp" else 0
+    args = [sys.executable, "-m", "sim_bridge", "--speedup", str(speedup)]
+    if vehicles is not None:
+        # With a fleet file (vehicles=None) its own autopilot/link keys stay in charge.
+        args += ["--vehicles", str(vehicles), "--autopilot", autopilot, "--link", link]
     if link == "udp":
         args += ["--udp-base", str(udp_base)]
     else:
@@ -185,7 +192,7 @@ def running_sim_bridge(*extra_args: str, vehicles: int = 1, autopilot: str = "px
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env)
-    sb = SimBridge(proc=proc, vehicles=vehicles, autopilot=autopilot, link=link,
+    sb = SimBridge(proc=proc, vehicles=n, autopilot=autopilot, link=link,
                    udp_base=udp_base, tcp_base=tcp_base)
     ready = threading.Event()
     threads = [threading.Thread(target=_pump, args=(proc.stdout, sb.lines, ready), daemon=True),
