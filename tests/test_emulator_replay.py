@@ -69,3 +69,31 @@ def test_px4_without_the_recorded_estimator_error(ref: Path) -> None:
     print(f"\npx4 vs LOCAL_POSITION_NED estimate, no EKF error injected:\n"
           f"{fit.rms_table(est, sim)}")
     assert 0.3 < ekf_rms < 0.6
+
+
+def test_fit_cli_evaluates_and_names_a_missing_reference(ref: Path, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture) -> None:
+    # --maxiter 0: no optimisation (no scipy), just the table of the current calibration.
+    assert fit.main(["--reference", str(ref), "--only", "px4", "--maxiter", "0",
+                     "--no-write"]) == 0
+    out = capsys.readouterr().out
+    assert "px4: per-segment velocity rms error" in out and "c_accDown_1" in out
+    assert "FAIL" not in out
+    assert fit.main(["--reference", str(tmp_path), "--no-write"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"sim_bridge.fit: error: {tmp_path / fit.FILES['ardupilot']}: not found"]
+
+
+def test_ardupilot_replay_attitude_matches(ref: Path) -> None:
+    # ATTITUDE is derived from the rotor acceleration and the yaw: per-segment mean roll and
+    # pitch of the replay against the recorded ATTITUDE (body angles of a yawing vehicle).
+    from sim_bridge.physics import attitude
+
+    rec = fit.load_reference("ardupilot", ref)
+    _, states = fit.replay(get_model("ardupilot", "calibrated"), rec)
+    att = np.degrees(np.array([attitude(s)[:2] for s in states]))
+    labels = np.array(rec.segment)
+    worst = {name: float(np.abs(att[labels == name].mean(axis=0)
+                                - np.degrees(rec.att[labels == name, :2]).mean(axis=0)).max())
+             for name in rec.segment_names()}
+    assert max(worst.values()) <= 1.5, worst
