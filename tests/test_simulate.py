@@ -224,12 +224,13 @@ def test_cli_rejects_latency_without_a_sampled_loop(capsys: pytest.CaptureFixtur
 
 def test_station_controller_sampled_every_step_is_the_continuous_loop() -> None:
     """The station's FormationController (the default sampled-loop controller), ticking every
-    dt with no latency, reproduces the continuous loop number for number."""
+    dt with no latency, reproduces the continuous loop number for number (to rounding: the
+    controller passes an ``active`` mask, the continuous loop does not)."""
     config = load_config(TRAP)
     kw: dict[str, Any] = {"dt_s": 0.005, "duration_s": 20.0, "stop_when_settled": False}
     cont = run_simulation(config, loop=None, **kw)
     samp = run_simulation(config, loop=SampledLoop(period_s=0.005, internal_step_s=0.005), **kw)
     assert samp.settings["controller"] == "FormationController"
     assert samp.loop_closure.any()  # the comparison covers loop-closure draws too
-    np.testing.assert_array_equal(samp.positions_m, cont.positions_m)
-    np.testing.assert_array_equal(samp.leader_pos_m, cont.leader_pos_m)
+    np.testing.assert_allclose(samp.positions_m, cont.positions_m, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(samp.leader_pos_m, cont.leader_pos_m, rtol=0, atol=1e-12)
