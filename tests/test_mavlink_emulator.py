@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 sys.path.insert(0, str(Path(__file__).parent))
-from emulator_process import free_udp_base, running_sim_bridge
+from emulator_process import free_tcp_base, running_sim_bridge
 from test_mavlink_peer import aio
 
 from gcs_formation.errors import (
@@ -87,11 +87,12 @@ async def test_arm_refused_during_warmup_then_takeoff_offboard_hold_land(autopil
 
 @contextlib.asynccontextmanager
 async def _fleet_emulator(fleet: Path, n: int):
-    """``sim-bridge --fleet FILE`` on free ports (the shared helper always passes --vehicles,
-    which replaces a fleet's vehicle list). Yields the UDP base port; always stopped."""
-    base = free_udp_base(n)
+    """``sim-bridge --fleet FILE`` (ArduPilot style, TCP) on free ports; the shared helper
+    always passes --vehicles, which replaces a fleet's vehicle list. Yields the TCP base port;
+    the process is always stopped (SIGINT, then kill)."""
+    base = free_tcp_base(n)
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sim_bridge", "--fleet", str(fleet), "--udp-base", str(base),
+        sys.executable, "-m", "sim_bridge", "--fleet", str(fleet), "--tcp-base", str(base),
         "--speedup", str(SPEEDUP), "--ready-after", "1", stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.DEVNULL)
     try:
@@ -111,50 +112,61 @@ async def _fleet_emulator(fleet: Path, n: int):
                 await proc.wait()
 
 
+#: Homes on MAVLink's 1e-7 deg grid, as a real EKF origin is (it comes from a GPS fix in
+#: those units): ~10 m north of the first, and ~7 m south + 25 m east and 1.5 m higher. At
+#: 60 deg N a degree of longitude is half a degree of latitude: a scale error would show.
+HOMES = [(60.1699, 24.9384, 20.0), (60.1699898, 24.9384, 20.0),
+         (60.1698372, 24.938848, 21.5)]
+
+
 @aio
 async def test_different_homes_land_in_the_right_common_frame_positions(tmp_path) -> None:
-    offsets = [(0.0, 0.0), (10.0, 0.0), (-7.0, 25.0)]  # north, east of vehicle 1's home
     fleet = tmp_path / "fleet.yaml"
-    fleet.write_text(yaml.safe_dump({
-        "autopilot": "px4",
-        "home": [60.1699, 24.9384, 20.0],  # high latitude: east/north scales differ a lot
-        "vehicles": [{"offset_m": list(o)} for o in offsets]}))
-    async with _fleet_emulator(fleet, 3) as base:
+    fleet.write_text(yaml.safe_dump({"autopilot": "ardupilot",
+                                     "vehicles": [{"home": list(h)} for h in HOMES]}))
+    async with _fleet_emulator(fleet, len(HOMES)) as base:
         async with contextlib.AsyncExitStack() as stack:
             vs = []
-            for i in range(3):
-                link = await stack.enter_async_context(Link(f"udpin://127.0.0.1:{base + i}"))
+            for i in range(len(HOMES)):
+                link = await stack.enter_async_context(Link(f"tcp://127.0.0.1:{base + 10 * i}"))
                 vs.append(await stack.enter_async_context(Vehicle(link, i + 1)))
             await asyncio.gather(*(v.connect(20) for v in vs))
             await asyncio.gather(*(v.wait_origin(20) for v in vs))
-            frame = CommonFrame(vs[0].telemetry.origin)
-            # The origins sit where the fleet put them, up to MAVLink's 1e-7 deg quantisation
-            # of GPS_GLOBAL_ORIGIN (±0.56 cm north per origin, so ±1.12 cm between two).
-            for v, (n, e) in zip(vs, offsets, strict=True):
+            frame = CommonFrame(HOMES[0])
+            # Each vehicle's EKF origin lands where its home is in the common frame.
+            for v, home in zip(vs, HOMES, strict=True):
                 off = frame.place(v.telemetry.origin).offset_m
-                assert np.allclose(off, [e, n, 0.0], atol=0.0112), (v.name, off)
-            # Each LOCAL_POSITION_NED placed through its own origin equals the absolute
-            # GLOBAL_POSITION_INT of the same estimate (same time_boot_ms): <= 0.01 m.
+                assert np.allclose(off, frame.geodetic_to_enu(home), atol=1e-6), (v.name, off)
+            assert np.allclose(frame.place(vs[1].telemetry.origin).offset_m, [0, 10.0, 0],
+                               atol=0.01)
+            # Each LOCAL_POSITION_NED placed through its own origin agrees with the absolute
+            # GLOBAL_POSITION_INT taken within one 10 ms physics tick of it. A single pair
+            # differs by the emulator's white estimate noise (~2 mm) and the 1e-7 deg rounding
+            # of GLOBAL_POSITION_INT; the mean over 50 pairs must be within 0.01 m.
             for v in vs:
-                checked = 0
-                async with asyncio.timeout(20):
+                local: dict[int, np.ndarray] = {}
+                diffs: list[np.ndarray] = []
+                async with asyncio.timeout(30):
                     async for t in v.stream():
                         lp, gp = t.local_position, t.global_position
-                        if lp is None or gp is None or lp.time_boot_ms != gp.time_boot_ms:
+                        if lp is None or gp is None:
                             continue
-                        common = frame.to_common(lp.pos_ned_m, t.origin)
-                        absolute = frame.geodetic_to_enu((gp.lat_deg, gp.lon_deg, gp.alt_amsl_m))
-                        assert np.linalg.norm(common - absolute) <= 0.01, (v.name, common,
-                                                                           absolute)
-                        checked += 1
-                        if checked >= 5:
+                        local[lp.time_boot_ms] = frame.to_common(lp.pos_ned_m, t.origin)
+                        for dt in (0, -10, 10):
+                            if gp.time_boot_ms + dt in local:
+                                absolute = frame.geodetic_to_enu(
+                                    (gp.lat_deg, gp.lon_deg, gp.alt_amsl_m))
+                                diffs.append(local.pop(gp.time_boot_ms + dt) - absolute)
+                                break
+                        if len(diffs) >= 50:
                             break
-            # Without the per-vehicle origin the third vehicle would be ~26 m off.
-            naive = frame.to_common(vs[2].telemetry.local_position.pos_ned_m,
-                                    vs[0].telemetry.origin)
-            right = frame.to_common(vs[2].telemetry.local_position.pos_ned_m,
-                                    vs[2].telemetry.origin)
-            assert np.linalg.norm(right - naive) > 25.0
+                d = np.array(diffs)
+                assert np.abs(d).max() < 0.05, (v.name, np.abs(d).max())
+                assert np.linalg.norm(d.mean(axis=0)) <= 0.01, (v.name, d.mean(axis=0))
+            # Mixing local frames without the origins would put the third vehicle ~26 m off.
+            lp = vs[2].telemetry.local_position.pos_ned_m
+            assert np.linalg.norm(frame.to_common(lp, vs[2].telemetry.origin)
+                                  - frame.to_common(lp, vs[0].telemetry.origin)) > 25.0
 
 
 @aio
