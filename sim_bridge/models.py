@@ -71,7 +71,7 @@ class ResponseModel:
     vel_p_z: float = 3.0
     vel_i_z: float = 0.0
     vel_d_z: float = 0.0
-    integ_limit_mps2: float = 3.0
+    integ_limit_mps2: float = 6.0     # anti-windup (PX4 limits it at the tilt limit)
     # ArduPilot kinematic shaper.
     jerk_xy_mps3: float = 5.0
     jerk_z_mps3: float = 5.0

@@ -330,3 +330,37 @@ def test_step_is_pure_and_models_round_trip() -> None:
         model = get_model(personality, kind)
         again = ResponseModel.from_dict(json.loads(json.dumps(model.to_dict())))
         assert again == model
+
+
+@pytest.mark.parametrize(("personality", "kind"), ALL_MODELS)
+def test_pos_vel_accel_tracks_a_moving_reference(personality: str, kind: str) -> None:
+    # A reference circling at 2 m/s (radius 5 m): after 10 s the vehicle is on it.
+    m = get_model(personality, kind)
+    s = airborne(m, pos=(5.0, 0.0, -20.0))
+    r, w = 5.0, 0.4
+    worst = 0.0
+    for i in range(1, round(30 / DT) + 1):
+        t = s.time_s
+        ref = (r * math.cos(w * t), r * math.sin(w * t), -20.0)
+        vel = (-r * w * math.sin(w * t), r * w * math.cos(w * t), 0.0)
+        acc = (-r * w * w * math.cos(w * t), -r * w * w * math.sin(w * t), 0.0)
+        s = step(s, Command("pos_vel_accel", pos_ned_m=ref, vel_ned_mps=vel,
+                            acc_ned_mps2=acc), DT, m)
+        if i * DT > 10.0:
+            worst = max(worst, math.dist(s.pos, (r * math.cos(w * s.time_s),
+                                                 r * math.sin(w * s.time_s), -20.0)))
+    # PX4 SIH: the feed-forward covers the path's acceleration but not the 1 /s drag (2 m/s²
+    # at 2 m/s), so the slow PI leaves about a metre (the recorded ramp g ended 0.5 m/s short).
+    assert worst < (1.3 if (personality, kind) == ("px4", "calibrated") else 0.3)
+
+
+@pytest.mark.parametrize("personality", ["px4", "ardupilot"])
+def test_position_hold_rejects_steady_wind(personality: str) -> None:
+    m = get_model(personality, "calibrated")
+    env = Environment(wind_ned_mps=(0.0, 4.0, 0.0))
+    s = airborne(m)
+    hold = Command("pos", pos_ned_m=s.pos)
+    s = run(s, hold, 60.0, m, env)
+    assert math.dist(s.pos, (0.0, 0.0, -50.0)) < 0.05
+    assert s.thrust[1] == pytest.approx(-4.0 * m.drag_per_s, rel=0.05)  # leaning into it
+    assert attitude(s)[0] < 0  # yaw 0: rolled left (west) against an eastward wind
