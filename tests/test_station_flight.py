@@ -1,0 +1,154 @@
+"""The station end to end against real ``sim-bridge`` processes (a separate process each).
+
+A reduced scenario (tests/data/station-three.yaml: three vehicles, one leg, ~25 simulated
+seconds of formation flight). The emulator runs the ``ideal`` response model so that these
+tests check the station's wiring (frames, ages, mission steps, safety) and not the
+calibrated models' tuning (that is the demo's and loop-design's business).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from gcs_formation.station.emulator import EmulatorProcess, fleet_for, free_tcp_base, station_urls
+
+DATA = Path(__file__).parent / "data" / "station-three.yaml"
+HOME = (47.397742, 8.545594, 488.0)
+
+
+def scenario(tmp: Path, *, autopilot: str = "ardupilot", stale_after_s: float = 1.0,
+             speedup: float = 2.0, faults: dict[int, dict[str, Any]] | None = None,
+             n: int = 3) -> tuple[Path, dict[str, Any], list[str]]:
+    """Write the flight YAML (free ports) and the emulator fleet for it."""
+    raw = yaml.safe_load(DATA.read_text())
+    raw["vehicles"] = raw["vehicles"][:n]
+    base = free_tcp_base(n)
+    urls = station_urls(n, autopilot=autopilot, tcp_base=base)
+    for v, url in zip(raw["vehicles"], urls, strict=True):
+        v["url"] = url
+        v["autopilot"] = autopilot
+    raw["station"]["stale_after_s"] = stale_after_s
+    path = tmp / "flight.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    starts = [v["start_m"] for v in raw["vehicles"]]
+    fleet = fleet_for([v["name"] for v in raw["vehicles"]], starts, autopilot=autopilot,
+                      home=HOME, tcp_base=base, speedup=speedup, model="ideal",
+                      extra={"ready_after_s": 1.0},
+                      vehicle_extra={i: {"faults": f} for i, f in (faults or {}).items()})
+    return path, fleet, urls
+
+
+def gcs(*args: str, **kw: Any) -> subprocess.Popen[str]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "gcs_formation", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            **kw)
+
+
+def finish(p: subprocess.Popen[str], timeout: float) -> tuple[int, str, str]:
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, err = p.communicate()
+        pytest.fail(f"gcs-formation did not finish in {timeout} s:\n{err[-3000:]}")
+    return p.returncode, out, err
+
+
+@pytest.mark.slow
+def test_short_formation_flight_end_to_end(tmp_path: Path) -> None:
+    path, fleet, _ = scenario(tmp_path)
+    report = tmp_path / "report.json"
+    with EmulatorProcess(fleet, workdir=tmp_path):
+        rc, out, err = finish(gcs("fly", str(path), "--speedup", "2", "--start-alt", "2",
+                                  "--no-table", "--report", str(report), "--hold", "2"), 240)
+    assert rc == 0, err[-3000:]
+    rep = json.loads(report.read_text())
+    assert rep["run"]["completed"], rep["run"]["events"]
+    assert rep["collisions"] == 0
+    assert rep["arrival_time_s"] is not None
+    assert rep["min_separation_m"] > 1.0  # slots are 1.5 m apart
+    assert rep["post_avoidance_error_mean_m"] < 0.1
+    assert rep["peak_speed_mps"] < 3.0 + 1e-6  # limits.speed_mps
+    assert all(v["landed"] == "on_ground" and not v["armed"] for v in rep["run"]["vehicles"])
+    link = rep["link"]
+    assert link["ticks"] > 100 and link["setpoints_sent"] > 300
+    for key in ("telemetry_age_p99_s", "jitter_p99_s", "overruns", "packets_lost"):
+        assert key in link
+    assert "arrival_time_s" in out  # the metrics table
+
+
+@pytest.mark.slow
+def test_link_cut_takes_the_vehicle_out_and_the_others_hold(tmp_path: Path) -> None:
+    # Real time (speedup 1) so that 0.4 s is 0.4 s; the cut is mid-formation (sim time).
+    path, fleet, _ = scenario(tmp_path, stale_after_s=0.4, speedup=1.0,
+                              faults={1: {"cut_at_s": 16.0}})
+    report = tmp_path / "report.json"
+    with EmulatorProcess(fleet, workdir=tmp_path):
+        rc, _, err = finish(gcs("fly", str(path), "--start-alt", "2", "--no-table",
+                                "--report", str(report), "--duration", "40"), 240)
+    assert rc == 0, err[-3000:]
+    rep = json.loads(report.read_text())
+    events = rep["link"]["stale_events"]
+    assert [e["vehicle"] for e in events] == ["b"], rep["run"]["events"]
+    # Out of the formation 0.4 s + at most a tick after its last telemetry: within 0.5 s.
+    age = float(events[0]["detail"].split()[1])
+    assert 0.4 < age <= 0.5, events
+    assert rep["run"]["lost"] == ["b"]
+    text = "\n".join(rep["run"]["events"])
+    assert "formation started" in text.split("b: out of the formation")[0], text
+    assert "formation holding: b out of the formation" in text
+    # The others stayed in the formation, safely apart, and landed.
+    others = [v for v in rep["run"]["vehicles"] if v["vehicle"] != "b"]
+    assert all(v["landed"] == "on_ground" and not v["armed"] for v in others)
+    assert rep["collisions"] == 0 and rep["min_separation_m"] > 1.0
+
+
+@pytest.mark.slow
+def test_ctrl_c_in_flight_leaves_every_vehicle_holding_or_landing(tmp_path: Path) -> None:
+    from pymavlink import mavutil
+
+    path, fleet, urls = scenario(tmp_path)
+    with EmulatorProcess(fleet, workdir=tmp_path):
+        p = gcs("fly", str(path), "--speedup", "2", "--start-alt", "2", "--no-table")
+        lines: list[str] = []
+        try:
+            assert p.stderr is not None
+            deadline = time.monotonic() + 180
+            for line in p.stderr:
+                lines.append(line)
+                if "formation started" in line:
+                    break
+                assert time.monotonic() < deadline, "".join(lines)
+            time.sleep(1.0)  # in formation flight
+            p.send_signal(signal.SIGINT)
+            out, rest = p.communicate(timeout=180)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        err = "".join(lines) + rest
+        assert p.returncode == 130, err[-3000:]
+        assert "interrupted: every vehicle holds, then lands" in err
+        # An independent observer on each vehicle's own port: LAND mode, or down and disarmed.
+        for sysid, url in enumerate(urls, start=1):
+            conn = mavutil.mavlink_connection(url.replace("tcp://", "tcp:"), source_system=250)
+            try:
+                hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=15)
+                while hb is not None and hb.get_srcSystem() != sysid:
+                    hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=15)
+                assert hb is not None, f"no heartbeat from sysid {sysid}"
+                armed = bool(hb.base_mode & 128)
+                assert hb.custom_mode == 9 or not armed, (sysid, hb.custom_mode, armed)
+            finally:
+                conn.close()

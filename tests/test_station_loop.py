@@ -1,0 +1,151 @@
+"""The formation loop's tick with in-process double-integrator vehicles (no MAVLink).
+
+Real controller, real clock and scheduler; each member is a tiny plant that applies the
+acceleration setpoints it receives and reports its state with the monotonic time, like the
+MAVLink layer's snapshots. One stops reporting: it must leave the formation within
+stale_after_s (+ one tick) of its last report and the others must hold.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_formation.config import load_config
+from gcs_formation.errors import SafetyError
+from gcs_formation.station.clock import StationClock
+from gcs_formation.station.core import flight_config, loop_settings, shifted_law
+from gcs_formation.station.flightlog import FlightLog
+from gcs_formation.station.loop import FormationLoop, MemberState
+
+DATA = Path(__file__).parent / "data" / "station-three.yaml"
+
+
+class Plant:
+    """A double integrator that integrates itself between reports (ENU, common frame)."""
+
+    setpoint_form = "accel"
+
+    def __init__(self, name: str, clock: StationClock, pos: np.ndarray):
+        self.name = name
+        self.clock = clock
+        self.pos = np.array(pos, dtype=float)
+        self.vel = np.zeros(3)
+        self.acc = np.zeros(3)
+        self.t = clock.now_s()
+        self.silent_after: float | None = None
+        self.last_report_mono = time.monotonic()
+        self.sent = 0
+
+    def _advance(self) -> None:
+        now = self.clock.now_s()
+        dt = now - self.t
+        self.vel += self.acc * dt
+        self.pos += self.vel * dt
+        self.t = now
+
+    def latest_state(self) -> MemberState | None:
+        self._advance()
+        if self.silent_after is None or self.t < self.silent_after:
+            self.last_report_mono = time.monotonic()
+            self.snapshot = MemberState(self.pos.copy(), self.vel.copy(), self.last_report_mono)
+        return self.snapshot
+
+    def send_setpoint_enu(self, *, pos_m, vel_mps, accel_mps2) -> None:
+        assert np.isfinite(accel_mps2).all()
+        self._advance()
+        self.acc = np.asarray(accel_mps2, dtype=float)
+        self.sent += 1
+
+
+def _loop(cfg, clock, plants, **kw):
+    from gcs_formation.control.controller import FormationController
+
+    law = shifted_law(cfg, np.zeros(3))
+    ctl = FormationController(law, leader_start_m=cfg.leader_start_m,
+                              settings=loop_settings(cfg, "accel"), seed=0)
+    loop = FormationLoop(plants, ctl, clock=clock, period_s=0.02,
+                         stale_after_s=cfg.station.stale_after_s, **kw)
+    loop.streaming[:] = True
+    return loop
+
+
+def test_silent_vehicle_leaves_the_formation_and_the_others_hold() -> None:
+    cfg = flight_config(load_config(DATA))
+    clock = StationClock(speedup=2.0)
+    plants = [Plant(n, clock, s) for n, s in zip(cfg.names, cfg.starts_m, strict=True)]
+    stale: list[tuple[int, float]] = []
+    log = FlightLog(cfg.names)
+    loop = _loop(cfg, clock, plants, recorder=log,
+                 on_stale=lambda i: stale.append((i, clock.now_s())))
+    plants[1].silent_after = clock.now_s() + 2.0
+
+    async def main() -> None:
+        log.start(clock.now_s())
+        task = asyncio.create_task(loop.run())
+        while not stale and clock.now_s() < 10.0:
+            await asyncio.sleep(0.01)
+        await clock.sleep(1.0)  # the others keep flying (holding) for a while
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+    asyncio.run(main())
+    assert [i for i, _ in stale] == [1]
+    i, t_out = stale[0]
+    last = clock.from_monotonic(plants[1].last_report_mono)
+    # Out once older than stale_after_s, at the first tick after that (+ scheduling slack).
+    assert cfg.station.stale_after_s < t_out - last <= cfg.station.stale_after_s + 0.1
+    assert list(loop.active) == [True, False, True]
+    assert loop.held and loop.controller.held
+    # The silent vehicle receives nothing any more; the others keep their stream.
+    sent_b = plants[1].sent
+    assert plants[0].sent > 0 and plants[2].sent > 0
+    traj = log.trajectory()
+    assert np.isfinite(traj.accels_mps2).all()
+    assert np.abs(traj.accels_mps2).max() <= cfg.limits.accel_mps2 + 1e-9
+    assert sent_b == plants[1].sent
+    stats = loop.stats()
+    assert stats["stale_events"][0]["vehicle"] == cfg.names[1]
+    assert stats["ticks"] > 50
+
+
+def test_non_finite_setpoint_is_never_sent() -> None:
+    cfg = flight_config(load_config(DATA))
+    clock = StationClock()
+    plants = [Plant(n, clock, s) for n, s in zip(cfg.names, cfg.starts_m, strict=True)]
+
+    def poison(i, p, v, a):
+        if i == 2:
+            raise SafetyError("c: non-finite setpoint refused")
+        return p, v, a
+
+    loop = _loop(cfg, clock, plants, safety_fn=poison)
+    for _ in range(5):
+        loop.tick(clock.now_s())
+    assert plants[2].sent == 0 and plants[0].sent == 5
+    assert loop.held
+    assert any(e.kind == "refused" for e in loop.events)
+
+
+def test_never_heard_vehicle_is_out_at_the_first_tick() -> None:
+    cfg = flight_config(load_config(DATA))
+    clock = StationClock()
+    plants = [Plant(n, clock, s) for n, s in zip(cfg.names, cfg.starts_m, strict=True)]
+    plants[0].latest_state = lambda: None  # type: ignore[method-assign]
+    loop = _loop(cfg, clock, plants)
+    loop.tick(clock.now_s())
+    assert list(loop.active) == [False, True, True]
+    assert "no telemetry yet" in loop.events[0].detail
+
+
+@pytest.mark.parametrize("alt", [0.0, 7.5])
+def test_start_altitude_shift_keeps_the_geometry(alt: float) -> None:
+    cfg = load_config(DATA)
+    law = shifted_law(cfg, np.array([0.0, 0.0, alt]))
+    assert np.allclose(law.target_m, cfg.leader_target_m + [0, 0, alt])
+    assert np.allclose(law.obstacles.centers_m, cfg.obstacles.centers_m + [0, 0, alt])
+    assert np.allclose(law.offsets_m, cfg.offsets_m)
