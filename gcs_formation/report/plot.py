@@ -53,8 +53,9 @@ def plot_flight(traj: Trajectory, path: str | Path, *, offsets_m: np.ndarray,
     names = names or tuple(f"vehicle {i}" for i in range(n))
     colors = plt.get_cmap("tab10")(np.arange(n) % 10)
 
-    fig = plt.figure(figsize=(15, 5.5))
-    ax3 = fig.add_subplot(1, 3, 1, projection="3d")
+    fig = plt.figure(figsize=(17, 5.8))
+    grid = fig.add_gridspec(1, 3, width_ratios=(1.25, 1.0, 1.0), wspace=0.28)
+    ax3 = fig.add_subplot(grid[0, 0], projection="3d")
     for i in range(n):
         ax3.plot(x[:, i, 0], x[:, i, 1], x[:, i, 2], color=colors[i], lw=1.0, label=names[i])
     ax3.plot(sub.leader_pos_m[:, 0], sub.leader_pos_m[:, 1], sub.leader_pos_m[:, 2], "k--",
@@ -74,10 +75,11 @@ def plot_flight(traj: Trajectory, path: str | Path, *, offsets_m: np.ndarray,
     ax3.set_ylabel("y north (m)")
     ax3.set_zlabel("z up (m)", labelpad=8)
     ax3.tick_params(axis="z", pad=4)
+    ax3.set_aspect("equal")  # obstacles look like spheres, distances read true
     ax3.set_title("trajectories (grey: obstacle influence)")
     ax3.legend(fontsize=7, loc="upper left")
 
-    ax = fig.add_subplot(1, 3, 2)
+    ax = fig.add_subplot(grid[0, 1])
     floor = 1e-7
     for i in range(n):
         ax.semilogy(t, np.maximum(s.formation_error_m[:, i], floor), color=colors[i], lw=0.8,
@@ -88,7 +90,7 @@ def plot_flight(traj: Trajectory, path: str | Path, *, offsets_m: np.ndarray,
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
 
-    ax = fig.add_subplot(1, 3, 3)
+    ax = fig.add_subplot(grid[0, 2])
     if s.clearance_m is not None:
         ax.plot(t, s.clearance_m.min(axis=1), color="tab:red", lw=1.0,
                 label="min obstacle clearance")
@@ -101,14 +103,14 @@ def plot_flight(traj: Trajectory, path: str | Path, *, offsets_m: np.ndarray,
                    label="collision distance")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("distance (m)")
-    ax.set_yscale("symlog", linthresh=0.1)
+    ax.set_ylim(bottom=0.0)
     ax.set_title("clearance and separation")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
 
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.1, top=0.88)
     out = Path(path)
     fig.savefig(out, dpi=110)
     plt.close(fig)
