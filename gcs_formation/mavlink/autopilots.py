@@ -152,7 +152,12 @@ class PX4(Autopilot):
         "RTL": "AUTO.RTL", "TAKEOFF": "AUTO.TAKEOFF", "MISSION": "AUTO.MISSION",
         "POSITION": "POSCTL", "ALTITUDE": "ALTCTL",
     }
-    intervals = ((mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, None),)
+    # PX4's onboard link streams ATTITUDE at 100 Hz and GLOBAL_POSITION_INT at 50 Hz by
+    # default (mavlink_main.cpp): the station needs only the local position at the loop rate,
+    # so those two are lowered to keep 100 vehicles within one core.
+    intervals = ((mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, None),
+                 (mav.MAVLINK_MSG_ID_ATTITUDE, 10.0),
+                 (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0))
     _names: ClassVar[dict[tuple[int, int], str]] = {v: k for k, v in modes.items()}
 
     def mode_name(self, base_mode: int, custom_mode: int) -> str:
