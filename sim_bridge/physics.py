@@ -213,6 +213,13 @@ class _Sines:
         x, y, z = (self.amps * np.sin(self.omegas * t + self.phases)).sum(axis=1).tolist()
         return (x, y, z)
 
+    def at_and_rate(self, t: float) -> tuple[Vec3, Vec3]:
+        """Value and its exact time derivative at ``t``."""
+        arg = self.omegas * t + self.phases
+        x, y, z = (self.amps * np.sin(arg)).sum(axis=1).tolist()
+        dx, dy, dz = (self.amps * self.omegas * np.cos(arg)).sum(axis=1).tolist()
+        return (x, y, z), (dx, dy, dz)
+
 
 @dataclass(frozen=True)
 class Environment:
@@ -273,10 +280,12 @@ class NoiseModel:
     """Sensor/estimator error added by :func:`estimate` (what the autopilot reports).
 
     White parts (``pos_std_m``, ``vel_std_mps``) are drawn from the caller's generator; the
-    slow parts (``pos_walk_std_m``, ``vel_walk_std_mps``, period ``walk_period_s``) are seeded
-    smooth functions of time, like an EKF's wandering error. The PX4 SIH reference shows an
-    EKF velocity error of 0.24/0.31/0.23 m/s rms (N/E/D) and position within ±0.6 m:
-    :meth:`px4_sih` reproduces that order.
+    slow parts are seeded smooth functions of time, like an EKF's wandering error: a position
+    walk of rms ``pos_walk_std_m`` (periods around ``walk_period_s``) whose exact time
+    derivative is added to the velocity, so that the reported velocity integrates to the
+    reported position, plus an independent velocity walk ``vel_walk_std_mps``. The PX4 SIH
+    reference shows an EKF velocity error of 0.24/0.31/0.23 m/s rms (N/E/D) and position
+    within ±0.6 m: :meth:`px4_sih` reproduces that order.
     """
 
     pos_std_m: float = 0.0
@@ -293,8 +302,13 @@ class NoiseModel:
         """The slow (walk) part of the error at ``t_s`` as ``Environment.estimator_error``
         wants it: ``(pos_err, vel_err, (0, 0, 0))``. Pass ``Environment(estimator_error=
         noise.estimator_error)`` so the true vehicle drifts the way the reported one does not."""
-        pe = self._pos_walk.at(t_s) if self._pos_walk is not None else ZERO
-        ve = self._vel_walk.at(t_s) if self._vel_walk is not None else ZERO
+        if self._pos_walk is not None:
+            pe, ve = self._pos_walk.at_and_rate(t_s)
+        else:
+            pe, ve = ZERO, ZERO
+        if self._vel_walk is not None:
+            w = self._vel_walk.at(t_s)
+            ve = (ve[0] + w[0], ve[1] + w[1], ve[2] + w[2])
         return pe, ve, ZERO
 
     def __post_init__(self) -> None:
@@ -323,9 +337,10 @@ class NoiseModel:
 
     @classmethod
     def px4_sih(cls, seed: int = 0) -> NoiseModel:
-        """About the EKF-vs-truth error of the PX4 SIH reference (≈0.25 m/s, ≈0.4 m rms)."""
-        return cls(pos_std_m=0.01, vel_std_mps=0.03, pos_walk_std_m=0.35,
-                   vel_walk_std_mps=0.24, seed=seed)
+        """About the EKF-vs-truth error of the PX4 SIH reference: velocity ≈0.25 m/s rms,
+        position ≈0.22 m rms, peaks ≈0.7 m (recorded: within ±0.6 m horizontally)."""
+        return cls(pos_std_m=0.01, vel_std_mps=0.03, pos_walk_std_m=0.22,
+                   walk_period_s=10.0, vel_walk_std_mps=0.05, seed=seed)
 
     @classmethod
     def ardupilot_sitl(cls, seed: int = 0) -> NoiseModel:
@@ -343,10 +358,9 @@ def estimate(state: VehicleState, noise: NoiseModel,
     out = np.array((state.pos, state.vel))
     if noise.pos_std_m > 0 or noise.vel_std_mps > 0:
         out += rng.standard_normal((2, 3)) * noise._white
-    if noise._pos_walk is not None:
-        out[0] += noise._pos_walk.at(state.time_s)
-    if noise._vel_walk is not None:
-        out[1] += noise._vel_walk.at(state.time_s)
+    if noise._pos_walk is not None or noise._vel_walk is not None:
+        pe, ve, _ = noise.estimator_error(state.time_s)
+        out += (pe, ve)
     return out[0], out[1]
 
 
