@@ -234,3 +234,24 @@ def test_station_controller_sampled_every_step_is_the_continuous_loop() -> None:
     assert samp.loop_closure.any()  # the comparison covers loop-closure draws too
     np.testing.assert_allclose(samp.positions_m, cont.positions_m, rtol=0, atol=1e-12)
     np.testing.assert_allclose(samp.leader_pos_m, cont.leader_pos_m, rtol=0, atol=1e-12)
+
+
+def test_flight_gain_profile_is_stable_at_50hz_where_the_papers_gains_are_not() -> None:
+    """The file's ``gain_profile: flight`` reaches the loop-design flight gains through
+    ``FlightConfig.effective_gains`` and the same 20 ms loop (20 ms latency, 50 ms lag, 5 m/s²
+    cap) is then smooth."""
+    from gcs_formation.control.tuning import flight_gains
+
+    doc_config = load_config(PAPER)
+    config = dataclasses.replace(doc_config, control=dataclasses.replace(
+        doc_config.control, gain_profile="flight", loop_period_s=0.02, latency_s=0.02,
+        plant_lag_s=0.05))
+    g = config.effective_gains()
+    assert g == flight_gains(period_s=0.02, latency_s=0.02, lag_s=0.05, predict=True,
+                             accel_limit_mps2=None, relative_damping=True, base=config.gains)
+    res = run_simulation(config, dt_s=0.001, duration_s=10.0, accel_limit_mps2=5.0,
+                         stop_when_settled=False)
+    assert res.settings["loop"] == "sampled" and res.settings["plant_lag_s"] == 0.05
+    m = (res.times_s >= 1.0)
+    assert not res.diverged
+    assert float(np.median(np.linalg.norm(res.accels_mps2[m], axis=2))) < 2.0
