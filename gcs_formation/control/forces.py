@@ -267,7 +267,7 @@ _HALF_OFFSETS = np.vstack([np.zeros((1, 3), np.int64),
 
 
 def _pairs_grid(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """Unordered pairs (each once) closer than d_safe, found through a cell grid of side d_safe.
+    """Unordered pairs (each once) closer than d_safe, found through a grid of cells >= d_safe.
 
     A vehicle can only be within d_safe of vehicles in its own or the 26 neighbouring cells, so
     the cost is O(n·k) for k vehicles per neighbourhood instead of O(n²). Returns None if the
@@ -275,7 +275,16 @@ def _pairs_grid(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray] |
     goes dense.
     """
     n = x.shape[0]
-    cells = np.floor(x * (1.0 / d_safe))
+    # Cells may be larger than d_safe (still correct: a pair within d_safe is at most one cell
+    # apart); grow them until the bounding box fits the direct table.
+    extent = x.max(axis=0) - x.min(axis=0)
+    budget = max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_VEHICLE * n)
+    cell = d_safe
+    for _ in range(64):
+        if float(np.prod(extent / cell + 3.0)) <= budget:
+            break
+        cell *= 1.5
+    cells = np.floor(x * (1.0 / cell))
     lo = cells.min(axis=0) - 1.0
     span = cells.max(axis=0) - lo + 2.0
     n_cells = float(np.prod(span))
@@ -286,7 +295,7 @@ def _pairs_grid(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray] |
     imult = mult.astype(np.int64)
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
-    if n_cells <= max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_VEHICLE * n):
+    if n_cells <= budget:
         per_cell = np.bincount(keys, minlength=int(n_cells))
         cmax = int(per_cell.max())
         if cmax <= _TABLE_MAX_PER_CELL:
