@@ -1,0 +1,1 @@
+"""Fitted response-model parameters (JSON, written by ``python -m sim_bridge.fit``)."""
