@@ -213,13 +213,6 @@ class _Sines:
         x, y, z = (self.amps * np.sin(self.omegas * t + self.phases)).sum(axis=1).tolist()
         return (x, y, z)
 
-    def at_and_rate(self, t: float) -> tuple[Vec3, Vec3]:
-        """Value and its exact time derivative at ``t``."""
-        arg = self.omegas * t + self.phases
-        x, y, z = (self.amps * np.sin(arg)).sum(axis=1).tolist()
-        dx, dy, dz = (self.amps * self.omegas * np.cos(arg)).sum(axis=1).tolist()
-        return (x, y, z), (dx, dy, dz)
-
 
 @dataclass(frozen=True)
 class Environment:
@@ -294,22 +287,29 @@ class NoiseModel:
     vel_walk_std_mps: float = 0.0
     walk_period_s: float = 8.0
     seed: int = 0
-    _pos_walk: _Sines | None = field(init=False, repr=False, compare=False, default=None)
-    _vel_walk: _Sines | None = field(init=False, repr=False, compare=False, default=None)
+    _walk: tuple[np.ndarray, ...] | None = field(init=False, repr=False, compare=False,
+                                                 default=None)
+    _cache: list = field(init=False, repr=False, compare=False, default_factory=list)
     _white: np.ndarray | None = field(init=False, repr=False, compare=False, default=None)
 
     def estimator_error(self, t_s: float) -> tuple[Vec3, Vec3, Vec3]:
         """The slow (walk) part of the error at ``t_s`` as ``Environment.estimator_error``
         wants it: ``(pos_err, vel_err, (0, 0, 0))``. Pass ``Environment(estimator_error=
-        noise.estimator_error)`` so the true vehicle drifts the way the reported one does not."""
-        if self._pos_walk is not None:
-            pe, ve = self._pos_walk.at_and_rate(t_s)
+        noise.estimator_error)`` so the true vehicle drifts the way the reported one does not.
+        Memoised for the last ``t_s`` (the physics step and ``estimate`` ask for the same
+        instants)."""
+        cache = self._cache
+        if cache[0] == t_s:
+            return cache[1]
+        if self._walk is None:
+            out: tuple[Vec3, Vec3, Vec3] = (ZERO, ZERO, ZERO)
         else:
-            pe, ve = ZERO, ZERO
-        if self._vel_walk is not None:
-            w = self._vel_walk.at(t_s)
-            ve = (ve[0] + w[0], ve[1] + w[1], ve[2] + w[2])
-        return pe, ve, ZERO
+            omegas, phases, m_sin, m_cos = self._walk
+            arg = omegas * t_s + phases
+            e = (m_sin @ np.sin(arg) + m_cos @ np.cos(arg)).tolist()
+            out = ((e[0], e[1], e[2]), (e[3], e[4], e[5]), ZERO)
+        cache[0], cache[1] = t_s, out
+        return out
 
     def __post_init__(self) -> None:
         for name in ("pos_std_m", "vel_std_mps", "pos_walk_std_m", "vel_walk_std_mps",
@@ -321,14 +321,24 @@ class NoiseModel:
             raise PhysicsError("noise walk_period_s: expected > 0")
         object.__setattr__(self, "_white", np.array([[self.pos_std_m] * 3,
                                                      [self.vel_std_mps] * 3]))
-        if self.pos_walk_std_m > 0:
-            s = self.pos_walk_std_m
-            object.__setattr__(self, "_pos_walk",
-                               _Sines((s, s, s), self.walk_period_s, self.seed + 7919))
-        if self.vel_walk_std_mps > 0:
-            s = self.vel_walk_std_mps
-            object.__setattr__(self, "_vel_walk",
-                               _Sines((s, s, s), self.walk_period_s / 2, self.seed + 104729))
+        object.__setattr__(self, "_cache", [None, None])
+        if self.pos_walk_std_m > 0 or self.vel_walk_std_mps > 0:
+            # One flat bank of sines: rows 0-2 of the matrices give the position error, rows
+            # 3-5 the velocity error (the position walk's derivative plus the velocity walk).
+            sp, sv = self.pos_walk_std_m, self.vel_walk_std_mps
+            pw = _Sines((sp, sp, sp), self.walk_period_s, self.seed + 7919)
+            vw = _Sines((sv, sv, sv), self.walk_period_s / 2, self.seed + 104729)
+            k = pw.omegas.shape[1]
+            omegas = np.concatenate([pw.omegas.ravel(), vw.omegas.ravel()])
+            phases = np.concatenate([pw.phases.ravel(), vw.phases.ravel()])
+            m_sin = np.zeros((6, 6 * k))
+            m_cos = np.zeros((6, 6 * k))
+            for axis in range(3):
+                sl = slice(axis * k, (axis + 1) * k)
+                m_sin[axis, sl] = pw.amps[axis, 0]
+                m_cos[3 + axis, sl] = pw.amps[axis, 0] * pw.omegas[axis]
+                m_sin[3 + axis, slice(3 * k + axis * k, 3 * k + (axis + 1) * k)] = vw.amps[axis, 0]
+            object.__setattr__(self, "_walk", (omegas, phases, m_sin, m_cos))
 
     @classmethod
     def none(cls) -> NoiseModel:
@@ -358,7 +368,7 @@ def estimate(state: VehicleState, noise: NoiseModel,
     out = np.array((state.pos, state.vel))
     if noise.pos_std_m > 0 or noise.vel_std_mps > 0:
         out += rng.standard_normal((2, 3)) * noise._white
-    if noise._pos_walk is not None or noise._vel_walk is not None:
+    if noise._walk is not None:
         pe, ve, _ = noise.estimator_error(state.time_s)
         out += (pe, ve)
     return out[0], out[1]
@@ -448,25 +458,27 @@ def _clamp_integ(i: float, lim: float) -> float:
 _Ctl = tuple[Vec3, Vec3, bool, Vec3, Vec3, Vec3]
 
 
-def _ctl_ideal(s: VehicleState, cmd: Command, h: float, m: ResponseModel) -> _Ctl:
+def _ctl_ideal(s: VehicleState, pos: Vec3, vel: Vec3, cmd: Command, h: float,
+               m: ResponseModel) -> _Ctl:
     kind = cmd.kind
     if kind == "accel":
         a = cmd._acc
         assert a is not None
         return a, s.integ, False, ZERO, ZERO, ZERO
     if kind in ("pos", "pos_vel_accel"):
-        vsp = _pos_to_vel(m, cmd, s.pos, h, use_sqrt=(kind == "pos"))
+        vsp = _pos_to_vel(m, cmd, pos, h, use_sqrt=(kind == "pos"))
     else:
         vsp = cmd._vel  # type: ignore[assignment]
     ff = cmd._acc if (kind in ("vel_accel", "pos_vel_accel") and cmd._acc is not None) else ZERO
-    v = s.vel
+    v = vel
     a = (ff[0] + m.vel_p_xy * (vsp[0] - v[0]),
          ff[1] + m.vel_p_xy * (vsp[1] - v[1]),
          ff[2] + m.vel_p_z * (vsp[2] - v[2]))
     return a, s.integ, False, ZERO, ZERO, ZERO
 
 
-def _ctl_px4(s: VehicleState, cmd: Command, h: float, m: ResponseModel) -> _Ctl:
+def _ctl_px4(s: VehicleState, pos: Vec3, vel: Vec3, cmd: Command, h: float,
+             m: ResponseModel) -> _Ctl:
     kind = cmd.kind
     integ = s.integ
     if kind == "accel":
@@ -478,11 +490,11 @@ def _ctl_px4(s: VehicleState, cmd: Command, h: float, m: ResponseModel) -> _Ctl:
             a = (a[0] + integ[0], a[1] + integ[1], a[2] + integ[2])
         return a, integ, False, ZERO, ZERO, ZERO
     if kind in ("pos", "pos_vel_accel"):
-        vsp = _pos_to_vel(m, cmd, s.pos, h, use_sqrt=False)
+        vsp = _pos_to_vel(m, cmd, pos, h, use_sqrt=False)
     else:
         vsp = cmd._vel  # type: ignore[assignment]
     ff = cmd._acc if (kind in ("vel_accel", "pos_vel_accel") and cmd._acc is not None) else ZERO
-    v, acc = s.vel, s.acc
+    v, acc = vel, s.acc
     lim = m.integ_limit_mps2
     ex, ey, ez = vsp[0] - v[0], vsp[1] - v[1], vsp[2] - v[2]
     ix = _clamp_integ(integ[0] + m.vel_i_xy * ex * h, lim)
@@ -494,13 +506,14 @@ def _ctl_px4(s: VehicleState, cmd: Command, h: float, m: ResponseModel) -> _Ctl:
     return a, (ix, iy, iz), False, ZERO, ZERO, ZERO
 
 
-def _ctl_ardupilot(s: VehicleState, cmd: Command, h: float, m: ResponseModel) -> _Ctl:
+def _ctl_ardupilot(s: VehicleState, pos: Vec3, vel: Vec3, cmd: Command, h: float,
+                   m: ResponseModel) -> _Ctl:
     kind = cmd.kind
     integ = s.integ
     if not s.kin_valid or (m.reinit_on_kind_change and kind != s.mode):
         # AC_PosControl::init_*_controller: target = current state, desired accel zero, the
         # velocity integrator takes over the current rotor acceleration (no jump).
-        kp, kv, ka = s.pos, s.vel, ZERO
+        kp, kv, ka = pos, vel, ZERO
         integ = s.thrust
     else:
         kp, kv, ka = s.kin_pos, s.kin_vel, s.kin_acc
@@ -532,7 +545,7 @@ def _ctl_ardupilot(s: VehicleState, cmd: Command, h: float, m: ResponseModel) ->
           kp[2] + kv[2] * h + ka[2] * hh)
     kv = (kv[0] + ka[0] * h, kv[1] + ka[1] * h, kv[2] + ka[2] * h)
     # Tracking loop: position P (into a velocity correction), velocity PID, accel feed-forward.
-    p, v, acc = s.pos, s.vel, s.acc
+    p, v, acc = pos, vel, s.acc
     lim = m.integ_limit_mps2
     out = []
     ints = []
@@ -573,11 +586,13 @@ def _substep(s: VehicleState, cmd: Command, h: float, m: ResponseModel,
         est = env.estimator_error
         if est is not None:
             pe, ve, te = est(s.time_s)
-            seen = replace(s, pos=(s.pos[0] + pe[0], s.pos[1] + pe[1], s.pos[2] + pe[2]),
-                           vel=(s.vel[0] + ve[0], s.vel[1] + ve[1], s.vel[2] + ve[2]))
+            p, v = s.pos, s.vel
+            seen_pos = (p[0] + pe[0], p[1] + pe[1], p[2] + pe[2])
+            seen_vel = (v[0] + ve[0], v[1] + ve[1], v[2] + ve[2])
         else:
-            seen, te = s, ZERO
-        a_des, integ, kin_valid, kp, kv, ka = _CONTROLLERS[m.family](seen, cmd, h, m)
+            seen_pos, seen_vel, te = s.pos, s.vel, ZERO
+        a_des, integ, kin_valid, kp, kv, ka = _CONTROLLERS[m.family](s, seen_pos, seen_vel, cmd,
+                                                                      h, m)
         ax, ay = _clip_xy(a_des[0], a_des[1], m.max_accel_xy_mps2)
         az = max(-m.max_accel_z_mps2, min(m.max_accel_z_mps2, a_des[2]))
         if m.delay_s > 0:
