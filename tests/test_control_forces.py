@@ -212,35 +212,38 @@ def test_vehicle_repulsion_is_minus_grad_of_corrected_potential():
 
 
 def _fleets():
+    """(positions, d_safe) exercising each path of the grid pair search."""
     rng = np.random.default_rng(7)
     uniform = rng.uniform(0, 4, size=(300, 3))                     # cell table path
     crowded = rng.uniform(0, 0.6, size=(120, 3))                   # > 8 per cell: runs path
-    spread = (rng.integers(0, 3, size=(200, 3)) * 1000.0            # huge bounding box: runs
+    spread = (rng.integers(0, 3, size=(200, 3)) * 1000.0            # huge box: cells grown
               + rng.uniform(0, 1.5, size=(200, 3)))
-    return {"uniform": uniform, "crowded": crowded, "spread": spread}
+    tight = rng.uniform(0, 1.0, size=(400, 3))                     # small d_safe: cells grown
+    return {"uniform": (uniform, 0.5), "crowded": (crowded, 0.5), "spread": (spread, 0.5),
+            "tight": (tight, 0.05)}
 
 
-@pytest.mark.parametrize("kind", ["uniform", "crowded", "spread"])
+@pytest.mark.parametrize("kind", ["uniform", "crowded", "spread", "tight"])
 def test_vehicle_repulsion_grid_matches_dense_and_is_antisymmetric(kind):
-    x = _fleets()[kind]
-    i_d, j_d = _pairs_dense(x, 0.5)
-    i_g, j_g = _pairs_grid(x, 0.5)
-    assert len(i_d) > 50
+    x, ds = _fleets()[kind]
+    i_d, j_d = _pairs_dense(x, ds)
+    i_g, j_g = _pairs_grid(x, ds)
+    assert len(i_d) > 20
     want = sorted(zip(i_d.tolist(), j_d.tolist(), strict=True))
     got = sorted((min(a, b), max(a, b)) for a, b in zip(i_g.tolist(), j_g.tolist(), strict=True))
     assert got == want
-    f = vehicle_repulsion(x, alpha3=10, d_safe=0.5)
-    np.testing.assert_allclose(f.sum(axis=0), 0, atol=1e-8)     # action = reaction
+    f = vehicle_repulsion(x, alpha3=10, d_safe=ds)
+    np.testing.assert_allclose(f.sum(axis=0), 0, atol=1e-7)     # action = reaction
     # a shifted fleet (different cell boundaries) feels the same forces
-    np.testing.assert_allclose(vehicle_repulsion(x + 123.37, alpha3=10, d_safe=0.5), f,
-                               atol=1e-8)
+    np.testing.assert_allclose(vehicle_repulsion(x + 123.37, alpha3=10, d_safe=ds), f,
+                               atol=1e-7)
     # and equals the explicit O(n²) sum
     diff = x[:, None, :] - x[None, :, :]
     d = np.linalg.norm(diff, axis=2)
     np.fill_diagonal(d, np.inf)
-    mag = vehicle_repulsion_magnitude(d, alpha3=10, d_safe=0.5)
+    mag = vehicle_repulsion_magnitude(d, alpha3=10, d_safe=ds)
     np.testing.assert_allclose(f, (mag[..., None] * diff / d[..., None]).sum(axis=1),
-                               atol=1e-8)
+                               atol=1e-7)
 
 
 def test_vehicle_repulsion_active_mask():

@@ -253,9 +253,10 @@ def _pairs_dense(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray]:
     return i, j
 
 
-#: A cell table up to this size (or this many cells per vehicle) beats binary search.
-_DENSE_CELLS_MIN = 1 << 16
-_DENSE_CELLS_PER_VEHICLE = 64
+#: The direct cell table is used up to this many cells (or this many per vehicle); beyond,
+#: cells are grown (see _pairs_grid).
+_DENSE_CELLS_MIN = 1 << 12
+_DENSE_CELLS_PER_VEHICLE = 16
 #: More vehicles than this in one cell: the table would be mostly padding; use the runs.
 _TABLE_MAX_PER_CELL = 8
 _OFFSETS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)],
@@ -281,7 +282,7 @@ def _pairs_grid(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray] |
     budget = max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_VEHICLE * n)
     cell = d_safe
     for _ in range(64):
-        if float(np.prod(extent / cell + 3.0)) <= budget:
+        if float(np.prod(extent / cell + 4.0)) <= budget:
             break
         cell *= 1.5
     cells = np.floor(x * (1.0 / cell))
@@ -296,13 +297,17 @@ def _pairs_grid(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray] |
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
     if n_cells <= budget:
-        per_cell = np.bincount(keys, minlength=int(n_cells))
-        cmax = int(per_cell.max())
+        # Rank of each vehicle inside its cell, from the runs of equal sorted keys: O(n).
+        new_run = np.empty(n, dtype=bool)
+        new_run[0] = True
+        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=new_run[1:])
+        run_start = np.flatnonzero(new_run)
+        rank = np.arange(n) - run_start[np.cumsum(new_run) - 1]
+        cmax = int(rank.max()) + 1
         if cmax <= _TABLE_MAX_PER_CELL:
             # table[cell, r] = the r-th vehicle of that cell (−1 = none): O(1) lookups, no runs.
-            first = np.cumsum(per_cell) - per_cell
             table = np.full((int(n_cells), cmax), -1, dtype=np.int64)
-            table[sorted_keys, np.arange(n) - first[sorted_keys]] = order
+            table[sorted_keys, rank] = order
             cand = table[keys[None, :] + (_HALF_OFFSETS @ imult)[:, None]]   # (14, n, cmax)
             # own cell: each pair once (j > i), never a vehicle with itself
             cand[0] = np.where(cand[0] > np.arange(n)[:, None], cand[0], -1)
