@@ -6,7 +6,10 @@ signing, no extensions); this module is the one place that imports pymavlink's d
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
+import struct
 
 os.environ["MAVLINK20"] = "1"
 
@@ -35,11 +38,45 @@ def make_sender(sysid: int, compid: int = 1) -> mavlink.MAVLink:
     return mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
 
 
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_SIGN_TAIL = struct.Struct("<BQ")
+_mcrf4xx = getattr(mavlink, "mcrf4xx", None)
+
+
+def _crc16(data: bytes) -> int:
+    if _mcrf4xx is not None:
+        return _mcrf4xx(data, 0xFFFF)
+    return mavlink.x25crc(data).crc
+
+
+def _fast_pack(msg: mavlink.MAVLink_message, mav: mavlink.MAVLink, crc_extra: int,
+               payload: bytes, force_mavlink1: bool = False) -> bytes:
+    """MAVLink 2 framing of ``payload``, byte-identical to pymavlink's ``_pack``.
+
+    pymavlink's version strips trailing zeros in a Python loop and rebuilds a header object per
+    message; at PX4's stream rates this was the emulator's biggest cost.
+    """
+    body = payload.rstrip(b"\x00") or payload[:1]
+    signed = bool(mav.signing.sign_outgoing)
+    msgid = msg._header.msgId
+    frame = _HEADER_V2.pack(253, len(body), 1 if signed else 0, 0, mav.seq, mav.srcSystem,
+                            mav.srcComponent, msgid & 0xFFFF, msgid >> 16) + body
+    frame += _CRC.pack(_crc16(frame[1:] + bytes((crc_extra,))))
+    if signed:
+        sg = mav.signing
+        frame += _SIGN_TAIL.pack(sg.link_id, sg.timestamp)[:7]
+        frame += hashlib.sha256(sg.secret_key + frame).digest()[:6]
+        sg.timestamp += 1
+    return frame
+
+
 def encode(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes:
-    """Pack ``msg`` with ``mav``'s ids, sequence and (if enabled) signature."""
+    """Pack ``msg`` with ``mav``'s ids, sequence and (if enabled) signature (MAVLink 2)."""
+    msg._pack = functools.partial(_fast_pack, msg)  # instance attribute: only this message
     buf = msg.pack(mav)
     mav.seq = (mav.seq + 1) % 256
-    return bytes(buf)
+    return buf
 
 
 def reject_reason(msg: mavlink.MAVLink_message) -> str | None:

@@ -83,8 +83,9 @@ class Vehicle:
         self.next_due: dict[int, float] = {}
         for msgid, interval in self.autopilot.default_streams().items():
             self.set_stream(msgid, interval)
-        self.est_pos = np.zeros(3)
-        self.est_vel = np.zeros(3)
+        self._est_pos = np.zeros(3)
+        self._est_vel = np.zeros(3)
+        self._est_stale = True
         self.acc_for_attitude = np.zeros(3)
         self.command: Any = None
         self._errors_logged = 0
@@ -195,8 +196,9 @@ class Vehicle:
             cmd = self.command if self.command is not None else IDLE
         self.command = cmd
         self.plant.step(cmd, dt)
-        if not self.faults.frozen(now):
-            self.est_pos, self.est_vel = self.plant.estimate()
+        # The estimate is drawn lazily (only on ticks that send a position message); a frozen
+        # estimate keeps the last one.
+        self._est_stale = not self.faults.frozen(now)
         self.acc_for_attitude = self.plant.acc_ned_mps2
         for msgid, due in self.next_due.items():
             if now + 1e-9 >= due:
@@ -204,6 +206,24 @@ class Vehicle:
                 nxt = due + interval
                 self.next_due[msgid] = nxt if nxt > now else now + interval
                 self.send_now(msgid)
+
+    # ------------------------------------------------------------------ estimate
+    def _refresh_estimate(self) -> None:
+        if self._est_stale:
+            self._est_pos, self._est_vel = self.plant.estimate()
+            self._est_stale = False
+
+    @property
+    def est_pos(self) -> np.ndarray:
+        """Reported position (NED m, (3,)): what the autopilot's estimator says."""
+        self._refresh_estimate()
+        return self._est_pos
+
+    @property
+    def est_vel(self) -> np.ndarray:
+        """Reported velocity (NED m/s, (3,))."""
+        self._refresh_estimate()
+        return self._est_vel
 
     # ------------------------------------------------------------------ builders
     def _time_boot_ms(self) -> int:
