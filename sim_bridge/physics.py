@@ -728,3 +728,48 @@ def is_landed(state: VehicleState, env: Environment = DEFAULT_ENV, *,
 def replace_state(state: VehicleState, **changes: object) -> VehicleState:
     """A copy of ``state`` with fields changed (e.g. teleport for tests or --offset)."""
     return replace(state, **changes)  # type: ignore[arg-type]
+
+
+def _bench(n: int = 20000) -> None:
+    """``python -m sim_bridge.physics``: CPU time per step() / estimate() call, one vehicle."""
+    import time
+
+    from sim_bridge.models import get_model
+
+    cmds = {"accel": Command("accel", acc_ned_mps2=(0.5, -0.2, 0.0)),
+            "vel": Command("vel", vel_ned_mps=(1.0, 0.5, 0.0)),
+            "pos": Command("pos", pos_ned_m=(10.0, 5.0, -10.0), max_speed_mps=3.0)}
+    print(f"CPU us per call (time.process_time, {n} calls, dt 0.01 s)")
+    print(f"{'model':<22}{'env':<18}" + "".join(f"{k:>8}" for k in cmds))
+    for personality in ("px4", "ardupilot"):
+        noise = (NoiseModel.px4_sih(1) if personality == "px4" else NoiseModel.ardupilot_sitl(1))
+        for kind in ("calibrated", "ideal"):
+            m = get_model(personality, kind)
+            for env_name, env in (("plain", DEFAULT_ENV),
+                                  ("estimator_error", Environment(
+                                      estimator_error=noise.estimator_error))):
+                row = []
+                for c in cmds.values():
+                    s = initial_state((0, 0, -10), on_ground=False, model=m)
+                    t0 = time.process_time()
+                    for _ in range(n):
+                        s = step(s, c, 0.01, m, env)
+                    row.append((time.process_time() - t0) / n * 1e6)
+                print(f"{personality + '/' + kind:<22}{env_name:<18}"
+                      + "".join(f"{x:>8.1f}" for x in row))
+    s = initial_state((0, 0, -10), on_ground=False)
+    rng = np.random.default_rng(0)
+    noise = NoiseModel.px4_sih(1)
+    t0 = time.process_time()
+    for i in range(n):
+        estimate(replace(s, time_s=i * 0.02), noise, rng)
+    print(f"estimate(px4_sih), new instant each call (incl. a state copy): "
+          f"{(time.process_time() - t0) / n * 1e6:.1f} us")
+    t0 = time.process_time()
+    for _ in range(n):
+        attitude(s)
+    print(f"attitude(): {(time.process_time() - t0) / n * 1e6:.1f} us")
+
+
+if __name__ == "__main__":
+    _bench()
