@@ -189,7 +189,8 @@ async def test_unreachable_vehicle_is_a_timeout_naming_it() -> None:
                 await ok.connect(20, request_streams=False)
             async with Vehicle(link, 9, name="ghost") as ghost:
                 with pytest.raises(VehicleTimeout, match=r"^ghost: no HEARTBEAT from sysid 9 "
-                                                         r"\(compid 1\) on udpin://"):
+                                                         r"\(compid 1\) on udpin://.*"
+                                                         r"\(heard on this link: sysid 1\)$"):
                     await ghost.connect(timeout_s=1.0)
             assert set(link.systems()) == {1}
 

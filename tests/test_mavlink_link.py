@@ -177,7 +177,19 @@ async def test_unreachable_vehicle_times_out_naming_it() -> None:
     text = str(err.value)
     assert text.startswith("uav7: no HEARTBEAT from sysid 7")
     assert "udpin://127.0.0.1:0" in text and "0.5 s" in text
+    assert text.endswith("(nothing received on this link)")
     assert err.value.vehicle == "uav7"
+
+
+@aio
+async def test_unreachable_tcp_vehicle_says_why() -> None:
+    probe = await asyncio.start_server(lambda r, w: None, "127.0.0.1", 0)
+    port = probe.sockets[0].getsockname()[1]
+    probe.close()
+    await probe.wait_closed()
+    async with Link(f"tcp://127.0.0.1:{port}") as link, Vehicle(link, 1, name="uav1") as v:
+        with pytest.raises(VehicleTimeout, match=r"\(cannot connect: Connection refused\)$"):
+            await v.connect(timeout_s=0.5)
 
 
 @aio

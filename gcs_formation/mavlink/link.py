@@ -134,6 +134,7 @@ class Link:
         self._serial_fd: int | None = None
         self._serial_out = bytearray()
         self._local_address: tuple[str, int] | None = None
+        self._connect_error: str | None = None
 
     # ----------------------------------------------------------------- lifecycle
     async def __aenter__(self) -> Link:
@@ -327,10 +328,12 @@ class Link:
             try:
                 reader, writer = await asyncio.open_connection(spec.host, spec.port)
             except OSError as exc:
+                self._connect_error = os.strerror(exc.errno) if exc.errno else str(exc)
                 log.info("%s: connect failed (%s), retrying in %.1f s", spec.url, exc, backoff)
                 await asyncio.sleep(backoff)
                 backoff = min(backoff * 2, self.reconnect_max_s)
                 continue
+            self._connect_error = None
             if not first:
                 self._reconnects += 1
             first = False
@@ -521,6 +524,16 @@ class Link:
         entry = self._listeners.get(sysid)
         if entry is not None and entry[1] is listener:
             del self._listeners[sysid]
+
+    def describe_silence(self) -> str:
+        """Why a system may be missing, for a timeout message: what the link did hear."""
+        if self._connect_error is not None:
+            return f"cannot connect: {self._connect_error}"
+        if self._systems:
+            return f"heard on this link: sysid {', '.join(map(str, sorted(self._systems)))}"
+        if self.stats().packets_received:
+            return "MAVLink received on this link, but no vehicle HEARTBEAT"
+        return "nothing received on this link"
 
     def systems(self) -> dict[int, SystemInfo]:
         """Every non-GCS sysid that sent a HEARTBEAT on this link so far."""

@@ -294,7 +294,8 @@ class Vehicle:
         except VehicleTimeout:
             raise VehicleTimeout(
                 f"no HEARTBEAT from sysid {self.sysid} (compid {self.compid}) on "
-                f"{self.link.spec.url} within {timeout_s:g} s", vehicle=self.name) from None
+                f"{self.link.spec.url} within {timeout_s:g} s ({self.link.describe_silence()})",
+                vehicle=self.name) from None
         status = self.telemetry.status
         assert status is not None
         if self._configured is not None:
