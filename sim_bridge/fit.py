@@ -262,7 +262,7 @@ def replay_env(personality: str, reference: Path | None = None) -> Environment:
 
 
 def fit(personality: str, reference: Path | None = None, *, start: ResponseModel,
-        maxiter: int = 3000, log=print) -> tuple[ResponseModel, dict[str, float]]:
+        maxiter: int = 500, log=print) -> tuple[ResponseModel, dict[str, float]]:
     """Minimise the mean of squared per-segment rms velocity errors over the free
     parameters (bounded Powell, scipy) for each discrete choice; returns the best model and
     its per-segment rms."""
@@ -389,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference", dest="reference_flag", type=Path, default=None)
     ap.add_argument("--only", choices=("px4", "ardupilot"), default=None)
     ap.add_argument("--no-write", action="store_true", help="print, do not write JSON")
-    ap.add_argument("--maxiter", type=int, default=3000,
+    ap.add_argument("--maxiter", type=int, default=500,
                     help="replays per choice (Powell); 0 = keep the current parameters")
     ap.add_argument("--plot", type=Path, default=None, metavar="DIR",
                     help="also write DIR/replay-<personality>.png")

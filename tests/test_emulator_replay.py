@@ -97,3 +97,16 @@ def test_ardupilot_replay_attitude_matches(ref: Path) -> None:
                                 - np.degrees(rec.att[labels == name, :2]).mean(axis=0)).max())
              for name in rec.segment_names()}
     assert max(worst.values()) <= 1.5, worst
+
+
+def test_fit_does_not_make_the_calibration_worse(ref: Path) -> None:
+    # The optimiser path of sim_bridge.fit (scipy, fit-time only) on a short budget: starting
+    # from the shipped calibration, the returned model is at least as good.
+    pytest.importorskip("scipy")
+    start = get_model("ardupilot", "calibrated")
+    rec = fit.load_reference("ardupilot", ref)
+    before = fit.segment_rms(rec, fit.replay(start, rec)[0])
+    model, after = fit.fit("ardupilot", ref, start=start, maxiter=12, log=lambda _m: None)
+    cost = lambda r: float(np.mean(np.square(list(r.values()))))  # noqa: E731
+    assert cost(after) <= cost(before) + 1e-12
+    assert model.family == "ardupilot"
