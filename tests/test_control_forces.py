@@ -259,3 +259,23 @@ def test_damping_hand_values():
     v = np.array([[1.0, 2, 3]])
     np.testing.assert_allclose(damping(v, alpha5=50), [[-50, -100, -150]])
     np.testing.assert_allclose(damping(v, alpha5=50, v_ref=np.ones(3)), [[0, -50, -100]])
+
+
+@pytest.mark.parametrize("m", [3, 20])          # plain-float path (<= 16) and numpy path
+@pytest.mark.parametrize("gradient", [True, False])
+def test_single_point_paths_equal_the_batched_ones(m, gradient):
+    rng = np.random.default_rng(m)
+    obs = Obstacles(centers_m=rng.uniform(-2, 2, size=(m, 3)), radii_m=rng.uniform(0, 0.6, m))
+    pts = np.vstack([rng.uniform(-3, 3, size=(30, 3)), obs.centers_m[:2],
+                     obs.centers_m[2] + [0.1, 0, 0]])        # at a centre, inside a ball
+    batched = obstacle_repulsion(pts, obs, alpha4=400, d_o=2, gradient=gradient)
+    for p, want in zip(pts, batched, strict=True):
+        np.testing.assert_allclose(obstacle_repulsion(p, obs, alpha4=400, d_o=2,
+                                                      gradient=gradient), want, rtol=1e-12)
+    for r_goal in (None, 0.5):
+        kw = dict(alpha1=1.0, d_tmin=10.0, r_goal=r_goal)
+        tgt = np.array([0.3, 0.2, 0.1])
+        many = np.vstack([pts * 5, tgt, tgt + 0.1])
+        rows = target_attraction(many, tgt, **kw)
+        for p, want in zip(many, rows, strict=True):
+            np.testing.assert_allclose(target_attraction(p, tgt, **kw), want, rtol=1e-12)

@@ -137,3 +137,44 @@ def test_trap_stalls_without_loop_closure_and_escapes_with_it():
     x, fired = fly_leader(IMPROVED, eta=PAPER_GAINS.eta, seconds=200.0)
     assert fired > 0
     assert np.linalg.norm(x - [20, 0, 0]) < 0.1
+
+
+PAPER_OBSTACLES = Obstacles(
+    centers_m=np.array([[2, 2, 4], [4.5, 4.5, 2], [7, 7.5, 6], [10, 10, 11.5], [13, 13.5, 12.5],
+                        [17, 15, 17]], float),
+    radii_m=np.zeros(6))
+
+
+def fly_paper_reference(switches: Switches, seconds: float = 140.0, dt: float = 0.005):
+    """The paper scenario's leader reference alone (it does not depend on the vehicles)."""
+    tgt = np.array([19.0, 19, 19])
+    rng = np.random.default_rng(0)
+    x, v = np.zeros(3), np.zeros(3)
+    fired, steps, arrival, margin = 0, 0, None, np.inf
+    g = PAPER_GAINS
+    for k in range(int(seconds / dt)):
+        if np.linalg.norm(tgt - x) > g.r_goal:
+            f = (target_attraction(x, tgt, alpha1=g.alpha1, d_tmin=g.d_tmin, r_goal=g.r_goal)
+                 + obstacle_repulsion(x, PAPER_OBSTACLES, alpha4=g.alpha4, d_o=g.d_o))
+            margin = min(margin, float(np.linalg.norm(f)))
+        out = leader_accel(x, v, tgt, PAPER_OBSTACLES, g, switches, rng)
+        fired += out.loop_closure_active
+        steps += 1
+        v = v + out.accel_mps2 * dt
+        x = x + v * dt
+        if arrival is None and np.linalg.norm(x - tgt) < 0.1:
+            arrival = (k + 1) * dt
+    return fired / steps, arrival, margin
+
+
+def test_eta_never_fires_in_the_paper_scenario_under_improved():
+    fraction, arrival, margin = fly_paper_reference(IMPROVED)
+    assert fraction == 0.0
+    assert arrival is not None and 120 < arrival < 128          # ERRATA §6: 124 s
+    assert margin > 10 * PAPER_GAINS.eta                          # measured 6.2 m/s² at 1 ms
+
+
+def test_printed_trigger_fires_in_plain_cruise_of_the_paper_scenario():
+    fraction, arrival, _ = fly_paper_reference(PAPER)
+    assert 0.3 < fraction < 0.55                                  # ERRATA §6: 43 % (140 s)
+    assert arrival is not None and 113 < arrival < 121            # ERRATA §6: 117 s

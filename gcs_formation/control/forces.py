@@ -17,7 +17,8 @@ Degenerate geometry is made finite on purpose (documented in docs/control.md):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -58,6 +59,8 @@ class Obstacles:
 
     centers_m: np.ndarray
     radii_m: np.ndarray
+    centers_list: tuple[tuple[float, float, float], ...] = field(init=False, repr=False)
+    radii_list: tuple[float, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         centers = check_rows("obstacles.centers_m", self.centers_m)
@@ -72,6 +75,9 @@ class Obstacles:
         radii.flags.writeable = False
         object.__setattr__(self, "centers_m", centers)
         object.__setattr__(self, "radii_m", radii)
+        # Plain-float copies for the per-step single-point path (the leader reference).
+        object.__setattr__(self, "centers_list", tuple(map(tuple, centers.tolist())))
+        object.__setattr__(self, "radii_list", tuple(radii.tolist()))
 
     @classmethod
     def none(cls) -> Obstacles:
@@ -97,6 +103,15 @@ def target_attraction(x: np.ndarray, target: np.ndarray, *, alpha1: float, d_tmi
     (improved) it is multiplied by min(1, d/r_goal) so the force vanishes at the target.
     """
     diff = np.asarray(target, dtype=np.float64) - np.asarray(x, dtype=np.float64)
+    if diff.ndim == 1:
+        # The leader reference: one point, evaluated every step; scalar maths is 10× cheaper.
+        d = math.sqrt(float(diff @ diff))
+        if d >= d_tmin:
+            return alpha1 * diff
+        if d == 0.0:
+            return np.zeros(3)
+        k = alpha1 * d_tmin / d
+        return diff * (k * min(1.0, d / r_goal) if r_goal is not None else k)
     d = _norm(diff)
     safe_d = np.where(d > 0, d, 1.0)
     near = alpha1 * d_tmin / safe_d
@@ -168,6 +183,8 @@ def obstacle_repulsion(x: np.ndarray, obstacles: Obstacles, *, alpha4: float, d_
     out = np.zeros(x.shape, dtype=np.float64)
     if len(obstacles) == 0:
         return out
+    if x.ndim == 1:
+        return _obstacle_repulsion_point(x, obstacles, alpha4, d_o, gradient)
     flat = x.reshape(-1, 3)
     # Only (vehicle, obstacle) pairs inside the influence range are worked on: usually few.
     diff = flat[:, None, :] - obstacles.centers_m
@@ -188,6 +205,52 @@ def obstacle_repulsion(x: np.ndarray, obstacles: Obstacles, *, alpha4: float, d_
     acc = out.reshape(-1, 3)
     np.add.at(acc, iv, unit * mag[:, None])
     return out
+
+
+def _obstacle_repulsion_point(x: np.ndarray, obstacles: Obstacles, alpha4: float, d_o: float,
+                              gradient: bool) -> np.ndarray:
+    """obstacle_repulsion for one point (the leader reference): same formula, fewer calls.
+
+    A loop over obstacles (never over vehicles) in plain floats: for the handful of obstacles
+    of a mission it is several times cheaper than numpy's per-call overhead.
+    """
+    if len(obstacles) <= 16:
+        fx = fy = fz = 0.0
+        px, py, pz = float(x[0]), float(x[1]), float(x[2])
+        for (cx, cy, cz), r in zip(obstacles.centers_list, obstacles.radii_list, strict=True):
+            dx, dy, dz = px - cx, py - cy, pz - cz
+            dc = math.sqrt(dx * dx + dy * dy + dz * dz)
+            d = dc - r
+            if d >= d_o:
+                continue
+            dd = max(d, OBSTACLE_MIN_DISTANCE_M)
+            mag = (alpha4 * (1.0 / dd - 1.0 / d_o) if gradient else alpha4 * (d_o - dd)) / (dd * dd)
+            if dc <= _COINCIDENT_M:
+                fz += mag
+            else:
+                k = mag / dc
+                fx += k * dx
+                fy += k * dy
+                fz += k * dz
+        return np.array([fx, fy, fz])
+    diff = x - obstacles.centers_m
+    dc = np.sqrt((diff * diff).sum(axis=1))
+    near = np.flatnonzero(dc - obstacles.radii_m < d_o)
+    if near.size == 0:
+        return np.zeros(3)
+    dc = dc[near]
+    dd = np.maximum(dc - obstacles.radii_m[near], OBSTACLE_MIN_DISTANCE_M)
+    if gradient:
+        mag = alpha4 * (1.0 / dd - 1.0 / d_o) / (dd * dd)
+    else:
+        mag = alpha4 * (d_o - dd) / (dd * dd)
+    coincident = dc <= _COINCIDENT_M
+    if coincident.any():
+        unit = np.where(coincident[:, None], _UP,
+                        diff[near] / np.where(coincident, 1.0, dc)[:, None])
+    else:
+        unit = diff[near] / dc[:, None]
+    return mag @ unit
 
 
 def obstacle_potential(x: np.ndarray, obstacles: Obstacles, *, alpha4: float,

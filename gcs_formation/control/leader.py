@@ -8,6 +8,7 @@ run is reproducible from its seed.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,8 +41,10 @@ def loop_closure(f_t: np.ndarray, f_o: np.ndarray, f_k: np.ndarray, *, alpha6: f
     (drawn only when it fires); B = F_o; F_h1 = A − B (AᵀB)/(BᵀB), or A when B = 0;
     F_h = alpha6·F_h1/sqrt(F_h1ᵀF_h1 + 1e-6).
     """
+    if not allowed or eta <= 0:
+        return np.zeros(3), False
     net = f_t + f_o if trigger_excludes_damping else f_t + f_o + f_k
-    if not allowed or eta <= 0 or float(np.sqrt(net @ net)) > eta:
+    if math.sqrt(float(net @ net)) > eta:
         return np.zeros(3), False
     m = rng.uniform(-1.0, 1.0, 3) if signed_noise else rng.uniform(0.0, 1.0, 3)
     a = f_t + 0.01 * m * float(np.sqrt(f_t @ f_t))
@@ -61,7 +64,7 @@ def leader_accel(x_d: np.ndarray, v_d: np.ndarray, target: np.ndarray, obstacles
     allowed = True
     if switches.loop_trigger_excludes_damping:
         diff = target - x_d
-        allowed = float(np.sqrt(diff @ diff)) > gains.r_goal
+        allowed = math.sqrt(float(diff @ diff)) > gains.r_goal
     f_h, active = loop_closure(f_t, f_o, f_k, alpha6=gains.alpha6, eta=gains.eta, rng=rng,
                                trigger_excludes_damping=switches.loop_trigger_excludes_damping,
                                signed_noise=switches.signed_loop_noise, allowed=allowed)
