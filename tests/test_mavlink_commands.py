@@ -67,7 +67,7 @@ async def test_retry_increments_confirmation_until_acked() -> None:
         return None if len(seen) < 3 else mav.MAV_RESULT_ACCEPTED
 
     core.replies[ARM] = third_time
-    async with _Station(core, command_timeout_s=0.2) as (_, v):
+    async with _Station(core, command_timeout_s=0.4) as (_, v):
         ack = await v.arm()
     assert ack.attempts == 3 and seen == [0, 1, 2]
     # Always to the vehicle's own sysid and compid 1, never broadcast.
@@ -96,11 +96,11 @@ async def test_in_progress_means_keep_waiting_without_resending() -> None:
 
     def later(m):
         ack = core.tx.command_ack_encode(ARM, mav.MAV_RESULT_ACCEPTED, 100, 0, 255, 190)
-        loop.call_later(0.6, core.send, ack)
+        loop.call_later(1.5, core.send, ack)  # well past several attempt timeouts
         return mav.MAV_RESULT_IN_PROGRESS
 
     core.replies[ARM] = later
-    async with _Station(core, command_timeout_s=0.1) as (_, v):
+    async with _Station(core, command_timeout_s=0.3) as (_, v):
         ack = await v.arm()
     assert ack.result == mav.MAV_RESULT_ACCEPTED and ack.progress == 100
     assert len(_commands(core, ARM)) == 1
