@@ -48,6 +48,7 @@ CASES = [
     ("pva", "pos_vel_accel", "measured", False),
     ("va-model", "vel_accel", "model", False),
     ("pva-model", "pos_vel_accel", "model", False),
+    ("pva-model+dragff", "pos_vel_accel", "model", False),
 ]
 
 METRICS = ("post_avoidance_error_mean_m", "min_separation_m", "min_obstacle_clearance_m",
@@ -65,7 +66,8 @@ ned_to_enu = enu_to_ned  # the swap is its own inverse
 def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: float = 0.02,
         latency_s: float = 0.02, lag_s: float = 0.05, model_kind: str = "calibrated",
         noise: bool = False, accel_limit: float = 5.0, duration_s: float = 170.0,
-        phys_dt: float = 0.01, seed: int = 0) -> dict[str, float]:
+        phys_dt: float = 0.01, seed: int = 0, drag_ff: float = 0.0,
+        fly_on_estimate: bool = False) -> dict[str, float]:
     """One flight of the paper scenario; returns the metrics (+ 'rho', 'wall_s')."""
     cfg = load_config(PAPER_FIVE)
     gains = flight_gains(period_s, latency_s, lag_s, accel_limit_mps2=accel_limit)
@@ -73,21 +75,27 @@ def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: 
     kp, kv = follower_loop_gains(gains)
     settings = LoopSettings(period_s=period_s, predict=True, setpoint_form=form,  # type: ignore[arg-type]
                             accel_limit_mps2=accel_limit, law_input=law_input,  # type: ignore[arg-type]
-                            integral_gain_s3=kp / 2.0 if integral else 0.0)
+                            integral_gain_s3=kp / 2.0 if integral else 0.0,
+                            drag_ff_per_s=drag_ff)
     ctl = FormationController(law, leader_start_m=cfg.leader_start_m, settings=settings,
                               seed=seed)
     model = (models.calibrated_model(autopilot) if model_kind == "calibrated"
              else models.ideal_model(tau_s=lag_s, max_accel_mps2=accel_limit))
-    env = physics.Environment(ground_down_m=100.0)
     n = law.n
-    states = [physics.initial_state(enu_to_ned(cfg.starts_m[i]), (0.0, 0.0, 0.0),
-                                    on_ground=False, model=model, env=env) for i in range(n)]
     rng = np.random.default_rng(seed)
     if noise:
         noises = [physics.NoiseModel.px4_sih(seed=i) if autopilot == "px4"
                   else physics.NoiseModel.ardupilot_sitl(seed=i) for i in range(n)]
     else:
         noises = [physics.NoiseModel.none()] * n
+    # One environment per vehicle: with fly_on_estimate the autopilot's loops see its own
+    # estimate (truth + the slow part of its error), as a real autopilot does.
+    envs = [physics.Environment(ground_down_m=100.0,
+                                estimator_error=noises[i].estimator_error
+                                if fly_on_estimate and noise else None) for i in range(n)]
+    states = [physics.initial_state(enu_to_ned(cfg.starts_m[i]), (0.0, 0.0, 0.0),
+                                    on_ground=False, model=model, env=envs[i])
+              for i in range(n)]
     tel_every = round(period_s / phys_dt)
     lag_samples = round(latency_s / period_s)
     hist: deque = deque(maxlen=lag_samples + 1)
@@ -129,7 +137,8 @@ def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: 
                     break
             else:
                 settled_since = None
-        states = [physics.step(s, cmds[i], phys_dt, model, env) for i, s in enumerate(states)]
+        states = [physics.step(s, cmds[i], phys_dt, model, envs[i])
+                  for i, s in enumerate(states)]
     wall = time.perf_counter() - wall0
     traj = Trajectory(times_s=np.array(times), positions_m=np.array(pos_rec),
                       leader_pos_m=np.array(lead_rec), velocities_mps=np.array(vel_rec),
@@ -164,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--latency", type=float, default=0.02)
     ap.add_argument("--lag", type=float, default=0.05, help="plant lag the gains assume (s)")
     ap.add_argument("--noise", action="store_true", help="the emulator's estimate noise")
+    ap.add_argument("--fly-on-estimate", action="store_true",
+                    help="with --noise: the autopilot's loops use its estimate, not the truth")
     ap.add_argument("--profiles", action="store_true",
                     help="run the chosen per-autopilot profiles (LOOP_PROFILES) only")
     args = ap.parse_args(argv)
@@ -180,9 +191,11 @@ def main(argv: list[str] | None = None) -> int:
         for name, form, law_input, integral in cases:
             if args.only and name not in args.only:
                 continue
+            drag = (LOOP_PROFILES[pilot].get("drag_ff_per_s", 0.0) if args.profiles
+                    else (1.0 if pilot == "px4" else 0.3) if "dragff" in name else 0.0)
             r = fly(pilot, form, law_input, integral, period_s=args.period,
                     latency_s=args.latency, lag_s=args.lag, model_kind=args.model,
-                    noise=args.noise)
+                    noise=args.noise, drag_ff=drag, fly_on_estimate=args.fly_on_estimate)
             print("| " + " | ".join([pilot, name, *(_fmt(r[k]) for k in cols[2:])]) + " |",
                   flush=True)
     return 0

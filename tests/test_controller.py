@@ -236,3 +236,24 @@ def test_settings_are_validated_with_one_clear_line():
         LoopSettings(law_input="truth")  # type: ignore[arg-type]
     with pytest.raises(SafetyError, match="accel_limit"):
         LoopSettings(accel_limit_mps2=float("nan"))
+
+
+def test_drag_feed_forward_is_added_to_the_sent_acceleration_only():
+    law = make_law(obstacles=Obstacles.none())
+    base = LoopSettings(period_s=0.02, setpoint_form="pos_vel_accel", law_input="model",
+                        accel_limit_mps2=5.0)
+    a = FormationController(law, leader_start_m=np.zeros(3), settings=base)
+    b = FormationController(law, leader_start_m=np.zeros(3),
+                            settings=base.replace(drag_ff_per_s=1.0))
+    x, v = OFFSETS.copy(), np.full((5, 3), 0.3)
+    for k in range(3):
+        sa = a.tick(0.02 * k, x, v, np.zeros(5), ALL)
+        sb = b.tick(0.02 * k, x, v, np.zeros(5), ALL)
+    # Same model (the ideal double integrator integrates the net command) ...
+    np.testing.assert_allclose(sa.pos_m, sb.pos_m)
+    np.testing.assert_allclose(sa.vel_mps, sb.vel_mps)
+    # ... and the drag of the model's velocity on top of the command (within the cap).
+    expected = sa.accel_mps2 + 1.0 * sa.vel_mps
+    norm = np.linalg.norm(expected, axis=1, keepdims=True)
+    expected = np.where(norm > 5.0, expected * 5.0 / norm, expected)
+    np.testing.assert_allclose(sb.accel_mps2, expected, atol=1e-12)

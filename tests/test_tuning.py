@@ -18,10 +18,13 @@ from gcs_formation.config import load_config
 from gcs_formation.control import PAPER_GAINS, FormationLaw, Obstacles, Switches
 from gcs_formation.control.controller import FormationController, LoopSettings
 from gcs_formation.control.tuning import (
+    DEFAULT_SETPOINT_FORM,
     KV_T_PRODUCT,
+    LOOP_PROFILES,
     check_stability,
     flight_gains,
     follower_loop_gains,
+    loop_settings,
     max_stable_kv,
     spectral_radius,
     spectral_radius_kpkv,
@@ -178,3 +181,30 @@ def test_check_stability_accepts_the_flight_profile_and_refuses_the_paper_gains(
     assert not forced.stable and forced.spectral_radius > 1 and forced.gain_margin < 1
     continuous = _config(tmp_path, loop_period_s=None)
     assert check_stability(continuous).stable
+
+
+def test_loop_settings_follow_the_file_or_the_autopilot_profile(tmp_path):
+    cfg = _config(tmp_path, loop_period_s=None, gain_profile="flight", setpoint_form="accel")
+    plain = loop_settings(cfg)
+    assert plain.period_s == pytest.approx(1 / cfg.station.rate_hz)
+    assert plain.setpoint_form == "accel" and plain.law_input == "measured"
+    for pilot, prof in LOOP_PROFILES.items():
+        s = loop_settings(cfg, pilot)
+        assert s.setpoint_form == prof["setpoint_form"] and s.law_input == prof["law_input"]
+        assert s.drag_ff_per_s == prof.get("drag_ff_per_s", 0.0)
+        assert DEFAULT_SETPOINT_FORM[pilot] == prof["setpoint_form"]
+    with pytest.raises(SafetyError, match="autopilot"):
+        loop_settings(cfg, "inav")
+
+
+def test_check_stability_of_a_law_on_the_model_ignores_link_latency(tmp_path):
+    # A latency and lag the measured loop cannot survive with these gains ...
+    cfg = _config(tmp_path, loop_period_s=0.02, latency_s=0.2, plant_lag_s=0.3,
+                  gain_profile="config")
+    g = flight_gains(0.02, 0.02, 0.05)
+    with pytest.raises(SafetyError):
+        check_stability(cfg, gains=g)
+    # ... is irrelevant when the law runs on the ideal model and the autopilot tracks it.
+    s = LoopSettings(period_s=0.02, setpoint_form="pos_vel_accel", law_input="model")
+    report = check_stability(cfg, gains=g, settings=s)
+    assert report.stable and "ideal model" in report.verdict

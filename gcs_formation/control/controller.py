@@ -40,6 +40,12 @@ the same numbers (docs/contracts.md "Sampled loop", docs/loop-design.md):
    The measurement still bounds the model (``model_radius_*``), so a vehicle that cannot
    follow pulls its model (and the formation's view of it) along.
 
+8. **Drag feed-forward** (``drag_ff_per_s`` D, default 0): the acceleration sent is
+   u + D·v (v the velocity the law used), capped again. An airframe with linear drag D loses
+   exactly that; without it the autopilot's velocity integrator must build it up in cruise and
+   unwind it when the formation stops, which shows as a transient formation error (PX4 SIH:
+   D = SIH_KDV / SIH_MASS = 1 /s). The model and ``u_prev`` keep the net acceleration u.
+
 Inactive vehicles get a hold: acceleration 0, velocity 0, position latched where the vehicle
 was (predicted) when it left the formation. The station should also switch them to their
 autopilot's own hold; they are not in the loop any more.
@@ -95,6 +101,7 @@ class LoopSettings:
     model_radius_m: float = 0.5
     model_radius_mps: float = 0.5
     law_input: Literal["measured", "model"] = "measured"
+    drag_ff_per_s: float = 0.0
     geofence: Any = None
     fence_margin_m: float = 1.0
     fence_push_mps2: float = 2.0
@@ -118,7 +125,7 @@ class LoopSettings:
         positive("speed_limit_mps", self.speed_limit_mps, allow_none=True)
         positive("internal_step_s", self.internal_step_s, allow_none=True)
         for name in ("integral_gain_s3", "integral_band_m", "integral_limit_mps2",
-                     "model_radius_m", "model_radius_mps", "fence_push_mps2"):
+                     "model_radius_m", "model_radius_mps", "fence_push_mps2", "drag_ff_per_s"):
             non_negative(name, getattr(self, name))
         positive("fence_margin_m", self.fence_margin_m)
         positive("hold_decel_mps2", self.hold_decel_mps2)
@@ -339,6 +346,11 @@ class FormationController:
             vel_sp = mv.copy()
             if s.setpoint_form == "pos_vel_accel":
                 pos_sp = mx.copy()
+        a_out = u
+        if s.drag_ff_per_s > 0:
+            # The airframe loses drag·v; ask for it so the autopilot's integrator need not.
+            a_out = safety.clamp_accel_norm(u + s.drag_ff_per_s * lv, s.accel_limit_mps2)
+            a_out[~act] = 0.0
         # Latch a hold position for vehicles leaving the formation.
         leaving = self._was_active & ~act
         good = np.isfinite(x_meas).all(axis=1)
@@ -354,7 +366,7 @@ class FormationController:
             if s.speed_limit_mps is not None:
                 vel_sp = _clip_norm(vel_sp, s.speed_limit_mps)
 
-        safety.refuse_non_finite("accel setpoint", u)
+        safety.refuse_non_finite("accel setpoint", a_out)
         safety.refuse_non_finite("velocity setpoint", vel_sp)
         safety.refuse_non_finite("position setpoint", pos_sp)
         safety.refuse_non_finite("leader reference", xd)
@@ -369,7 +381,7 @@ class FormationController:
             self._model_v = mv + u * T
         self._last_now = now_s
         self.ticks += 1
-        return Setpoints(accel_mps2=u, vel_mps=vel_sp, pos_m=pos_sp, leader_pos_m=xd,
+        return Setpoints(accel_mps2=a_out, vel_mps=vel_sp, pos_m=pos_sp, leader_pos_m=xd,
                          leader_vel_mps=vd, loop_closure_active=self._lc,
                          leader_accel_mps2=ad, held=self._held)
 

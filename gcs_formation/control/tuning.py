@@ -60,6 +60,7 @@ import numpy as np
 
 from gcs_formation.errors import SafetyError
 
+from .controller import LoopSettings
 from .gains import PAPER_GAINS, Gains
 
 __all__ = [
@@ -69,6 +70,7 @@ __all__ = [
     "FLIGHT_PROFILE",
     "FLIGHT_SETPOINT_FORMS",
     "GAIN_MARGIN",
+    "INTEGRAL_TIME_S",
     "KV_T_PRODUCT",
     "LOOP_PROFILES",
     "REPULSION_RATIO",
@@ -80,6 +82,7 @@ __all__ = [
     "follower_loop_gains",
     "gains_for_config",
     "laplacian_modes",
+    "loop_settings",
     "max_stable_kv",
     "sampled_loop_matrix",
     "spectral_radius",
@@ -98,6 +101,8 @@ SAL_SHARE = 0.5
 #: Measured (docs/loop-design.md): the geometric scaling used for k3 would give k2·α3 ≈ 0.16·k_p
 #: and a closest pair of 0.233 m in the paper scenario; 1.0 gives ≈ 0.36 m.
 REPULSION_RATIO = 1.0
+#: Integral time (s) of the optional integral action: k_i = k_p / INTEGRAL_TIME_S.
+INTEGRAL_TIME_S = 2.0
 #: Acceleration cap assumed when sizing δ if the config gives none (m/s²).
 DEFAULT_ACCEL_LIMIT_MPS2 = 5.0
 
@@ -123,8 +128,16 @@ FLIGHT_PROFILE = FlightProfile()
 #: what the law is evaluated on (``LoopSettings.law_input``) and whether the controller adds
 #: integral action. The station builds its ``LoopSettings`` from these (``loop_settings``).
 LOOP_PROFILES: dict[str, dict[str, Any]] = {
-    "px4": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False},
-    "ardupilot": {"setpoint_form": "accel", "law_input": "measured", "integral": False},
+    # PX4 flies acceleration-only setpoints open loop (0.1 s delay + 0.15 s lag into 1 /s
+    # drag): the ground-station loop is unstable there at k_v = 12 s^-1. Its position loop
+    # tracks an ideal model well once the drag is fed forward (SIH_KDV / SIH_MASS = 1 /s).
+    "px4": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
+            "drag_ff_per_s": 1.0},
+    # ArduPilot jerk-limits (5 m/s^3) every acceleration it is given: a loop closed through
+    # that diverges; its own kinematic target + position loop tracks the ideal model.
+    # Drag feed-forward makes it worse (its target integrates the extra acceleration).
+    "ardupilot": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
+                  "drag_ff_per_s": 0.0},
 }
 #: Setpoint form per autopilot (the station's ``FLIGHT_SETPOINT_FORMS`` lookup).
 DEFAULT_SETPOINT_FORM: dict[str, str] = {k: v["setpoint_form"] for k, v in LOOP_PROFILES.items()}
@@ -382,6 +395,45 @@ def gains_for_config(config: object) -> Gains:
                         base=config.gains)  # type: ignore[attr-defined]
 
 
+def loop_settings(config: object, autopilot: str | None = None, *,
+                  gains: Gains | None = None) -> LoopSettings:
+    """The ``LoopSettings`` a flight of ``config`` runs with: the station and the simulator.
+
+    Period: ``control.loop_period_s`` (else ``1 / station.rate_hz``); ``predict``, the limits
+    and the geofence from the file. ``autopilot`` ("px4" | "ardupilot") applies that
+    autopilot's measured profile (``LOOP_PROFILES``: setpoint form, law input, integral
+    action, drag feed-forward); None keeps the file's ``control.setpoint_form`` with the law
+    on the measurements. Integral action, where a profile asks for it, is k_i = k_p /
+    ``INTEGRAL_TIME_S`` with k_p from ``gains`` (default ``gains_for_config(config)``).
+    """
+    control = config.control  # type: ignore[attr-defined]
+    limits = getattr(config, "limits", None)
+    period = control.loop_period_s
+    if period is None:
+        station = getattr(config, "station", None)
+        period = 1.0 / float(getattr(station, "rate_hz", 50.0))
+    form = control.setpoint_form
+    law_input = "measured"
+    ki = 0.0
+    drag = 0.0
+    if autopilot is not None:
+        if autopilot not in LOOP_PROFILES:
+            raise SafetyError(f"autopilot: expected one of {', '.join(LOOP_PROFILES)} "
+                              f"(got {autopilot!r})")
+        prof = LOOP_PROFILES[autopilot]
+        form, law_input = prof["setpoint_form"], prof["law_input"]
+        drag = float(prof.get("drag_ff_per_s", 0.0))
+        if prof.get("integral"):
+            g = gains_for_config(config) if gains is None else gains
+            ki = follower_loop_gains(g)[0] / INTEGRAL_TIME_S
+    return LoopSettings(period_s=float(period), predict=bool(getattr(control, "predict", True)),
+                        setpoint_form=form, law_input=law_input,
+                        accel_limit_mps2=getattr(limits, "accel_mps2", None),
+                        speed_limit_mps=getattr(limits, "speed_mps", None),
+                        integral_gain_s3=ki, drag_ff_per_s=drag,
+                        geofence=getattr(config, "geofence", None))
+
+
 # ---------------------------------------------------------------------------------------------
 # The pre-flight check
 # ---------------------------------------------------------------------------------------------
@@ -408,20 +460,26 @@ class StabilityReport:
     verdict: str
 
 
-def check_stability(config: object, *, gains: Gains | None = None, force: bool = False
-                    ) -> StabilityReport:
+def check_stability(config: object, *, gains: Gains | None = None, force: bool = False,
+                    settings: LoopSettings | None = None) -> StabilityReport:
     """Pre-flight check of a ``FlightConfig``'s sampled loop; raises SafetyError if ρ ≥ 1.
 
     ``gains`` defaults to ``gains_for_config(config)``. ``force`` returns the (unstable) report
     instead of raising, for an operator who insists. A continuous (offline) config has no
-    sampled loop and is reported stable with ρ = 0.
+    sampled loop and is reported stable with ρ = 0. ``settings`` (the loop that will fly):
+    its period replaces the file's, and with ``law_input == "model"`` the law's loop is the
+    ideal model sampled at T (no latency, no lag: the autopilot closes the vehicle's loop
+    onboard), which is what is checked then.
     """
     control = config.control  # type: ignore[attr-defined]
     g = gains_for_config(config) if gains is None else gains
-    period = control.loop_period_s
+    period = control.loop_period_s if settings is None else settings.period_s
     latency = float(control.latency_s)
     lag = float(control.plant_lag_s)
     predict = bool(getattr(control, "predict", True))
+    on_model = settings is not None and settings.law_input == "model"
+    if on_model:
+        latency, lag = 0.0, 0.0
     kp, kv = follower_loop_gains(g)
     if period is None:
         return StabilityReport(0.0, kp, kv, math.inf, math.inf, 0.0, latency, lag, predict, True,
@@ -434,7 +492,8 @@ def check_stability(config: object, *, gains: Gains | None = None, force: bool =
     margin = kv_max / kv if kv > 0 else math.inf
     stable = rho < 1.0
     word = "stable" if stable else "UNSTABLE"
-    verdict = (f"sampled loop {word}: spectral radius {rho:.3f} at T={period:g} s, "
+    where = " (law on the ideal model)" if on_model else ""
+    verdict = (f"sampled loop {word}{where}: spectral radius {rho:.3f} at T={period:g} s, "
                f"L={latency:g} s, lag={lag:g} s (k_p={kp:.3g} s^-2, k_v={kv:.3g} s^-1, "
                f"gain margin {margin:.2f}x)")
     report = StabilityReport(rho, kp, kv, kv_max, margin, float(period), latency, lag, predict,
