@@ -582,6 +582,7 @@ def _substep(s: VehicleState, cmd: Command, h: float, m: ResponseModel,
         integ, kin_valid, kp, kv, ka = ZERO, False, ZERO, ZERO, ZERO
         d = lag = thrust = (0.0, 0.0, env.gravity_mps2)
         force = thrust
+        stuck = False
     else:
         est = env.estimator_error
         if est is not None:
@@ -614,9 +615,10 @@ def _substep(s: VehicleState, cmd: Command, h: float, m: ResponseModel,
         g = m.plant_gain
         thrust = (g * lag[0], g * lag[1], g * lag[2])
         dist = m.disturbance_mps2
-        if s.on_ground and mean[2] >= 0.0:
-            # Rotors not lifting: trim errors and estimator errors cannot move a vehicle
-            # that stands on the ground.
+        # Rotors not lifting: nothing (trim, estimator error, wind) moves a vehicle that
+        # stands on the ground.
+        stuck = s.on_ground and mean[2] >= 0.0
+        if stuck:
             force = ZERO
         else:
             force = (g * mean[0] + dist[0] + te[0], g * mean[1] + dist[1] + te[1],
@@ -624,7 +626,9 @@ def _substep(s: VehicleState, cmd: Command, h: float, m: ResponseModel,
     # Plant: semi-implicit linear drag relative to the air.
     k = m.drag_per_s
     v0, p0 = s.vel, s.pos
-    if k > 0:
+    if stuck:
+        vx = vy = vz = 0.0
+    elif k > 0:
         w = env.wind_at(s.time_s)
         den = 1.0 + k * h
         vx = (v0[0] + h * (force[0] + k * w[0])) / den

@@ -117,6 +117,10 @@ def test_ground_contact(personality: str, kind: str) -> None:
         s = run(s, cmd, 1.0, m, env)
         assert s.on_ground and s.pos[2] == 2.0 and s.vel == (0.0, 0.0, 0.0)
     assert attitude(s)[:2] == (0.0, 0.0)
+    # Wind does not slide a vehicle standing on the ground.
+    windy = Environment(ground_down_m=2.0, wind_ned_mps=(5.0, 3.0, 0.0), gust_std_mps=1.0)
+    s = run(s, Command("pos", pos_ned_m=(0.0, 0.0, 2.0)), 2.0, m, windy)
+    assert s.on_ground and s.pos == (0.0, 0.0, 2.0)
     # Motors off in the air: it falls and stops at the ground, never below.
     s = initial_state((0.0, 0.0, -3.0), on_ground=False, model=m, env=env)
     for _ in range(200):
