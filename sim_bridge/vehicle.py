@@ -83,8 +83,8 @@ class Vehicle:
         self.next_due: dict[int, float] = {}
         for msgid, interval in self.autopilot.default_streams().items():
             self.set_stream(msgid, interval)
-        self._est_pos = np.zeros(3)
-        self._est_vel = np.zeros(3)
+        self._est_pos = [0.0, 0.0, 0.0]
+        self._est_vel = [0.0, 0.0, 0.0]
         self._est_stale = True
         self.acc_for_attitude = np.zeros(3)
         self.command: Any = None
@@ -210,18 +210,20 @@ class Vehicle:
     # ------------------------------------------------------------------ estimate
     def _refresh_estimate(self) -> None:
         if self._est_stale:
-            self._est_pos, self._est_vel = self.plant.estimate()
+            pos, vel = self.plant.estimate()
+            # Python floats: the builders do scalar maths, which is slow on numpy scalars.
+            self._est_pos, self._est_vel = pos.tolist(), vel.tolist()
             self._est_stale = False
 
     @property
-    def est_pos(self) -> np.ndarray:
-        """Reported position (NED m, (3,)): what the autopilot's estimator says."""
+    def est_pos(self) -> list[float]:
+        """Reported position (NED m, 3 floats): what the autopilot's estimator says."""
         self._refresh_estimate()
         return self._est_pos
 
     @property
-    def est_vel(self) -> np.ndarray:
-        """Reported velocity (NED m/s, (3,))."""
+    def est_vel(self) -> list[float]:
+        """Reported velocity (NED m/s, 3 floats)."""
         self._refresh_estimate()
         return self._est_vel
 

@@ -277,6 +277,9 @@ class PX4(Autopilot):
         if msg.target_system != self.v.sysid and msg.target_system != 0:
             stats.reject("other_sysid")
             return
+        if msg.target_component not in (0, mavlink.MAV_COMP_ID_AUTOPILOT1):
+            stats.setpoints_ignored += 1   # PX4 checks the component too
+            return
         if msg.type_mask & FORCE_BIT or msg.coordinate_frame not in (
                 mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED,
                 mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
