@@ -295,3 +295,18 @@ async def test_udpin_drops_sends_to_unknown_systems() -> None:
     async with Link("udpin://127.0.0.1:0") as link, Vehicle(link, 5) as v:
         assert v.send_setpoint(acc_ned_mps2=(0, 0, 0)) is False
         assert v.stats().setpoints_dropped == 1 and link.stats().send_dropped == 1
+
+
+@aio
+async def test_px4_start_offboard_streams_setpoints_before_switching() -> None:
+    core = PeerCore()
+    async with _Station(core) as (_, v):
+        await v.wait_for(lambda t: t.local_position is not None, 10, "position")
+        await v.start_offboard()
+        assert v.telemetry.mode == "OFFBOARD"
+    order = [m.get_type() for m in core.received
+             if m.get_type() in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG")]
+    first_mode = order.index("COMMAND_LONG")
+    assert first_mode >= 5 and set(order[:first_mode]) == {"SET_POSITION_TARGET_LOCAL_NED"}
+    sp = core.of_type("SET_POSITION_TARGET_LOCAL_NED")[0]
+    assert (sp.x, sp.y, sp.z, sp.vx) == pytest.approx((*core.pos_ned, 0.0))  # hold in place

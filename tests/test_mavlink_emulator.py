@@ -69,15 +69,26 @@ async def test_arm_refused_during_warmup_then_takeoff_offboard_hold_land(autopil
             assert v.altitude_above_home_m() == pytest.approx(2.0, abs=0.3)
             assert v.telemetry.landed.state == "in_air"
 
-            await v.start_offboard()
-            assert v.telemetry.mode == OFFBOARD[autopilot] and v.in_offboard
             north0 = v.telemetry.local_position.pos_ned_m[0]
-            for _ in range(40):  # 0.8 s wall = 3.2 s sim of 1 m/s north
-                assert v.send_setpoint(vel_ned_mps=(1.0, 0.0, 0.0), acc_ned_mps2=(0, 0, 0))
-                await asyncio.sleep(0.02)
-            assert v.telemetry.local_position.pos_ned_m[0] > north0 + 0.5
+            velocity = [0.0]
 
-            await v.hold()  # before the stream stops
+            async def stream() -> None:  # the station's way: stream first, then switch
+                while True:
+                    v.send_setpoint(vel_ned_mps=(velocity[0], 0.0, 0.0), acc_ned_mps2=(0, 0, 0))
+                    await asyncio.sleep(0.02)
+
+            streamer = asyncio.get_running_loop().create_task(stream())
+            try:
+                await asyncio.sleep(0.3)
+                await v.start_offboard(prime=False)
+                assert v.telemetry.mode == OFFBOARD[autopilot] and v.in_offboard
+                velocity[0] = 1.0
+                await asyncio.sleep(0.8)  # 3.2 s sim of 1 m/s north
+                assert v.telemetry.local_position.pos_ned_m[0] > north0 + 0.5
+                await v.hold()  # before the stream stops
+            finally:
+                streamer.cancel()
+                await asyncio.gather(streamer, return_exceptions=True)
             assert v.telemetry.mode == HOLD[autopilot]
             await v.land()
             await v.wait_for(lambda t: t.landed.state == "on_ground", 60, "landing")

@@ -109,7 +109,7 @@ class Autopilot:
     async def takeoff(self, v: Vehicle, alt_m: float, *, wait: bool, timeout_s: float) -> None:
         raise VehicleError(f"takeoff is not supported for autopilot {self.name}", vehicle=v.name)
 
-    async def start_offboard(self, v: Vehicle, timeout_s: float) -> None:
+    async def start_offboard(self, v: Vehicle, timeout_s: float, prime: bool = True) -> None:
         raise VehicleError(f"offboard control is not supported for autopilot {self.name}",
                            vehicle=v.name)
 
@@ -189,9 +189,12 @@ class PX4(Autopilot):
         if wait:
             await _wait_climb(v, alt_m, timeout_s)
 
-    async def start_offboard(self, v: Vehicle, timeout_s: float) -> None:
+    async def start_offboard(self, v: Vehicle, timeout_s: float, prime: bool = True) -> None:
         # Setpoints first (PX4 refuses OFFBOARD without a recent stream), and keep them
-        # coming while the mode command is in flight.
+        # coming while the mode command is in flight; a caller already streaming says so.
+        if not prime:
+            await v.set_mode("OFFBOARD", wait_s=timeout_s)
+            return
         hold = v.hold_setpoint_ned()
 
         async def prime() -> None:
@@ -257,7 +260,7 @@ class ArduPilot(Autopilot):
         if wait:
             await _wait_climb(v, alt_m, timeout_s)
 
-    async def start_offboard(self, v: Vehicle, timeout_s: float) -> None:
+    async def start_offboard(self, v: Vehicle, timeout_s: float, prime: bool = True) -> None:
         await v.set_mode("GUIDED", wait_s=timeout_s)
 
     async def hold(self, v: Vehicle) -> None:

@@ -418,10 +418,14 @@ class Vehicle:
         ArduPilot: a GUIDED position target at the current position)."""
         await self.autopilot.hold(self)
 
-    async def start_offboard(self, *, timeout_s: float = 3.0) -> None:
-        """Enter the mode in which setpoints are obeyed (PX4 OFFBOARD after priming the
-        stream; ArduPilot GUIDED). The caller must then stream at ≥ 2 Hz."""
-        await self.autopilot.start_offboard(self, timeout_s)
+    async def start_offboard(self, *, timeout_s: float = 3.0, prime: bool = True) -> None:
+        """Enter the mode in which setpoints are obeyed (PX4 OFFBOARD; ArduPilot GUIDED).
+
+        PX4 refuses OFFBOARD without a setpoint stream: with ``prime`` this streams a hold
+        setpoint (current position, zero velocity) at 20 Hz for 0.5 s and during the mode
+        command; pass ``prime=False`` when the caller is already streaming its own. Either way
+        the caller must stream at ≥ 2 Hz once this returns."""
+        await self.autopilot.start_offboard(self, timeout_s, prime)
 
     start_guided = start_offboard
 
