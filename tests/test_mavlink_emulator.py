@@ -9,7 +9,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
-import signal
 import sys
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import pytest
 import yaml
 
 sys.path.insert(0, str(Path(__file__).parent))
-from emulator_process import free_tcp_base, running_sim_bridge
+from emulator_process import running_sim_bridge
 from test_mavlink_peer import aio
 
 from gcs_formation.errors import (
@@ -96,33 +95,6 @@ async def test_arm_refused_during_warmup_then_takeoff_offboard_hold_land(autopil
     assert sb.stats[1]["sp_applied"] >= 30
 
 
-@contextlib.asynccontextmanager
-async def _fleet_emulator(fleet: Path, n: int):
-    """``sim-bridge --fleet FILE`` (ArduPilot style, TCP) on free ports; the shared helper
-    always passes --vehicles, which replaces a fleet's vehicle list. Yields the TCP base port;
-    the process is always stopped (SIGINT, then kill)."""
-    base = free_tcp_base(n)
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sim_bridge", "--fleet", str(fleet), "--tcp-base", str(base),
-        "--speedup", str(SPEEDUP), "--ready-after", "1", stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.DEVNULL)
-    try:
-        async with asyncio.timeout(60):
-            while (line := await proc.stdout.readline()) != b"sim-bridge: ready\n":
-                if not line:
-                    raise RuntimeError("sim-bridge exited before it was ready")
-        yield base
-    finally:
-        if proc.returncode is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                async with asyncio.timeout(20):
-                    await proc.communicate()
-            except TimeoutError:
-                proc.kill()
-                await proc.wait()
-
-
 #: Homes on MAVLink's 1e-7 deg grid, as a real EKF origin is (it comes from a GPS fix in
 #: those units): ~10 m north of the first, and ~7 m south + 25 m east and 1.5 m higher. At
 #: 60 deg N a degree of longitude is half a degree of latitude: a scale error would show.
@@ -135,11 +107,12 @@ async def test_different_homes_land_in_the_right_common_frame_positions(tmp_path
     fleet = tmp_path / "fleet.yaml"
     fleet.write_text(yaml.safe_dump({"autopilot": "ardupilot",
                                      "vehicles": [{"home": list(h)} for h in HOMES]}))
-    async with _fleet_emulator(fleet, len(HOMES)) as base:
+    with running_sim_bridge("--fleet", str(fleet), vehicles=None, count=len(HOMES),
+                            autopilot="ardupilot", speedup=SPEEDUP, ready_after_s=1.0) as sb:
         async with contextlib.AsyncExitStack() as stack:
             vs = []
             for i in range(len(HOMES)):
-                link = await stack.enter_async_context(Link(f"tcp://127.0.0.1:{base + 10 * i}"))
+                link = await stack.enter_async_context(Link(sb.url(i)))
                 vs.append(await stack.enter_async_context(Vehicle(link, i + 1)))
             await asyncio.gather(*(v.connect(20) for v in vs))
             await asyncio.gather(*(v.wait_origin(20) for v in vs))
