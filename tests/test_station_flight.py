@@ -92,18 +92,18 @@ def test_short_formation_flight_end_to_end(tmp_path: Path) -> None:
 def test_link_cut_takes_the_vehicle_out_and_the_others_hold(tmp_path: Path) -> None:
     # Real time (speedup 1) so that 0.4 s is 0.4 s; the cut is mid-formation (sim time).
     path, fleet, _ = scenario(tmp_path, stale_after_s=0.4, speedup=1.0,
-                              faults={1: {"cut_at_s": 16.0}})
+                              faults={1: {"cut_at_s": 13.0}})
     report = tmp_path / "report.json"
     with EmulatorProcess(fleet, workdir=tmp_path):
         rc, _, err = finish(gcs("fly", str(path), "--start-alt", "2", "--no-table",
-                                "--report", str(report), "--duration", "40"), 240)
+                                "--report", str(report), "--duration", "15",
+                                "--hold-on-loss", "2"), 240)
     assert rc == 0, err[-3000:]
     rep = json.loads(report.read_text())
     events = rep["link"]["stale_events"]
     assert [e["vehicle"] for e in events] == ["b"], rep["run"]["events"]
     # Out of the formation 0.4 s + at most a tick after its last telemetry: within 0.5 s.
-    age = float(events[0]["detail"].split()[1])
-    assert 0.4 < age <= 0.5, events
+    assert 0.4 < events[0]["age_s"] <= 0.5, events
     assert rep["run"]["lost"] == ["b"]
     text = "\n".join(rep["run"]["events"])
     assert "formation started" in text.split("b: out of the formation")[0], text
@@ -132,7 +132,7 @@ def test_ctrl_c_in_flight_leaves_every_vehicle_holding_or_landing(tmp_path: Path
                 assert time.monotonic() < deadline, "".join(lines)
             time.sleep(1.0)  # in formation flight
             p.send_signal(signal.SIGINT)
-            out, rest = p.communicate(timeout=180)
+            _, rest = p.communicate(timeout=180)
         finally:
             if p.poll() is None:
                 p.kill()

@@ -53,13 +53,16 @@ def register(subparsers: Any) -> None:
                         "and held for --hold)")
     p.add_argument("--hold", metavar="S", type=float, default=5.0,
                    help="hold at the target this long before landing (default 5)")
+    p.add_argument("--hold-on-loss", metavar="S", type=float, default=5.0,
+                   help="after a vehicle is lost, hold the others this long, then land them "
+                        "(default 5)")
     p.add_argument("--max-duration", metavar="S", type=float, default=400.0,
                    help="land anyway after S seconds of formation flight (default 400)")
     p.set_defaults(func=run_fly)
 
 
 def check_numbers(args: argparse.Namespace) -> None:
-    for flag in ("start_alt", "speedup", "duration", "hold", "max_duration"):
+    for flag in ("start_alt", "speedup", "duration", "hold", "max_duration", "hold_on_loss"):
         value = getattr(args, flag, None)
         if value is None:
             continue
@@ -84,7 +87,7 @@ def run_fly(args: argparse.Namespace) -> int:
     check_numbers(args)
     config = load_config(args.file)
     opts = FlyOptions(duration_s=args.duration, hold_s=args.hold,
-                      max_duration_s=args.max_duration)
+                      max_duration_s=args.max_duration, hold_on_loss_s=args.hold_on_loss)
     outcome = asyncio.run(fly(config, opts, start_alt_m=args.start_alt, speedup=args.speedup,
                               force=args.force, live_table=not args.no_table))
     write_outputs(outcome, report=args.report, plot=args.plot, log=args.log)

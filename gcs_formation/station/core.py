@@ -353,7 +353,7 @@ class Station:
             hb_age = (None if tel.status is None else
                       self.clock.now_s() - self.clock.from_monotonic(tel.status.received_s))
             link = ("waiting" if tel.status is None else
-                    "lost" if hb_age is not None and hb_age > 3.0 * self.clock.speedup else "ok")
+                    "lost" if hb_age is not None and hb_age > 3.0 else "ok")
             gps = None
             if tel.health is not None and tel.health.gps_ok is not None:
                 gps = "ok" if tel.health.gps_ok else "bad"

@@ -71,6 +71,7 @@ class LoopEvent:
     vehicle: str
     kind: str  # "stale" (taken out of the formation), "refused" (non-finite setpoint held)
     detail: str
+    age_s: float | None = None  # for "stale": the telemetry's age when the vehicle was taken out
 
 
 @dataclass
@@ -163,13 +164,13 @@ class FormationLoop:
         age = np.where(self._seen, self.last_age, np.inf)
         return self.last_pos.copy(), self.last_vel.copy(), age
 
-    def take_out(self, i: int, now_s: float, why: str) -> None:
+    def take_out(self, i: int, now_s: float, why: str, age_s: float | None = None) -> None:
         """Remove member ``i`` from the formation, hold the formation, tell the station."""
         if not self.active[i]:
             return
         self.active[i] = False
         self.streaming[i] = False
-        self.events.append(LoopEvent(now_s, self.members[i].name, "stale", why))
+        self.events.append(LoopEvent(now_s, self.members[i].name, "stale", why, age_s))
         self.hold_formation(f"{self.members[i].name} out of the formation: {why}")
         if self.on_stale is not None:
             self.on_stale(i)
@@ -191,8 +192,8 @@ class FormationLoop:
         for i in np.flatnonzero(stale):
             a = age[i]
             why = ("no telemetry yet" if not np.isfinite(a)
-                   else f"telemetry {a:.2f} s old > {self.stale_after_s:g} s")
-            self.take_out(int(i), now_s, why)
+                   else f"telemetry {a:.3f} s old > {self.stale_after_s:g} s")
+            self.take_out(int(i), now_s, why, float(a) if np.isfinite(a) else None)
         if not self.active.any():
             return None
         # Inactive members' ages may be inf; the controller ignores them but wants finite input.

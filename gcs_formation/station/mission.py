@@ -253,6 +253,10 @@ def _land_or_hold(st: Station) -> Any:
 async def wait_landed(st: Station, *, timeout_s: float = 120.0) -> list[Result]:
     """Wait until every vehicle reports on the ground and disarmed (disarm if it lingers)."""
     async def one(m: Member) -> str:
+        if m.state == "lost":
+            # Its link is gone: nothing to wait for; its own failsafe (PX4 offboard loss,
+            # ArduPilot GCS failsafe) brings it down.
+            raise GcsError("lost (no telemetry): left to its own failsafe")
         await st.wait_for("land", lambda: _on_ground(m), timeout_s, [m])
         # Autopilots disarm by themselves a moment after touchdown; nudge if they do not.
         with contextlib.suppress(GcsError):
