@@ -250,3 +250,18 @@ def test_trap_file_loads() -> None:
     d = c.leader_target_m - c.leader_start_m
     w = c.obstacles.centers_m[0] - c.leader_start_m
     assert np.linalg.norm(np.cross(d, w)) == 0.0 and 0 < w @ d < d @ d
+
+
+def test_directory_is_not_a_flight_file(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    status, err = _run_cli(tmp_path, capsys)
+    assert (status, err) == (2, f"gcs-formation: error: {tmp_path}: expected a readable UTF-8 "
+                                "file (got Is a directory)\n")
+
+
+def test_top_level_must_be_a_mapping(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "list.yaml"
+    f.write_text("- 1\n- 2\n")
+    status, err = _run_cli(f, capsys)
+    assert (status, err) == (2, f"gcs-formation: error: {f}: expected a mapping "
+                                "(got a list of 2 items)\n")

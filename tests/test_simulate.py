@@ -255,3 +255,12 @@ def test_flight_gain_profile_is_stable_at_50hz_where_the_papers_gains_are_not() 
     m = (res.times_s >= 1.0)
     assert not res.diverged
     assert float(np.median(np.linalg.norm(res.accels_mps2[m], axis=2))) < 2.0
+
+
+def test_cli_prints_a_table_and_a_progress_bar(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["simulate", str(PAPER), "--dt", "0.002", "--duration", "0.5", "--progress"]) == 0
+    out, err = capsys.readouterr()
+    for key in METRIC_KEYS:
+        assert any(line.split()[0] == key for line in out.splitlines())
+    assert err.startswith("\r[") and err.endswith("\n")
+    assert "    0.5 / 0.5 s simulated" in err

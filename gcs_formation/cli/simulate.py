@@ -97,8 +97,8 @@ def register(subparsers: Any) -> None:
 class _Bar:
     """A one-line progress bar on stderr (no dependency), redrawn at most 10 times a second."""
 
-    def __init__(self, stream: Any = sys.stderr, width: int = 30):
-        self.stream = stream
+    def __init__(self, stream: Any = None, width: int = 30):
+        self.stream = sys.stderr if stream is None else stream
         self.width = width
         self.last = 0.0
         self.start = time.monotonic()
@@ -112,7 +112,7 @@ class _Bar:
         frac = min(1.0, simulated_s / duration_s) if duration_s > 0 else 1.0
         filled = round(frac * self.width)
         self.stream.write(f"\r[{'#' * filled}{'.' * (self.width - filled)}] "
-                          f"{simulated_s:7.1f} / {duration_s:.0f} s simulated  "
+                          f"{simulated_s:7.1f} / {duration_s:g} s simulated  "
                           f"{now - self.start:5.1f} s")
         self.stream.flush()
 
