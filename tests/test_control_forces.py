@@ -261,12 +261,14 @@ def test_damping_hand_values():
     np.testing.assert_allclose(damping(v, alpha5=50, v_ref=np.ones(3)), [[0, -50, -100]])
 
 
-@pytest.mark.parametrize("m", [3, 20])          # plain-float path (<= 16) and numpy path
+# m = 3: plain-float point path, dense batched path; m = 20: numpy point path, and with
+# 133 points x 20 obstacles > 2048 pairs, the sparse batched path.
+@pytest.mark.parametrize("m", [3, 20])
 @pytest.mark.parametrize("gradient", [True, False])
 def test_single_point_paths_equal_the_batched_ones(m, gradient):
     rng = np.random.default_rng(m)
     obs = Obstacles(centers_m=rng.uniform(-2, 2, size=(m, 3)), radii_m=rng.uniform(0, 0.6, m))
-    pts = np.vstack([rng.uniform(-3, 3, size=(30, 3)), obs.centers_m[:2],
+    pts = np.vstack([rng.uniform(-3, 3, size=(130, 3)), obs.centers_m[:2],
                      obs.centers_m[2] + [0.1, 0, 0]])        # at a centre, inside a ball
     batched = obstacle_repulsion(pts, obs, alpha4=400, d_o=2, gradient=gradient)
     for p, want in zip(pts, batched, strict=True):

@@ -40,6 +40,8 @@ __all__ = [
     "vehicle_repulsion_potential",
 ]
 
+#: Up to this many (vehicle, obstacle) pairs the obstacle force is computed densely.
+_OBSTACLE_DENSE_MAX = 2048
 #: Below this surface distance (m), and inside an obstacle, the repulsion stops growing.
 OBSTACLE_MIN_DISTANCE_M = 0.01
 #: Below this centre distance (m) the inter-vehicle repulsion stops growing.
@@ -186,13 +188,27 @@ def obstacle_repulsion(x: np.ndarray, obstacles: Obstacles, *, alpha4: float, d_
     if x.ndim == 1:
         return _obstacle_repulsion_point(x, obstacles, alpha4, d_o, gradient)
     flat = x.reshape(-1, 3)
-    # Only (vehicle, obstacle) pairs inside the influence range are worked on: usually few.
     diff = flat[:, None, :] - obstacles.centers_m
     dc = np.sqrt(np.einsum("nmi,nmi->nm", diff, diff))
     d = dc - obstacles.radii_m
-    iv, io = np.nonzero(d < d_o)
-    if iv.size == 0:
+    inside = d < d_o
+    if not inside.any():
         return out
+    if d.size <= _OBSTACLE_DENSE_MAX:
+        # Few (vehicle, obstacle) pairs: masked arithmetic on all of them is cheapest.
+        dd = np.maximum(d, OBSTACLE_MIN_DISTANCE_M)
+        if gradient:
+            mag = alpha4 * (1.0 / dd - 1.0 / d_o) / (dd * dd)
+        else:
+            mag = alpha4 * (d_o - dd) / (dd * dd)
+        mag = np.where(inside, mag, 0.0)
+        coincident = dc <= _COINCIDENT_M
+        acc = np.einsum("nm,nmi->ni", mag / np.where(coincident, 1.0, dc), diff)
+        if coincident.any():
+            acc[:, 2] += np.where(coincident, mag, 0.0).sum(axis=1)
+        return acc.reshape(x.shape)
+    # Many: work only on the pairs inside the influence range (usually few).
+    iv, io = np.nonzero(inside)
     dd = np.maximum(d[iv, io], OBSTACLE_MIN_DISTANCE_M)
     if gradient:
         mag = alpha4 * (1.0 / dd - 1.0 / d_o) / (dd * dd)
@@ -202,9 +218,11 @@ def obstacle_repulsion(x: np.ndarray, obstacles: Obstacles, *, alpha4: float, d_
     coincident = dcs <= _COINCIDENT_M
     unit = np.where(coincident[:, None], _UP,
                     diff[iv, io] / np.where(coincident, 1.0, dcs)[:, None])
-    acc = out.reshape(-1, 3)
-    np.add.at(acc, iv, unit * mag[:, None])
-    return out
+    contrib = unit * mag[:, None]
+    rows = flat.shape[0]
+    acc = np.stack([np.bincount(iv, weights=contrib[:, k], minlength=rows) for k in range(3)],
+                   axis=1)
+    return acc.reshape(x.shape)
 
 
 def _obstacle_repulsion_point(x: np.ndarray, obstacles: Obstacles, alpha4: float, d_o: float,
@@ -312,8 +330,9 @@ def _pairs_dense(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray]:
     """Every unordered pair (i < j) closer than d_safe: O(n²), for small fleets."""
     diff = x[:, None, :] - x[None, :, :]
     d2 = np.einsum("ijk,ijk->ij", diff, diff)
-    i, j = np.nonzero(np.triu(d2 < d_safe * d_safe, k=1))
-    return i, j
+    i, j = np.nonzero(d2 < d_safe * d_safe)
+    upper = i < j
+    return i[upper], j[upper]
 
 
 #: The direct cell table is used up to this many cells (or this many per vehicle); beyond,

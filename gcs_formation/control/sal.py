@@ -25,11 +25,9 @@ def sal(x: np.ndarray, p: float, a: float, delta: float) -> np.ndarray:
     unit as ``x``) the half-width of the linear zone. The result has the units of p·x^a.
     """
     x = np.asarray(x, dtype=np.float64)
-    ax = np.abs(x)
-    # |x|^a only where it is used; the linear zone must not evaluate 0**a's derivative region.
-    outer = np.sign(x) * np.power(np.maximum(ax, delta), a)
-    inner = x * (delta ** (a - 1.0))
-    return p * np.where(ax > delta, outer, inner)
+    # Both branches in one expression: p·|x|^a·sign(x) = p·x·|x|^(a−1) outside δ, and
+    # p·x·δ^(a−1) inside; so sal = p·x·max(|x|, δ)^(a−1), continuous by construction.
+    return p * x * np.power(np.maximum(np.abs(x), delta), a - 1.0)
 
 
 def sal_slope(p: float, a: float, delta: float) -> float:
