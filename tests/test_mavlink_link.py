@@ -250,3 +250,17 @@ async def test_corrupt_frames_are_counted_not_fatal() -> None:
                 core.write(bytes([byte]))
             await _until(lambda: link.stats().corrupt_frames >= 2, what="corrupt count")
             await v.wait_for(lambda t: t.local_position.pos_ned_m[0] == 9.0, 10, "split frame")
+
+
+def test_bad_station_ids_and_keys_are_link_errors() -> None:
+    with pytest.raises(LinkError, match=r"udpin://0\.0\.0\.0:1: station sysid/compid"):
+        Link("udpin://0.0.0.0:1", sysid=0)
+    with pytest.raises(LinkError, match="signing key is 32 bytes"):
+        Link("udpin://0.0.0.0:1", signing_key=b"short")
+
+
+@aio
+async def test_unknown_autopilot_name_is_a_vehicle_error() -> None:
+    async with Link("udpin://127.0.0.1:0") as link:
+        with pytest.raises(VehicleError, match="uav: unknown autopilot 'betaflight'"):
+            Vehicle(link, 1, name="uav", autopilot="betaflight")

@@ -109,7 +109,11 @@ class Link:
                  reconnect_max_s: float = 5.0):
         self.spec = url if isinstance(url, LinkSpec) else parse_url(url)
         if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
-            raise ValueError(f"station sysid/compid out of range: {sysid}/{compid}")
+            raise LinkError(f"{self.spec.url}: station sysid/compid must be 1..255 / 0..255 "
+                            f"(got {sysid}/{compid})")
+        if signing_key is not None and len(signing_key) != 32:
+            raise LinkError(f"{self.spec.url}: a MAVLink 2 signing key is 32 bytes "
+                            f"(got {len(signing_key)})")
         self.sysid = sysid
         self.compid = compid
         self.heartbeat_hz = heartbeat_hz

@@ -115,7 +115,10 @@ class Vehicle:
         self.queue_size = queue_size
         self.max_speed_mps = max_speed_mps
         self.max_accel_mps2 = max_accel_mps2
-        self._configured = autopilots.by_name(autopilot) if autopilot else None
+        try:
+            self._configured = autopilots.by_name(autopilot) if autopilot else None
+        except ValueError as exc:
+            raise VehicleError(str(exc), vehicle=self.name) from None
         self.autopilot: Autopilot = self._configured or Autopilot()
         self._parts: dict[str, Any] = dict.fromkeys(PARTS)
         self._snapshot: Telemetry | None = Telemetry(sysid=sysid, compid=compid)
