@@ -49,6 +49,7 @@ VEHICLE_MIN_DISTANCE_M = 1e-3
 #: A pair or obstacle closer than this (m, centre to centre) has no defined direction.
 _COINCIDENT_M = 1e-12
 _UP = np.array([0.0, 0.0, 1.0])
+_UP.flags.writeable = False
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -127,6 +128,7 @@ def target_potential(x: np.ndarray, target: np.ndarray, *, alpha1: float, d_tmin
                      r_goal: float | None = None) -> np.ndarray:
     """U_t whose −∇ is ``target_attraction`` (constants chosen so U is continuous)."""
     d = _norm(np.asarray(target, dtype=np.float64) - np.asarray(x, dtype=np.float64))
+
     def near_u(dist: np.ndarray | float) -> np.ndarray:
         dist = np.asarray(dist, dtype=np.float64)
         if r_goal is None:
@@ -171,6 +173,14 @@ def _obstacle_geometry(x: np.ndarray, obstacles: Obstacles) -> tuple[np.ndarray,
     return n, dc - obstacles.radii_m
 
 
+def _obstacle_magnitude(d: np.ndarray, alpha4: float, d_o: float, gradient: bool) -> np.ndarray:
+    """|F_o| at surface distances d (< d_o), floored at OBSTACLE_MIN_DISTANCE_M."""
+    dd = np.maximum(d, OBSTACLE_MIN_DISTANCE_M)
+    if gradient:
+        return alpha4 * (1.0 / dd - 1.0 / d_o) / (dd * dd)
+    return alpha4 * (d_o - dd) / (dd * dd)
+
+
 def obstacle_repulsion(x: np.ndarray, obstacles: Obstacles, *, alpha4: float, d_o: float,
                        gradient: bool = True) -> np.ndarray:
     """F_o on each position ``x`` (…, 3) summed over obstacles, m/s^2, pointing away.
@@ -196,12 +206,7 @@ def obstacle_repulsion(x: np.ndarray, obstacles: Obstacles, *, alpha4: float, d_
         return out
     if d.size <= _OBSTACLE_DENSE_MAX:
         # Few (vehicle, obstacle) pairs: masked arithmetic on all of them is cheapest.
-        dd = np.maximum(d, OBSTACLE_MIN_DISTANCE_M)
-        if gradient:
-            mag = alpha4 * (1.0 / dd - 1.0 / d_o) / (dd * dd)
-        else:
-            mag = alpha4 * (d_o - dd) / (dd * dd)
-        mag = np.where(inside, mag, 0.0)
+        mag = np.where(inside, _obstacle_magnitude(d, alpha4, d_o, gradient), 0.0)
         coincident = dc <= _COINCIDENT_M
         acc = np.einsum("nm,nmi->ni", mag / np.where(coincident, 1.0, dc), diff)
         if coincident.any():
@@ -209,11 +214,7 @@ def obstacle_repulsion(x: np.ndarray, obstacles: Obstacles, *, alpha4: float, d_
         return acc.reshape(x.shape)
     # Many: work only on the pairs inside the influence range (usually few).
     iv, io = np.nonzero(inside)
-    dd = np.maximum(d[iv, io], OBSTACLE_MIN_DISTANCE_M)
-    if gradient:
-        mag = alpha4 * (1.0 / dd - 1.0 / d_o) / (dd * dd)
-    else:
-        mag = alpha4 * (d_o - dd) / (dd * dd)
+    mag = _obstacle_magnitude(d[iv, io], alpha4, d_o, gradient)
     dcs = dc[iv, io]
     coincident = dcs <= _COINCIDENT_M
     unit = np.where(coincident[:, None], _UP,
@@ -241,7 +242,7 @@ def _obstacle_repulsion_point(x: np.ndarray, obstacles: Obstacles, alpha4: float
             d = dc - r
             if d >= d_o:
                 continue
-            dd = max(d, OBSTACLE_MIN_DISTANCE_M)
+            dd = max(d, OBSTACLE_MIN_DISTANCE_M)    # same formula as _obstacle_magnitude
             mag = (alpha4 * (1.0 / dd - 1.0 / d_o) if gradient else alpha4 * (d_o - dd)) / (dd * dd)
             if dc <= _COINCIDENT_M:
                 fz += mag
@@ -257,11 +258,7 @@ def _obstacle_repulsion_point(x: np.ndarray, obstacles: Obstacles, alpha4: float
     if near.size == 0:
         return np.zeros(3)
     dc = dc[near]
-    dd = np.maximum(dc - obstacles.radii_m[near], OBSTACLE_MIN_DISTANCE_M)
-    if gradient:
-        mag = alpha4 * (1.0 / dd - 1.0 / d_o) / (dd * dd)
-    else:
-        mag = alpha4 * (d_o - dd) / (dd * dd)
+    mag = _obstacle_magnitude(dc - obstacles.radii_m[near], alpha4, d_o, gradient)
     coincident = dc <= _COINCIDENT_M
     if coincident.any():
         unit = np.where(coincident[:, None], _UP,
