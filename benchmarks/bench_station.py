@@ -1,0 +1,110 @@
+"""Cost of the station's formation loop for 5, 25 and 100 emulated vehicles.
+
+The emulator (``sim-bridge``, ideal model, PX4 style: one UDP port per vehicle) runs in its own
+process; this process is the station: it connects every vehicle, builds the formation
+(a grid 3 m apart, ring topology, the flight gain profile at 50 Hz) and runs the real
+``FormationLoop`` (snapshot → common frame → controller → safety → send) for ``--seconds``
+with every vehicle streaming, the reference held. Printed per fleet size:
+
+- ``cost/vehicle``: mean tick time (compute + send, wall) divided by the number of vehicles;
+- ``tick mean`` / ``tick p99``: wall time of one tick;
+- ``rate``: ticks per second achieved (target 50 Hz) and ``overruns``;
+- ``age p99``: telemetry age at use (what the controller predicts over).
+
+Usage: ``python3 benchmarks/bench_station.py [--sizes 5,25,100] [--seconds 10]``.
+Numbers depend on the machine and on its load; the emulator's own cost shares the cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from gcs_formation.config import load_config  # noqa: E402
+from gcs_formation.station.clock import StationClock  # noqa: E402
+from gcs_formation.station.core import Station  # noqa: E402
+from gcs_formation.station.emulator import (  # noqa: E402
+    EmulatorProcess,
+    fleet_for,
+    free_udp_ports,
+    station_urls,
+)
+
+HOME = (47.397742, 8.545594, 488.0)
+
+
+def fleet_yaml(n: int, ports: list[int]) -> dict:
+    base = yaml.safe_load((ROOT / "tests" / "data" / "station-three.yaml").read_text())
+    side = int(np.ceil(np.sqrt(n)))
+    urls = station_urls(n, autopilot="px4", udp_ports=ports)
+    vehicles = []
+    for i in range(n):
+        off = [3.0 * (i % side), 3.0 * (i // side), 0.0]
+        vehicles.append({"name": f"v{i + 1}", "offset_m": off, "start_m": off, "url": urls[i],
+                         "sysid": i + 1, "autopilot": "px4"})
+    base.update(name=f"bench-{n}", vehicles=vehicles, obstacles=[],
+                leader={"start_m": [0, 0, 0], "target_m": [10, 10, 5]})
+    base["station"]["connect_timeout_s"] = 60
+    base["station"]["stale_after_s"] = 5.0  # measure cost, not staleness
+    return base
+
+
+async def measure(cfg, seconds: float) -> dict:
+    quiet = io.StringIO()  # the station's progress lines are not part of the table
+    async with Station(cfg, clock=StationClock(), live_table=False, out=quiet) as st:
+        loop = st.loop
+        assert loop is not None
+        loop.streaming[:] = True
+        st.start_loop()
+        await asyncio.sleep(seconds)
+        stats = loop.stats()
+        await st.stop_loop()
+    return stats
+
+
+def run(n: int, seconds: float) -> dict:
+    ports = free_udp_ports(n)
+    with tempfile.TemporaryDirectory(prefix="bench-station-") as tmp:
+        raw = fleet_yaml(n, ports)
+        path = Path(tmp) / "fleet.yaml"
+        path.write_text(yaml.safe_dump(raw))
+        cfg = load_config(path)
+        fleet = fleet_for(list(cfg.names), cfg.starts_m, autopilot="px4", home=HOME,
+                          udp_ports=ports, model="ideal", extra={"ready_after_s": 0.5})
+        with EmulatorProcess(fleet, workdir=Path(tmp), ready_timeout_s=120):
+            t0 = time.monotonic()
+            stats = asyncio.run(measure(cfg, seconds))
+            stats["wall_s"] = time.monotonic() - t0
+    return stats
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="5,25,100")
+    ap.add_argument("--seconds", type=float, default=10.0)
+    args = ap.parse_args()
+    sizes = [int(x) for x in args.sizes.split(",")]
+    print(f"{'vehicles':>8} {'cost/vehicle':>13} {'tick mean':>10} {'tick p99':>9} "
+          f"{'rate':>8} {'overruns':>8} {'age p99':>8}")
+    for n in sizes:
+        s = run(n, args.seconds)
+        mean = 1e3 * s["tick_time_mean_s"]
+        print(f"{n:>8} {mean / n:>10.3f} ms {mean:>7.2f} ms "
+              f"{1e3 * s['tick_time_p99_s']:>6.2f} ms {s['achieved_rate_hz']:>5.1f} Hz "
+              f"{s['overruns']:>8} {1e3 * s['telemetry_age_p99_s']:>5.0f} ms", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
