@@ -193,45 +193,102 @@ async def test_tcp_url_against_the_emulator() -> None:
             await v.wait_for(lambda t: not t.armed, 10, "disarmed")
 
 
-@aio
-async def test_serial_through_a_pty_pair_to_the_emulator() -> None:
-    """pty master <-> the emulator's UDP endpoint: the station opens the pty slave as serial."""
-    with running_sim_bridge(vehicles=1, autopilot="px4", speedup=SPEEDUP,
-                            ready_after_s=1.0) as sb:
-        loop = asyncio.get_running_loop()
-        master, slave = os.openpty()
-        os.set_blocking(master, False)
-        remote: list[tuple[str, int]] = []
+class _EmulatorSide(asyncio.DatagramProtocol):
+    """Owns the port the emulated vehicle sends to; ``forward`` gets what it sends."""
 
-        class Relay(asyncio.DatagramProtocol):
-            def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-                remote[:] = [addr]
+    def __init__(self, forward):
+        self.forward = forward
+        self.vehicle: tuple[str, int] | None = None
+        self.transport = None
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.vehicle = addr
+        self.forward(data)
+
+    def to_vehicle(self, data: bytes) -> None:
+        if self.vehicle is not None:
+            self.transport.sendto(data, self.vehicle)
+
+
+@contextlib.asynccontextmanager
+async def _relay(sb, kind: str):
+    """A byte pipe between the emulator's UDP endpoint and a station URL of ``kind``
+    (serial via a pty pair, udpout, tcpin): the emulator can only send UDP to a port, so the
+    other URL kinds reach the real emulator through this pipe, as they would through a
+    radio or a MAVLink router. Yields the station's URL."""
+    loop = asyncio.get_running_loop()
+    out: list = [lambda data: None]
+    side = _EmulatorSide(lambda data: out[0](data))
+    up, _ = await loop.create_datagram_endpoint(lambda: side,
+                                                local_addr=("127.0.0.1", sb.udp_port(0)))
+    cleanup = []
+    try:
+        if kind == "serial":
+            master, slave = os.openpty()
+            os.set_blocking(master, False)
+
+            def from_pty() -> None:
+                with contextlib.suppress(OSError):
+                    side.to_vehicle(os.read(master, 4096))
+
+            def to_pty(data: bytes) -> None:
                 with contextlib.suppress(BlockingIOError):
                     os.write(master, data)
 
-        transport, _ = await loop.create_datagram_endpoint(
-            Relay, local_addr=("127.0.0.1", sb.udp_port(0)))
+            out[0] = to_pty
+            loop.add_reader(master, from_pty)
+            cleanup += [lambda: loop.remove_reader(master), lambda: os.close(master),
+                        lambda: os.close(slave)]
+            yield f"serial://{os.ttyname(slave)}?baud=921600"
+        elif kind == "udpout":
+            station = _EmulatorSide(side.to_vehicle)  # learns the station from its packets
+            down, _ = await loop.create_datagram_endpoint(lambda: station,
+                                                          local_addr=("127.0.0.1", 0))
+            out[0] = station.to_vehicle
+            cleanup.append(down.close)
+            yield f"udpout://127.0.0.1:{down.get_extra_info('sockname')[1]}"
+        else:  # tcpin: the relay connects to the station's server once it listens
+            state: dict = {}
 
-        def from_pty() -> None:
-            with contextlib.suppress(OSError):
-                data = os.read(master, 4096)
-                if remote:
-                    transport.sendto(data, remote[0])
+            async def connect(port: int) -> None:
+                reader, writer = await asyncio.open_connection("127.0.0.1", port)
+                out[0] = writer.write
+                while data := await reader.read(65536):
+                    side.to_vehicle(data)
 
-        loop.add_reader(master, from_pty)
-        try:
-            async with Link(f"serial://{os.ttyname(slave)}?baud=921600") as link, \
-                    Vehicle(link, 1) as v:
-                await v.connect(20)
-                await v.wait_for(_prearm, 30, "pre-arm")
-                await v.arm()
-                await v.wait_for(lambda t: t.armed, 10, "armed over serial")
-                assert link.stats().corrupt_frames == 0
-        finally:
-            loop.remove_reader(master)
-            transport.close()
-            os.close(master)
-            os.close(slave)
+            state["connect"] = connect
+            yield state
+    finally:
+        for fn in reversed(cleanup):
+            fn()
+        up.close()
+
+
+@pytest.mark.parametrize("kind", ["serial", "udpout", "tcpin"])
+@aio
+async def test_other_url_kinds_reach_the_emulator_through_a_relay(kind) -> None:
+    with running_sim_bridge(vehicles=1, autopilot="px4", speedup=SPEEDUP,
+                            ready_after_s=1.0) as sb:
+        async with _relay(sb, kind) as target:
+            url = "tcpin://127.0.0.1:0" if kind == "tcpin" else target
+            async with Link(url) as link, Vehicle(link, 1) as v:
+                task = None
+                if kind == "tcpin":
+                    task = asyncio.get_running_loop().create_task(
+                        target["connect"](link.local_address[1]))
+                try:
+                    await v.connect(20)
+                    await v.wait_for(_prearm, 30, "pre-arm")
+                    await v.arm()
+                    await v.wait_for(lambda t: t.armed, 10, f"armed over {kind}")
+                    assert link.spec.kind == kind and link.stats().corrupt_frames == 0
+                finally:
+                    if task is not None:
+                        task.cancel()
+                        await asyncio.gather(task, return_exceptions=True)
 
 
 @aio
