@@ -177,3 +177,46 @@ def test_px4_commands_for_other_sysid_ignored_params_services_and_frames():
             assert abs(gp.relative_alt / 1000 + lp.z) < 0.002
     assert sb.stats[2]["reasons"].get("other_sysid", 0) >= 1
     assert sb.stats[1]["in"] == 0
+
+
+def test_px4_datalink_loss_rtl_returns_home_and_lands():
+    with running_sim_bridge(speedup=8, ready_after_s=0.5) as sb:
+        c = Client(sb.url(0))
+        c.heartbeat()
+        c.wait_armable(30)
+        i32 = mavlink.MAV_PARAM_TYPE_INT32
+
+        def bw(v: int) -> float:
+            return struct.unpack("<f", struct.pack("<i", v))[0]
+
+        set_param(c, "COM_DL_LOSS_T", bw(2), i32)
+        set_param(c, "NAV_DLL_ACT", bw(3), i32)
+        set_param(c, "RTL_RETURN_ALT", 6.0, mavlink.MAV_PARAM_TYPE_REAL32)
+        c.heartbeat()
+        assert c.command(ARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+        assert c.command(mavlink.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == \
+            mavlink.MAV_RESULT_ACCEPTED
+        end = time.monotonic() + 30
+        while time.monotonic() < end:   # keep the GCS heartbeat alive while climbing
+            c.heartbeat()
+            c.pump(0.1)
+            hb = c.latest.get("HEARTBEAT")
+            if hb is not None and (main_mode(hb), sub_mode(hb)) == (AUTO, LOITER):
+                break
+        # Fly 15-25 m north in OFFBOARD with heartbeats, then go silent.
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            c.heartbeat()
+            c.setpoint(type_mask=VEL_ONLY, vel=(3.0, 0.0, 0.0))
+            c.pump(0.05)
+            if main_mode(c.latest["HEARTBEAT"]) != OFFBOARD:
+                c.set_mode_px4(OFFBOARD)
+        away = c.recv("LOCAL_POSITION_NED", 5)
+        assert away.x > 8.0, away.x
+        hb = c.recv("HEARTBEAT", 20, lambda m: (main_mode(m), sub_mode(m)) == (AUTO, 5))
+        c.wait_text("no datalink")
+        c.recv("HEARTBEAT", 60, lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        lp = c.recv("LOCAL_POSITION_NED", 5)
+        # Back over home (within the PX4 estimate's wander) and on the ground.
+        assert math.hypot(lp.x, lp.y) < 1.5 and abs(lp.z) < 0.8, (lp.x, lp.y, lp.z)
+    assert sb.returncode == 0

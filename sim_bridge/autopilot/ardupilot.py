@@ -35,6 +35,7 @@ from sim_bridge.autopilot.base import (
     Sender,
     Setpoint,
     pint,
+    setpoint_yaw,
 )
 from sim_bridge.codec import mavlink
 from sim_bridge.params import APM_DEFAULTS
@@ -271,7 +272,7 @@ class ArduPilot(Autopilot):
             return
         if pos is not None and vel is None:
             acc = None
-        self.setpoint = Setpoint(pos, vel, acc, tm, now)
+        self.setpoint = Setpoint(pos, vel, acc, tm, now, setpoint_yaw(msg))
         self.last_setpoint_s = now
         if self.behaviour == "takeoff":
             self.statustext(M.MAV_SEVERITY_INFO, "Takeoff aborted by a guided target")

@@ -24,7 +24,7 @@ import numpy as np
 
 from sim_bridge.codec import mavlink
 from sim_bridge.params import ParamStore
-from sim_bridge.plant import IDLE, Command
+from sim_bridge.plant import HAVE_PHYSICS, IDLE, Command
 
 if TYPE_CHECKING:
     from sim_bridge.vehicle import Vehicle
@@ -42,6 +42,7 @@ POS_BITS = 0x007
 VEL_BITS = 0x038
 ACC_BITS = 0x1C0
 FORCE_BIT = 0x200
+YAW_BIT = 0x400
 
 LANDED_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
 LANDED_IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
@@ -66,22 +67,38 @@ class Setpoint:
     acc: np.ndarray | None
     type_mask: int
     received_s: float
+    yaw_rad: float | None = None      # heading target when the yaw-ignore bit is clear
+    _cmd: Any = None
 
     def command(self) -> Any:
+        """The physics Command, built once per setpoint (construction validates it)."""
+        if self._cmd is None:
+            self._cmd = self._build()
+        return self._cmd
+
+    def _build(self) -> Any:
         p, v, a = self.pos, self.vel, self.acc
+        kw = {"yaw_rad": self.yaw_rad} if self.yaw_rad is not None and HAVE_PHYSICS else {}
         if p is not None and (v is not None or a is not None):
             return Command(kind="pos_vel_accel", pos_ned_m=p,
                            vel_ned_mps=v if v is not None else np.zeros(3),
-                           acc_ned_mps2=a if a is not None else np.zeros(3))
+                           acc_ned_mps2=a if a is not None else np.zeros(3), **kw)
         if p is not None:
-            return Command(kind="pos", pos_ned_m=p)
+            return Command(kind="pos", pos_ned_m=p, **kw)
         if v is not None and a is not None:
-            return Command(kind="vel_accel", vel_ned_mps=v, acc_ned_mps2=a)
+            return Command(kind="vel_accel", vel_ned_mps=v, acc_ned_mps2=a, **kw)
         if v is not None:
-            return Command(kind="vel", vel_ned_mps=v)
+            return Command(kind="vel", vel_ned_mps=v, **kw)
         if a is not None:
-            return Command(kind="accel", acc_ned_mps2=a)
+            return Command(kind="accel", acc_ned_mps2=a, **kw)
         return None
+
+
+def setpoint_yaw(msg: Any) -> float | None:
+    """The yaw target of a SET_POSITION_TARGET_LOCAL_NED, or None (ignored or not finite)."""
+    if msg.type_mask & YAW_BIT or not math.isfinite(msg.yaw):
+        return None
+    return float(msg.yaw)
 
 
 class Autopilot:

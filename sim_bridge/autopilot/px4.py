@@ -33,6 +33,7 @@ from sim_bridge.autopilot.base import (
     Sender,
     Setpoint,
     pint,
+    setpoint_yaw,
 )
 from sim_bridge.codec import mavlink
 from sim_bridge.params import PX4_DEFAULTS
@@ -298,7 +299,7 @@ class PX4(Autopilot):
         if self.main_mode != OFFBOARD:
             stats.setpoints_ignored += 1
             return
-        self.setpoint = Setpoint(pos, vel, acc, msg.type_mask, now)
+        self.setpoint = Setpoint(pos, vel, acc, msg.type_mask, now, setpoint_yaw(msg))
         stats.setpoints_applied += 1
 
     def pers_update(self, now: float) -> None:
@@ -306,11 +307,15 @@ class PX4(Autopilot):
                 "COM_OF_LOSS_T"):
             self.offboard_lost()
         dll = int(self.params.get("NAV_DLL_ACT"))
-        if (dll and self.armed and self.gcs_seen and not self.failsafe
-                and self.last_gcs_heartbeat_s is not None
-                and now - self.last_gcs_heartbeat_s > self.params.get("COM_DL_LOSS_T")):
+        if self.last_gcs_heartbeat_s is None:
+            return
+        lost = now - self.last_gcs_heartbeat_s > self.params.get("COM_DL_LOSS_T")
+        if dll and self.armed and self.gcs_seen and lost and self.failsafe != "datalink":
+            # Also escalates an offboard-loss hold (PX4 runs the datalink action on top).
             self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated: no datalink")
             self._failsafe_action({1: 5, 2: 5, 3: 3, 4: 4}.get(dll, 5), "datalink")
+        elif self.failsafe == "datalink" and not lost:
+            self.failsafe = ""   # link back: a later loss triggers again (mode is kept)
 
     def offboard_lost(self) -> None:
         self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated: no offboard")
