@@ -11,11 +11,14 @@ does.
     python3 benchmarks/loop_design.py                      # the table in docs/loop-design.md
     python3 benchmarks/loop_design.py --autopilot px4 --only pva-model
     python3 benchmarks/loop_design.py --noise              # with the emulator's estimate noise
+    python3 benchmarks/loop_design.py --stability          # spectral radius / gain table
+    python3 benchmarks/loop_design.py --repulsion          # k2 sweep, offline simulator
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -156,6 +159,55 @@ def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: 
     return out
 
 
+def stability_table() -> None:
+    """ρ of the paper and flight gains, and the stable k_v bound, over T, L, τ."""
+    from gcs_formation.control import PAPER_GAINS
+    from gcs_formation.control.tuning import max_stable_kv, spectral_radius
+
+    kp, kv = follower_loop_gains(PAPER_GAINS)
+    print(f"paper gains, linear zone: k_p = {kp:.1f} s^-2, k_v = {kv:.1f} s^-1\n")
+    print("| T (s) | L (s) | lag (s) | rho paper (predict) | rho paper (no predict) | "
+          "k_v max (predict) | k_v max (no predict) | flight k_p | flight k_v | "
+          "rho flight (predict) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for T, L, lag in [(0.001, 0.0, 0.05), (0.01, 0.01, 0.05), (0.02, 0.0, 0.05),
+                      (0.02, 0.02, 0.05), (0.02, 0.05, 0.05), (0.04, 0.05, 0.05),
+                      (0.02, 0.02, (0.1, 0.15)), (0.02, 0.02, (0.05, 0.1))]:
+        g = flight_gains(T, L, lag)
+        fkp, fkv = follower_loop_gains(g)
+        print(f"| {T:g} | {L:g} | {lag} | {spectral_radius(PAPER_GAINS, T, L, lag):.4g} | "
+              f"{spectral_radius(PAPER_GAINS, T, L, lag, predict=False):.4g} | "
+              f"{max_stable_kv(T, L, lag):.1f} | {max_stable_kv(T, L, lag, predict=False):.1f}"
+              f" | {fkp:.2f} | {fkv:.2f} | {spectral_radius(g, T, L, lag):.4f} |")
+    g = flight_gains(0.02, 0.02, 0.05)
+    print("\nflight_gains(0.02, 0.02, 0.05):")
+    for name in ("alpha", "gamma", "a", "sal_delta", "k1", "alpha2", "k2", "alpha3", "k3",
+                 "k4", "alpha5", "d_bmin"):
+        print(f"  {name} = {getattr(g, name):.6g}")
+
+
+def repulsion_table() -> None:
+    """Offline simulator (ideal plant, lag 0.05 s, cap 5, T = L = 0.02 s): k2 vs separation."""
+    from gcs_formation.simulate.engine import run_simulation
+
+    cfg = load_config(PAPER_FIVE)
+    ctl = dataclasses.replace(cfg.control, loop_period_s=0.02, latency_s=0.02,
+                              plant_lag_s=0.05)
+    cfg = dataclasses.replace(cfg, control=ctl,
+                              limits=dataclasses.replace(cfg.limits, accel_mps2=5.0))
+    base = flight_gains(0.02, 0.02, 0.05)
+    kp = follower_loop_gains(base)[0]
+    print("| k2·α3 / k_p | k2 | min separation (m) | post-avoidance error (m) | "
+          "clearance (m) | peak |u| after 1 s |")
+    print("|---|---|---|---|---|---|")
+    for ratio in (0.16, 0.5, 1.0, 2.0):
+        g = dataclasses.replace(base, k2=ratio * kp / base.alpha3)
+        m = run_simulation(cfg, gains=g, duration_s=170).metrics()
+        print(f"| {ratio:g} | {g.k2:.3g} | {m['min_separation_m']:.4f} | "
+              f"{m['post_avoidance_error_mean_m']:.4f} | {m['min_obstacle_clearance_m']:.3f} "
+              f"| {m['peak_accel_after_1s_mps2']:.2f} |", flush=True)
+
+
 def _fmt(v: object) -> str:
     if v is None:
         return "–"
@@ -177,7 +229,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --noise: the autopilot's loops use its estimate, not the truth")
     ap.add_argument("--profiles", action="store_true",
                     help="run the chosen per-autopilot profiles (LOOP_PROFILES) only")
+    ap.add_argument("--stability", action="store_true",
+                    help="print the spectral-radius / gain table and exit")
+    ap.add_argument("--repulsion", action="store_true",
+                    help="offline-simulator sweep of the repulsion weight k2, then exit")
     args = ap.parse_args(argv)
+    if args.stability:
+        stability_table()
+        return 0
+    if args.repulsion:
+        repulsion_table()
+        return 0
     pilots = ["px4", "ardupilot"] if args.autopilot == "both" else [args.autopilot]
     cols = ["autopilot", "case", *METRICS, "rho_model_lag", "flown_s", "wall_s"]
     print("| " + " | ".join(cols) + " |")

@@ -108,7 +108,7 @@ def test_reference_is_clipped_so_every_slot_stays_inside():
     slots = x + offsets
     np.testing.assert_allclose(safety.clip_to_fence(slots, BOX), slots)
     np.testing.assert_allclose(v, 0.0)  # every outward component removed
-    _x2, v2, clipped2 = safety.clip_reference([*np.zeros(3), 0, 0, 5], np.ones(3), offsets, BOX)
+    _x2, v2, clipped2 = safety.clip_reference(np.array([0.0, 0.0, 5.0]), np.ones(3), offsets, BOX)
     assert not clipped2 and np.allclose(v2, 1.0)
     x3, _, clipped3 = safety.clip_reference(np.array([30.0, 2.0, 5.0]), np.zeros(3), offsets, CYL)
     assert clipped3
