@@ -49,6 +49,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-stream-hz", type=float,
                    help="cap every telemetry stream at this rate (default: autopilot's rates)")
     p.add_argument("--truth", help="record true states to FILE (.csv or .npz)")
+    p.add_argument("--truth-hz", type=float, default=50.0,
+                   help="truth sampling rate, sim Hz (default 50)")
     p.add_argument("--signing-key", help="MAVLink 2 signing key, 64 hex digits")
     p.add_argument("--seed", type=int, help="seed for faults and sensor noise (default 0)")
     p.add_argument("--duration", type=float, help="stop after this many sim seconds")
@@ -108,8 +110,11 @@ def main(argv: list[str] | None = None) -> int:
         fleet = build_fleet(cfg, file)
         if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
             raise SimBridgeError(f"--duration: expected a positive number (got {args.duration})")
+        if not (math.isfinite(args.truth_hz) and args.truth_hz > 0):
+            raise SimBridgeError(f"--truth-hz: expected a positive number (got {args.truth_hz})")
         from sim_bridge.server import serve
-        return asyncio.run(serve(fleet, truth_path=args.truth, duration_s=args.duration))
+        return asyncio.run(serve(fleet, truth_path=args.truth, truth_hz=args.truth_hz,
+                                 duration_s=args.duration))
     except SimBridgeError as exc:
         print(f"sim-bridge: error: {exc}", file=sys.stderr)
         return 2

@@ -49,8 +49,9 @@ def build_vehicles(fleet: Fleet, clock: SimClock) -> list[Vehicle]:
     return vehicles
 
 
-async def serve(fleet: Fleet, *, truth_path: str | None = None, out: TextIO = sys.stdout,
-                stop: asyncio.Event | None = None, duration_s: float | None = None) -> int:
+async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float = 50.0,
+                out: TextIO = sys.stdout, stop: asyncio.Event | None = None,
+                duration_s: float | None = None) -> int:
     """Run until SIGINT/SIGTERM (or ``stop`` is set, or ``duration_s`` sim seconds); print stats."""
     clock = SimClock(fleet.speedup)
     vehicles = build_vehicles(fleet, clock)
@@ -59,7 +60,7 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, out: TextIO = sy
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
-    truth = TruthRecorder(truth_path) if truth_path else None
+    truth = TruthRecorder(truth_path, truth_hz) if truth_path else None
     started: list[Vehicle] = []
     try:
         for v in vehicles:

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from sim_bridge.errors import EndpointError
+
 COLUMNS = ["t_s", "sysid", "n_m", "e_m", "d_m", "vn_mps", "ve_mps", "vd_mps", "an_mps2",
            "ae_mps2", "ad_mps2", "armed", "custom_mode"]
 
@@ -24,6 +26,12 @@ class TruthRecorder:
 
     def __init__(self, path: str | Path, rate_hz: float = 50.0) -> None:
         self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            if self.path.suffix.lower() == ".npz":
+                self.path.touch()
+        except OSError as exc:
+            raise EndpointError(f"--truth {path}: cannot write: {exc.strerror}") from exc
         self.kind = "npz" if self.path.suffix.lower() == ".npz" else "csv"
         self.interval_s = 1.0 / rate_hz
         self._next_s = 0.0
@@ -32,7 +40,10 @@ class TruthRecorder:
         self._fh = None
         self._last_flush = time.monotonic()
         if self.kind == "csv":
-            self._fh = self.path.open("w", encoding="utf-8")
+            try:
+                self._fh = self.path.open("w", encoding="utf-8")
+            except OSError as exc:
+                raise EndpointError(f"--truth {path}: cannot write: {exc.strerror}") from exc
             self._fh.write(",".join(COLUMNS) + "\n")
 
     def sample(self, now_s: float, vehicles: list[Any]) -> None:
