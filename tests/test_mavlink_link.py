@@ -264,3 +264,42 @@ async def test_unknown_autopilot_name_is_a_vehicle_error() -> None:
     async with Link("udpin://127.0.0.1:0") as link:
         with pytest.raises(VehicleError, match="uav: unknown autopilot 'betaflight'"):
             Vehicle(link, 1, name="uav", autopilot="betaflight")
+
+
+@aio
+async def test_two_vehicles_with_one_sysid_behind_one_radio_is_an_error() -> None:
+    """Both vehicles' packets arrive through one serial line: told apart by their sequences."""
+    a, b = PeerCore(sysid=1), PeerCore(sysid=1)
+    b.pos_ned = [50.0, 0.0, -1.0]
+    async with pty_peer(a) as (path, _):
+        b.write = a.write  # the radio: one line, two senders
+        task = asyncio.get_running_loop().create_task(b.run())
+        try:
+            async with Link(f"serial://{path}?baud=57600") as link, \
+                    Vehicle(link, 1, name="uav1") as v:
+                with pytest.raises(VehicleError, match=r"uav1: two vehicles send as sysid 1 "
+                                                       r".*interleaved packet sequences"):
+                    await v.connect(10, request_streams=False)
+                    await v.wait_for(lambda t: False, 20, "the duplicate to show up")
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+
+
+@aio
+async def test_one_vehicle_with_packet_loss_is_not_a_duplicate() -> None:
+    core = PeerCore()
+    sent = [0]
+    async with pty_peer(core) as (path, _):
+        write = core.write
+
+        def lossy(data: bytes) -> None:  # drop every third packet: gaps, never backwards
+            sent[0] += 1
+            if sent[0] % 3:
+                write(data)
+
+        core.write = lossy
+        async with Link(f"serial://{path}?baud=57600") as link, Vehicle(link, 1) as v:
+            await v.connect(10, request_streams=False)
+            await v.wait_for(lambda t: link.stats().packets_received > 80, 20, "traffic")
+            assert v.connected and link.stats().packets_lost > 30

@@ -76,6 +76,10 @@ class PeerCodec:
             self._tx.signing.timestamp = int((time.time() - _SIGNING_EPOCH_S) * 100_000)
         self.stats = CodecStats()
         self._last_seq: dict[tuple[int, int], int] = {}
+        # Per (sysid, compid): [packets, backward sequence jumps] in the current window.
+        self._seq_window: dict[tuple[int, int], list[int]] = {}
+        #: (sysid, compid) whose packets look like two interleaved senders (see decode).
+        self.interleaved: set[tuple[int, int]] = set()
 
     @property
     def encoder(self) -> Any:
@@ -106,9 +110,23 @@ class PeerCodec:
                 gap = (seq - last - 1) % 256
                 if gap < 128:  # a larger "gap" is a reordering or a restart, not loss
                     self.stats.packets_lost += gap
+                else:
+                    self._backward(key)
             self._last_seq[key] = seq
+            window = self._seq_window.setdefault(key, [0, 0])
+            window[0] += 1
+            if window[0] >= 64:
+                # One sender's sequence only goes back on a reboot (and on UDP reordering,
+                # rare); two senders with one sysid on one peer (a radio carrying two
+                # vehicles) go back on about every other packet.
+                if window[1] >= 16:
+                    self.interleaved.add(key)
+                window[0] = window[1] = 0
             good.append(m)
         return good
+
+    def _backward(self, key: tuple[int, int]) -> None:
+        self._seq_window.setdefault(key, [0, 0])[1] += 1
 
     def encode(self, msg: Any) -> bytes:
         """Serialise one message built with :attr:`encoder`; advances the sequence number."""

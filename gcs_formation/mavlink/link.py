@@ -450,7 +450,12 @@ class Link:
     def _receive(self, peer: _Peer, data: bytes) -> None:
         now = time.monotonic()
         peer.last_rx_s = now
-        for msg in peer.codec.decode(data):
+        msgs = peer.codec.decode(data)
+        if peer.codec.interleaved:
+            for sysid, _ in list(peer.codec.interleaved):
+                self._conflict(sysid, [f"{peer.label} (two interleaved packet sequences)"])
+            peer.codec.interleaved.clear()
+        for msg in msgs:
             sysid = msg.get_srcSystem()
             if sysid == self.sysid and msg.get_srcComponent() == self.compid:
                 continue  # our own packets echoed by a broadcast or a router
