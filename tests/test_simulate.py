@@ -85,7 +85,7 @@ def test_trap_without_loop_closure_stalls(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_trap_with_loop_closure_arrives() -> None:
-    result = run_simulation(load_config(TRAP), dt_s=0.005, duration_s=200.0)
+    result = run_simulation(load_config(TRAP), dt_s=0.005, duration_s=200.0, settle_hold_s=1.0)
     m = result.metrics()
     assert m["arrival_time_s"] is not None and result.final_leader_distance_m < 0.1
     assert 0.0 < m["loop_closure_fraction"] < 0.5
