@@ -211,7 +211,7 @@ def test_report_echoes_settings_and_run(tmp_path: Path) -> None:
 
 def test_bad_step_is_a_config_error() -> None:
     config = load_config(PAPER)
-    with pytest.raises(ConfigError, match=r"loop_period: expected a multiple of dt"):
+    with pytest.raises(ConfigError, match=r"loop period: expected a multiple of dt"):
         run_simulation(config, dt_s=0.003, duration_s=1.0, loop=SampledLoop(period_s=0.02))
 
 

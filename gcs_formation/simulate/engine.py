@@ -296,10 +296,10 @@ def run_simulation(
     if loop is None:
         ctx.run_continuous(np.random.default_rng(rng_seed))
     else:
-        every = _steps(loop.period_s, dt_s, "loop_period")
+        every = _steps(loop.period_s, dt_s, "loop period")
         if every < 1:
             raise ConfigError(f"expected a period >= dt = {dt_s:g} s (got {loop.period_s:g} s)",
-                              key_path="loop_period")
+                              key_path="loop period")
         delay = _steps(loop.latency_s, dt_s, "latency")
         controller, name = make_controller(
             law, leader_start_m=config.leader_start_m, loop=loop, accel_limit_mps2=accel_limit,
