@@ -70,7 +70,7 @@ def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: 
         latency_s: float = 0.02, lag_s: float = 0.05, model_kind: str = "calibrated",
         noise: bool = False, accel_limit: float = 5.0, duration_s: float = 170.0,
         phys_dt: float = 0.01, seed: int = 0, drag_ff: float = 0.0,
-        fly_on_estimate: bool = False) -> dict[str, float]:
+        fly_on_estimate: bool = False, lead_s: float = 0.0) -> dict[str, float]:
     """One flight of the paper scenario; returns the metrics (+ 'rho', 'wall_s')."""
     cfg = load_config(PAPER_FIVE)
     gains = flight_gains(period_s, latency_s, lag_s, accel_limit_mps2=accel_limit)
@@ -79,7 +79,7 @@ def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: 
     settings = LoopSettings(period_s=period_s, predict=True, setpoint_form=form,  # type: ignore[arg-type]
                             accel_limit_mps2=accel_limit, law_input=law_input,  # type: ignore[arg-type]
                             integral_gain_s3=kp / 2.0 if integral else 0.0,
-                            drag_ff_per_s=drag_ff)
+                            drag_ff_per_s=drag_ff, setpoint_lead_s=lead_s)
     ctl = FormationController(law, leader_start_m=cfg.leader_start_m, settings=settings,
                               seed=seed)
     model = (models.calibrated_model(autopilot) if model_kind == "calibrated"

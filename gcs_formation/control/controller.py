@@ -46,6 +46,10 @@ the same numbers (docs/contracts.md "Sampled loop", docs/loop-design.md):
    unwind it when the formation stops, which shows as a transient formation error (PX4 SIH:
    D = SIH_KDV / SIH_MASS = 1 /s). The model and ``u_prev`` keep the net acceleration u.
 
+9. **Setpoint lead** (``setpoint_lead_s``, default 0): the position / velocity sent are the
+   model's state that far ahead (x + v·lead + ½·u·lead², v + u·lead), for an autopilot that
+   tracks its targets with a lag of about that much.
+
 Inactive vehicles get a hold: acceleration 0, velocity 0, position latched where the vehicle
 was (predicted) when it left the formation. The station should also switch them to their
 autopilot's own hold; they are not in the loop any more.
@@ -102,6 +106,7 @@ class LoopSettings:
     model_radius_mps: float = 0.5
     law_input: Literal["measured", "model"] = "measured"
     drag_ff_per_s: float = 0.0
+    setpoint_lead_s: float = 0.0
     geofence: Any = None
     fence_margin_m: float = 1.0
     fence_push_mps2: float = 2.0
@@ -125,7 +130,8 @@ class LoopSettings:
         positive("speed_limit_mps", self.speed_limit_mps, allow_none=True)
         positive("internal_step_s", self.internal_step_s, allow_none=True)
         for name in ("integral_gain_s3", "integral_band_m", "integral_limit_mps2",
-                     "model_radius_m", "model_radius_mps", "fence_push_mps2", "drag_ff_per_s"):
+                     "model_radius_m", "model_radius_mps", "fence_push_mps2", "drag_ff_per_s",
+                     "setpoint_lead_s"):
             non_negative(name, getattr(self, name))
         positive("fence_margin_m", self.fence_margin_m)
         positive("hold_decel_mps2", self.hold_decel_mps2)
@@ -343,9 +349,12 @@ class FormationController:
         vel_sp = pos_sp = None
         if s.setpoint_form != "accel":
             assert mx is not None and mv is not None
-            vel_sp = mv.copy()
+            lead = s.setpoint_lead_s
+            # Where the model will be ``lead`` seconds on: an autopilot that tracks with a lag
+            # of about ``lead`` then sits on the model instead of behind it.
+            vel_sp = mv + u * lead
             if s.setpoint_form == "pos_vel_accel":
-                pos_sp = mx.copy()
+                pos_sp = mx + mv * lead + 0.5 * u * lead * lead
         a_out = u
         if s.drag_ff_per_s > 0:
             # The airframe loses drag·v; ask for it so the autopilot's integrator need not.
