@@ -92,8 +92,18 @@ def takeoff_altitudes(st: Station, members: Sequence[Member],
             out[m.name] = float(alt_m)
         else:
             slot_up = float(st.config.vehicles[m.index].start_m[2] + st.shift_m[2])
-            out[m.name] = slot_up - float(pos[m.index, 2])
+            out[m.name] = slot_up - _ground_up(m, float(pos[m.index, 2]))
     return out
+
+
+def _ground_up(m: Member, fallback: float) -> float:
+    """Height of the vehicle's home in the common frame (the autopilot's takeoff altitude is
+    relative to it); the current position if no HOME_POSITION came (a noisy estimate on the
+    ground would otherwise shift every takeoff)."""
+    home = m.telemetry.home
+    if home is None or m.placement is None:
+        return fallback
+    return float(m.placement.to_common(home.pos_ned_m)[2])
 
 
 async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None = None,
@@ -101,6 +111,7 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
     members = st.select(vehicle)
     alts = takeoff_altitudes(st, members, alt_m)
     pos0 = st.positions_m()
+    ground = {m.name: _ground_up(m, float(pos0[m.index, 2])) for m in members}
     for m in members:
         if not 0.5 <= alts[m.name] <= 120.0:
             raise SafetyError(f"{m.name}: takeoff altitude {alts[m.name]:.2f} m out of "
@@ -109,7 +120,7 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
     async def one(m: Member) -> str:
         await m.vehicle.takeoff(alts[m.name])
         m.state = "taking off"
-        goal = pos0[m.index, 2] + alts[m.name]
+        goal = ground[m.name] + alts[m.name]
         await st.wait_for(f"climb to {alts[m.name]:.2f} m",
                           lambda: abs(st.positions_m()[m.index, 2] - goal) < CLIMB_TOL_M,
                           timeout_s, [m])
