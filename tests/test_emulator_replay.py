@@ -110,3 +110,15 @@ def test_fit_does_not_make_the_calibration_worse(ref: Path) -> None:
     cost = lambda r: float(np.mean(np.square(list(r.values()))))  # noqa: E731
     assert cost(after) <= cost(before) + 1e-12
     assert model.family == "ardupilot"
+
+
+@pytest.mark.parametrize("personality", ["ardupilot", "px4"])
+def test_replay_holds_at_a_finer_physics_rate(personality: str, ref: Path) -> None:
+    # sim-bridge steps the physics at 100 Hz (and faster with --physics-hz); the fit used the
+    # recording's ~50 Hz rows. Sub-stepping at 200 Hz must still meet the tolerance.
+    rec = fit.load_reference(personality, ref)
+    model = get_model(personality, "calibrated").replace(max_substep_s=0.005)
+    sim, _ = fit.replay(model, rec, fit.replay_env(personality, ref))
+    rms = fit.segment_rms(rec, sim)
+    assert max(rms.values()) <= fit.TOLERANCE_MPS[personality], fit.rms_table(
+        rec, sim, fit.TOLERANCE_MPS[personality])
