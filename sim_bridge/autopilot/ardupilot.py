@@ -201,8 +201,7 @@ class ArduPilot(Autopilot):
         self.start_hold()
 
     def on_disarmed(self) -> None:
-        if self.mode in (LAND, RTL, SMART_RTL):
-            self.mode = LAND if self.mode == LAND else self.mode
+        # ArduPilot stays in its mode after a disarm (LAND stays LAND); only the failsafe ends.
         self.failsafe = ""
 
     def auto_disarm(self, now: float) -> None:
