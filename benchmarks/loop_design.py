@@ -99,9 +99,11 @@ def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: 
     states = [physics.initial_state(enu_to_ned(cfg.starts_m[i]), (0.0, 0.0, 0.0),
                                     on_ground=False, model=model, env=envs[i])
               for i in range(n)]
-    tel_every = round(period_s / phys_dt)
-    lag_samples = round(latency_s / period_s)
-    hist: deque = deque(maxlen=lag_samples + 1)
+    tick_every = round(period_s / phys_dt)
+    # Telemetry is kept at every physics step so the age at use is exactly ``latency_s``
+    # (rounded to the physics step), whatever the loop period.
+    lag_steps = round(latency_s / phys_dt)
+    hist: deque = deque(maxlen=lag_steps + 1)
     cmds = [physics.Command("accel", acc_ned_mps2=(0.0, 0.0, 0.0))] * n
     times, pos_rec, vel_rec, acc_rec, lead_rec, lc_rec = [], [], [], [], [], []
     slots_final = law.target_m + law.offsets_m
@@ -110,11 +112,11 @@ def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: 
     steps = math.ceil(duration_s / phys_dt)
     for k in range(steps):
         t = k * phys_dt
-        if k % tel_every == 0:
-            est = [physics.estimate(s, noises[i], rng) for i, s in enumerate(states)]
-            p = ned_to_enu(np.array([e[0] for e in est]))
-            v = ned_to_enu(np.array([e[1] for e in est]))
-            hist.append((t, p, v))
+        est = [physics.estimate(s, noises[i], rng) for i, s in enumerate(states)]
+        hist.append((t, ned_to_enu(np.array([e[0] for e in est])),
+                     ned_to_enu(np.array([e[1] for e in est]))))
+        if k % tick_every == 0:
+            _, p, v = hist[-1]
             t_s, p_s, v_s = hist[0]
             sp = ctl.tick(t, p_s, v_s, np.full(n, t - t_s), np.ones(n, dtype=bool))
             a_ned = enu_to_ned(sp.accel_mps2)

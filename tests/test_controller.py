@@ -257,3 +257,25 @@ def test_drag_feed_forward_is_added_to_the_sent_acceleration_only():
     norm = np.linalg.norm(expected, axis=1, keepdims=True)
     expected = np.where(norm > 5.0, expected * 5.0 / norm, expected)
     np.testing.assert_allclose(sb.accel_mps2, expected, atol=1e-12)
+
+
+def test_the_model_moves_on_by_the_real_interval_between_ticks():
+    s = LoopSettings(period_s=0.02, setpoint_form="pos_vel_accel", accel_limit_mps2=5.0)
+    ctl = FormationController(make_law(), leader_start_m=np.zeros(3), settings=s)
+    x, v = OFFSETS.copy(), np.zeros((5, 3))
+    t, prev = 0.0, None
+    rng = np.random.default_rng(4)
+    for _ in range(30):
+        sp = ctl.tick(t, x, v, np.zeros(5), ALL)
+        if prev is not None:
+            dt, p_prev = prev
+            np.testing.assert_allclose(
+                sp.pos_m, p_prev.pos_m + p_prev.vel_mps * dt + 0.5 * p_prev.accel_mps2 * dt**2,
+                atol=1e-12)
+            np.testing.assert_allclose(sp.vel_mps, p_prev.vel_mps + p_prev.accel_mps2 * dt,
+                                       atol=1e-12)
+        dt = 0.02 * rng.uniform(0.5, 1.8)     # a jittery station loop
+        prev = (dt, sp)
+        x, v = sp.pos_m + sp.vel_mps * dt + 0.5 * sp.accel_mps2 * dt**2, \
+            sp.vel_mps + sp.accel_mps2 * dt
+        t += dt

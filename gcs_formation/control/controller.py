@@ -337,7 +337,7 @@ class FormationController:
         use_model = s.setpoint_form != "accel" or s.law_input == "model"
         mx = mv = None
         if use_model:
-            mx, mv = self._model_state(x, v, act)
+            mx, mv = self._model_state(x, v, act, dt)
         lx, lv = (mx, mv) if s.law_input == "model" else (x, v)
         assert lx is not None and lv is not None
         u = self.law.vehicles(lx, lv, xd, vd, ad, active=act)
@@ -385,9 +385,8 @@ class FormationController:
         self._last_seen = np.where((act & good)[:, None], x_meas, self._last_seen)
         self._was_active = act
         if mx is not None and mv is not None:
-            T = s.period_s
-            self._model_x = mx + mv * T + 0.5 * u * T * T
-            self._model_v = mv + u * T
+            # The model as of now; the next tick moves it on by the real interval under u.
+            self._model_x, self._model_v = mx, mv
         self._last_now = now_s
         self.ticks += 1
         return Setpoints(accel_mps2=a_out, vel_mps=vel_sp, pos_m=pos_sp, leader_pos_m=xd,
@@ -412,14 +411,20 @@ class FormationController:
         u = safety.limit_speed(u, v, s.period_s, s.speed_limit_mps)
         return safety.clamp_accel_norm(u, s.accel_limit_mps2)
 
-    def _model_state(self, x: np.ndarray, v: np.ndarray, act: np.ndarray
+    def _model_state(self, x: np.ndarray, v: np.ndarray, act: np.ndarray, dt: float
                      ) -> tuple[np.ndarray, np.ndarray]:
-        """The ideal double integrator's state now, kept within the radii of the measurement."""
+        """The ideal double integrator's state now, kept within the radii of the measurement.
+
+        The model moves on from the previous tick by the real interval ``dt`` under the
+        command held since (u_prev), so a late or early tick does not shift it.
+        """
         s = self.settings
         if self._model_x is None or self._model_v is None:
             mx, mv = x.copy(), v.copy()
         else:
-            mx, mv = self._model_x.copy(), self._model_v.copy()
+            u = self._u_prev
+            mx = self._model_x + self._model_v * dt + 0.5 * u * dt * dt
+            mv = self._model_v + u * dt
             # A vehicle that (re)joins starts its model at its measurement.
             joined = act & ~self._was_active
             mx[joined], mv[joined] = x[joined], v[joined]
