@@ -28,8 +28,11 @@ import platform
 import random
 import select
 import socket
+import statistics
+import struct
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,17 +51,21 @@ class Result:
 
     vehicles: int
     rate_hz: float
-    window_s: float
-    cpu_share: float            # fraction of one core over the window
-    lpn_mean_hz: float          # LOCAL_POSITION_NED per vehicle, mean over vehicles
-    lpn_min_hz: float           # the worst vehicle
-    frames_per_s: float         # all frames the emulator sent, all vehicles
+    window_s: float             # wall seconds measured
+    sim_per_wall: float         # simulated seconds per wall second (1.0 = kept real time)
+    cpu_share: float            # CPU seconds per wall second (fraction of one core it got)
+    cpu_per_sim: float          # CPU seconds per simulated second = core share real time needs
+    lpn_mean_hz: float          # LOCAL_POSITION_NED per vehicle per wall second, mean
+    lpn_min_hz: float           # the worst vehicle, per wall second
+    lpn_sim_hz: float           # mean per simulated second (the emulator's own rate)
+    frames_per_s: float         # all frames the emulator sent, all vehicles, per wall second
     silent: int                 # vehicles that sent nothing in the window
-    real_time: bool
+    real_time: bool             # every vehicle >= 95 % of the requested rate in wall time
 
 
 def count_frames(buf: bytes, counts: list[int]) -> None:
-    """Add the frames in one datagram to ``counts`` = [all frames, LOCAL_POSITION_NED frames].
+    """Add the frames in one datagram to ``counts`` = [all frames, LOCAL_POSITION_NED frames,
+    first and last LOCAL_POSITION_NED time_boot_ms (the vehicle's simulated clock, ms)].
 
     Walks MAVLink 1/2 headers by their length fields; a byte that is not a frame start ends
     the walk (the emulator sends whole frames, so that only happens on corruption).
@@ -69,15 +76,22 @@ def count_frames(buf: bytes, counts: list[int]) -> None:
         if stx == 0xFD:
             length, incompat = buf[i + 1], buf[i + 2]
             msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+            payload = i + 10
             i += 12 + length + (13 if incompat & 1 else 0)
         elif stx == 0xFE:
             length, msgid = buf[i + 1], buf[i + 5]
+            payload = i + 6
             i += 8 + length
         else:
             return
         counts[0] += 1
         if msgid == MSG_LOCAL_POSITION_NED:
             counts[1] += 1
+            if payload + 4 <= n:
+                t_ms = struct.unpack_from("<I", buf, payload)[0]
+                if counts[2] < 0:
+                    counts[2] = t_ms
+                counts[3] = t_ms
 
 
 def receiver(socks: list[socket.socket], rate_hz: float, warmup_s: float, window_s: float,
@@ -98,7 +112,7 @@ def receiver(socks: list[socket.socket], rate_hz: float, warmup_s: float, window
         index[s.fileno()] = i
     peers: list[tuple[str, int] | None] = [None] * len(socks)
     asked_at = [0.0] * len(socks)
-    counts = [[0, 0] for _ in socks]
+    counts = [[0, 0, -1, -1] for _ in socks]
     start = time.monotonic()
     t_on = start + warmup_s
     t_off = t_on + window_s
@@ -108,7 +122,7 @@ def receiver(socks: list[socket.socket], rate_hz: float, warmup_s: float, window
     while True:
         now = time.monotonic()
         if not counting and now >= t_on:
-            counts = [[0, 0] for _ in socks]
+            counts = [[0, 0, -1, -1] for _ in socks]
             counting, window_start = True, now
         if now >= t_off:
             window_end = now
@@ -171,23 +185,28 @@ def proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
-def wait_ready(proc: subprocess.Popen, timeout_s: float) -> None:
-    """Block until the emulator prints ``sim-bridge: ready`` (or fail with its output)."""
-    deadline = time.monotonic() + timeout_s
-    lines = []
-    assert proc.stdout is not None
-    while time.monotonic() < deadline:
-        r, _, _ = select.select([proc.stdout], [], [], 0.2)
-        if r:
-            line = proc.stdout.readline()
-            if not line:
-                break
+def wait_ready(proc: subprocess.Popen, timeout_s: float) -> list[str]:
+    """Block until the emulator prints ``sim-bridge: ready`` (or fail with its output).
+
+    A thread keeps draining the emulator's output afterwards so its pipe never fills; the
+    returned list keeps growing with its lines.
+    """
+    lines: list[str] = []
+    ready = threading.Event()
+
+    def pump() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
             lines.append(line)
-            if "sim-bridge: ready" in line:
-                return
-        if proc.poll() is not None:
-            break
-    raise RuntimeError("sim-bridge did not become ready:\n" + "".join(lines[-20:]))
+            if line.strip() == "sim-bridge: ready":
+                ready.set()
+
+    threading.Thread(target=pump, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while not ready.wait(0.1):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError("sim-bridge did not become ready:\n" + "".join(lines[-20:]))
+    return lines
 
 
 def run_one(n: int, args: argparse.Namespace, rng: random.Random) -> Result:
@@ -199,7 +218,8 @@ def run_one(n: int, args: argparse.Namespace, rng: random.Random) -> Result:
     rx_core = args.receiver_core
     cmd = [sys.executable, "-m", "sim_bridge", "--vehicles", str(n), "--autopilot", "px4",
            "--udp-base", str(base), "--speedup", "1", "--model", args.model]
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONUNBUFFERED="1",
+               PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
     def pin() -> None:
         if emu_core is not None:
@@ -234,11 +254,16 @@ def run_one(n: int, args: argparse.Namespace, rng: random.Random) -> Result:
     lpn = [c[1] / window_s for c in counts]
     frames = sum(c[0] for c in counts) / window_s
     silent = sum(1 for c in counts if c[0] == 0)
+    sim_spans = [(c[3] - c[2]) / 1000.0 for c in counts if c[1] > 1]
+    sim_s = statistics.median(sim_spans) if sim_spans else float("nan")
+    cpu_s = cpu1 - cpu0
     lpn_min = min(lpn)
     return Result(vehicles=n, rate_hz=args.rate, window_s=window_s,
-                  cpu_share=(cpu1 - cpu0) / (t1 - t0), lpn_mean_hz=sum(lpn) / n,
-                  lpn_min_hz=lpn_min, frames_per_s=frames, silent=silent,
-                  real_time=lpn_min >= 0.95 * args.rate)
+                  sim_per_wall=sim_s / window_s, cpu_share=cpu_s / (t1 - t0),
+                  cpu_per_sim=cpu_s / sim_s * window_s / (t1 - t0),
+                  lpn_mean_hz=sum(lpn) / n, lpn_min_hz=lpn_min,
+                  lpn_sim_hz=sum(c[1] for c in counts) / n / sim_s,
+                  frames_per_s=frames, silent=silent, real_time=lpn_min >= 0.95 * args.rate)
 
 
 def machine() -> str:
@@ -285,13 +310,21 @@ def main(argv: list[str] | None = None) -> int:
         r = run_one(n, args, rng)
         rows.append(r)
         print(f"  measured {n} vehicles", flush=True)
-    head = (f"{'vehicles':>8} {'req Hz':>7} {'LPN mean Hz':>11} {'LPN min Hz':>10} "
-            f"{'frames/s':>9} {'CPU % of 1 core':>15} {'silent':>6} {'real time':>9}")
+    head = (f"{'vehicles':>8} {'req Hz':>6} {'LPN Hz (wall) mean/min':>22} "
+            f"{'LPN Hz (sim)':>12} {'frames/s':>8} {'sim/wall':>8} {'CPU got %':>9} "
+            f"{'CPU needed %':>12} {'real time':>9}")
     print(head)
     for r in rows:
-        print(f"{r.vehicles:>8} {r.rate_hz:>7g} {r.lpn_mean_hz:>11.1f} {r.lpn_min_hz:>10.1f} "
-              f"{r.frames_per_s:>9.0f} {100 * r.cpu_share:>15.1f} {r.silent:>6} "
+        print(f"{r.vehicles:>8} {r.rate_hz:>6g} {r.lpn_mean_hz:>12.1f} /{r.lpn_min_hz:>8.1f} "
+              f"{r.lpn_sim_hz:>12.1f} {r.frames_per_s:>8.0f} {r.sim_per_wall:>8.2f} "
+              f"{100 * r.cpu_share:>9.1f} {100 * r.cpu_per_sim:>12.1f} "
               f"{'yes' if r.real_time else 'NO':>9}")
+    print("CPU got % = emulator CPU time / wall time (of the one core it is pinned to); "
+          "CPU needed % = emulator CPU time / simulated time, i.e. the share of one core that "
+          "real time needs (> 100 % means one core cannot keep real time). When the machine is "
+          "busy, CPU got % < CPU needed % and sim/wall < 1: the emulator slows its clock "
+          "rather than skip; the load average is printed above and below.")
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
     return 0
 
 
