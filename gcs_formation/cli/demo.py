@@ -126,9 +126,13 @@ def run_demo(args: argparse.Namespace) -> int:
           f"model, speedup {args.speedup:g})", file=sys.stderr, flush=True)
     t0 = time.monotonic()
     with EmulatorProcess(fleet, workdir=out) as emu:
-        outcome = asyncio.run(fly(config, FlyOptions(hold_s=5.0), start_alt_m=args.start_alt,
-                                  speedup=args.speedup, force=args.force,
-                                  live_table=not args.no_table))
+        try:
+            outcome = asyncio.run(fly(config, FlyOptions(hold_s=5.0),
+                                      start_alt_m=args.start_alt, speedup=args.speedup,
+                                      force=args.force, live_table=not args.no_table))
+        except asyncio.CancelledError:
+            print("gcs-formation: interrupted before take-off", file=sys.stderr)
+            return 130
     wall = time.monotonic() - t0
     report = outcome.get("report", {})
     report.setdefault("run", {})["wall_s"] = wall

@@ -88,8 +88,13 @@ def run_fly(args: argparse.Namespace) -> int:
     config = load_config(args.file)
     opts = FlyOptions(duration_s=args.duration, hold_s=args.hold,
                       max_duration_s=args.max_duration, hold_on_loss_s=args.hold_on_loss)
-    outcome = asyncio.run(fly(config, opts, start_alt_m=args.start_alt, speedup=args.speedup,
-                              force=args.force, live_table=not args.no_table))
+    try:
+        outcome = asyncio.run(fly(config, opts, start_alt_m=args.start_alt,
+                                  speedup=args.speedup, force=args.force,
+                                  live_table=not args.no_table))
+    except asyncio.CancelledError:  # Ctrl-C before anything flew (while connecting)
+        print("gcs-formation: interrupted before take-off", file=sys.stderr)
+        return 130
     write_outputs(outcome, report=args.report, plot=args.plot, log=args.log)
     if outcome.get("interrupted"):
         print("gcs-formation: interrupted: vehicles held, then landed", file=sys.stderr)

@@ -319,8 +319,12 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
     t_start = st.clock.now_s()
     target = st.config.leader_target_m + st.shift_m
     arrived_at: float | None = None
+    next_progress = t_start + PROGRESS_EVERY_S
     while True:
         now = st.clock.now_s()
+        if now >= next_progress:
+            next_progress += PROGRESS_EVERY_S
+            _progress(st, now - t_start, target)
         if st.lost.is_set():
             summary["lost"] = [e.vehicle for e in st.loop.events if e.kind == "stale"]
             st.note(f"vehicle lost: holding {opts.hold_on_loss_s:g} s, then landing")
@@ -349,6 +353,20 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
     await land(st)
     await wait_landed(st)
     return summary
+
+
+PROGRESS_EVERY_S = 10.0
+
+
+def _progress(st: Station, elapsed_s: float, target: np.ndarray) -> None:
+    loop = st.loop
+    if loop is None or loop.last_setpoints is None:
+        return
+    xd = np.asarray(loop.last_setpoints.leader_pos_m)
+    err = np.linalg.norm(st.positions_m() - st.slots_m(), axis=1)[loop.active]
+    st.note(f"t+{elapsed_s:.0f}s: reference {np.linalg.norm(xd - target):.2f} m from the "
+            f"target, formation error max {err.max() if err.size else float('nan'):.3f} m, "
+            f"{int(loop.active.sum())}/{len(st.members)} in formation")
 
 
 def _arrived(st: Station, target: np.ndarray, tol: float) -> bool:
