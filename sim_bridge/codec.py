@@ -1,5 +1,7 @@
 """The MAVLink 2 codec: pymavlink's generated ``MAVLink`` class, one instance per peer.
 
+Dialect: ardupilotmega (a superset of common).
+
 ``MAVLINK20=1`` must be set before pymavlink is imported, or the dialect is MAVLink 1 (no
 signing, no extensions); this module is the one place that imports pymavlink's dialect.
 """
@@ -13,7 +15,9 @@ import struct
 
 os.environ["MAVLINK20"] = "1"
 
-from pymavlink.dialects.v20 import common as mavlink
+# ardupilotmega includes common; ArduPilot clients (MAVSDK, MAVProxy) also ask for its messages
+# (EKF_STATUS_REPORT), and PX4 clients never mind the extra definitions.
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 MAVLink = mavlink.MAVLink
 MAVError = mavlink.MAVError

@@ -105,6 +105,8 @@ class Vehicle:
             M.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
             M.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
         }
+        if self.autopilot.name == "ardupilot":
+            self._builders[M.MAVLINK_MSG_ID_EKF_STATUS_REPORT] = self._ekf_status_report
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -350,6 +352,19 @@ class Vehicle:
             ap.capabilities, ap.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
             0x26AC if ap.name == "px4" else 0x1209, 0x0011 if ap.name == "px4" else 0x5740,
             uid, [0] * 18)
+
+    def _ekf_status_report(self) -> Any:
+        """ArduPilot's EKF health: 831 (attitude, velocity, position rel/abs, predicted) once
+        the EKF is ready; attitude + vertical velocity + constant-position mode before."""
+        if self.autopilot.is_ready():
+            flags = (M.EKF_ATTITUDE | M.EKF_VELOCITY_HORIZ | M.EKF_VELOCITY_VERT
+                     | M.EKF_POS_HORIZ_REL | M.EKF_POS_HORIZ_ABS | M.EKF_POS_VERT_ABS
+                     | M.EKF_PRED_POS_HORIZ_REL | M.EKF_PRED_POS_HORIZ_ABS)
+            var = 0.02
+        else:
+            flags = M.EKF_ATTITUDE | M.EKF_VELOCITY_VERT | M.EKF_CONST_POS_MODE
+            var = 0.8
+        return M.MAVLink_ekf_status_report_message(flags, var, var, var, var, 0.0, 0.0)
 
     def _system_time(self) -> Any:
         return M.MAVLink_system_time_message(0, self._time_boot_ms())

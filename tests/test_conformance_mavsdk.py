@@ -327,9 +327,6 @@ async def rate_health(url: str) -> None:
         m.destroy()
 
 
-@pytest.mark.xfail(strict=True, reason="MAVSDK's set_rate_health also requests "
-                   "EKF_STATUS_REPORT (193, ardupilotmega dialect) which sim-bridge answers "
-                   "UNSUPPORTED; see docs/notes/emu-protocol.md")
 @pytest.mark.timeout(60)
 def test_mavsdk_ardupilot_set_rate_health() -> None:
     with running_sim_bridge(vehicles=1, autopilot="ardupilot", speedup=SPEEDUP) as sb:
