@@ -77,6 +77,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--plant-lag", type=_non_negative, metavar="S",
                    help="first-order acceleration lag of the vehicles (default: "
                         "control.plant_lag_s)")
+    p.add_argument("--plant", choices=("ideal", "px4", "ardupilot"),
+                   help="vehicle model: ideal double integrator, or the autopilot cascade, "
+                        "delay, lag and drag fitted to PX4 SIH / ArduCopter SITL (default: "
+                        "the --autopilot's, else ideal)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"),
+                   help="sampled loop with the station's settings for this autopilot "
+                        "(setpoint form, law input, integral, drag feed-forward)")
     p.add_argument("--gain-profile", choices=("config", "flight"),
                    help="gains from the file or the flight profile (default: "
                         "control.gain_profile)")
@@ -196,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
             period_s=period,
             latency_s=ctl.latency_s if args.latency is None else args.latency,
             predict=ctl.predict and not args.no_predict,
-            setpoint_form=args.setpoint_form or ctl.setpoint_form)
+            setpoint_form=args.setpoint_form)
     elif args.latency:
         raise ConfigError("expected --loop-period with --latency (a continuous loop has no "
                           f"latency; got --latency {args.latency:g})", key_path="--latency")
@@ -209,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
         result = run_simulation(
             config, variant=args.variant, dt_s=args.dt, duration_s=args.duration, loop=loop,
             accel_limit_mps2=(... if args.accel_limit is None else args.accel_limit),
+            plant=args.plant or args.autopilot or "ideal", autopilot=args.autopilot,
             loop_closure=not args.no_loop_closure, stop_when_settled=not args.no_early_stop,
             settle_hold_s=args.settle_hold,
             record_every=args.record_every, seed=args.seed, progress=bar)

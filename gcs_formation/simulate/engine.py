@@ -1,17 +1,18 @@
-"""The simulator's integrator: continuous loop or sampled loop, one plant model.
+"""The simulator's integrator: continuous loop or sampled loop over one plant model.
 
-Plant (every vehicle, every step ``dt``): a commanded acceleration ``u`` (capped in norm if an
-acceleration limit is set) goes through an optional first-order lag of time constant
-``plant_lag_s`` (discretised exactly, ``a += (u − a)(1 − e^(−dt/τ))``), then semi-implicit Euler:
-``v += a·dt; x += v·dt``. The leader reference (x_d, v_d) is integrated the same way under
+Plant (every vehicle, every step ``dt``; :mod:`gcs_formation.simulate.plant`): the acceleration
+demand (the law's u, or the autopilot's response to held velocity / position setpoints),
+norm-capped if an acceleration limit is set, goes through the model's first-order stages
+(``ideal``: only the optional ``plant_lag_s``, discretised exactly as
+``a += (u − a)(1 − e^(−dt/τ))``), then semi-implicit Euler ``v += a·dt; x += v·dt`` (with drag
+for the autopilot presets). The leader reference (x_d, v_d) is integrated the same way under
 ``FormationLaw.leader`` (no cap, no lag: it is a state of the ground station, not an airframe).
 
 Continuous loop: the law is evaluated at every step. Sampled loop (:class:`SampledLoop`): a
 controller ticks every ``period_s``, sees each vehicle's state as it was ``latency_s`` earlier
 (the whole link latency is modelled as measurement age, the part a controller can predict
-away), and its setpoint is held (zero-order hold) until the next tick. Velocity / position
-setpoints are tracked by an autopilot model ``a = a_sp + k_v (v_sp − v) + k_p (x_sp − x)`` with
-PX4's default gains, evaluated every step.
+away), and its setpoints are held (zero-order hold) until the next tick while the plant's
+autopilot model tracks them every step.
 """
 
 from __future__ import annotations
@@ -30,21 +31,24 @@ from gcs_formation.config import FlightConfig
 from gcs_formation.control import FormationLaw, Gains
 from gcs_formation.errors import ConfigError, SafetyError
 from gcs_formation.report.metrics import Trajectory, compute_metrics
+from gcs_formation.simulate.plant import PLANTS, Plant, PlantModel
 from gcs_formation.simulate.sampled import make_controller
 
 __all__ = [
     "DEFAULT_SETTLE_HOLD_S",
+    "PLANTS",
     "PX4_POS_GAIN",
     "PX4_VEL_GAIN",
+    "PlantModel",
     "SampledLoop",
     "SimResult",
     "run_simulation",
 ]
 
 #: PX4 multicopter position-controller defaults (MPC_XY_P, MPC_XY_VEL_P_ACC), s^-1: the
-#: autopilot model that tracks velocity / position setpoints in the sampled loop.
-PX4_POS_GAIN = 0.95
-PX4_VEL_GAIN = 1.8
+#: ``ideal`` plant's cascade that tracks velocity / position setpoints (horizontal axes).
+PX4_POS_GAIN = PLANTS["ideal"].pos_p[0]
+PX4_VEL_GAIN = PLANTS["ideal"].vel_p[0]
 
 #: A state beyond this (m or m/s) is taken as divergence and ends the run.
 DIVERGENCE_BOUND = 1e6
@@ -62,14 +66,15 @@ ProgressFn = Callable[[float, float], None]  # (simulated_s, duration_s)
 class SampledLoop:
     """A discrete control loop: tick every ``period_s``, measurements ``latency_s`` old,
     zero-order hold. ``predict``: the controller moves each measurement forward by its age.
-    ``setpoint_form``: what is sent (acceleration only, or with velocity / position).
-    ``internal_step_s``: the controller's integration step of the leader reference between
-    ticks (None: the controller's default)."""
+    ``setpoint_form``: what is sent (acceleration only, or with velocity / position); None:
+    the autopilot profile's (``run_simulation(autopilot=...)``), else the file's
+    ``control.setpoint_form``. ``internal_step_s``: the controller's integration step of the
+    leader reference between ticks (None: the controller's default)."""
 
     period_s: float
     latency_s: float = 0.0
     predict: bool = True
-    setpoint_form: Literal["accel", "vel_accel", "pos_vel_accel"] = "accel"
+    setpoint_form: Literal["accel", "vel_accel", "pos_vel_accel"] | None = None
     internal_step_s: float | None = None
 
 
@@ -190,17 +195,6 @@ class _Recorder:
                 self.lc[:k])
 
 
-def _cap(u: np.ndarray, limit: float | None) -> np.ndarray:
-    if limit is None:
-        return u
-    norm = np.sqrt(np.einsum("ij,ij->i", u, u))
-    over = norm > limit
-    if over.any():
-        u = u.copy()
-        u[over] *= (limit / norm[over])[:, None]
-    return u
-
-
 def _steps(value_s: float, dt_s: float, what: str) -> int:
     """``value_s`` as a whole number of simulator steps (the sampled loop lives on the grid)."""
     k = round(value_s / dt_s)
@@ -220,6 +214,8 @@ def run_simulation(
     accel_limit_mps2: float | EllipsisType | None = ...,
     speed_limit_mps: float | EllipsisType | None = ...,
     plant_lag_s: float | None = None,
+    plant: str | PlantModel = "ideal",
+    autopilot: Literal["px4", "ardupilot"] | None = None,
     loop_closure: bool = True,
     gains: Gains | None = None,
     law: FormationLaw | None = None,
@@ -239,7 +235,12 @@ def run_simulation(
     ``control:`` settings (sampled iff ``loop_period_s`` is set). ``accel_limit_mps2`` /
     ``speed_limit_mps``: ``...`` = the file's ``limits:``; the acceleration cap applies to the
     plant's command in both loops, the speed limit only to a sampled loop's controller.
-    ``plant_lag_s``: first-order acceleration lag (None = the file's ``control.plant_lag_s``).
+    ``plant_lag_s``: first-order acceleration lag of the ``ideal`` plant (None = the file's
+    ``control.plant_lag_s``; the autopilot presets carry their own). ``plant``: a name in
+    :data:`PLANTS` (``ideal``, ``px4``, ``ardupilot``) or a :class:`PlantModel`.
+    ``autopilot``: run the sampled loop with the station's settings for that autopilot
+    (``control.tuning.loop_settings(config, autopilot)``: setpoint form, law input, integral,
+    drag feed-forward); None: the station's settings without an autopilot profile.
     ``loop_closure`` False sets eta = 0 (the leader's loop-closure force never fires).
     ``gains`` replaces the file's effective gains (e.g. a flight profile); ``law`` replaces the
     whole law. ``controller_factory(law, leader_start_m=, settings=, seed=)`` builds the
@@ -261,10 +262,15 @@ def run_simulation(
     if loop is ...:
         loop = (None if ctl.loop_period_s is None else
                 SampledLoop(period_s=ctl.loop_period_s, latency_s=ctl.latency_s,
-                            predict=ctl.predict, setpoint_form=ctl.setpoint_form))
+                            predict=ctl.predict))
     accel_limit = config.limits.accel_mps2 if accel_limit_mps2 is ... else accel_limit_mps2
     speed_limit = config.limits.speed_mps if speed_limit_mps is ... else speed_limit_mps
     lag = ctl.plant_lag_s if plant_lag_s is None else plant_lag_s
+    if isinstance(plant, str):
+        if plant not in PLANTS:
+            raise ConfigError(f"expected one of {', '.join(PLANTS)} (got {plant!r})",
+                              key_path="plant")
+        plant = PLANTS[plant]
     if law is None:
         g = gains if gains is not None else config.effective_gains()
         if not loop_closure:
@@ -282,14 +288,17 @@ def run_simulation(
         "latency_s": 0.0 if loop is None else loop.latency_s,
         "predict": None if loop is None else loop.predict,
         "setpoint_form": "accel" if loop is None else loop.setpoint_form,
+        "autopilot": autopilot,
         "accel_limit_mps2": accel_limit, "speed_limit_mps": speed_limit,
-        "plant_lag_s": lag, "loop_closure": loop_closure, "seed": rng_seed,
+        "plant": plant.name, "plant_lag_s": lag if plant.lag_s is None else plant.lag_s,
+        "loop_closure": loop_closure, "seed": rng_seed,
         "stop_when_settled": stop_when_settled, "settle_hold_s": settle_hold_s,
         "record_every": record_every, "sal_delta_m": law.gains.delta,
         "d_safe_m": law.d_safe_m, "controller": None,
     }
-    ctx = _Run(config=config, law=law, dt=dt_s, n_steps=n_steps, accel_limit=accel_limit,
-               lag=lag, stop=stop_when_settled, hold=settle_hold_s, tol=tolerance_m,
+    model = Plant(plant, n=law.n, dt=dt_s, lag_s=lag, accel_limit_mps2=accel_limit)
+    ctx = _Run(config=config, law=law, dt=dt_s, n_steps=n_steps, plant=model,
+               stop=stop_when_settled, hold=settle_hold_s, tol=tolerance_m,
                record_every=max(1, int(record_every)), progress=progress,
                duration=duration_s)
     wall0 = time.perf_counter()
@@ -301,11 +310,13 @@ def run_simulation(
             raise ConfigError(f"expected a period >= dt = {dt_s:g} s (got {loop.period_s:g} s)",
                               key_path="loop period")
         delay = _steps(loop.latency_s, dt_s, "latency")
-        controller, name = make_controller(
-            law, leader_start_m=config.leader_start_m, loop=loop, accel_limit_mps2=accel_limit,
-            speed_limit_mps=speed_limit, seed=rng_seed, factory=controller_factory)
+        controller, name, form = make_controller(
+            law, config=config, loop=loop, accel_limit_mps2=accel_limit,
+            speed_limit_mps=speed_limit, seed=rng_seed, autopilot=autopilot,
+            factory=controller_factory)
         settings["controller"] = name
-        ctx.run_sampled(controller, every=every, delay=delay, form=loop.setpoint_form)
+        settings["setpoint_form"] = form
+        ctx.run_sampled(controller, every=every, delay=delay)
     wall = time.perf_counter() - wall0
     t, x, v, u, xd, vd, lc = ctx.rec.arrays()
     obstacles = law.obstacles
@@ -329,8 +340,7 @@ class _Run:
     law: FormationLaw
     dt: float
     n_steps: int
-    accel_limit: float | None
-    lag: float
+    plant: Plant
     stop: bool
     hold: float
     tol: float
@@ -346,7 +356,6 @@ class _Run:
         self.rec = _Recorder(self.n_steps, self.law.n, self.record_every)
         self.check_every = max(1, round(CHECK_EVERY_S / self.dt))
         self.progress_every = max(self.check_every, self.n_steps // 200)
-        self.lag_gain = 1.0 if self.lag <= 0 else -math.expm1(-self.dt / self.lag)
         self.slots = self.law.target_m + self.law.offsets_m
         self.settled_since: float | None = None
 
@@ -373,33 +382,24 @@ class _Run:
         return False
 
     def run_continuous(self, rng: np.random.Generator) -> None:
-        law, dt, rec = self.law, self.dt, self.rec
+        law, dt, rec, plant = self.law, self.dt, self.rec, self.plant
         leader, vehicles = law.leader, law.vehicles
         x = self.config.starts_m.copy()
         v = np.zeros_like(x)
-        a = np.zeros_like(x)
         xd = self.config.leader_start_m.copy()
         vd = np.zeros(3)
-        limit, lag_gain, ideal = self.accel_limit, self.lag_gain, self.lag <= 0
         every, check = rec.every, self.check_every
         k = 0
         try:
             for k in range(self.n_steps):
                 out = leader(xd, vd, rng)
                 ad = out.accel_mps2
-                u = vehicles(x, v, xd, vd, ad)
-                if limit is not None:
-                    u = _cap(u, limit)
+                u = plant.cap(plant.command(vehicles(x, v, xd, vd, ad), v, x))
                 if k % every == 0:
                     rec.put(k * dt, x, v, u, xd, vd, out.loop_closure_active)
                 if k % check == 0 and self._check(k, x, v, xd):
                     break
-                if ideal:
-                    a = u
-                else:
-                    a = a + (u - a) * lag_gain
-                v += a * dt
-                x += v * dt
+                plant.step(u, x, v)
                 vd += ad * dt
                 xd += vd * dt
             else:
@@ -410,13 +410,11 @@ class _Run:
         if self.progress is not None:
             self.progress(k * dt, self.duration)
 
-    def run_sampled(self, controller: Any, *, every: int, delay: int, form: str) -> None:
-        law, dt, rec = self.law, self.dt, self.rec
+    def run_sampled(self, controller: Any, *, every: int, delay: int) -> None:
+        law, dt, rec, plant = self.law, self.dt, self.rec, self.plant
         n = law.n
         x = self.config.starts_m.copy()
         v = np.zeros_like(x)
-        a = np.zeros_like(x)
-        limit, lag_gain, ideal = self.accel_limit, self.lag_gain, self.lag <= 0
         check = self.check_every
         # Ring buffer of past true states: the controller sees them ``delay`` steps late.
         size = delay + 1
@@ -439,27 +437,17 @@ class _Run:
                                          age.copy(), active)
                     t_tick = t
                 assert sp is not None
-                u = sp.accel_mps2
-                if form != "accel":
-                    if sp.vel_mps is not None:
-                        u = u + PX4_VEL_GAIN * (sp.vel_mps - v)
-                    if sp.pos_m is not None:
-                        u = u + PX4_POS_GAIN * (sp.pos_m - x)
-                if limit is not None:
-                    u = _cap(u, limit)
+                # The autopilot tracks the held setpoints every step.
+                demand = plant.cap(plant.command(sp.accel_mps2, v, x, sp.vel_mps, sp.pos_m))
                 # The reference between ticks, extrapolated, so that the formation error is
                 # not polluted by the hold of x_d itself.
                 xd = sp.leader_pos_m + sp.leader_vel_mps * (t - t_tick)
                 if k % rec.every == 0:
-                    rec.put(t, x, v, u, xd, sp.leader_vel_mps, sp.loop_closure_active)
+                    rec.put(t, x, v, plant.cap(sp.accel_mps2), xd, sp.leader_vel_mps,
+                            sp.loop_closure_active)
                 if k % check == 0 and self._check(k, x, v, xd):
                     break
-                if ideal:
-                    a = u
-                else:
-                    a = a + (u - a) * lag_gain
-                v += a * dt
-                x += v * dt
+                plant.step(demand, x, v)
             else:
                 k = self.n_steps
         except (ValueError, SafetyError):  # the controller refuses a non-finite result

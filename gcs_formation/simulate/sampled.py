@@ -9,6 +9,7 @@ setpoints only, the leader reference integrated between ticks at a fine internal
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 from collections.abc import Callable
@@ -21,6 +22,7 @@ from gcs_formation.control import FormationLaw
 from gcs_formation.errors import ConfigError
 
 if TYPE_CHECKING:
+    from gcs_formation.config import FlightConfig
     from gcs_formation.simulate.engine import SampledLoop
 
 __all__ = ["ReferenceController", "ReferenceSetpoints", "make_controller"]
@@ -129,39 +131,56 @@ def _project_controller() -> tuple[Any, Any] | None:
     return cls, settings
 
 
-def make_controller(law: FormationLaw, *, leader_start_m: np.ndarray, loop: SampledLoop,
+def make_controller(law: FormationLaw, *, config: FlightConfig, loop: SampledLoop,
                     accel_limit_mps2: float | None, speed_limit_mps: float | None, seed: int,
-                    factory: Callable[..., Any] | None = None,
-                    prefer: str = "project") -> tuple[Any, str]:
-    """Build the sampled loop's controller; returns (controller, a name for the report).
+                    autopilot: str | None = None, factory: Callable[..., Any] | None = None,
+                    prefer: str = "project") -> tuple[Any, str, str]:
+    """Build the sampled loop's controller; returns (controller, name, setpoint form).
 
-    ``factory`` (if given) is called as ``factory(law, leader_start_m=, settings=, seed=)``
-    with the contract's ``LoopSettings`` (or the :class:`SampledLoop` when that class does not
-    exist yet). Otherwise ``FormationController`` if present (``prefer="project"``), else
-    :class:`ReferenceController`; ``prefer="reference"`` forces the latter.
+    With the project's controller present the settings are the station's own,
+    ``control.tuning.loop_settings(config, autopilot, gains=law.gains)``, with the loop's
+    period, prediction, internal step (and setpoint form if the loop sets one) and the run's
+    limits replaced. ``factory`` (if given) is called as ``factory(law, leader_start_m=,
+    settings=, seed=)`` with those settings (or the :class:`SampledLoop` when the controller
+    module does not exist yet). Otherwise ``FormationController`` (``prefer="project"``), or
+    :class:`ReferenceController` when it is absent or ``prefer="reference"``.
     """
     found = _project_controller() if prefer == "project" or factory is not None else None
+    form = loop.setpoint_form
+    settings: Any = loop
     if found is not None:
         _, settings_cls = found
-        settings: Any = settings_cls(
-            period_s=loop.period_s, predict=loop.predict, setpoint_form=loop.setpoint_form,
-            accel_limit_mps2=accel_limit_mps2, speed_limit_mps=speed_limit_mps,
-            internal_step_s=loop.internal_step_s)
-    else:
-        settings = loop
+        try:
+            from gcs_formation.control.tuning import loop_settings
+        except ImportError:
+            loop_settings = None
+        if loop_settings is not None:
+            base = loop_settings(config, autopilot, gains=law.gains)
+        else:
+            base = settings_cls(period_s=loop.period_s)
+        changes: dict[str, Any] = {
+            "period_s": loop.period_s, "predict": loop.predict,
+            "accel_limit_mps2": accel_limit_mps2, "speed_limit_mps": speed_limit_mps,
+            "internal_step_s": loop.internal_step_s}
+        if form is not None:
+            changes["setpoint_form"] = form
+        settings = dataclasses.replace(base, **changes)
+        form = settings.setpoint_form
+    form = form or config.control.setpoint_form
+    leader_start_m = config.leader_start_m
     if factory is not None:
         return (factory(law, leader_start_m=leader_start_m, settings=settings, seed=seed),
-                getattr(factory, "__qualname__", "custom"))
+                getattr(factory, "__qualname__", "custom"), form)
     if found is not None:
         cls, _ = found
         return (cls(law, leader_start_m=leader_start_m, settings=settings, seed=seed),
-                "FormationController")
-    if loop.setpoint_form != "accel":
+                "FormationController", form)
+    if form != "accel":
         raise ConfigError(
             f"expected setpoint form accel until gcs_formation.control.controller exists "
-            f"(got {loop.setpoint_form})", key_path="control.setpoint_form")
+            f"(got {form})", key_path="control.setpoint_form")
     return (ReferenceController(law, leader_start_m=leader_start_m, period_s=loop.period_s,
                                 predict=loop.predict, accel_limit_mps2=accel_limit_mps2,
                                 speed_limit_mps=speed_limit_mps,
                                 internal_step_s=loop.internal_step_s, seed=seed),
-            "ReferenceController")
+            "ReferenceController", form)
