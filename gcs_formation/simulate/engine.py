@@ -83,8 +83,9 @@ class SimResult:
     """Recorded trajectories (every ``record_every``-th step) and what produced them.
 
     ``times_s`` (T,); ``positions_m``, ``velocities_mps`` (T, n, 3) true plant states;
-    ``accels_mps2`` (T, n, 3) the acceleration commanded to the plant (after the cap, before
-    the lag); ``leader_pos_m``, ``leader_vel_mps`` (T, 3) the leader reference;
+    ``accels_mps2`` (T, n, 3) the commanded acceleration: the law's output (continuous loop)
+    or the held acceleration setpoint (sampled loop), after the cap; ``leader_pos_m``,
+    ``leader_vel_mps`` (T, 3) the leader reference;
     ``loop_closure`` (T,) whether the leader's loop-closure force was active. ``diverged``:
     the run was stopped because a state left ±1e6 or became non-finite.
     """
@@ -290,7 +291,8 @@ def run_simulation(
         "setpoint_form": "accel" if loop is None else loop.setpoint_form,
         "autopilot": autopilot,
         "accel_limit_mps2": accel_limit, "speed_limit_mps": speed_limit,
-        "plant": plant.name, "plant_lag_s": lag if plant.lag_s is None else plant.lag_s,
+        "plant": plant.name, "plant_delay_s": plant.delay_s,
+        "plant_lag_s": lag if plant.lag_s is None else plant.lag_s,
         "loop_closure": loop_closure, "seed": rng_seed,
         "stop_when_settled": stop_when_settled, "settle_hold_s": settle_hold_s,
         "record_every": record_every, "sal_delta_m": law.gains.delta,
