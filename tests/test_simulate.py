@@ -264,3 +264,17 @@ def test_cli_prints_a_table_and_a_progress_bar(capsys: pytest.CaptureFixture[str
         assert any(line.split()[0] == key for line in out.splitlines())
     assert err.startswith("\r[") and err.endswith("\n")
     assert "    0.5 / 0.5 s simulated" in err
+
+
+def test_autopilot_profile_and_plant_reach_the_sampled_loop(tmp_path: Path) -> None:
+    """``--autopilot px4`` runs the station's PX4 loop settings against the px4 plant model."""
+    from gcs_formation.control.tuning import loop_settings
+
+    r = _cli_report(tmp_path, str(PAPER), "--loop-period", "0.02", "--latency", "0.02",
+                    "--gain-profile", "flight", "--accel-limit", "5", "--autopilot", "px4",
+                    "--duration", "3", "--no-early-stop")
+    s = r["settings"]
+    assert (s["autopilot"], s["plant"], s["controller"]) == ("px4", "px4", "FormationController")
+    assert s["setpoint_form"] == loop_settings(load_config(PAPER), "px4").setpoint_form
+    assert s["plant_delay_s"] > 0 and r["peak_accel_mps2"] <= 5.0 + 1e-9
+    assert r["run"]["diverged"] is False
