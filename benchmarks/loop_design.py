@@ -34,6 +34,7 @@ from gcs_formation.config import load_config  # noqa: E402
 from gcs_formation.control.controller import FormationController, LoopSettings  # noqa: E402
 from gcs_formation.control.tuning import (  # noqa: E402
     LOOP_PROFILES,
+    MODEL_PROFILE,
     flight_gains,
     follower_loop_gains,
     spectral_radius_kpkv,
@@ -73,7 +74,12 @@ def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: 
         fly_on_estimate: bool = False, lead_s: float = 0.0) -> dict[str, float]:
     """One flight of the paper scenario; returns the metrics (+ 'rho', 'wall_s')."""
     cfg = load_config(PAPER_FIVE)
-    gains = flight_gains(period_s, latency_s, lag_s, accel_limit_mps2=accel_limit)
+    if law_input == "model":
+        # What tuning.gains_for_config gives a law on the model: L = τ = 0, MODEL_PROFILE.
+        gains = flight_gains(period_s, 0.0, 0.0, accel_limit_mps2=accel_limit,
+                             profile=MODEL_PROFILE)
+    else:
+        gains = flight_gains(period_s, latency_s, lag_s, accel_limit_mps2=accel_limit)
     law = cfg.law(gains=gains)
     kp, kv = follower_loop_gains(gains)
     settings = LoopSettings(period_s=period_s, predict=True, setpoint_form=form,  # type: ignore[arg-type]

@@ -16,7 +16,7 @@ import pytest
 
 from gcs_formation.control import FormationLaw, Obstacles, Switches, adjacency
 from gcs_formation.control.controller import FormationController, LoopSettings
-from gcs_formation.control.tuning import LOOP_PROFILES, flight_gains
+from gcs_formation.control.tuning import LOOP_PROFILES, MODEL_PROFILE, flight_gains
 
 physics = pytest.importorskip("sim_bridge.physics")
 models = pytest.importorskip("sim_bridge.models")
@@ -30,7 +30,10 @@ def _ned(a: np.ndarray) -> np.ndarray:
 
 def fly(autopilot: str, settings: LoopSettings, seconds: float = 30.0) -> np.ndarray:
     """Mean formation error (m) per telemetry sample over a 30 s flight to (6, 6, 3)."""
-    law = FormationLaw(gains=flight_gains(0.02, 0.02, 0.05, accel_limit_mps2=5.0),
+    gains = (flight_gains(0.02, 0.0, 0.0, accel_limit_mps2=5.0, profile=MODEL_PROFILE)
+             if settings.law_input == "model"
+             else flight_gains(0.02, 0.02, 0.05, accel_limit_mps2=5.0))
+    law = FormationLaw(gains=gains,
                        switches=Switches.for_variant("improved"), offsets_m=OFFSETS,
                        adjacency=adjacency(list("abcde"), "ring"), pinning=np.ones(5),
                        obstacles=Obstacles.none(), target_m=np.array([6.0, 6.0, 3.0]))

@@ -24,6 +24,7 @@ from gcs_formation.control.tuning import (
     check_stability,
     flight_gains,
     follower_loop_gains,
+    gains_for_config,
     loop_settings,
     max_stable_kv,
     spectral_radius,
@@ -208,3 +209,14 @@ def test_check_stability_of_a_law_on_the_model_ignores_link_latency(tmp_path):
     s = LoopSettings(period_s=0.02, setpoint_form="pos_vel_accel", law_input="model")
     report = check_stability(cfg, gains=g, settings=s)
     assert report.stable and "ideal model" in report.verdict
+
+
+def test_a_law_on_the_model_gets_the_model_profile(tmp_path):
+    cfg = _config(tmp_path, loop_period_s=0.02, latency_s=0.05, plant_lag_s=0.1,
+                  gain_profile="flight")
+    measured = follower_loop_gains(gains_for_config(cfg))
+    on_model = follower_loop_gains(gains_for_config(cfg, loop_settings(cfg, "px4")))
+    assert on_model == pytest.approx((16.0, 12.0))       # T-only, zeta = 1.5
+    assert measured[1] < 12.0                            # the link's L and lag cost gain
+    report = check_stability(cfg, settings=loop_settings(cfg, "px4"))
+    assert report.stable and report.kp == pytest.approx(16.0)

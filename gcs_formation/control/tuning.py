@@ -73,6 +73,7 @@ __all__ = [
     "INTEGRAL_TIME_S",
     "KV_T_PRODUCT",
     "LOOP_PROFILES",
+    "MODEL_PROFILE",
     "REPULSION_RATIO",
     "SAL_SHARE",
     "FlightProfile",
@@ -121,6 +122,10 @@ class FlightProfile:
 
 
 FLIGHT_PROFILE = FlightProfile()
+#: The profile when the law runs on the ideal model (``LoopSettings.law_input == "model"``):
+#: that loop has no latency and no lag, and ζ = 1.5 (k_p = 16 s⁻² at k_v = 12 s⁻¹) recovers
+#: the formation faster after avoidance (docs/loop-design.md, "damping ratio").
+MODEL_PROFILE = FlightProfile(name="flight-model", damping_ratio=1.5)
 
 
 #: The loop chosen per autopilot by measurement against the calibrated emulator models
@@ -368,20 +373,35 @@ def flight_gains(period_s: float, latency_s: float, lag_s: float | Sequence[floa
                                k3=base.k3 * scale)
 
 
-def gains_for_config(config: object) -> Gains:
+def gains_for_config(config: object, settings: LoopSettings | None = None) -> Gains:
     """The Gains a flight should use: the config's own, or the flight profile for its loop.
 
     ``config`` is a ``FlightConfig``: when ``config.control.gain_profile == "flight"`` the
     gains come from ``flight_gains(loop_period_s, latency_s, plant_lag_s, predict=...,
     accel_limit_mps2=limits.accel_mps2, relative_damping=switches.relative_damping,
-    base=config.gains)``; otherwise ``config.gains`` unchanged.
+    base=config.gains)`` (the config layer's ``effective_gains()``, which also applies
+    ``control.sal_threshold``); otherwise ``config.gains`` unchanged.
+
+    ``settings`` with ``law_input == "model"``: the law's loop is the ideal model sampled at
+    ``settings.period_s``, with no latency and no vehicle lag, so the flight profile is derived
+    for L = 0, τ = 0 and with ``MODEL_PROFILE`` (ζ = 1.5: a stiffer position gain, which that
+    loop affords; measured in docs/loop-design.md).
     """
+    control = config.control  # type: ignore[attr-defined]
+    flight = getattr(control, "gain_profile", "config") == "flight"
+    if flight and settings is not None and settings.law_input == "model":
+        limits = getattr(config, "limits", None)
+        g = flight_gains(settings.period_s, 0.0, 0.0, predict=settings.predict,
+                         accel_limit_mps2=getattr(limits, "accel_mps2", None),
+                         relative_damping=bool(config.switches.relative_damping),  # type: ignore[attr-defined]
+                         base=config.gains, profile=MODEL_PROFILE)  # type: ignore[attr-defined]
+        threshold = getattr(control, "sal_threshold", None)
+        return g if threshold is None else dataclasses.replace(g, sal_delta=threshold)
     effective = getattr(config, "effective_gains", None)
     if callable(effective):
         # One source of truth: the config layer applies the profile (and sal_threshold).
         return effective()
-    control = config.control  # type: ignore[attr-defined]
-    if getattr(control, "gain_profile", "config") != "flight":
+    if not flight:
         return config.gains  # type: ignore[attr-defined]
     period = control.loop_period_s
     if period is None:
@@ -472,7 +492,7 @@ def check_stability(config: object, *, gains: Gains | None = None, force: bool =
     onboard), which is what is checked then.
     """
     control = config.control  # type: ignore[attr-defined]
-    g = gains_for_config(config) if gains is None else gains
+    g = gains_for_config(config, settings) if gains is None else gains
     period = control.loop_period_s if settings is None else settings.period_s
     latency = float(control.latency_s)
     lag = float(control.plant_lag_s)
