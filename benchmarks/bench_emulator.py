@@ -217,7 +217,8 @@ def run_one(n: int, args: argparse.Namespace, rng: random.Random) -> Result:
     emu_core = args.core
     rx_core = args.receiver_core
     cmd = [sys.executable, "-m", "sim_bridge", "--vehicles", str(n), "--autopilot", "px4",
-           "--udp-base", str(base), "--speedup", "1", "--model", args.model]
+           "--udp-base", str(base), "--speedup", "1", "--model", args.model,
+           *args.emu_args.split()]
     env = dict(os.environ, PYTHONUNBUFFERED="1",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
@@ -292,6 +293,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="CPU for the receiver (default: another core than --core if any)")
     p.add_argument("--model", default="calibrated", choices=["calibrated", "ideal"])
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--emu-args", default="",
+                   help="extra sim-bridge flags, e.g. '--max-stream-hz 50 --physics-hz 50'")
     args = p.parse_args(argv)
     ncpu = len(os.sched_getaffinity(0))
     if args.core < 0:
@@ -304,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {machine()}; usable CPUs {ncpu}")
     print(f"emulator pinned to core {args.core}, receiver to core {args.receiver_core}; "
           f"requested LOCAL_POSITION_NED {args.rate:g} Hz; window {args.duration:g} s after "
-          f"{args.warmup:g} s warm-up; model {args.model}")
+          f"{args.warmup:g} s warm-up; model {args.model}; extra flags: {args.emu_args or '-'}")
     rows = []
     for n in counts:
         r = run_one(n, args, rng)

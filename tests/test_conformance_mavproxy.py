@@ -116,6 +116,7 @@ def until_accepted(mavproxy: Process, line: str, command: str, timeout_s: float)
         time.sleep(1.0)
 
 
+@pytest.mark.slow          # ~25 s wall: MAVProxy's own start-up and polling
 @pytest.mark.timeout(240)
 def test_mavproxy_guided_arm_takeoff_reaches_5m(tmp_path: Path) -> None:
     truth = tmp_path / "truth.csv"

@@ -30,8 +30,6 @@ from mavsdk.asyncio.plugins.telemetry import (  # noqa: E402
     FlightMode,
     LandedState,
     TelemetryAsync,
-    TelemetryError,
-    TelemetryResult,
 )
 
 HOME = (47.397742, 8.545594, 488.0)      # PX4 SITL's default home (lat, lon deg, alt m AMSL)
@@ -223,16 +221,6 @@ async def measured_rate_hz(subscribe: Callable[[], AsyncIterator[Any]], wall_s: 
     return n / (wall_s * SPEEDUP)
 
 
-async def set_rate_health_or_known_gap(tel: TelemetryAsync) -> None:
-    """MAVSDK's set_rate_health asks for SYS_STATUS *and* EKF_STATUS_REPORT (193, an
-    ardupilotmega message); sim-bridge refuses 193 (UNSUPPORTED), so MAVSDK reports
-    UNSUPPORTED although SYS_STATUS is streaming. See test_mavsdk_ardupilot_set_rate_health."""
-    try:
-        await tel.set_rate_health(2.0)
-    except TelemetryError as exc:
-        assert exc.result == TelemetryResult.UNSUPPORTED, exc
-
-
 async def fly_ardupilot(url: str) -> None:
     m, system = await connect(url)
     try:
@@ -245,7 +233,7 @@ async def fly_ardupilot(url: str) -> None:
         await tel.set_rate_position(10.0)
         rate = await measured_rate_hz(tel.subscribe_position, 2.0)
         assert 7.0 < rate < 13.0, f"GLOBAL_POSITION_INT at {rate:.1f} Hz, asked 10 Hz"
-        await set_rate_health_or_known_gap(tel)
+        await tel.set_rate_health(2.0)        # SYS_STATUS + EKF_STATUS_REPORT
         for set_rate in (tel.set_rate_position_velocity_ned, tel.set_rate_landed_state,
                          tel.set_rate_home, tel.set_rate_gps_info, tel.set_rate_battery,
                          tel.set_rate_attitude_euler):
@@ -317,17 +305,3 @@ def test_mavsdk_ardupilot_flight(tmp_path: Path) -> None:
     assert max(-r["d_m"] for r in rows) == pytest.approx(3.0, abs=0.3)
     assert max(r["ve_mps"] for r in rows) > 1.5          # the GUIDED acceleration happened
     assert abs(rows[-1]["d_m"]) < 0.05 and rows[-1]["armed"] == 0
-
-
-async def rate_health(url: str) -> None:
-    m, system = await connect(url)
-    try:
-        await TelemetryAsync(system).set_rate_health(2.0)
-    finally:
-        m.destroy()
-
-
-@pytest.mark.timeout(60)
-def test_mavsdk_ardupilot_set_rate_health() -> None:
-    with running_sim_bridge(vehicles=1, autopilot="ardupilot", speedup=SPEEDUP) as sb:
-        asyncio.run(rate_health(f"tcpout://127.0.0.1:{sb.tcp_port(0)}"))
