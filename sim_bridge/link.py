@@ -6,6 +6,10 @@
 * ``FaultyEndpoint``: loss, latency/jitter and link cuts (sim_bridge.faults) wrapped around
   either, so the vehicle code never knows about faults.
 
+Between ``begin_batch()`` and ``end_batch()`` (one physics tick's streams) frames are packed
+into as few datagrams / writes as possible, as PX4 does; replies to incoming messages go out
+at once. Loss is still decided per frame, before batching.
+
 Each peer (UDP address or TCP connection) has its own parsing codec, so interleaved streams
 never corrupt each other. Parsed items go to ``sink(msg, peer)``; the vehicle validates them.
 """
@@ -29,6 +33,7 @@ log = logging.getLogger(__name__)
 Sink = Callable[[Any, Any], None]
 MAX_UDP_PEERS = 16          # parsers kept for distinct source addresses (LRU)
 MAX_TCP_BACKLOG = 1 << 20   # bytes queued for a slow TCP client before frames are dropped
+MAX_DATAGRAM = 1400         # bytes per batched UDP datagram (under a 1500-byte MTU)
 
 
 def _reset_parser(mav: Any) -> None:
@@ -48,6 +53,8 @@ class UdpEndpoint(asyncio.DatagramProtocol):
         self._transport: asyncio.DatagramTransport | None = None
         self._parsers: OrderedDict[Any, Any] = OrderedDict()
         self._reply: OrderedDict[Any, None] = OrderedDict()
+        self._batch: list[bytes] | None = None
+        self._batch_len = 0
         if target is not None:
             self._reply[target] = None
 
@@ -97,7 +104,30 @@ class UdpEndpoint(asyncio.DatagramProtocol):
             while len(self._reply) > MAX_UDP_PEERS:
                 self._reply.popitem(last=False)
 
+    def begin_batch(self) -> None:
+        """Collect frames into as few datagrams as possible until ``end_batch`` (PX4 packs a
+        loop iteration's messages into one datagram too; clients parse datagrams as streams)."""
+        self._batch = []
+        self._batch_len = 0
+
+    def end_batch(self) -> None:
+        batch, self._batch = self._batch, None
+        if batch:
+            self._send_raw(b"".join(batch))
+
     def send(self, buf: bytes) -> None:
+        batch = self._batch
+        if batch is None:
+            self._send_raw(buf)
+            return
+        if self._batch_len + len(buf) > MAX_DATAGRAM:
+            self._send_raw(b"".join(batch))
+            batch.clear()
+            self._batch_len = 0
+        batch.append(buf)
+        self._batch_len += len(buf)
+
+    def _send_raw(self, buf: bytes) -> None:
         if self._transport is None or self._transport.is_closing():
             return
         for addr in self._reply:
@@ -141,6 +171,7 @@ class TcpEndpoint:
         self.conns: set[_TcpConn] = set()
         self._server: asyncio.AbstractServer | None = None
         self.dropped_backlog = 0
+        self._batch: list[bytes] | None = None
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
@@ -161,7 +192,22 @@ class TcpEndpoint:
     def confirm_peer(self, peer: Any) -> None:
         pass
 
+    def begin_batch(self) -> None:
+        """Collect frames and write them once at ``end_batch`` (one syscall per tick)."""
+        self._batch = []
+
+    def end_batch(self) -> None:
+        batch, self._batch = self._batch, None
+        if batch:
+            self._send_raw(b"".join(batch))
+
     def send(self, buf: bytes) -> None:
+        if self._batch is not None:
+            self._batch.append(buf)
+        else:
+            self._send_raw(buf)
+
+    def _send_raw(self, buf: bytes) -> None:
         for c in list(self.conns):
             t = c.transport
             if t is None or t.is_closing():
@@ -216,6 +262,12 @@ class FaultyEndpoint:
     def _deliver(self, msg: Any, peer: Any) -> None:
         self.sink(msg, peer)
 
+    def begin_batch(self) -> None:
+        self.inner.begin_batch()
+
+    def end_batch(self) -> None:
+        self.inner.end_batch()
+
     def send(self, buf: bytes) -> None:
         d = self.injector.delay_or_drop("out", self.clock.now())
         if d is None:
@@ -223,7 +275,9 @@ class FaultyEndpoint:
         elif d <= 0.0:
             self.inner.send(buf)
         else:
-            asyncio.get_running_loop().call_later(self.clock.to_wall(d), self.inner.send, buf)
+            # Delivered later on its own (outside any batch), so the delay is the delay.
+            asyncio.get_running_loop().call_later(self.clock.to_wall(d), self.inner._send_raw,
+                                                  buf)
 
     def close(self) -> None:
         self.inner.close()

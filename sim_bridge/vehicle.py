@@ -202,12 +202,17 @@ class Vehicle:
         # estimate keeps the last one.
         self._est_stale = not self.faults.frozen(now)
         self.acc_for_attitude = self.plant.acc_ned_mps2
-        for msgid, due in self.next_due.items():
-            if now + 1e-9 >= due:
-                interval = self.streams[msgid]
-                nxt = due + interval
-                self.next_due[msgid] = nxt if nxt > now else now + interval
-                self.send_now(msgid)
+        ep = self.endpoint
+        ep.begin_batch()
+        try:
+            for msgid, due in self.next_due.items():
+                if now + 1e-9 >= due:
+                    interval = self.streams[msgid]
+                    nxt = due + interval
+                    self.next_due[msgid] = nxt if nxt > now else now + interval
+                    self.send_now(msgid)
+        finally:
+            ep.end_batch()
 
     # ------------------------------------------------------------------ estimate
     def _refresh_estimate(self) -> None:
