@@ -132,3 +132,25 @@ vehicles:
             proc.kill()
             proc.wait(10)
     assert set(parse_stats(out.splitlines())) == {1, 7}
+
+
+def test_udp_datagrams_pack_several_frames_within_the_mtu():
+    import socket
+    with running_sim_bridge(speedup=1, ready_after_s=0.1) as sb:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", sb.udp_port(0)))
+        s.settimeout(5)
+        sizes, counts = [], []
+        try:
+            for _ in range(100):
+                data = s.recv(65536)
+                parser = mavlink.MAVLink(None)
+                msgs = parser.parse_buffer(data) or []
+                assert all(m.get_type() != "BAD_DATA" for m in msgs)
+                sizes.append(len(data))
+                counts.append(len(msgs))
+        finally:
+            s.close()
+    assert max(sizes) <= 1400
+    assert max(counts) >= 2, "one tick's frames should share a datagram"
+    assert sum(counts) >= 100
