@@ -24,7 +24,12 @@ mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 
 from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
+    AccelerationNed,
+    OffboardAsync,
+    OffboardError,
+    OffboardResult,
+)
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import (  # noqa: E402
     FlightMode,
@@ -72,6 +77,23 @@ async def sim_sleep(sim_s: float) -> None:
 async def local_ned(tel: TelemetryAsync) -> Any:
     """The next LOCAL_POSITION_NED as MAVSDK decodes it (position.north_m..., velocity...)."""
     return await until(tel.subscribe_position_velocity_ned, lambda _: True, 10, "local position")
+
+
+async def start_offboard(offboard: OffboardAsync, setpoint: AccelerationNed) -> None:
+    """Stream ``setpoint``, then ``offboard.start()``.
+
+    Retried once on NO_SETPOINT_SET: MAVSDK's offboard watchdog can reset the stream when a
+    heartbeat arrives between the first ``set_*()`` and ``start()`` (mavlink/MAVSDK#2927);
+    a heartbeat every 1/SPEEDUP s makes that race possible here.
+    """
+    for attempt in range(2):
+        await offboard.set_acceleration_ned(setpoint)
+        try:
+            await offboard.start()
+            return
+        except OffboardError as exc:
+            if exc.result != OffboardResult.NO_SETPOINT_SET or attempt:
+                raise
 
 
 async def connect(url: str) -> tuple[Mavsdk, Any]:
@@ -125,8 +147,7 @@ async def fly_px4(url: str) -> None:
                     "hover after takeoff")
 
         # Offboard: a zero-acceleration stream first (PX4 refuses OFFBOARD without one).
-        await offboard.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
-        await offboard.start()
+        await start_offboard(offboard, AccelerationNed(0.0, 0.0, 0.0))
         await until(tel.subscribe_flight_mode, lambda f: f == FlightMode.OFFBOARD, 10, "OFFBOARD")
         p0 = await local_ned(tel)
         await offboard.set_acceleration_ned(AccelerationNed(1.5, 0.0, 0.0))   # 1.5 m/s^2 north
@@ -206,19 +227,30 @@ def test_mavsdk_px4_full_flight(tmp_path: Path) -> None:
 # * MAVSDK sends no PING to ArduPilot.
 
 
-async def measured_rate_hz(subscribe: Callable[[], AsyncIterator[Any]], wall_s: float) -> float:
-    """Updates per second of emulator time over ``wall_s`` seconds of wall time."""
-    n = 0
-    agen = subscribe()
-    try:
-        async with asyncio.timeout(wall_s):
-            async for _ in agen:
-                n += 1
-    except TimeoutError:
-        pass
-    finally:
-        await agen.aclose()
-    return n / (wall_s * SPEEDUP)
+async def measured_rate_hz(tel: TelemetryAsync, wall_s: float) -> float:
+    """GLOBAL_POSITION_INT updates per second of the vehicle's own time, over ``wall_s`` s.
+
+    The vehicle's clock is read from ATTITUDE's time_boot_ms (MAVSDK: EulerAngle.timestamp_us),
+    so a loaded machine that slows the emulator down does not skew the rate.
+    """
+    count, stamps = 0, []
+
+    async def positions() -> None:
+        nonlocal count
+        async for _ in tel.subscribe_position():
+            count += 1
+
+    async def attitudes() -> None:
+        async for e in tel.subscribe_attitude_euler():
+            stamps.append(e.timestamp_us)
+
+    tasks = [asyncio.create_task(positions()), asyncio.create_task(attitudes())]
+    await asyncio.sleep(wall_s)
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    assert len(stamps) >= 2, "no ATTITUDE to time the rate with"
+    return count / ((stamps[-1] - stamps[0]) * 1e-6)
 
 
 async def fly_ardupilot(url: str) -> None:
@@ -229,14 +261,15 @@ async def fly_ardupilot(url: str) -> None:
         offboard, param = OffboardAsync(system), ParamAsync(system)
 
         # Stream rates: nothing unasked, then what was asked for, at the asked rate.
-        assert await measured_rate_hz(tel.subscribe_position, 1.0) == 0.0
+        with pytest.raises(AssertionError, match="nothing received"):
+            await until(tel.subscribe_position, lambda _: True, 1.0, "an unrequested position")
+        await tel.set_rate_attitude_euler(20.0)
         await tel.set_rate_position(10.0)
-        rate = await measured_rate_hz(tel.subscribe_position, 2.0)
-        assert 7.0 < rate < 13.0, f"GLOBAL_POSITION_INT at {rate:.1f} Hz, asked 10 Hz"
+        rate = await measured_rate_hz(tel, 2.0)
+        assert 8.0 < rate < 12.0, f"GLOBAL_POSITION_INT at {rate:.1f} Hz, asked 10 Hz"
         await tel.set_rate_health(2.0)        # SYS_STATUS + EKF_STATUS_REPORT
         for set_rate in (tel.set_rate_position_velocity_ned, tel.set_rate_landed_state,
-                         tel.set_rate_home, tel.set_rate_gps_info, tel.set_rate_battery,
-                         tel.set_rate_attitude_euler):
+                         tel.set_rate_home, tel.set_rate_gps_info, tel.set_rate_battery):
             await set_rate(5.0)
         await until(tel.subscribe_health_all_ok, bool, 60, "health_all_ok")
         pos = await until(tel.subscribe_position, lambda p: not math.isnan(p.latitude_deg), 20,
@@ -263,8 +296,7 @@ async def fly_ardupilot(url: str) -> None:
                     "takeoff complete (IN_AIR)")
 
         # Offboard = GUIDED setpoints (ArduPilot: no takeoff from setpoints, so after the climb).
-        await offboard.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
-        await offboard.start()
+        await start_offboard(offboard, AccelerationNed(0.0, 0.0, 0.0))
         p0 = await local_ned(tel)
         await offboard.set_acceleration_ned(AccelerationNed(0.0, 1.0, 0.0))   # 1 m/s^2 east
         await sim_sleep(2.0)
