@@ -220,3 +220,28 @@ def test_px4_datalink_loss_rtl_returns_home_and_lands():
         # Back over home (within the PX4 estimate's wander) and on the ground.
         assert math.hypot(lp.x, lp.y) < 1.5 and abs(lp.z) < 0.8, (lp.x, lp.y, lp.z)
     assert sb.returncode == 0
+
+
+def test_px4_force_bit_and_non_finite_setpoints_are_dropped_not_proof_of_life():
+    with running_sim_bridge(speedup=4, ready_after_s=0.5) as sb:
+        c = Client(sb.url(0))
+        c.wait_armable(30)
+        # Only FORCE-bit or NaN setpoints: no proof of life, the switch is refused.
+        stream_for(c, 0.4, type_mask=ACCEL_ONLY | 0x200, acc=(0.0, 0.0, 0.0))
+        stream_for(c, 0.2, type_mask=VEL_ONLY, vel=(math.nan, 0.0, 0.0))
+        assert c.set_mode_px4(OFFBOARD) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        # Valid stream: accepted; then FORCE-bit only: offboard is lost.
+        stream_for(c, 0.3, type_mask=VEL_ONLY, vel=(0.0, 0.0, 0.0))
+        assert c.set_mode_px4(OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
+        end = time.monotonic() + 3.0
+        c.latest.pop("HEARTBEAT", None)
+        while time.monotonic() < end:
+            c.setpoint(type_mask=ACCEL_ONLY | 0x200, acc=(0.0, 0.0, 0.0))
+            c.pump(0.05)
+            hb = c.latest.get("HEARTBEAT")
+            if hb is not None and main_mode(hb) == AUTO:
+                break
+        assert (main_mode(c.latest["HEARTBEAT"]), sub_mode(c.latest["HEARTBEAT"])) == \
+            (AUTO, LOITER)
+    assert sb.stats[1]["reasons"].get("invalid_setpoint", 0) >= 1
+    assert sb.stats[1]["sp_ignored"] > 5

@@ -114,6 +114,15 @@ class ArduPilot(Autopilot):
     def default_interval(self, msgid: int) -> float | None:
         return 1.0 if msgid != M.MAVLINK_MSG_ID_ATTITUDE else 0.25
 
+    def on_param_set(self, msg: Any, src: Sender) -> None:
+        super().on_param_set(msg, src)
+        # SYSID_MYGCS (Copter <= 4.6) and MAV_GCS_SYSID (4.7) name the same setting.
+        name = msg.param_id.decode() if isinstance(msg.param_id, bytes) else str(msg.param_id)
+        name = name.rstrip("\x00")
+        if name in ("SYSID_MYGCS", "MAV_GCS_SYSID"):
+            other = "MAV_GCS_SYSID" if name == "SYSID_MYGCS" else "SYSID_MYGCS"
+            self.params.set(other, self.params.get(name))
+
     def gcs_heartbeat(self, src: Sender) -> None:
         if src.sysid == int(self.params.get("MAV_GCS_SYSID")):
             self.last_gcs_heartbeat_s = self.now()
