@@ -300,6 +300,7 @@ class FlyOptions:
     max_duration_s: float = 400.0     # give up (hold, land) if not arrived by then
     hold_on_loss_s: float = 5.0       # after a vehicle is lost: hold this long, then land
     arrive_tol_m: float = 0.1
+    settle_s: float = 20.0            # reference arrived but vehicles unsettled: land after this
 
 
 async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
@@ -319,6 +320,7 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
     t_start = st.clock.now_s()
     target = st.config.leader_target_m + st.shift_m
     arrived_at: float | None = None
+    ref_at: float | None = None
     next_progress = t_start + PROGRESS_EVERY_S
     while True:
         now = st.clock.now_s()
@@ -336,11 +338,21 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
                 summary["completed"] = True
                 break
         else:
+            if ref_at is None and _reference_arrived(st, target, opts.arrive_tol_m):
+                ref_at = now
             if arrived_at is None and _arrived(st, target, opts.arrive_tol_m):
                 arrived_at = now
                 st.note(f"arrived at the target after {elapsed:.1f} s; holding {opts.hold_s:g} s")
             if arrived_at is not None and now - arrived_at >= opts.hold_s:
                 summary["completed"] = True
+                break
+            if ref_at is not None and arrived_at is None and now - ref_at >= opts.settle_s:
+                # The reference is there but the vehicles do not settle within the tolerance
+                # (noisy estimates, a disturbance): the flight is over all the same.
+                st.note(f"reference at the target for {opts.settle_s:g} s but the vehicles not "
+                        f"all within {opts.arrive_tol_m:g} m of their slots; landing")
+                summary["completed"] = True
+                summary["settled"] = False
                 break
         if elapsed > opts.max_duration_s:
             st.note(f"not arrived after {opts.max_duration_s:g} s: holding and landing")
@@ -367,6 +379,13 @@ def _progress(st: Station, elapsed_s: float, target: np.ndarray) -> None:
     st.note(f"t+{elapsed_s:.0f}s: reference {np.linalg.norm(xd - target):.2f} m from the "
             f"target, formation error max {err.max() if err.size else float('nan'):.3f} m, "
             f"{int(loop.active.sum())}/{len(st.members)} in formation")
+
+
+def _reference_arrived(st: Station, target: np.ndarray, tol: float) -> bool:
+    loop = st.loop
+    if loop is None or loop.last_setpoints is None:
+        return False
+    return bool(np.linalg.norm(np.asarray(loop.last_setpoints.leader_pos_m) - target) <= tol)
 
 
 def _arrived(st: Station, target: np.ndarray, tol: float) -> bool:
