@@ -81,6 +81,7 @@ class Vehicle:
         self.autopilot: Autopilot = _make_autopilot(spec, self)
         self.streams: dict[int, float] = {}          # msgid -> interval (sim s)
         self.next_due: dict[int, float] = {}
+        self._next_any = math.inf                    # earliest next_due (sim s)
         for msgid, interval in self.autopilot.default_streams().items():
             self.set_stream(msgid, interval)
         self._est_pos = [0.0, 0.0, 0.0]
@@ -184,6 +185,7 @@ class Vehicle:
             interval_s = max(interval_s, 1.0 / cap)
         self.streams[msgid] = interval_s
         self.next_due[msgid] = self.clock.now()
+        self._next_any = min(self._next_any, self.next_due[msgid])
 
     # ------------------------------------------------------------------ loop
     def tick(self, dt: float) -> None:
@@ -202,6 +204,8 @@ class Vehicle:
         # estimate keeps the last one.
         self._est_stale = not self.faults.frozen(now)
         self.acc_for_attitude = self.plant.acc_ned_mps2
+        if now + 1e-9 < self._next_any:
+            return   # no stream due on this tick
         ep = self.endpoint
         ep.begin_batch()
         try:
@@ -213,6 +217,7 @@ class Vehicle:
                     self.send_now(msgid)
         finally:
             ep.end_batch()
+            self._next_any = min(self.next_due.values(), default=math.inf)
 
     # ------------------------------------------------------------------ estimate
     def _refresh_estimate(self) -> None:
