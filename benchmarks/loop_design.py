@@ -13,6 +13,7 @@ does.
     python3 benchmarks/loop_design.py --noise              # with the emulator's estimate noise
     python3 benchmarks/loop_design.py --stability          # spectral radius / gain table
     python3 benchmarks/loop_design.py --repulsion          # k2 sweep, offline simulator
+    python3 benchmarks/loop_design.py --offline            # profiles in the offline simulator
 """
 
 from __future__ import annotations
@@ -71,13 +72,15 @@ def fly(autopilot: str, form: str, law_input: str, integral: bool, *, period_s: 
         latency_s: float = 0.02, lag_s: float = 0.05, model_kind: str = "calibrated",
         noise: bool = False, accel_limit: float = 5.0, duration_s: float = 170.0,
         phys_dt: float = 0.01, seed: int = 0, drag_ff: float = 0.0,
-        fly_on_estimate: bool = False, lead_s: float = 0.0) -> dict[str, float]:
+        fly_on_estimate: bool = False, lead_s: float = 0.0,
+        model_zeta: float | None = None) -> dict[str, float]:
     """One flight of the paper scenario; returns the metrics (+ 'rho', 'wall_s')."""
     cfg = load_config(PAPER_FIVE)
     if law_input == "model":
         # What tuning.gains_for_config gives a law on the model: L = τ = 0, MODEL_PROFILE.
-        gains = flight_gains(period_s, 0.0, 0.0, accel_limit_mps2=accel_limit,
-                             profile=MODEL_PROFILE)
+        prof = (MODEL_PROFILE if model_zeta is None
+                else dataclasses.replace(MODEL_PROFILE, damping_ratio=model_zeta))
+        gains = flight_gains(period_s, 0.0, 0.0, accel_limit_mps2=accel_limit, profile=prof)
     else:
         gains = flight_gains(period_s, latency_s, lag_s, accel_limit_mps2=accel_limit)
     law = cfg.law(gains=gains)
@@ -216,6 +219,34 @@ def repulsion_table() -> None:
               f"| {m['peak_accel_after_1s_mps2']:.2f} |", flush=True)
 
 
+def offline_table() -> None:
+    """The offline simulator (run_simulation) flying the chosen profiles: the sim/demo gap."""
+    from gcs_formation.control.tuning import gains_for_config, loop_settings
+    from gcs_formation.simulate.engine import SampledLoop, run_simulation
+
+    cfg = load_config(PAPER_FIVE)
+    ctl = dataclasses.replace(cfg.control, loop_period_s=0.02, latency_s=0.02,
+                              plant_lag_s=0.05, gain_profile="flight")
+    cfg = dataclasses.replace(cfg, control=ctl,
+                              limits=dataclasses.replace(cfg.limits, accel_mps2=5.0))
+    print("| autopilot | " + " | ".join(METRICS) + " |")
+    print("|" + "---|" * (len(METRICS) + 1))
+    for pilot in ("px4", "ardupilot"):
+        st = loop_settings(cfg, pilot)
+
+        def factory(law, *, leader_start_m, settings, seed, st=st):
+            return FormationController(law, leader_start_m=leader_start_m, settings=st,
+                                       seed=seed)
+
+        loop = SampledLoop(period_s=0.02, latency_s=0.02, predict=True,
+                           setpoint_form=st.setpoint_form)
+        res = run_simulation(cfg, loop=loop, controller_factory=factory, duration_s=170,
+                             gains=gains_for_config(cfg, st))
+        m = res.metrics()
+        print(f"| {pilot} | " + " | ".join(_fmt(m.get(k)) for k in METRICS) + " |",
+              flush=True)
+
+
 def _fmt(v: object) -> str:
     if v is None:
         return "–"
@@ -237,16 +268,23 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --noise: the autopilot's loops use its estimate, not the truth")
     ap.add_argument("--profiles", action="store_true",
                     help="run the chosen per-autopilot profiles (LOOP_PROFILES) only")
+    ap.add_argument("--zeta", type=float, default=None,
+                    help="damping ratio of the law-on-model profile (default MODEL_PROFILE's)")
     ap.add_argument("--stability", action="store_true",
                     help="print the spectral-radius / gain table and exit")
     ap.add_argument("--repulsion", action="store_true",
                     help="offline-simulator sweep of the repulsion weight k2, then exit")
+    ap.add_argument("--offline", action="store_true",
+                    help="the offline simulator flying the chosen profiles, then exit")
     args = ap.parse_args(argv)
     if args.stability:
         stability_table()
         return 0
     if args.repulsion:
         repulsion_table()
+        return 0
+    if args.offline:
+        offline_table()
         return 0
     pilots = ["px4", "ardupilot"] if args.autopilot == "both" else [args.autopilot]
     cols = ["autopilot", "case", *METRICS, "rho_model_lag", "flown_s", "wall_s"]
@@ -265,7 +303,8 @@ def main(argv: list[str] | None = None) -> int:
                     else (1.0 if pilot == "px4" else 0.3) if "dragff" in name else 0.0)
             r = fly(pilot, form, law_input, integral, period_s=args.period,
                     latency_s=args.latency, lag_s=args.lag, model_kind=args.model,
-                    noise=args.noise, drag_ff=drag, fly_on_estimate=args.fly_on_estimate)
+                    noise=args.noise, drag_ff=drag, fly_on_estimate=args.fly_on_estimate,
+                    model_zeta=args.zeta)
             print("| " + " | ".join([pilot, name, *(_fmt(r[k]) for k in cols[2:])]) + " |",
                   flush=True)
     return 0
