@@ -27,6 +27,7 @@ from gcs_formation.control.tuning import (
     gains_for_config,
     loop_settings,
     max_stable_kv,
+    max_stable_latency,
     spectral_radius,
     spectral_radius_kpkv,
 )
@@ -220,3 +221,13 @@ def test_a_law_on_the_model_gets_the_model_profile(tmp_path):
     assert measured[1] < 12.0                            # the link's L and lag cost gain
     report = check_stability(cfg, settings=loop_settings(cfg, "px4"))
     assert report.stable and report.kp == pytest.approx(16.0)
+
+
+def test_the_latency_margin_is_where_the_loop_loses_stability():
+    g = flight_gains(0.02, 0.02, 0.05)
+    kp, kv = follower_loop_gains(g)
+    lat = max_stable_latency(kp, kv, 0.02, 0.05)
+    assert 0.02 < lat < 1.0
+    assert spectral_radius_kpkv(kp, kv, 0.02, lat - 0.002, 0.05) < 1.0
+    assert spectral_radius_kpkv(kp, kv, 0.02, lat + 0.002, 0.05) >= 1.0
+    assert max_stable_latency(*follower_loop_gains(PAPER_GAINS), 0.02, 0.05) == 0.0

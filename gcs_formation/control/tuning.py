@@ -85,6 +85,7 @@ __all__ = [
     "laplacian_modes",
     "loop_settings",
     "max_stable_kv",
+    "max_stable_latency",
     "sampled_loop_matrix",
     "spectral_radius",
     "spectral_radius_kpkv",
@@ -323,6 +324,31 @@ def max_stable_kv(period_s: float, latency_s: float, lag_s: float | Sequence[flo
     return lo
 
 
+def max_stable_latency(kp: float, kv: float, period_s: float,
+                       lag_s: float | Sequence[float], *, predict: bool = True,
+                       limit_s: float = 1.0) -> float:
+    """Largest telemetry age (s, up to ``limit_s``) at which these loop gains stay stable.
+
+    Bisection on ρ (the loop is assumed to lose stability once as the latency grows, which
+    holds for these second-order loops); 0 if even a fresh sample is unstable.
+    """
+    def stable(lat: float) -> bool:
+        return spectral_radius_kpkv(kp, kv, period_s, lat, lag_s, predict=predict) < 1.0
+
+    if not stable(0.0):
+        return 0.0
+    if stable(limit_s):
+        return limit_s
+    lo, hi = 0.0, limit_s
+    while hi - lo > 1e-4:
+        mid = 0.5 * (lo + hi)
+        if stable(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 # ---------------------------------------------------------------------------------------------
 # The flight profile
 # ---------------------------------------------------------------------------------------------
@@ -464,7 +490,8 @@ class StabilityReport:
 
     ``spectral_radius`` of the worst Laplacian mode; ``kp``/``kv`` the common-mode loop gains;
     ``kv_max`` the largest stable velocity gain at this T, L, τ (same k_p/k_v law);
-    ``gain_margin`` = kv_max / kv (> 1 stable); ``stable`` ρ < 1; ``verdict`` one line.
+    ``gain_margin`` = kv_max / kv (> 1 stable); ``stable`` ρ < 1; ``verdict`` one line;
+    ``max_latency_s`` the largest telemetry age these gains survive (common mode, up to 1 s).
     """
 
     spectral_radius: float
@@ -478,6 +505,7 @@ class StabilityReport:
     predict: bool
     stable: bool
     verdict: str
+    max_latency_s: float = math.inf
 
 
 def check_stability(config: object, *, gains: Gains | None = None, force: bool = False,
@@ -511,13 +539,17 @@ def check_stability(config: object, *, gains: Gains | None = None, force: bool =
     kv_max = max_stable_kv(period, latency, lag, predict=predict, damping_ratio=zeta)
     margin = kv_max / kv if kv > 0 else math.inf
     stable = rho < 1.0
+    # With the law on the model the link latency is not in the law's loop at all.
+    max_lat = math.inf if on_model else max_stable_latency(kp, kv, period, lag,
+                                                           predict=predict)
     word = "stable" if stable else "UNSTABLE"
     where = " (law on the ideal model)" if on_model else ""
+    tail = "" if on_model else f", stable up to L={max_lat:.3g} s"
     verdict = (f"sampled loop {word}{where}: spectral radius {rho:.3f} at T={period:g} s, "
                f"L={latency:g} s, lag={lag:g} s (k_p={kp:.3g} s^-2, k_v={kv:.3g} s^-1, "
-               f"gain margin {margin:.2f}x)")
+               f"gain margin {margin:.2f}x{tail})")
     report = StabilityReport(rho, kp, kv, kv_max, margin, float(period), latency, lag, predict,
-                             stable, verdict)
+                             stable, verdict, max_lat)
     if not stable and not force:
         raise SafetyError(f"{verdict}; refusing to fly (use gain_profile: flight, or force)")
     return report
