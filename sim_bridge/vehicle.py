@@ -14,15 +14,13 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from sim_bridge import signing
 from sim_bridge.autopilot.base import Autopilot, Sender
 from sim_bridge.clock import SimClock
 from sim_bridge.codec import encode, make_sender, mavlink, reject_reason
 from sim_bridge.faults import FaultInjector, FaultSpec
 from sim_bridge.geo import Geodetic, ned_to_geodetic
-from sim_bridge.plant import GRAVITY_MPS2, IDLE, Plant
+from sim_bridge.plant import IDLE, Plant
 from sim_bridge.stats import VehicleStats
 
 log = logging.getLogger(__name__)
@@ -87,7 +85,6 @@ class Vehicle:
         self._est_pos = [0.0, 0.0, 0.0]
         self._est_vel = [0.0, 0.0, 0.0]
         self._est_stale = True
-        self.acc_for_attitude = np.zeros(3)
         self.command: Any = None
         self._errors_logged = 0
         self._builders = {
@@ -203,7 +200,6 @@ class Vehicle:
         # The estimate is drawn lazily (only on ticks that send a position message); a frozen
         # estimate keeps the last one.
         self._est_stale = not self.faults.frozen(now)
-        self.acc_for_attitude = self.plant.acc_ned_mps2
         if now + 1e-9 < self._next_any:
             return   # no stream due on this tick
         ep = self.endpoint
@@ -281,21 +277,8 @@ class Vehicle:
                                                     float(v[1]), float(v[2]))
 
     def attitude_rpy(self) -> tuple[float, float, float]:
-        """Roll, pitch, yaw (rad) that produce the current acceleration with thrust + gravity."""
-        real = self.plant.attitude()
-        if real is not None:
-            return real
-        a = self.acc_for_attitude
-        yaw = float(self.plant.yaw_rad)
-        if self.plant.on_ground and not self.autopilot.armed:
-            return 0.0, 0.0, yaw
-        c, s = math.cos(yaw), math.sin(yaw)
-        a_fwd = c * a[0] + s * a[1]
-        a_right = -s * a[0] + c * a[1]
-        up = GRAVITY_MPS2 - a[2]
-        pitch = math.atan2(-a_fwd, up)
-        roll = math.atan2(a_right * math.cos(pitch), up)
-        return roll, pitch, yaw
+        """Roll, pitch, yaw (rad) consistent with the rotor acceleration (physics.attitude)."""
+        return self.plant.attitude()
 
     def _attitude(self) -> Any:
         roll, pitch, yaw = self.attitude_rpy()

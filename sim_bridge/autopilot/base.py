@@ -24,7 +24,7 @@ import numpy as np
 
 from sim_bridge.codec import mavlink
 from sim_bridge.params import ParamStore
-from sim_bridge.plant import HAVE_PHYSICS, IDLE, Command
+from sim_bridge.plant import IDLE, Command
 
 if TYPE_CHECKING:
     from sim_bridge.vehicle import Vehicle
@@ -78,7 +78,7 @@ class Setpoint:
 
     def _build(self) -> Any:
         p, v, a = self.pos, self.vel, self.acc
-        kw = {"yaw_rad": self.yaw_rad} if self.yaw_rad is not None and HAVE_PHYSICS else {}
+        kw = {"yaw_rad": self.yaw_rad} if self.yaw_rad is not None else {}
         if p is not None and (v is not None or a is not None):
             return Command(kind="pos_vel_accel", pos_ned_m=p,
                            vel_ned_mps=v if v is not None else np.zeros(3),
