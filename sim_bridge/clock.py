@@ -27,6 +27,11 @@ class SimClock:
         """Current sim time (the physics loop's time, so all parts agree on one value)."""
         return self.sim_s
 
+    def slip(self, sim_s: float) -> None:
+        """Let the wall clock fall behind by ``sim_s`` of sim time (the loop could not keep up:
+        sim time runs slower rather than jumping)."""
+        self._t0 += sim_s / self.speedup
+
     def to_wall(self, sim_dt_s: float) -> float:
         """A sim-time interval as wall seconds."""
         return sim_dt_s / self.speedup

@@ -113,21 +113,22 @@ class UdpEndpoint(asyncio.DatagramProtocol):
     def end_batch(self) -> None:
         batch, self._batch = self._batch, None
         if batch:
-            self._send_raw(b"".join(batch))
+            self.send_unbatched(b"".join(batch))
 
     def send(self, buf: bytes) -> None:
         batch = self._batch
         if batch is None:
-            self._send_raw(buf)
+            self.send_unbatched(buf)
             return
         if self._batch_len + len(buf) > MAX_DATAGRAM:
-            self._send_raw(b"".join(batch))
+            self.send_unbatched(b"".join(batch))
             batch.clear()
             self._batch_len = 0
         batch.append(buf)
         self._batch_len += len(buf)
 
-    def _send_raw(self, buf: bytes) -> None:
+    def send_unbatched(self, buf: bytes) -> None:
+        """Send ``buf`` as one datagram to every reply peer now."""
         if self._transport is None or self._transport.is_closing():
             return
         for addr in self._reply:
@@ -199,15 +200,16 @@ class TcpEndpoint:
     def end_batch(self) -> None:
         batch, self._batch = self._batch, None
         if batch:
-            self._send_raw(b"".join(batch))
+            self.send_unbatched(b"".join(batch))
 
     def send(self, buf: bytes) -> None:
         if self._batch is not None:
             self._batch.append(buf)
         else:
-            self._send_raw(buf)
+            self.send_unbatched(buf)
 
-    def _send_raw(self, buf: bytes) -> None:
+    def send_unbatched(self, buf: bytes) -> None:
+        """Write ``buf`` to every connected client now."""
         for c in list(self.conns):
             t = c.transport
             if t is None or t.is_closing():
@@ -276,7 +278,7 @@ class FaultyEndpoint:
             self.inner.send(buf)
         else:
             # Delivered later on its own (outside any batch), so the delay is the delay.
-            asyncio.get_running_loop().call_later(self.clock.to_wall(d), self.inner._send_raw,
+            asyncio.get_running_loop().call_later(self.clock.to_wall(d), self.inner.send_unbatched,
                                                   buf)
 
     def close(self) -> None:

@@ -90,7 +90,7 @@ async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: fl
         target = clock.wall_target_s()
         if target - clock.sim_s > max_lag_s:
             # Behind (loaded machine): slow down instead of skipping sim time.
-            clock._t0 += (target - clock.sim_s - dt) / clock.speedup
+            clock.slip(target - clock.sim_s - dt)
             target = clock.wall_target_s()
         while clock.sim_s + dt <= target + 1e-12:
             clock.sim_s += dt
@@ -98,7 +98,7 @@ async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: fl
                 try:
                     v.tick(dt)
                 except Exception:
-                    v._log_error("tick failed")
+                    v.log_error("tick failed")
                     v.stats.reject("handler_error")
             if truth is not None:
                 truth.sample(clock.sim_s, vehicles)

@@ -140,9 +140,9 @@ class Vehicle:
             self.autopilot.handle(msg, src)
         except Exception:
             self.stats.reject("handler_error")
-            self._log_error("handler failed on %s", getattr(msg, "get_type", lambda: "?")())
+            self.log_error("handler failed on %s", getattr(msg, "get_type", lambda: "?")())
 
-    def _log_error(self, fmt: str, *args: Any) -> None:
+    def log_error(self, fmt: str, *args: Any) -> None:
         """Log with traceback, but only the first few times (a fuzz run must not flood)."""
         self._errors_logged += 1
         if self._errors_logged <= 5:
@@ -192,7 +192,7 @@ class Vehicle:
         try:
             cmd = ap.update()
         except Exception:
-            self._log_error("autopilot update failed; keeping the last command")
+            self.log_error("autopilot update failed; keeping the last command")
             self.stats.reject("handler_error")
             cmd = self.command if self.command is not None else IDLE
         self.command = cmd
