@@ -67,7 +67,8 @@ def _loop(cfg, clock, plants, **kw):
 
     law = shifted_law(cfg, np.zeros(3))
     ctl = FormationController(law, leader_start_m=cfg.leader_start_m,
-                              settings=loop_settings(cfg, "accel"), seed=0)
+                              settings=loop_settings(cfg, "accel").replace(law_input="measured"),
+                              seed=0)
     loop = FormationLoop(plants, ctl, clock=clock, period_s=0.02,
                          stale_after_s=cfg.station.stale_after_s, **kw)
     loop.streaming[:] = True

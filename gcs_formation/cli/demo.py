@@ -156,18 +156,20 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def offline_report(config: Any, autopilot: str) -> dict[str, Any]:
-    """The offline simulator with the station's loop (period, latency, form, lag, cap)."""
+    """The offline simulator with the station's loop for ``autopilot`` (same settings and
+    gains as the flight: ``tuning.loop_settings`` / ``gains_for_config``)."""
     from gcs_formation.control.tuning import gains_for_config
     from gcs_formation.simulate import SampledLoop, run_simulation
-    from gcs_formation.station.core import flight_config, loop_profile
+    from gcs_formation.station.core import flight_config, station_settings
 
     cfg = flight_config(config)
-    form = loop_profile(cfg, autopilot)["setpoint_form"]
+    settings = station_settings(config)
     print("gcs-formation: demo: running the offline simulator with the same loop...",
           file=sys.stderr, flush=True)
     result = run_simulation(cfg, dt_s=0.001, duration_s=400.0,
-                            loop=SampledLoop(period_s=cfg.control.loop_period_s,
+                            loop=SampledLoop(period_s=settings.period_s,
                                              latency_s=cfg.control.latency_s,
-                                             setpoint_form=form),
-                            gains=gains_for_config(cfg), settle_hold_s=5.0)
+                                             setpoint_form=settings.setpoint_form),
+                            autopilot=autopilot, gains=gains_for_config(cfg, settings),
+                            settle_hold_s=5.0)
     return result.report()

@@ -19,7 +19,12 @@ from typing import Any, TextIO
 from gcs_formation.config import FlightConfig, load_config
 from gcs_formation.errors import GcsError, SafetyError
 from gcs_formation.station.clock import StationClock
-from gcs_formation.station.core import DEFAULT_START_ALT_M, Station, flight_config
+from gcs_formation.station.core import (
+    DEFAULT_START_ALT_M,
+    Station,
+    flight_config,
+    station_settings,
+)
 from gcs_formation.station.flightlog import write_json
 from gcs_formation.station.mission import FlyOptions, abort, fly_mission, safe_end, wait_landed
 
@@ -75,7 +80,8 @@ def preflight(config: FlightConfig, *, force: bool, out: TextIO) -> Any:
     """The stability check of the sampled loop the station will run; prints the verdict."""
     from gcs_formation.control.tuning import check_stability
 
-    report = check_stability(flight_config(config), force=force)
+    report = check_stability(flight_config(config), force=force,
+                             settings=station_settings(config))
     print(f"gcs-formation: pre-flight: {report.verdict}", file=out, flush=True)
     if not report.stable:
         print("gcs-formation: WARNING: flying an unstable loop because --force was given",

@@ -203,11 +203,12 @@ class Station:
         from gcs_formation.control.controller import FormationController
 
         cfg = self.config
-        law = shifted_law(cfg, self.shift_m)
-        settings = loop_settings(cfg, richest_form([m.setpoint_form for m in self.members]),
-                                 self.shift_m)
+        self.settings = station_settings(cfg)
+        for m in self.members:
+            m.setpoint_form = self.settings.setpoint_form
+        law = shifted_law(cfg, self.shift_m, self.settings)
         self.controller = FormationController(law, leader_start_m=cfg.leader_start_m
-                                              + self.shift_m, settings=settings,
+                                              + self.shift_m, settings=self.settings,
                                               seed=cfg.control.seed)
         self.controller.hold()  # the reference waits at the start until `start`
         period = 1.0 / cfg.station.rate_hz
@@ -400,18 +401,33 @@ def check_fleet(config: FlightConfig) -> None:
         seen[key] = v.name
 
 
-def loop_profile(config: FlightConfig, autopilot: str) -> dict[str, Any]:
-    """loop-design's per-autopilot loop (``tuning.LOOP_PROFILES``) when the config flies the
-    flight gain profile; else the config's own ``control.setpoint_form``."""
-    profile: dict[str, Any] = {"setpoint_form": config.control.setpoint_form}
-    if config.control.gain_profile != "flight":
-        return profile
+def fleet_autopilot(config: FlightConfig) -> str:
+    """The autopilot whose loop profile the formation flies (the first vehicle's; a mixed
+    fleet flies one profile: loop-design's forms carry position, velocity and acceleration, which
+    both autopilots accept)."""
+    return config.vehicles[0].autopilot or "px4"
+
+
+def station_settings(config: FlightConfig) -> Any:
+    """The controller's ``LoopSettings`` for flight: loop-design's ``tuning.loop_settings`` for
+    the fleet's autopilot when the file flies the flight profile (setpoint form, law input,
+    drag feed-forward, period 1/rate, limits, geofence), else the file's own form."""
     from gcs_formation.control import tuning
 
-    chosen = getattr(tuning, "LOOP_PROFILES", {}).get(autopilot)
-    if chosen:
-        profile.update(chosen)
-    return profile
+    fc = flight_config(config)
+    autopilot = fleet_autopilot(config) if config.control.gain_profile == "flight" else None
+    return tuning.loop_settings(fc, autopilot)
+
+
+def loop_profile(config: FlightConfig, autopilot: str) -> dict[str, Any]:
+    """The setpoint form the station will send for ``autopilot`` (``tuning.LOOP_PROFILES``
+    under the flight profile, else ``control.setpoint_form``)."""
+    if config.control.gain_profile != "flight":
+        return {"setpoint_form": config.control.setpoint_form}
+    from gcs_formation.control import tuning
+
+    return dict(tuning.LOOP_PROFILES.get(autopilot,
+                                         {"setpoint_form": config.control.setpoint_form}))
 
 
 def setpoint_forms(config: FlightConfig) -> dict[str, str]:
@@ -437,29 +453,23 @@ def flight_config(config: FlightConfig) -> FlightConfig:
         config, control=dataclasses.replace(config.control, loop_period_s=period))
 
 
-def loop_settings(config: FlightConfig, form: str, shift_m: np.ndarray | None = None) -> Any:
-    """The controller's ``LoopSettings`` for flight: period 1/rate, the limits, the form, and
-    the geofence (which is in the flight frame: not shifted)."""
-    from gcs_formation.control.controller import LoopSettings
-
-    period = 1.0 / config.station.rate_hz
-    autopilot = config.vehicles[0].autopilot or "px4"
-    extra: dict[str, Any] = {}
-    law_input = loop_profile(config, autopilot).get("law_input")
-    if law_input is not None and "law_input" in {f.name for f in dataclasses.fields(LoopSettings)}:
-        extra["law_input"] = law_input
-    return LoopSettings(period_s=period, predict=config.control.predict, setpoint_form=form,
-                        accel_limit_mps2=config.limits.accel_mps2,
-                        speed_limit_mps=config.limits.speed_mps, geofence=config.geofence,
-                        **extra)
+def loop_settings(config: FlightConfig, form: str | None = None, shift_m: Any = None) -> Any:
+    """``station_settings`` (kept for callers that name the form: it must match)."""
+    settings = station_settings(config)
+    if form is not None and form != settings.setpoint_form:
+        settings = settings.replace(setpoint_form=form)
+    return settings
 
 
-def shifted_law(config: FlightConfig, shift_m: np.ndarray) -> Any:
-    """The config's law with obstacles and target moved up by the start altitude."""
+def shifted_law(config: FlightConfig, shift_m: np.ndarray, settings: Any = None) -> Any:
+    """The config's law (the flight profile's gains for ``settings``) with obstacles and
+    target moved up by the start altitude."""
     from gcs_formation.control import Obstacles
     from gcs_formation.control.tuning import gains_for_config
 
-    law = config.law(gains=gains_for_config(flight_config(config)))
+    if settings is None:
+        settings = station_settings(config)
+    law = config.law(gains=gains_for_config(flight_config(config), settings))
     obs = law.obstacles
     moved = Obstacles(centers_m=np.asarray(obs.centers_m, dtype=float).reshape(-1, 3) + shift_m,
                       radii_m=np.asarray(obs.radii_m, dtype=float))

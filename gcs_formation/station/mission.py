@@ -153,11 +153,13 @@ async def start(st: Station, vehicle: str | None = None, *,
     await st.clock.sleep(STREAM_BEFORE_SWITCH_S)
 
     async def switch(m: Member) -> str:
+        # Our loop is already streaming: no adapter priming (it would interleave its own hold
+        # setpoints with the loop's).
         if m.autopilot == "ardupilot":
-            await m.vehicle.start_guided()
+            await m.vehicle.start_guided(prime=False)
             m.state = "guided"
             return "GUIDED, streaming"
-        await m.vehicle.start_offboard()
+        await m.vehicle.start_offboard(prime=False)
         m.state = "offboard"
         return "OFFBOARD, streaming"
     results = await st.each([m for m in st.members if loop.active[m.index]], switch)
