@@ -23,7 +23,7 @@ from collections.abc import Callable
 from typing import Any
 
 from sim_bridge.clock import SimClock
-from sim_bridge.codec import make_parser
+from sim_bridge.codec import BadData, make_parser
 from sim_bridge.errors import EndpointError
 from sim_bridge.faults import FaultInjector
 from sim_bridge.stats import VehicleStats
@@ -89,6 +89,10 @@ class UdpEndpoint(asyncio.DatagramProtocol):
         except Exception:
             log.exception("parser failed on a datagram from %s", addr)
             msgs = []
+        if parser.buf_len() > 0:
+            # A frame cut short by the end of its datagram: count it (as malformed) rather than
+            # dropping it silently with the parser's leftovers.
+            msgs.append(BadData(parser.buf[parser.buf_index:], "frame truncated by datagram end"))
         _reset_parser(parser)
         for m in msgs:
             self.sink(m, addr)
