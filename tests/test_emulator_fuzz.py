@@ -14,8 +14,8 @@ exit stats must count what it rejected. The frames are seeded (reproducible) and
 
 Valid frames come from a pool built once (pymavlink's packer computes CRCs in pure Python, so
 each mutation reuses a pooled frame rather than packing anew). The 100,000-frame run goes over
-ArduPilot's TCP port (no loss, so every frame reaches the parser); a 10,000-frame run checks
-the PX4 UDP path (datagrams, where the kernel may drop some under load).
+ArduPilot's TCP port (no loss, so every frame reaches the parser) and again over PX4's UDP port,
+one frame per datagram (where the kernel may drop some under load).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import os
 import random
+import select
 import socket
 import threading
 import time
@@ -158,10 +159,14 @@ class Fuzzer:
 # ----------------------------------------------------------------------------- vehicle check
 
 class Reader:
-    """Drains the vehicle's output (so its send buffer never fills) and collects COMMAND_ACKs."""
+    """Drains the vehicle's output (so its send buffer never fills) and collects COMMAND_ACKs.
 
-    def __init__(self, recv: Any) -> None:
-        self.recv = recv
+    Polls with select() so that the socket itself keeps a long timeout for the fuzz sends (a
+    loaded emulator may take a while to drain a full TCP window).
+    """
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
         self.parser = mavlink.MAVLink(None)
         self.parser.robust_parsing = True
         self.acks: list[tuple[float, Any]] = []
@@ -173,11 +178,14 @@ class Reader:
     def _run(self) -> None:
         while not self.stop:
             try:
-                data = self.recv()
+                readable, _, _ = select.select([self.sock], [], [], 0.2)
+                if not readable:
+                    continue
+                data = self.sock.recv(65536)
             except (TimeoutError, BlockingIOError):
                 continue
-            except OSError:
-                return
+            except (OSError, ValueError):
+                return                      # closed under us
             if not data:
                 return
             for msg in self.parser.parse_buffer(data) or []:
@@ -248,8 +256,8 @@ def test_fuzz_100k_frames_over_tcp_vehicle_survives_and_counts() -> None:
     frames, kinds = fuzzer.frames(100_000)
     with running_sim_bridge(vehicles=1, autopilot="ardupilot") as sb:
         sock = socket.create_connection(("127.0.0.1", sb.tcp_port(0)), timeout=10)
-        sock.settimeout(0.2)
-        reader = Reader(lambda: sock.recv(65536))
+        sock.settimeout(60)                              # sends may wait for a busy vehicle
+        reader = Reader(sock)
         try:
             for i in range(0, len(frames), 500):
                 sock.sendall(b"".join(frames[i:i + 500]))
@@ -260,30 +268,29 @@ def test_fuzz_100k_frames_over_tcp_vehicle_survives_and_counts() -> None:
             still_answers(sock.sendall, reader)
         finally:
             reader.stop = True
-            sock.close()
             reader.thread.join(5)
+            sock.close()
     row = check_exit(sb, kinds, lossless=True)
     assert row["rejected"] > 10_000
 
 
-@pytest.mark.timeout(180)
-def test_fuzz_10k_frames_over_udp_vehicle_survives() -> None:
+@pytest.mark.timeout(300)
+def test_fuzz_100k_frames_over_udp_px4_vehicle_survives_and_counts() -> None:
     fuzzer = Fuzzer(seed=7, target=1)
-    frames, kinds = fuzzer.frames(10_000)
+    frames, kinds = fuzzer.frames(100_000)
     with running_sim_bridge(vehicles=1, autopilot="px4") as sb:
         listen = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             listen.bind(("127.0.0.1", sb.udp_port(0)))
             listen.settimeout(30)
             _, vehicle = listen.recvfrom(65536)          # the PX4 vehicle speaks first
-            listen.settimeout(0.2)
-            reader = Reader(lambda: listen.recv(65536))
+            reader = Reader(listen)
             try:
-                for i in range(0, len(frames), 10):
-                    # Several frames per datagram, as a router would pack them.
-                    listen.sendto(b"".join(frames[i:i + 10]), vehicle)
-                    if i % 500 == 0:
-                        time.sleep(0.005)                # let the vehicle drain its socket
+                for i, frame in enumerate(frames):
+                    # One frame per datagram: PX4 parses each datagram on its own.
+                    listen.sendto(frame, vehicle)
+                    if i % 200 == 199:
+                        time.sleep(0.002)                # let the vehicle drain its socket
                 assert sb.proc.poll() is None, "sim-bridge died during the fuzz"
                 still_answers(lambda b: listen.sendto(b, vehicle), reader)
             finally:
@@ -291,7 +298,9 @@ def test_fuzz_10k_frames_over_udp_vehicle_survives() -> None:
                 reader.thread.join(5)
         finally:
             listen.close()
-    check_exit(sb, kinds, lossless=False)
+    row = check_exit(sb, kinds, lossless=False)
+    # Datagrams may be dropped by the kernel under load, so only a loose lower bound.
+    assert row["rejected"] > 10_000 and row["in"] > 5_000, row
 
 
 def test_fuzzer_is_seeded_and_mixes_all_kinds() -> None:
