@@ -374,14 +374,22 @@ class Autopilot:
         return pos, vel, acc
 
     # ---------------------------------------------------------------- parameters
+    def param_target_ok(self, msg: Any) -> bool:
+        """Parameter requests for this system (or 0) and the autopilot component (or 0)."""
+        ok = (msg.target_system in (0, self.v.sysid)
+              and msg.target_component in (0, mavlink.MAV_COMP_ID_AUTOPILOT1))
+        if not ok:
+            self.v.stats.reject("other_sysid")
+        return ok
+
     def on_param_request_list(self, msg: Any, src: Sender) -> None:
-        if msg.target_system != self.v.sysid:
+        if not self.param_target_ok(msg):
             return
         for p in self.params:
             self.v.send(self.params.value_message(p))
 
     def on_param_request_read(self, msg: Any, src: Sender) -> None:
-        if msg.target_system != self.v.sysid:
+        if not self.param_target_ok(msg):
             return
         if msg.param_index >= 0:
             p = self.params.by_index(msg.param_index)
@@ -391,7 +399,7 @@ class Autopilot:
             self.v.send(self.params.value_message(p))
 
     def on_param_set(self, msg: Any, src: Sender) -> None:
-        if msg.target_system != self.v.sysid:
+        if not self.param_target_ok(msg):
             return
         name = _param_name(msg.param_id)
         p = self.params.lookup(name)
