@@ -14,6 +14,9 @@ from gcs_formation.simulate.engine import (
     SampledLoop,
     SimResult,
     run_simulation,
+    station_run,
+    station_settings,
 )
 
-__all__ = ["PX4_POS_GAIN", "PX4_VEL_GAIN", "SampledLoop", "SimResult", "run_simulation"]
+__all__ = ["PX4_POS_GAIN", "PX4_VEL_GAIN", "SampledLoop", "SimResult", "run_simulation",
+           "station_run", "station_settings"]

@@ -43,6 +43,8 @@ __all__ = [
     "SampledLoop",
     "SimResult",
     "run_simulation",
+    "station_run",
+    "station_settings",
 ]
 
 #: PX4 multicopter position-controller defaults (MPC_XY_P, MPC_XY_VEL_P_ACC), s^-1: the
@@ -215,12 +217,13 @@ def run_simulation(
     accel_limit_mps2: float | EllipsisType | None = ...,
     speed_limit_mps: float | EllipsisType | None = ...,
     plant_lag_s: float | None = None,
-    plant: str | PlantModel = "ideal",
+    plant: str | PlantModel | None = None,
     autopilot: Literal["px4", "ardupilot"] | None = None,
     loop_closure: bool = True,
     gains: Gains | None = None,
     law: FormationLaw | None = None,
     controller_factory: Callable[..., Any] | None = None,
+    settings: Any = None,
     stop_when_settled: bool = True,
     settle_hold_s: float = DEFAULT_SETTLE_HOLD_S,
     tolerance_m: float = 0.1,
@@ -238,7 +241,8 @@ def run_simulation(
     plant's command in both loops, the speed limit only to a sampled loop's controller.
     ``plant_lag_s``: first-order acceleration lag of the ``ideal`` plant (None = the file's
     ``control.plant_lag_s``; the autopilot presets carry their own). ``plant``: a name in
-    :data:`PLANTS` (``ideal``, ``px4``, ``ardupilot``) or a :class:`PlantModel`.
+    :data:`PLANTS` (``ideal``, ``px4``, ``ardupilot``) or a :class:`PlantModel`; None (default):
+    the ``autopilot``'s model when one is named, else ``ideal``.
     ``autopilot``: run the sampled loop with the station's settings for that autopilot
     (``control.tuning.loop_settings(config, autopilot)``: setpoint form, law input, integral,
     drag feed-forward); None: the station's settings without an autopilot profile.
@@ -246,7 +250,13 @@ def run_simulation(
     ``gains`` replaces the file's effective gains (e.g. a flight profile); ``law`` replaces the
     whole law. ``controller_factory(law, leader_start_m=, settings=, seed=)`` builds the
     sampled-loop controller (default: ``gcs_formation.control.controller.FormationController``
-    when present, else the simulator's own equivalent). ``stop_when_settled``: end the run once
+    when present, else the simulator's own equivalent). ``settings``: a
+    ``control.controller.LoopSettings`` the controller uses exactly as given (the station's:
+    ``tuning.loop_settings(config, autopilot)``; see :func:`station_run`), nothing replaced; it
+    implies a sampled loop at ``settings.period_s`` with the file's ``control.latency_s`` when
+    ``loop`` is ``...``, the gains ``tuning.gains_for_config(config, settings)`` when neither
+    ``gains`` nor ``law`` is given, and the settings' acceleration / speed limits.
+    ``stop_when_settled``: end the run once
     the leader reference and every vehicle have stayed within ``tolerance_m`` of the target /
     their final slots for ``settle_hold_s`` (checked every 0.1 s). ``record_every``: keep every
     k-th step. ``seed``: the loop-closure generator (None = ``control.seed``). ``progress``
@@ -260,6 +270,20 @@ def run_simulation(
     if variant is not None:
         config = config.with_variant(variant)
     ctl = config.control
+    if settings is not None:
+        if loop is ...:
+            loop = SampledLoop(period_s=settings.period_s, latency_s=ctl.latency_s,
+                               predict=settings.predict, setpoint_form=settings.setpoint_form)
+        if loop is None or abs(loop.period_s - settings.period_s) > 1e-12:
+            raise ConfigError(f"expected a sampled loop at the settings' period "
+                              f"{settings.period_s:g} s", key_path="loop")
+        if accel_limit_mps2 is ...:
+            accel_limit_mps2 = settings.accel_limit_mps2
+        if speed_limit_mps is ...:
+            speed_limit_mps = settings.speed_limit_mps
+        if gains is None and law is None:
+            from gcs_formation.control.tuning import gains_for_config
+            gains = gains_for_config(config, settings)
     if loop is ...:
         loop = (None if ctl.loop_period_s is None else
                 SampledLoop(period_s=ctl.loop_period_s, latency_s=ctl.latency_s,
@@ -267,6 +291,8 @@ def run_simulation(
     accel_limit = config.limits.accel_mps2 if accel_limit_mps2 is ... else accel_limit_mps2
     speed_limit = config.limits.speed_mps if speed_limit_mps is ... else speed_limit_mps
     lag = ctl.plant_lag_s if plant_lag_s is None else plant_lag_s
+    if plant is None:
+        plant = autopilot if autopilot is not None else "ideal"
     if isinstance(plant, str):
         if plant not in PLANTS:
             raise ConfigError(f"expected one of {', '.join(PLANTS)} (got {plant!r})",
@@ -282,7 +308,7 @@ def run_simulation(
     rng_seed = ctl.seed if seed is None else seed
 
     n_steps = max(1, math.ceil(duration_s / dt_s - 1e-9))
-    settings: dict[str, Any] = {
+    echo: dict[str, Any] = {
         "dt_s": dt_s, "duration_s": duration_s,
         "loop": "continuous" if loop is None else "sampled",
         "loop_period_s": None if loop is None else loop.period_s,
@@ -315,9 +341,9 @@ def run_simulation(
         controller, name, form = make_controller(
             law, config=config, loop=loop, accel_limit_mps2=accel_limit,
             speed_limit_mps=speed_limit, seed=rng_seed, autopilot=autopilot,
-            factory=controller_factory)
-        settings["controller"] = name
-        settings["setpoint_form"] = form
+            factory=controller_factory, settings=settings)
+        echo["controller"] = name
+        echo["setpoint_form"] = form
         ctx.run_sampled(controller, every=every, delay=delay)
     wall = time.perf_counter() - wall0
     t, x, v, u, xd, vd, lc = ctx.rec.arrays()
@@ -329,9 +355,28 @@ def run_simulation(
         obstacle_centers_m=np.array(obstacles.centers_m),
         obstacle_radii_m=np.array(obstacles.radii_m), influence_m=float(law.gains.d_o),
         collision_distance_m=config.limits.collision_distance_m,
-        variant=config.variant, settings=settings, steps=ctx.steps_done,
+        variant=config.variant, settings=echo, steps=ctx.steps_done,
         simulated_s=ctx.steps_done * dt_s, stopped_early=ctx.stopped_early,
         diverged=ctx.diverged, wall_s=wall)
+
+
+def station_settings(config: FlightConfig, autopilot: str | None) -> Any:
+    """The ``LoopSettings`` the station flies ``config`` with for ``autopilot``:
+    ``control.tuning.loop_settings(config, autopilot)`` (``config.control.loop_period_s`` must
+    be the station's period, 1 / ``station.rate_hz``, as in the demo's flight file)."""
+    from gcs_formation.control.tuning import loop_settings
+
+    return loop_settings(config, autopilot)
+
+
+def station_run(config: FlightConfig, autopilot: Literal["px4", "ardupilot"], **kwargs: Any
+                ) -> SimResult:
+    """The offline stand-in for a station flight: the station's exact loop settings
+    (:func:`station_settings`), its gains (``tuning.gains_for_config(config, settings)``) and
+    the ``autopilot``'s plant model (``kwargs`` go to :func:`run_simulation`)."""
+    kwargs.setdefault("plant", autopilot)
+    return run_simulation(config, settings=station_settings(config, autopilot),
+                          autopilot=autopilot, **kwargs)
 
 
 @dataclass(kw_only=True)

@@ -134,7 +134,7 @@ def _project_controller() -> tuple[Any, Any] | None:
 def make_controller(law: FormationLaw, *, config: FlightConfig, loop: SampledLoop,
                     accel_limit_mps2: float | None, speed_limit_mps: float | None, seed: int,
                     autopilot: str | None = None, factory: Callable[..., Any] | None = None,
-                    prefer: str = "project") -> tuple[Any, str, str]:
+                    prefer: str = "project", settings: Any = None) -> tuple[Any, str, str]:
     """Build the sampled loop's controller; returns (controller, name, setpoint form).
 
     With the project's controller present the settings are the station's own,
@@ -144,11 +144,20 @@ def make_controller(law: FormationLaw, *, config: FlightConfig, loop: SampledLoo
     settings=, seed=)`` with those settings (or the :class:`SampledLoop` when the controller
     module does not exist yet). Otherwise ``FormationController`` (``prefer="project"``), or
     :class:`ReferenceController` when it is absent or ``prefer="reference"``.
+    ``settings``: a ``LoopSettings`` used exactly as given (the station's own, e.g.
+    ``station.core.station_settings(config)``); nothing in it is replaced.
     """
     found = _project_controller() if prefer == "project" or factory is not None else None
     form = loop.setpoint_form
-    settings: Any = loop
-    if found is not None:
+    exact = settings is not None
+    if exact:
+        if found is None:
+            raise ConfigError("expected gcs_formation.control.controller for loop settings",
+                              key_path="settings")
+        form = settings.setpoint_form
+    else:
+        settings = loop
+    if found is not None and not exact:
         _, settings_cls = found
         try:
             from gcs_formation.control.tuning import loop_settings

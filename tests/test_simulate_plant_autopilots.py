@@ -1,0 +1,172 @@
+"""The offline PX4 / ArduPilot plants respond to each setpoint form like the autopilots.
+
+Reference behaviour (shared/reference/README.md, PX4 PositionControl.cpp, ArduPilot
+AC_PosControl.cpp / control.cpp): PX4's velocity PID against SIH's 1 /s drag reaches 79–94 %
+of a velocity step after 4 s (recorded estimate 1.58 m/s, truth 1.89 m/s of 2 m/s) and flies
+acceleration-only setpoints open loop into the drag; ArduPilot jerk-limits every setpoint
+through its kinematic target (≈ 5 m/s³, 2.5 m/s² shaping limit) and tracks the target with its
+position / velocity loops. Also the ``run_simulation(settings=...)`` path the demo's
+``--compare`` uses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gcs_formation.config import load_config
+from gcs_formation.simulate import SampledLoop, run_simulation, station_run, station_settings
+from gcs_formation.simulate.plant import PLANTS, Plant
+
+DT = 0.001
+PERIOD = 0.02
+
+
+def _fly(name: str, seconds: float, setpoint, *, limit: float | None = 5.0):
+    """One vehicle from rest at the origin; ``setpoint(t) -> (a, v|None, x|None)`` (3,) ENU is
+    sampled every PERIOD and held in between (a new message per tick, as the station sends).
+    Returns times (T,), positions, velocities (T, 3) and the kinematic target's acceleration."""
+    plant = Plant(PLANTS[name], n=1, dt=DT, lag_s=0.0, accel_limit_mps2=limit)
+    x, v = np.zeros((1, 3)), np.zeros((1, 3))
+    every = round(PERIOD / DT)
+    ts, xs, vs, ats = [], [], [], []
+    held = None
+    for k in range(round(seconds / DT)):
+        t = k * DT
+        if k % every == 0:
+            a, vel, pos = setpoint(t)
+            held = (np.array([a], float), None if vel is None else np.array([vel], float),
+                    None if pos is None else np.array([pos], float))
+        assert held is not None
+        plant.step(plant.cap(plant.command(held[0], v, x, held[1], held[2])), x, v)
+        ts.append(t + DT)
+        xs.append(x[0].copy())
+        vs.append(v[0].copy())
+        ats.append(plant.at[0].copy())
+    return np.array(ts), np.array(xs), np.array(vs), np.array(ats)
+
+
+def test_px4_velocity_step_has_the_slow_integrator_tail() -> None:
+    """Velocity-only 2 m/s step: 79–94 % after 4 s (the I gain 0.4 against 1 /s drag), the
+    setpoint only after tens of seconds."""
+    t, _, v, _ = _fly("px4", 40.0, lambda t: ((0, 0, 0), (2.0, 0, 0), None))
+    at4 = v[np.searchsorted(t, 4.0), 0]
+    assert 0.79 * 2.0 <= at4 <= 0.94 * 2.0, at4
+    assert v[-1, 0] == pytest.approx(2.0, abs=0.02)
+    assert v[:, 0].max() < 2.0 * 1.05   # no overshoot to speak of
+
+
+def test_px4_acceleration_only_is_open_loop_into_drag() -> None:
+    """Acceleration-only: no velocity feedback, the speed saturates near a/k (≈ 1 m/s per
+    m/s² of command against 0.96 /s drag) instead of growing like a·t."""
+    t, _, v, _ = _fly("px4", 10.0, lambda t: ((1.0, 0, 0), None, None))
+    assert v[-1, 0] == pytest.approx(1.0 / PLANTS["px4"].drag_per_s, rel=0.02)
+    assert v[-1, 0] < 0.2 * 1.0 * t[-1]
+
+
+def test_px4_position_velocity_feed_forward_tracks_a_drag_compensated_path() -> None:
+    """pos_vel_accel on a 1 m/s path: with the drag fed forward (a_sp = 1 /s · v, the station's
+    PX4 profile) the tracking error is far smaller than without, and both converge."""
+    def path(ff: float):
+        return lambda t: ((ff * 1.0, 0, 0), (1.0, 0, 0), (1.0 * t, 0, 0))
+
+    def err(ff: float) -> np.ndarray:
+        t, x, _, _ = _fly("px4", 12.0, path(ff))
+        return np.abs(x[:, 0] - t)
+
+    with_ff, without = err(1.0), err(0.0)
+    k2 = round(2.0 / DT)
+    assert with_ff[k2] < 0.5 * without[k2]
+    assert with_ff[-1] < 0.05 and without[-1] < 0.1
+
+
+def test_ardupilot_acceleration_only_is_jerk_limited() -> None:
+    """Acceleration-only 2 m/s²: the kinematic target's acceleration ramps at ≈ 5 m/s³
+    (0.51 m/s² after 0.1 s, 2 m/s² after 0.4 s), and the vehicle's speed follows the ramp's
+    integral, not the step's."""
+    jerk = PLANTS["ardupilot"].jerk_mps3[0]
+    t, _, v, at = _fly("ardupilot", 3.0, lambda t: ((2.0, 0, 0), None, None))
+    for when in (0.05, 0.1, 0.2, 0.3):
+        k = np.searchsorted(t, when - 1e-9)
+        assert at[k, 0] == pytest.approx(min(2.0, jerk * t[k]), abs=0.02), when
+    assert at[-1, 0] == pytest.approx(2.0)
+    ramp = 2.0 / jerk
+    assert v[-1, 0] == pytest.approx(2.0 * (t[-1] - ramp / 2), abs=0.25)
+    assert v[-1, 0] < 2.0 * t[-1] - 0.3
+
+
+def test_ardupilot_velocity_step_is_shaped_by_jerk_and_accel_limits() -> None:
+    """Velocity-only 2 m/s: the target's acceleration never exceeds the shaping limit
+    (≈ 2.5 m/s²), and the vehicle reaches the setpoint in ~2 s with a small overshoot (≤ 5 %),
+    not PX4's slow tail."""
+    m = PLANTS["ardupilot"]
+    t, _, v, at = _fly("ardupilot", 6.0, lambda t: ((0, 0, 0), (2.0, 0, 0), None))
+    assert np.abs(at[:, 0]).max() <= m.shape_accel_mps2[0] + 1e-9
+    assert np.abs(np.diff(at[:, 0])).max() <= m.jerk_mps3[0] * DT + 1e-9
+    assert v[np.searchsorted(t, 4.0), 0] == pytest.approx(2.0, abs=0.06)
+    assert v[:, 0].max() <= 2.0 * 1.05
+
+
+def test_ardupilot_tracks_a_consistent_trajectory_and_propagates_the_held_command() -> None:
+    """pos_vel_accel of a 1 m/s path started at rest: converges onto the path. A command
+    held for 1 s (no new message) keeps moving at its velocity, as ArduPilot propagates its
+    guided target, so the vehicle does not stop at the last received position."""
+    t, x, _, _ = _fly("ardupilot", 10.0, lambda t: ((0, 0, 0), (1.0, 0, 0), (1.0 * t, 0, 0)))
+    assert abs(x[-1, 0] - t[-1]) < 0.02
+    plant = Plant(PLANTS["ardupilot"], n=1, dt=DT, lag_s=0.0, accel_limit_mps2=None)
+    x, v = np.zeros((1, 3)), np.zeros((1, 3))
+    a_sp, v_sp, p_sp = np.zeros((1, 3)), np.array([[1.0, 0, 0]]), np.zeros((1, 3))
+    for _ in range(round(8.0 / DT)):   # one message, held
+        plant.step(plant.command(a_sp, v, x, v_sp, p_sp), x, v)
+    assert plant.pc[0, 0] == pytest.approx(8.0, rel=1e-6)
+    assert v[0, 0] == pytest.approx(1.0, abs=0.05)
+
+
+def test_ardupilot_form_change_restarts_the_target_on_the_vehicle() -> None:
+    """Switching the setpoint form re-initialises the kinematic target from the vehicle
+    (init_xy_controller): position and velocity of the vehicle, zero acceleration."""
+    plant = Plant(PLANTS["ardupilot"], n=1, dt=DT, lag_s=0.0, accel_limit_mps2=None)
+    x, v = np.zeros((1, 3)), np.zeros((1, 3))
+    a = np.array([[2.0, 0.0, 0.0]])
+    for _ in range(1000):
+        plant.step(plant.command(a, v, x), x, v)
+    assert plant.at[0, 0] == pytest.approx(2.0)
+    x_before, v_before = x.copy(), v.copy()
+    plant.command(np.zeros((1, 3)), v, x, v.copy(), x.copy())
+    assert plant.vt[0, 0] == pytest.approx(v_before[0, 0], abs=1e-9)
+    assert plant.pt[0, 0] == pytest.approx(x_before[0, 0] + v_before[0, 0] * DT, abs=1e-9)
+    assert abs(plant.at[0, 0]) <= PLANTS["ardupilot"].jerk_mps3[0] * DT + 1e-12
+
+
+@pytest.fixture(scope="module")
+def demo_config():
+    """The paper scenario as the demo flies it: 50 Hz loop, flight gains, 5 m/s² cap."""
+    cfg = load_config("vehicles/paper-five.yaml")
+    ctl = dataclasses.replace(cfg.control, loop_period_s=PERIOD, latency_s=0.02,
+                              plant_lag_s=0.05, gain_profile="flight")
+    return dataclasses.replace(cfg, control=ctl,
+                               limits=dataclasses.replace(cfg.limits, accel_mps2=5.0))
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_station_settings_run_is_the_autopilot_run(demo_config, autopilot: str) -> None:
+    """``run_simulation(settings=station_settings(...))`` (what ``station_run`` and the demo's
+    comparison fly) uses those settings unchanged and the autopilot's plant by default, and
+    gives the same trajectory as the older ``autopilot=`` + ``SampledLoop`` spelling."""
+    settings = station_settings(demo_config, autopilot)
+    assert settings.setpoint_form == "pos_vel_accel" and settings.law_input == "model"
+    a = station_run(demo_config, autopilot, duration_s=3.0, stop_when_settled=False)
+    from gcs_formation.control.tuning import gains_for_config
+
+    b = run_simulation(demo_config, duration_s=3.0, stop_when_settled=False,
+                       loop=SampledLoop(period_s=PERIOD, latency_s=0.02,
+                                        setpoint_form=settings.setpoint_form),
+                       autopilot=autopilot, gains=gains_for_config(demo_config, settings))
+    assert a.settings["plant"] == b.settings["plant"] == autopilot
+    assert a.settings["setpoint_form"] == "pos_vel_accel"
+    np.testing.assert_allclose(a.positions_m, b.positions_m, atol=1e-12)
+    ideal = run_simulation(demo_config, duration_s=3.0, stop_when_settled=False,
+                           settings=settings, plant="ideal")
+    assert np.abs(ideal.positions_m[-1] - a.positions_m[-1]).max() > 1e-3
