@@ -24,7 +24,6 @@ from gcs_formation.cli.fly import (
     add_flight_arguments,
     check_numbers,
     fly,
-    print_metrics,
     write_outputs,
 )
 from gcs_formation.config import load_config
@@ -125,7 +124,8 @@ def run_demo(args: argparse.Namespace) -> int:
     print(f"gcs-formation: demo: starting sim-bridge ({n} x {args.autopilot}, {args.model} "
           f"model, speedup {args.speedup:g})", file=sys.stderr, flush=True)
     t0 = time.monotonic()
-    with EmulatorProcess(fleet, workdir=out) as emu:
+    truth_path = out / "truth.npz"
+    with EmulatorProcess(fleet, workdir=out, truth=truth_path) as emu:
         try:
             outcome = asyncio.run(fly(config, FlyOptions(hold_s=5.0),
                                       start_alt_m=args.start_alt, speedup=args.speedup,
@@ -142,11 +142,18 @@ def run_demo(args: argparse.Namespace) -> int:
                   log=str(out / "flight-log.npz"))
     if emu.stats_text:
         print(emu.stats_text, file=sys.stderr)
-    offline = None
+    columns: list[tuple[str, dict[str, Any]]] = []
+    st = outcome.get("station")
+    truth = truth_report(truth_path, st) if st is not None else None
+    if truth is not None:
+        report["truth_metrics"] = truth
+        write_json(out / "report.json", report)
+        columns.append(("truth", truth))
     if args.compare:
         offline = offline_report(config, args.autopilot)
         write_json(out / "offline-report.json", offline)
-    print_metrics(report, other=offline, labels=("mavlink", "offline"))
+        columns.append(("offline", offline))
+    print_table(report, columns)
     landed = [r for r in report.get("run", {}).get("vehicles", [])
               if r.get("landed") == "on_ground" and not r.get("armed")]
     print(f"landed and disarmed: {len(landed)}/{n}; wall time {wall:.0f} s; outputs in {out}/")
@@ -173,3 +180,93 @@ def offline_report(config: Any, autopilot: str) -> dict[str, Any]:
                             autopilot=autopilot, gains=gains_for_config(cfg, settings),
                             settle_hold_s=5.0)
     return result.report()
+
+
+def truth_report(path: Path, st: Any) -> dict[str, Any] | None:
+    """The report's metrics from the emulator's *true* states (``--truth``), on the station's
+    tick times and with its leader reference: what the vehicles really flew, without the
+    telemetry's estimate error. The emulator's clock (sim time) and the station's differ by
+    a constant (both run at the same speedup): found as the shift that best lays the leader's
+    true track onto its telemetry."""
+    import numpy as np
+
+    from gcs_formation.report import Trajectory, compute_metrics
+
+    traj = getattr(st, "trajectory", None)
+    if traj is None or not path.is_file() or path.stat().st_size == 0:
+        return None
+    try:
+        data = np.load(path)
+        t_abs = np.asarray(st.log.t)  # station times of the ticks
+        homes = {int(s): (float(a), float(b), float(c)) for s, a, b, c in zip(
+            data["home_sysid"], data["home_lat_deg"], data["home_lon_deg"], data["home_alt_m"],
+            strict=True)}
+        n = len(st.members)
+        true_pos = []
+        for i in range(n):
+            sysid = st.config.vehicles[i].sysid
+            rows = data["sysid"] == sysid
+            ts = data["t_s"][rows]
+            ned = np.stack([data["n_m"][rows], data["e_m"][rows], data["d_m"][rows]], axis=1)
+            enu = st.frame.place(homes[sysid]).to_common(ned) - st.shift_m
+            true_pos.append((ts, enu))
+    except (OSError, KeyError, ValueError) as exc:
+        print(f"gcs-formation: demo: truth file not usable ({exc})", file=sys.stderr)
+        return None
+
+    def resample(ts: np.ndarray, enu: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(t, ts, enu[:, k]) for k in range(3)], axis=1)
+
+    ts0, enu0 = true_pos[0]
+    tel0 = traj.positions_m[:, 0, :]
+
+    def misfit(c: float) -> float:
+        return float(np.mean(np.linalg.norm(resample(ts0, enu0, t_abs + c) - tel0, axis=1)))
+
+    coarse = np.arange(ts0[0] - t_abs[0] - 5.0, ts0[-1] - t_abs[0], 0.1)
+    if coarse.size == 0:
+        return None
+    best = min(coarse, key=misfit)
+    fine = np.arange(best - 0.15, best + 0.15, 0.001)
+    offset = float(min(fine, key=misfit))
+    pos = np.stack([resample(ts, enu, t_abs + offset) for ts, enu in true_pos], axis=1)
+    cfg = st.config
+    true_traj = Trajectory(times_s=traj.times_s, positions_m=pos, leader_pos_m=traj.leader_pos_m,
+                           accels_mps2=traj.accels_mps2, loop_closure=traj.loop_closure)
+    out = compute_metrics(
+        true_traj, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
+        obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
+        influence_m=cfg.gains.d_o, collision_distance_m=cfg.limits.collision_distance_m)
+    out["clock_offset_s"] = offset
+    out["leader_track_misfit_m"] = misfit(offset)
+    return out
+
+
+def print_table(report: dict[str, Any], columns: list[tuple[str, dict[str, Any]]]) -> None:
+    """The metrics: the MAVLink report (from telemetry) and the other columns, with each
+    column's difference to the offline run when there is one."""
+    from gcs_formation.cli.fly import _fmt, _rel
+    from gcs_formation.report import METRIC_KEYS
+
+    offline = dict(columns).get("offline")
+    cols = [("mavlink", report), *columns]
+    width = max(len(k) for k in METRIC_KEYS)
+    head = f"{'metric':<{width}}" + "".join(f"  {name:>10}" for name, _ in cols)
+    if offline is not None:
+        head += "".join(f"  {name + ' vs off':>14}" for name, _ in cols if name != "offline")
+    print(head)
+    for k in METRIC_KEYS:
+        line = f"{k:<{width}}" + "".join(f"  {_fmt(c.get(k)):>10}" for _, c in cols)
+        if offline is not None:
+            line += "".join(f"  {_rel(c.get(k), offline.get(k)):>14}" for name, c in cols
+                            if name != "offline")
+        print(line)
+    print("(mavlink: from telemetry; truth: the emulator's true states on the same ticks; "
+          "offline: gcs-formation's simulator with the same loop)")
+    link = report.get("link")
+    if link:
+        print(f"loop: {link.get('achieved_rate_hz', 0):.1f} Hz achieved, "
+              f"{link.get('overruns', 0)} overruns, jitter p99 "
+              f"{1000 * link.get('jitter_p99_s', 0):.1f} ms, telemetry age p99 "
+              f"{1000 * link.get('telemetry_age_p99_s', 0):.1f} ms, packets lost "
+              f"{link.get('packets_lost', 0)} (station time)")
