@@ -170,3 +170,48 @@ def test_station_settings_run_is_the_autopilot_run(demo_config, autopilot: str) 
     ideal = run_simulation(demo_config, duration_s=3.0, stop_when_settled=False,
                            settings=settings, plant="ideal")
     assert np.abs(ideal.positions_m[-1] - a.positions_m[-1]).max() > 1e-3
+
+
+def test_compare_floors_and_tolerance() -> None:
+    """20 % or the absolute floor: mm-level errors agree absolutely, real gaps do not."""
+    from gcs_formation.simulate.compare import compare_metrics
+
+    rows = {r["metric"]: r for r in compare_metrics(
+        {"post_avoidance_error_mean_m": 0.001, "min_separation_m": 0.30, "collisions": 0,
+         "arrival_time_s": 124.2, "settled_time_s": None, "peak_speed_mps": 1.0},
+        {"post_avoidance_error_mean_m": 0.003, "min_separation_m": 0.20, "collisions": 1,
+         "arrival_time_s": 124.3, "settled_time_s": None, "peak_speed_mps": 1.15})}
+    assert rows["post_avoidance_error_mean_m"]["agrees"]          # +200 %, but 2 mm
+    assert rows["post_avoidance_error_mean_m"]["rel_diff"] == pytest.approx(2.0)
+    assert not rows["min_separation_m"]["agrees"]                  # −33 %, 10 cm
+    assert not rows["collisions"]["agrees"]
+    assert rows["arrival_time_s"]["agrees"] and rows["settled_time_s"]["agrees"]
+    assert rows["peak_speed_mps"]["agrees"]                        # +15 %
+
+
+def test_compare_command_on_an_offline_flight_agrees(tmp_path, demo_config) -> None:
+    """The compare command re-flies a flight file offline over the report's formation time;
+    against a report the offline path wrote itself every metric agrees (exit 0), and a
+    doctored report is caught (exit 1)."""
+    import json
+
+    import yaml
+
+    from gcs_formation.simulate.compare import main
+
+    raw = yaml.safe_load(open("vehicles/paper-five.yaml", encoding="utf-8"))
+    for v in raw["vehicles"]:
+        v["autopilot"] = "ardupilot"
+    raw["control"] = dict(raw.get("control") or {}, gain_profile="flight", loop_period_s=PERIOD,
+                          latency_s=0.02, plant_lag_s=0.05)
+    raw["limits"] = dict(raw.get("limits") or {}, accel_mps2=5.0)
+    (tmp_path / "flight.yaml").write_text(yaml.safe_dump(raw), encoding="utf-8")
+    cfg = load_config(tmp_path / "flight.yaml")
+    report = station_run(cfg, "ardupilot", duration_s=2.0, stop_when_settled=False).report()
+    report["run"]["formation_time_s"] = 2.0
+    (tmp_path / "report.json").write_text(json.dumps(report), encoding="utf-8")
+    assert main([str(tmp_path)]) == 0
+    report["min_separation_m"] *= 0.7
+    (tmp_path / "report.json").write_text(json.dumps(report), encoding="utf-8")
+    assert main([str(tmp_path)]) == 1
+    assert main([str(tmp_path / "missing")]) == 2
