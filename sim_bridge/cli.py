@@ -38,6 +38,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--fleet", help="fleet YAML (flags override its top-level keys)")
     p.add_argument("--speedup", type=float, help="simulated time runs K x wall time (default 1)")
     p.add_argument("--model", choices=("calibrated", "ideal"), help="physics response model")
+    p.add_argument("--noise", choices=("none", "sitl"),
+                   help="estimator noise: none (default, estimate = truth) or sitl")
     p.add_argument("--udp-base", type=int, help="PX4 style: vehicle i sends to udp_base+i")
     p.add_argument("--tcp-base", type=int, help="ArduPilot style: vehicle i listens on "
                    "tcp_base+10*i")
@@ -73,7 +75,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[dict, str | None]:
               "udp_base": "udp_base", "tcp_base": "tcp_base", "host": "host",
               "target_host": "target_host", "ready_after_s": "ready_after_s",
               "physics_hz": "physics_hz", "max_stream_hz": "max_stream_hz",
-              "signing_key": "signing_key", "seed": "seed"}
+              "signing_key": "signing_key", "seed": "seed", "noise": "noise"}
     for attr, key in simple.items():
         val = getattr(args, attr)
         if val is not None:

@@ -7,6 +7,7 @@ Fleet YAML (every key optional; flags given on the command line override the top
     home: [47.397742, 8.545594, 488.0]   # lat deg, lon deg, alt m AMSL of vehicle 0's home
     offset_step_m: 2.0        # vehicle i's home is i*offset_step_m east of `home`
     model: calibrated         # calibrated | ideal (physics response model)
+    noise: none               # none (estimate = truth) | sitl (SITL-like estimator error)
     link: udp                 # udp | tcp; default: udp for px4, tcp for ardupilot
     udp_base: 14540           # PX4 style: vehicle i sends to 127.0.0.1:udp_base+i
     tcp_base: 5760            # ArduPilot style: vehicle i listens on tcp_base+10*i
@@ -46,9 +47,9 @@ DEFAULT_HOME = {
 }
 TOP_KEYS = {"autopilot", "count", "home", "offset_step_m", "model", "link", "udp_base",
             "tcp_base", "host", "target_host", "ready_after_s", "seed", "faults", "vehicles",
-            "speedup", "signing_key", "physics_hz", "max_stream_hz"}
+            "speedup", "signing_key", "physics_hz", "max_stream_hz", "noise"}
 VEHICLE_KEYS = {"name", "autopilot", "sysid", "link", "port", "home", "offset_m", "model",
-                "ready_after_s", "faults", "seed"}
+                "ready_after_s", "faults", "seed", "noise"}
 
 
 @dataclass(frozen=True)
@@ -155,6 +156,7 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
     """Validate a merged configuration (YAML + flags) into a Fleet."""
     autopilot = _choice(cfg.get("autopilot", "px4"), "autopilot", file, ("px4", "ardupilot"))
     model = _choice(cfg.get("model", "calibrated"), "model", file, ("calibrated", "ideal"))
+    noise = _choice(cfg.get("noise", "none"), "noise", file, ("none", "sitl"))
     home0 = parse_home(cfg["home"], "home", file) if cfg.get("home") is not None else None
     step = _num(cfg.get("offset_step_m", 2.0), "offset_step_m", file)
     udp_base = int(_num(cfg.get("udp_base", 14540), "udp_base", file, lo=1, integer=True))
@@ -231,7 +233,8 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
             ready_after_s=_num(e.get("ready_after_s", ready), f"{kp}.ready_after_s", file, lo=0),
             faults=parse_faults(e.get("faults"), f"{kp}.faults", file, faults),
             seed=int(_num(e.get("seed", seed * 1000 + i), f"{kp}.seed", file, integer=True)),
-            max_stream_hz=max_stream_hz))
+            max_stream_hz=max_stream_hz,
+            noise=_choice(e.get("noise", noise), f"{kp}.noise", file, ("none", "sitl"))))
     ids = [s.sysid for s in specs]
     if len(set(ids)) != len(ids):
         raise FleetError(f"duplicate sysids {sorted(ids)}", file=file, key_path="vehicles")

@@ -5,9 +5,10 @@ pure ``step(state, command, dt, model, env)``; this module holds one vehicle's s
 environment and noise, and gives the personalities NED arrays. Everything is NED metres
 relative to the vehicle's own EKF origin (its home on the ground), SI units.
 
-The autopilot flies on its estimate, as real ones do: the environment's ``estimator_error`` is
-the noise model's slow error, so the loops see truth + error, the *reported* state follows the
-setpoints and the true state (``--truth``) drifts by that error.
+Estimator noise is optional (``--noise none|sitl``, default none: the estimate is the truth).
+With ``sitl`` the autopilot flies on its estimate, as real ones do: the environment's
+``estimator_error`` is the noise model's slow error, so the loops see truth + error, the
+*reported* state follows the setpoints and the true state (``--truth``) drifts by that error.
 """
 
 from __future__ import annotations
@@ -31,14 +32,16 @@ class Plant:
     """One vehicle's airframe: the true state, stepped at the fixed internal rate.
 
     ``personality`` ('px4' | 'ardupilot') and ``model`` ('calibrated' | 'ideal') select the
-    response model and the estimator noise (NoiseModel.px4_sih / ardupilot_sitl). Properties
+    response model; ``noise`` 'none' (estimate = truth) or 'sitl' (NoiseModel.px4_sih /
+    ardupilot_sitl, the SITL reference's estimator error). Properties
     are true values as fresh arrays: ``pos_ned_m``, ``vel_ned_mps``, ``acc_ned_mps2`` (3,);
     ``on_ground``, ``yaw_rad``.
     """
 
     backend = "physics"
 
-    def __init__(self, personality: str, model: str = "calibrated", seed: int = 0) -> None:
+    def __init__(self, personality: str, model: str = "calibrated", seed: int = 0,
+                 noise: str = "none") -> None:
         self.personality = personality
         self.model_name = model
         self._rng = np.random.default_rng(seed)
@@ -47,11 +50,14 @@ class Plant:
         except ValueError as exc:
             log.warning("model %s/%s unavailable (%s); using ideal", personality, model, exc)
             self.model = models.get_model(personality, "ideal")
-        if personality == "px4":
-            self.noise = physics.NoiseModel.px4_sih(seed=seed)
+        if noise == "none":
+            # The default (lead decision): the estimate is the truth, no walk, no white noise.
+            self.noise = physics.NoiseModel.none()
+            self.env = physics.DEFAULT_ENV
         else:
-            self.noise = physics.NoiseModel.ardupilot_sitl(seed=seed)
-        self.env = physics.Environment(estimator_error=self.noise.estimator_error)
+            self.noise = (physics.NoiseModel.px4_sih(seed=seed) if personality == "px4"
+                          else physics.NoiseModel.ardupilot_sitl(seed=seed))
+            self.env = physics.Environment(estimator_error=self.noise.estimator_error)
         self.state = physics.initial_state((0.0, 0.0, 0.0), model=self.model)
 
     def step(self, cmd: Command, dt: float) -> None:

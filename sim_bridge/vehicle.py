@@ -55,6 +55,7 @@ class VehicleSpec:
     faults: FaultSpec = field(default_factory=FaultSpec)
     seed: int = 0
     max_stream_hz: float | None = None
+    noise: str = "none"               # 'none' (estimate = truth) | 'sitl'
 
 
 class Vehicle:
@@ -68,7 +69,7 @@ class Vehicle:
         self.home = spec.home
         self.clock = clock
         self.stats = VehicleStats()
-        self.plant = Plant(spec.autopilot, spec.model, seed=spec.seed)
+        self.plant = Plant(spec.autopilot, spec.model, seed=spec.seed, noise=spec.noise)
         self.faults = FaultInjector(spec.faults, seed=spec.seed + 7919)
         self.mav = make_sender(spec.sysid, 1)
         self.verifier = signing.Verifier(signing_key) if signing_key else None

@@ -50,7 +50,9 @@ def set_param(c: Client, name: str, value: float, ptype: int) -> float:
 
 
 def test_px4_arming_refused_until_ready_then_offboard_rules():
-    with running_sim_bridge(speedup=4, ready_after_s=6) as sb:
+    # speedup 2: COM_OF_LOSS_T (1 s sim) is 0.5 s of wall time, so a client stalled by a loaded
+    # machine does not lose OFFBOARD by accident.
+    with running_sim_bridge(speedup=2, ready_after_s=4) as sb:
         c = Client(sb.url(0))
         hb = c.recv("HEARTBEAT", 10)
         assert (hb.type, hb.autopilot) == (mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4)
@@ -83,7 +85,7 @@ def test_px4_arming_refused_until_ready_then_offboard_rules():
         t0 = time.monotonic()
         hb = c.recv("HEARTBEAT", 10, lambda m: main_mode(m) != OFFBOARD)
         assert (main_mode(hb), sub_mode(hb)) == (AUTO, LOITER)
-        assert time.monotonic() - t0 > 0.2  # not before COM_OF_LOSS_T (1 s sim = 0.25 s wall)
+        assert time.monotonic() - t0 > 0.4  # not before COM_OF_LOSS_T (1 s sim = 0.5 s wall)
         c.wait_text("no offboard")
     s = sb.stats[1]
     assert s["sp_applied"] > 0 and s["sp_ignored"] > 0
