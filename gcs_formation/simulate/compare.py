@@ -9,7 +9,9 @@ demo`` wrote (``flight.yaml``, ``report.json``), flies the flight file offline f
 and prints, per metric, both values, the relative difference and whether they agree: within
 ``--rel`` (default 20 %) **or** within an absolute floor (mm-level errors are compared
 absolutely: a 1 mm and a 2 mm mean differ by 100 % and are both "no error" at the scale of the
-scenario). Exit status 0 if every metric agrees, 1 otherwise, 2 on bad input.
+scenario). When the report carries the demo's ``truth_metrics`` (the emulator's true states
+scored on the same ticks) a second table compares those with the offline run. Exit status 0 if
+every MAVLink metric agrees, 1 otherwise, 2 on bad input.
 """
 
 from __future__ import annotations
@@ -80,9 +82,9 @@ def _fmt(v: Any) -> str:
     return f"{float(v):.4g}"
 
 
-def format_table(rows: list[dict[str, Any]], *, rel: float = 0.2) -> str:
-    """A Markdown table of :func:`compare_metrics` rows."""
-    lines = ["| metric | MAVLink | offline | relative diff | absolute diff | floor | agrees "
+def format_table(rows: list[dict[str, Any]], *, rel: float = 0.2, label: str = "MAVLink") -> str:
+    """A Markdown table of :func:`compare_metrics` rows (``label``: the first column's path)."""
+    lines = [f"| metric | {label} | offline | relative diff | absolute diff | floor | agrees "
              f"(≤ {rel:.0%} or floor) |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         rd = "–" if r["rel_diff"] is None else f"{r['rel_diff']:+.1%}"
@@ -126,9 +128,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{autopilot}: MAVLink ({report_path}) vs offline (plant {offline['settings']['plant']}"
           f", {offline['settings']['setpoint_form']}, {duration:.1f} s, no early stop)")
     print(format_table(rows, rel=args.rel))
+    truth = mavlink.get("truth_metrics")
+    truth_rows = None
+    if isinstance(truth, dict):
+        # The demo also scores the emulator's true states on the same ticks: the part of the
+        # gap that is telemetry (sampling, age) rather than the model.
+        truth_rows = compare_metrics(truth, offline, rel=args.rel)
+        print("\nemulator truth (same ticks) vs offline:")
+        print(format_table(truth_rows, rel=args.rel, label="truth"))
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "offline": offline},
-                                              indent=1, default=str), encoding="utf-8")
+        Path(args.json).write_text(json.dumps({"rows": rows, "truth_rows": truth_rows,
+                                               "offline": offline}, indent=1, default=str),
+                                   encoding="utf-8")
     return 0 if all(r["agrees"] for r in rows) else 1
 
 
