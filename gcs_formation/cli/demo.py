@@ -64,6 +64,10 @@ def register(subparsers: Any) -> None:
                    help="emulator personality (default px4)")
     p.add_argument("--model", choices=("calibrated", "ideal"), default="calibrated",
                    help="emulator response model (default calibrated)")
+    p.add_argument("--noise", choices=("none", "sitl"), default=None,
+                   help="emulator estimate noise: none (estimate = truth) or sitl (the SITL "
+                        "EKF's error, the autopilot flies on its estimate); default: the "
+                        "emulator's (none)")
     p.add_argument("--output", metavar="DIR", default="demo-output",
                    help="where report.json, plot.png and flight.yaml go (default ./demo-output)")
     p.add_argument("--default-ports", action="store_true",
@@ -120,7 +124,8 @@ def run_demo(args: argparse.Namespace) -> int:
             else (47.397742, 8.545594, 488.0))
     fleet = fleet_for(list(config.names), config.starts_m, autopilot=args.autopilot,
                       home=home, udp_ports=udp_ports, tcp_base=tcp_base, speedup=args.speedup,
-                      model=args.model, extra={"ready_after_s": 2.0})
+                      model=args.model, extra={"ready_after_s": 2.0,
+                                               **({"noise": args.noise} if args.noise else {})})
     print(f"gcs-formation: demo: starting sim-bridge ({n} x {args.autopilot}, {args.model} "
           f"model, speedup {args.speedup:g})", file=sys.stderr, flush=True)
     t0 = time.monotonic()
@@ -137,6 +142,7 @@ def run_demo(args: argparse.Namespace) -> int:
     report = outcome.get("report", {})
     report.setdefault("run", {})["wall_s"] = wall
     report["emulator"] = {"autopilot": args.autopilot, "model": args.model,
+                          "noise": args.noise or "default",
                           "speedup": args.speedup, "stats": emu.stats_text}
     write_outputs(outcome, report=str(out / "report.json"), plot=str(out / "plot.png"),
                   log=str(out / "flight-log.npz"))
