@@ -25,6 +25,9 @@ from emulator_process import running_sim_bridge
 pytest.importorskip("MAVProxy")
 
 SPEEDUP = 2.0
+# The clients see SITL-like estimator error (the station-facing default is none): conformance
+# must hold against what real autopilots report, not against a perfect estimate.
+SITL_NOISE = ("--noise", "sitl")
 
 
 class Process:
@@ -121,7 +124,7 @@ def until_accepted(mavproxy: Process, line: str, command: str, timeout_s: float)
 def test_mavproxy_guided_arm_takeoff_reaches_5m(tmp_path: Path) -> None:
     truth = tmp_path / "truth.csv"
     mavproxy = None
-    with running_sim_bridge("--truth", str(truth), vehicles=1, autopilot="ardupilot",
+    with running_sim_bridge("--truth", str(truth), *SITL_NOISE, vehicles=1, autopilot="ardupilot",
                             speedup=SPEEDUP) as sb:
         try:
             # HOME points at the temporary directory: no ~/.mavinit.scr, no saved state.

@@ -40,6 +40,9 @@ from mavsdk.asyncio.plugins.telemetry import (  # noqa: E402
 HOME = (47.397742, 8.545594, 488.0)      # PX4 SITL's default home (lat, lon deg, alt m AMSL)
 APM_HOME = (-35.363261, 149.16523, 584.0)  # ArduPilot SITL's default home (CMAC)
 SPEEDUP = 2.0                             # sim seconds per wall second; MAVSDK tolerates it
+# The clients see SITL-like estimator error (the station-facing default is none): conformance
+# must hold against what real autopilots report, not against a perfect estimate.
+SITL_NOISE = ("--noise", "sitl")
 T = TypeVar("T")
 
 
@@ -197,6 +200,7 @@ def truth_rows(path: Path) -> list[dict[str, float]]:
 def test_mavsdk_px4_full_flight(tmp_path: Path) -> None:
     truth = tmp_path / "truth.csv"
     with running_sim_bridge("--home", ",".join(str(x) for x in HOME), "--truth", str(truth),
+                            *SITL_NOISE,
                             vehicles=1, autopilot="px4", speedup=SPEEDUP) as sb:
         try:
             asyncio.run(fly_px4(f"udpin://0.0.0.0:{sb.udp_port(0)}"))
@@ -324,7 +328,7 @@ async def fly_ardupilot(url: str) -> None:
 @pytest.mark.timeout(240)
 def test_mavsdk_ardupilot_flight(tmp_path: Path) -> None:
     truth = tmp_path / "truth.csv"
-    with running_sim_bridge("--truth", str(truth), vehicles=1, autopilot="ardupilot",
+    with running_sim_bridge("--truth", str(truth), *SITL_NOISE, vehicles=1, autopilot="ardupilot",
                             speedup=SPEEDUP) as sb:
         try:
             asyncio.run(fly_ardupilot(f"tcpout://127.0.0.1:{sb.tcp_port(0)}"))

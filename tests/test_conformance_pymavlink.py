@@ -26,6 +26,9 @@ from pymavlink import mavutil
 
 mavlink = mavutil.mavlink
 SPEEDUP = 3.0
+# The clients see SITL-like estimator error (the station-facing default is none): conformance
+# must hold against what real autopilots report, not against a perfect estimate.
+SITL_NOISE = ("--noise", "sitl")
 ACCEL_ONLY = 3135        # 0x0C3F: ignore position, velocity, yaw, yaw rate
 VELOCITY_ONLY = 3527     # 0x0DC7: ignore position, acceleration, yaw, yaw rate
 PREARM_CHECK = mavlink.MAV_SYS_STATUS_PREARM_CHECK
@@ -220,7 +223,7 @@ def fly_px4(peer: Peer) -> dict[str, tuple[float, float]]:
 @pytest.mark.timeout(240)
 def test_pymavlink_px4_modes_arm_takeoff_setpoints(tmp_path: Path) -> None:
     truth = tmp_path / "truth.csv"
-    with running_sim_bridge("--truth", str(truth), vehicles=1, autopilot="px4",
+    with running_sim_bridge("--truth", str(truth), *SITL_NOISE, vehicles=1, autopilot="px4",
                             speedup=SPEEDUP) as sb:
         peer = None
         try:
@@ -302,7 +305,7 @@ def fly_apm(peer: Peer) -> dict[str, tuple[float, float]]:
 @pytest.mark.timeout(240)
 def test_pymavlink_ardupilot_modes_arm_takeoff_setpoints(tmp_path: Path) -> None:
     truth = tmp_path / "truth.csv"
-    with running_sim_bridge("--truth", str(truth), vehicles=1, autopilot="ardupilot",
+    with running_sim_bridge("--truth", str(truth), *SITL_NOISE, vehicles=1, autopilot="ardupilot",
                             speedup=SPEEDUP) as sb:
         peer = None
         try:
