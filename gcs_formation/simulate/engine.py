@@ -245,7 +245,8 @@ def run_simulation(
     the ``autopilot``'s model when one is named, else ``ideal``.
     ``autopilot``: run the sampled loop with the station's settings for that autopilot
     (``control.tuning.loop_settings(config, autopilot)``: setpoint form, law input, integral,
-    drag feed-forward); None: the station's settings without an autopilot profile.
+    drag feed-forward) and, unless ``gains`` / ``law`` is given, the station's gains for them
+    (``tuning.gains_for_config``); None: the station's settings without an autopilot profile.
     ``loop_closure`` False sets eta = 0 (the leader's loop-closure force never fires).
     ``gains`` replaces the file's effective gains (e.g. a flight profile); ``law`` replaces the
     whole law. ``controller_factory(law, leader_start_m=, settings=, seed=)`` builds the
@@ -288,6 +289,14 @@ def run_simulation(
         loop = (None if ctl.loop_period_s is None else
                 SampledLoop(period_s=ctl.loop_period_s, latency_s=ctl.latency_s,
                             predict=ctl.predict))
+    if (settings is None and autopilot is not None and loop is not None and gains is None
+            and law is None):
+        # The station builds its law with gains_for_config(config, its settings): with the
+        # per-autopilot profiles (law on the ideal model) that is MODEL_PROFILE, not the
+        # measured-loop flight gains effective_gains() would give.
+        from gcs_formation.control.tuning import gains_for_config, loop_settings
+        gains = gains_for_config(config, loop_settings(config, autopilot).replace(
+            period_s=loop.period_s, predict=loop.predict))
     accel_limit = config.limits.accel_mps2 if accel_limit_mps2 is ... else accel_limit_mps2
     speed_limit = config.limits.speed_mps if speed_limit_mps is ... else speed_limit_mps
     lag = ctl.plant_lag_s if plant_lag_s is None else plant_lag_s
