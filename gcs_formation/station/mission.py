@@ -118,7 +118,7 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
                               "0.5..120 m (is --start-alt / --alt right?)")
 
     async def one(m: Member) -> str:
-        await m.vehicle.takeoff(alts[m.name])
+        await m.vehicle.takeoff(alts[m.name], wait=False)  # we wait on our own clock
         m.state = "taking off"
         goal = ground[m.name] + alts[m.name]
         await st.wait_for(f"climb to {alts[m.name]:.2f} m",
