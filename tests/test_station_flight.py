@@ -1,9 +1,10 @@
 """The station end to end against real ``sim-bridge`` processes (a separate process each).
 
-A reduced scenario (tests/data/station-three.yaml: three vehicles, one leg, ~25 simulated
-seconds of formation flight). The emulator runs the ``ideal`` response model so that these
-tests check the station's wiring (frames, ages, mission steps, safety) and not the
-calibrated models' tuning (that is the demo's and loop-design's business).
+A reduced scenario (tests/data/station-three.yaml: three vehicles, one leg). The emulator runs
+the ``ideal`` response model for ArduPilot so that these tests check the station's wiring
+(frames, ages, mission steps, safety) rather than the models' tuning; PX4 flies its calibrated
+model (loop-design's PX4 profile feeds forward that airframe's drag, which the ideal model has
+not).
 """
 
 from __future__ import annotations
@@ -20,7 +21,13 @@ from typing import Any
 import pytest
 import yaml
 
-from gcs_formation.station.emulator import EmulatorProcess, fleet_for, free_tcp_base, station_urls
+from gcs_formation.station.emulator import (
+    EmulatorProcess,
+    fleet_for,
+    free_tcp_base,
+    free_udp_ports,
+    station_urls,
+)
 
 DATA = Path(__file__).parent / "data" / "station-three.yaml"
 HOME = (47.397742, 8.545594, 488.0)
@@ -28,12 +35,13 @@ HOME = (47.397742, 8.545594, 488.0)
 
 def scenario(tmp: Path, *, autopilot: str = "ardupilot", stale_after_s: float = 1.0,
              speedup: float = 2.0, faults: dict[int, dict[str, Any]] | None = None,
-             n: int = 3) -> tuple[Path, dict[str, Any], list[str]]:
+             n: int = 3, model: str = "ideal") -> tuple[Path, dict[str, Any], list[str]]:
     """Write the flight YAML (free ports) and the emulator fleet for it."""
     raw = yaml.safe_load(DATA.read_text())
     raw["vehicles"] = raw["vehicles"][:n]
     base = free_tcp_base(n)
-    urls = station_urls(n, autopilot=autopilot, tcp_base=base)
+    ports = free_udp_ports(n)
+    urls = station_urls(n, autopilot=autopilot, tcp_base=base, udp_ports=ports)
     for v, url in zip(raw["vehicles"], urls, strict=True):
         v["url"] = url
         v["autopilot"] = autopilot
@@ -42,7 +50,7 @@ def scenario(tmp: Path, *, autopilot: str = "ardupilot", stale_after_s: float = 
     path.write_text(yaml.safe_dump(raw))
     starts = [v["start_m"] for v in raw["vehicles"]]
     fleet = fleet_for([v["name"] for v in raw["vehicles"]], starts, autopilot=autopilot,
-                      home=HOME, tcp_base=base, speedup=speedup, model="ideal",
+                      home=HOME, tcp_base=base, udp_ports=ports, speedup=speedup, model=model,
                       extra={"ready_after_s": 1.0},
                       vehicle_extra={i: {"faults": f} for i, f in (faults or {}).items()})
     return path, fleet, urls
@@ -66,8 +74,11 @@ def finish(p: subprocess.Popen[str], timeout: float) -> tuple[int, str, str]:
 
 
 @pytest.mark.slow
-def test_short_formation_flight_end_to_end(tmp_path: Path) -> None:
-    path, fleet, _ = scenario(tmp_path)
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_short_formation_flight_end_to_end(tmp_path: Path, autopilot: str) -> None:
+    # PX4's loop profile feeds forward the calibrated PX4 airframe's drag: fly that model.
+    path, fleet, _ = scenario(tmp_path, autopilot=autopilot,
+                              model="calibrated" if autopilot == "px4" else "ideal")
     report = tmp_path / "report.json"
     with EmulatorProcess(fleet, workdir=tmp_path):
         rc, out, err = finish(gcs("fly", str(path), "--speedup", "2", "--start-alt", "2",
@@ -78,7 +89,9 @@ def test_short_formation_flight_end_to_end(tmp_path: Path) -> None:
     assert rep["collisions"] == 0
     assert rep["arrival_time_s"] is not None
     assert rep["min_separation_m"] > 1.0  # slots are 1.5 m apart
-    assert rep["post_avoidance_error_mean_m"] < 0.1
+    # A wiring error (frames, signs, ages) shows as metres; this short, fast leg (1.4 m/s peak)
+    # is not the accuracy test (the demo is: docs/station.md).
+    assert rep["post_avoidance_error_mean_m"] < (0.1 if autopilot == "ardupilot" else 0.3)
     assert rep["peak_speed_mps"] < 3.0 + 1e-6  # limits.speed_mps
     assert all(v["landed"] == "on_ground" and not v["armed"] for v in rep["run"]["vehicles"])
     link = rep["link"]
