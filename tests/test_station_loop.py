@@ -151,3 +151,24 @@ def test_start_altitude_shift_keeps_the_geometry(alt: float) -> None:
     assert np.allclose(law.target_m, cfg.leader_target_m + np.array([0, 0, alt]))
     assert np.allclose(law.obstacles.centers_m, cfg.obstacles.centers_m + np.array([0, 0, alt]))
     assert np.allclose(law.offsets_m, cfg.offsets_m)
+
+
+def test_station_safety_clamps_clips_and_refuses(tmp_path: Path) -> None:
+    """The station's own per-vehicle check, after the controller's: acceleration norm cap,
+    speed cap, geofence clip of position setpoints, NaN refusal."""
+    import yaml
+
+    from gcs_formation.station.core import Station
+
+    raw = yaml.safe_load(DATA.read_text())
+    raw["geofence"] = {"kind": "box", "min_m": [-5, -5, 0.5], "max_m": [10, 10, 8]}
+    path = tmp_path / "fenced.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    st = Station(load_config(path))
+    p, v, a = st._safety(0, np.array([20.0, -9.0, 3.0]), np.array([0.0, 6.0, 0.0]),
+                         np.array([30.0, 40.0, 0.0]))
+    assert np.allclose(p, [10.0, -5.0, 3.0])              # clipped into the box
+    assert np.isclose(np.linalg.norm(v), 3.0)             # limits.speed_mps
+    assert np.isclose(np.linalg.norm(a), 5.0) and a[1] > a[0] > 0  # norm cap, direction kept
+    with pytest.raises(SafetyError):
+        st._safety(1, None, None, np.array([np.nan, 0.0, 0.0]))
