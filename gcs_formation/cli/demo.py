@@ -59,7 +59,8 @@ def scenario_file() -> Path:
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("demo", help="fly the paper's five-vehicle formation through "
-                              "MAVLink against the bundled emulator", description=__doc__)
+                              "MAVLink against the bundled emulator",
+                              description=(__doc__ or "").replace("``", ""))
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
                    help="emulator personality (default px4)")
     p.add_argument("--model", choices=("calibrated", "ideal"), default="calibrated",

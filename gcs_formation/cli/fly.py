@@ -46,7 +46,7 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("fly", help="fly a formation mission (connect, arm, take off, "
                               "fly to the target, land) and write a report",
-                              description=__doc__)
+                              description=(__doc__ or "").replace("``", ""))
     p.add_argument("file", metavar="FILE", help="flight YAML (vehicles with url/sysid)")
     add_flight_arguments(p)
     p.add_argument("--report", metavar="PATH", default=None, help="write the report JSON here")

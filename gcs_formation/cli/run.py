@@ -26,7 +26,8 @@ from gcs_formation.station.core import Station
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("run", help="keep a station up and serve the operator commands "
-                              "on a local control socket", description=__doc__)
+                              "on a local control socket",
+                              description=(__doc__ or "").replace("``", ""))
     p.add_argument("file", metavar="FILE", help="flight YAML (vehicles with url/sysid)")
     add_flight_arguments(p)
     p.add_argument("--socket", metavar="PATH", default=None,
