@@ -63,6 +63,8 @@ def test_operator_commands_against_a_running_station(tmp_path: Path) -> None:
             assert rc == 0 and "a: ok: holding in formation" in out
             rc, out, _ = op(sock, "land", "--vehicle", "b")
             assert rc == 0 and out.strip() == "b: ok: landing"
+            rc, out, _ = op(sock, "rtl", "--vehicle", "a")
+            assert rc == 0 and out.strip() == "a: ok: returning to launch"
             rc, out, _ = op(sock, "abort")
             assert rc == 0 and "a: ok: landing" in out
             rc, out, _ = op(sock, "status")
