@@ -215,3 +215,71 @@ def test_compare_command_on_an_offline_flight_agrees(tmp_path, demo_config) -> N
     (tmp_path / "report.json").write_text(json.dumps(report), encoding="utf-8")
     assert main([str(tmp_path)]) == 1
     assert main([str(tmp_path / "missing")]) == 2
+
+
+def _enu_to_ned(a: np.ndarray) -> np.ndarray:
+    return np.array([a[1], a[0], -a[2]])
+
+
+def _path(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A smooth 3-D path (ENU): position, velocity, acceleration at t (started from rest at
+    the origin with a velocity step of ~1.2 m/s, so the loops have something to correct)."""
+    w = 0.6
+    p = np.array([2 * (1 - np.cos(w * t)), np.sin(w * t), 0.3 * np.sin(2 * w * t)])
+    v = np.array([2 * w * np.sin(w * t), w * np.cos(w * t), 0.6 * w * np.cos(2 * w * t)])
+    a = np.array([2 * w * w * np.cos(w * t), -w * w * np.sin(w * t),
+                  -1.2 * w * w * np.sin(2 * w * t)])
+    return p, v, a
+
+
+# (autopilot, form, drag feed-forward /s, mean |Δv| bound m/s, max |Δx| bound m); measured
+# 19:10 UTC: px4 ≤ 0.0005 m/s / 0.0014 m, ardupilot 0.0013-0.018 m/s / 0.011-0.071 m.
+CROSS = [("px4", "accel", 0.0, 0.005, 0.01), ("px4", "vel_accel", 1.0, 0.005, 0.01),
+         ("px4", "pos_vel_accel", 1.0, 0.005, 0.01), ("ardupilot", "accel", 0.0, 0.01, 0.05),
+         ("ardupilot", "vel_accel", 0.0, 0.03, 0.1),
+         ("ardupilot", "pos_vel_accel", 0.0, 0.05, 0.15)]
+
+
+@pytest.mark.parametrize(("autopilot", "form", "drag_ff", "dv_bound", "dx_bound"), CROSS)
+def test_offline_plant_responds_like_the_emulator(autopilot: str, form: str, drag_ff: float,
+                                                  dv_bound: float, dx_bound: float) -> None:
+    """The same held 50 Hz setpoints into the offline plant and into the emulator's calibrated
+    physics (sim_bridge.physics, the MAVLink path's airframe; imported here only, never by
+    gcs_formation): the two were written independently and must fly the same. The ideal plant
+    does worse (pos_vel_accel, mean |Δv| measured 19:12 UTC: px4 ideal 0.29 vs model 0.0005 m/s,
+    ardupilot ideal 0.075 vs model 0.018 m/s)."""
+    from sim_bridge import models, physics
+
+    model = models.calibrated_model(autopilot)
+    env = physics.Environment(ground_down_m=100.0)
+
+    def fly(plant_name: str) -> tuple[float, float]:
+        s = physics.initial_state((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), on_ground=False,
+                                  model=model, env=env)
+        plant = Plant(PLANTS[plant_name], n=1, dt=DT, lag_s=0.05, accel_limit_mps2=None)
+        x, v = np.zeros((1, 3)), np.zeros((1, 3))
+        every = round(PERIOD / DT)
+        dv, dx = [], []
+        for k in range(round(8.0 / DT)):
+            if k % every == 0:
+                p, vel, acc = _path(k * DT)
+                acc = acc + drag_ff * vel
+                kw: dict = {"acc_ned_mps2": tuple(_enu_to_ned(acc))}
+                if form != "accel":
+                    kw["vel_ned_mps"] = tuple(_enu_to_ned(vel))
+                if form == "pos_vel_accel":
+                    kw["pos_ned_m"] = tuple(_enu_to_ned(p))
+                cmd = physics.Command(form, **kw)
+                held = (acc[None].copy(), None if form == "accel" else vel[None].copy(),
+                        p[None].copy() if form == "pos_vel_accel" else None)
+            s = physics.step(s, cmd, DT, model, env)
+            plant.step(plant.cap(plant.command(held[0], v, x, held[1], held[2])), x, v)
+            dv.append(np.linalg.norm(np.array(s.vel) - _enu_to_ned(v[0])))
+            dx.append(np.linalg.norm(np.array(s.pos) - _enu_to_ned(x[0])))
+        return float(np.mean(dv)), float(np.max(dx))
+
+    mean_dv, max_dx = fly(autopilot)
+    assert mean_dv < dv_bound and max_dx < dx_bound, (mean_dv, max_dx)
+    if form == "pos_vel_accel":
+        ideal_dv, ideal_dx = fly("ideal")
+        assert ideal_dv > 3 * mean_dv and ideal_dx > max_dx, (ideal_dv, ideal_dx)
