@@ -40,8 +40,10 @@ def test_px4_acceleration_only_reaches_the_drag_terminal_speed() -> None:
 def test_velocity_integrator_removes_the_drag_error() -> None:
     """With a velocity setpoint the cascade's integrator carries the drag: the speed settles on
     the setpoint, not short of it."""
-    for name in ("px4", "ardupilot"):
-        _, v, _ = _fly(PLANTS[name], 60.0, a_sp=np.zeros(3), vel_sp=np.array([0.0, 1.0, 0.0]))
+    # ArduPilot's larger I gain settles within seconds; PX4's 0.4 takes tens of seconds.
+    for name, seconds in (("px4", 60.0), ("ardupilot", 15.0)):
+        _, v, _ = _fly(PLANTS[name], seconds, a_sp=np.zeros(3),
+                       vel_sp=np.array([0.0, 1.0, 0.0]))
         assert v[0, 1] == pytest.approx(1.0, abs=2e-3), name
 
 

@@ -111,16 +111,16 @@ def test_ardupilot_velocity_step_is_shaped_by_jerk_and_accel_limits() -> None:
 
 def test_ardupilot_tracks_a_consistent_trajectory_and_propagates_the_held_command() -> None:
     """pos_vel_accel of a 1 m/s path started at rest: converges onto the path. A command
-    held for 1 s (no new message) keeps moving at its velocity, as ArduPilot propagates its
+    held for 4 s (no new message) keeps moving at its velocity, as ArduPilot propagates its
     guided target, so the vehicle does not stop at the last received position."""
     t, x, _, _ = _fly("ardupilot", 10.0, lambda t: ((0, 0, 0), (1.0, 0, 0), (1.0 * t, 0, 0)))
     assert abs(x[-1, 0] - t[-1]) < 0.02
     plant = Plant(PLANTS["ardupilot"], n=1, dt=DT, lag_s=0.0, accel_limit_mps2=None)
     x, v = np.zeros((1, 3)), np.zeros((1, 3))
     a_sp, v_sp, p_sp = np.zeros((1, 3)), np.array([[1.0, 0, 0]]), np.zeros((1, 3))
-    for _ in range(round(8.0 / DT)):   # one message, held
+    for _ in range(round(4.0 / DT)):   # one message, held
         plant.step(plant.command(a_sp, v, x, v_sp, p_sp), x, v)
-    assert plant.pc[0, 0] == pytest.approx(8.0, rel=1e-6)
+    assert plant.pc[0, 0] == pytest.approx(4.0, rel=1e-6)
     assert v[0, 0] == pytest.approx(1.0, abs=0.05)
 
 
