@@ -121,7 +121,8 @@ def test_ardupilot_tracks_a_consistent_trajectory_and_propagates_the_held_comman
     for _ in range(round(4.0 / DT)):   # one message, held
         plant.step(plant.command(a_sp, v, x, v_sp, p_sp), x, v)
     assert plant.pc[0, 0] == pytest.approx(4.0, rel=1e-6)
-    assert v[0, 0] == pytest.approx(1.0, abs=0.05)
+    # Still moving (catching up with the propagated target), not stopped near x = 0.
+    assert v[0, 0] > 0.8 and x[0, 0] > 2.5, (x[0, 0], v[0, 0])
 
 
 def test_ardupilot_form_change_restarts_the_target_on_the_vehicle() -> None:
