@@ -280,7 +280,9 @@ def test_offline_plant_responds_like_the_emulator(autopilot: str, form: str, dra
         return float(np.mean(dv)), float(np.max(dx))
 
     mean_dv, max_dx = fly(autopilot)
+    print(f"{autopilot} {form}: mean |dv| {mean_dv:.4f} m/s, max |dx| {max_dx:.4f} m")
     assert mean_dv < dv_bound and max_dx < dx_bound, (mean_dv, max_dx)
     if form == "pos_vel_accel":
         ideal_dv, ideal_dx = fly("ideal")
+        print(f"  ideal plant: mean |dv| {ideal_dv:.4f} m/s, max |dx| {ideal_dx:.4f} m")
         assert ideal_dv > 3 * mean_dv and ideal_dx > max_dx, (ideal_dv, ideal_dx)
