@@ -233,8 +233,9 @@ def _path(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return p, v, a
 
 
-# (autopilot, form, drag feed-forward /s, mean |Δv| bound m/s, max |Δx| bound m); measured
-# 19:10 UTC: px4 ≤ 0.0005 m/s / 0.0014 m, ardupilot 0.0013-0.018 m/s / 0.011-0.071 m.
+# (autopilot, form, drag feed-forward /s, mean |Δv| bound m/s, max |Δx| bound m); measured by
+# this test (19:08 UTC, -s prints): px4 ≤ 0.0005 m/s / 0.0014 m, ardupilot 0.0014-0.0235 m/s /
+# 0.008-0.071 m.
 CROSS = [("px4", "accel", 0.0, 0.005, 0.01), ("px4", "vel_accel", 1.0, 0.005, 0.01),
          ("px4", "pos_vel_accel", 1.0, 0.005, 0.01), ("ardupilot", "accel", 0.0, 0.01, 0.05),
          ("ardupilot", "vel_accel", 0.0, 0.03, 0.1),
@@ -247,7 +248,7 @@ def test_offline_plant_responds_like_the_emulator(autopilot: str, form: str, dra
     """The same held 50 Hz setpoints into the offline plant and into the emulator's calibrated
     physics (sim_bridge.physics, the MAVLink path's airframe; imported here only, never by
     gcs_formation): the two were written independently and must fly the same. The ideal plant
-    does worse (pos_vel_accel, mean |Δv| measured 19:12 UTC: px4 ideal 0.29 vs model 0.0005 m/s,
+    does worse (pos_vel_accel, mean |Δv| measured 19:05 UTC: px4 ideal 0.29 vs model 0.0005 m/s,
     ardupilot ideal 0.075 vs model 0.018 m/s)."""
     from sim_bridge import models, physics
 
