@@ -87,8 +87,12 @@ def count_frames(buf: bytes, counts: list[int]) -> None:
         counts[0] += 1
         if msgid == MSG_LOCAL_POSITION_NED:
             counts[1] += 1
-            if payload + 4 <= n:
-                t_ms = struct.unpack_from("<I", buf, payload)[0]
+            # MAVLink 2 drops trailing zero bytes of a payload (a vehicle standing at the
+            # origin sends little more than time_boot_ms): pad back to 4 bytes before reading.
+            plen = length if stx == 0xFD else 4
+            raw = buf[payload:payload + min(plen, 4)]
+            if raw:
+                t_ms = struct.unpack("<I", raw.ljust(4, b"\0"))[0]
                 if counts[2] < 0:
                     counts[2] = t_ms
                 counts[3] = t_ms
