@@ -20,7 +20,7 @@ def test_demo_command_flies_lands_and_writes_its_outputs(tmp_path: Path) -> None
     r = subprocess.run(
         [sys.executable, "-m", "gcs_formation", "demo", "--scenario", str(DATA),
          "--autopilot", "ardupilot", "--model", "ideal", "--speedup", "2", "--start-alt", "2",
-         "--output", str(out), "--no-table"],
+         "--output", str(out), "--no-table", "--compare"],
         capture_output=True, text=True, timeout=300, cwd=tmp_path,
         env=dict(os.environ, PYTHONUNBUFFERED="1"))
     assert r.returncode == 0, r.stderr[-3000:]
@@ -33,3 +33,13 @@ def test_demo_command_flies_lands_and_writes_its_outputs(tmp_path: Path) -> None
     assert rep["collisions"] == 0 and rep["run"]["completed"]
     assert rep["settings"]["autopilots"] == {"a": "ardupilot", "b": "ardupilot", "c": "ardupilot"}
     assert rep["emulator"]["model"] == "ideal"
+    # --compare flies the offline simulator over the same formation time as the flight, so
+    # that the post-avoidance mean (a mean to the end of the record) covers the same window.
+    off = json.loads((out / "offline-report.json").read_text())
+    assert off["settings"]["stop_when_settled"] is False
+    assert off["settings"]["duration_s"] == pytest.approx(rep["run"]["formation_time_s"])
+    assert off["settings"]["setpoint_form"] == rep["settings"]["setpoint_forms"]["a"]
+    assert off["settings"]["loop_period_s"] == rep["settings"]["period_s"]
+    assert off["settings"]["autopilot"] == "ardupilot"
+    assert off["arrival_time_s"] == pytest.approx(rep["arrival_time_s"], abs=0.5)
+    assert "offline" in r.stdout

@@ -157,7 +157,8 @@ def run_demo(args: argparse.Namespace) -> int:
         write_json(out / "report.json", report)
         columns.append(("truth", truth))
     if args.compare:
-        offline = offline_report(config, args.autopilot)
+        offline = offline_report(config, args.autopilot,
+                                 report.get("run", {}).get("formation_time_s"))
         write_json(out / "offline-report.json", offline)
         columns.append(("offline", offline))
     print_table(report, columns)
@@ -169,23 +170,24 @@ def run_demo(args: argparse.Namespace) -> int:
     return 0 if len(landed) == n and report.get("run", {}).get("completed") else 1
 
 
-def offline_report(config: Any, autopilot: str) -> dict[str, Any]:
-    """The offline simulator with the station's loop for ``autopilot`` (same settings and
-    gains as the flight: ``tuning.loop_settings`` / ``gains_for_config``)."""
-    from gcs_formation.control.tuning import gains_for_config
-    from gcs_formation.simulate import SampledLoop, run_simulation
+def offline_report(config: Any, autopilot: str,
+                   formation_time_s: float | None = None) -> dict[str, Any]:
+    """The offline simulator flying the station's exact loop for ``autopilot``: the same
+    ``LoopSettings`` (``station_settings``, i.e. ``tuning.loop_settings``), the same gains
+    (``gains_for_config``) and that autopilot's plant model, over the flight's formation time
+    when it is known (the post-avoidance mean runs to the end of the record, so both paths
+    must end at the same time), else until settled."""
+    from gcs_formation.simulate import run_simulation
     from gcs_formation.station.core import flight_config, station_settings
 
     cfg = flight_config(config)
     settings = station_settings(config)
     print("gcs-formation: demo: running the offline simulator with the same loop...",
           file=sys.stderr, flush=True)
-    result = run_simulation(cfg, dt_s=0.001, duration_s=400.0,
-                            loop=SampledLoop(period_s=settings.period_s,
-                                             latency_s=cfg.control.latency_s,
-                                             setpoint_form=settings.setpoint_form),
-                            autopilot=autopilot, gains=gains_for_config(cfg, settings),
-                            settle_hold_s=5.0)
+    timed = formation_time_s is not None and formation_time_s > 0
+    result = run_simulation(cfg, dt_s=0.001, settings=settings, autopilot=autopilot,
+                            duration_s=float(formation_time_s) if timed else 400.0,
+                            stop_when_settled=not timed, settle_hold_s=5.0)
     return result.report()
 
 
