@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 from gcs_formation.station.emulator import free_udp_ports
@@ -34,12 +35,20 @@ def write(tmp: Path, mutate) -> Path:
     return path
 
 
-def test_unknown_url_scheme(tmp_path: Path) -> None:
-    path = write(tmp_path, lambda r: r["vehicles"][1].update(url="carrier-pigeon://loft:1"))
+@pytest.mark.parametrize(("url", "why"), [
+    ("carrier-pigeon://loft:1", "unknown scheme 'carrier-pigeon'"),
+    ("udpin://host:notaport", "port 'notaport' is not a number"),
+    ("tcp://:99999", "port 99999 is out of range"),
+    ("serial://", "must be an absolute path"),
+])
+def test_unknown_url_scheme_or_malformed_url(tmp_path: Path, url: str, why: str) -> None:
+    path = write(tmp_path, lambda r: r["vehicles"][1].update(url=url))
     rc, lines = fly(path)
     assert rc == 2
-    assert len(lines) == 1 and lines[0].startswith("gcs-formation: error: ")
-    assert "carrier-pigeon://loft:1" in lines[0]
+    assert len(lines) == 1, lines
+    # Where (file, key, vehicle), what (the URL and why it is wrong).
+    assert lines[0].startswith(f"gcs-formation: error: {path}: vehicles[1].url (b): "), lines
+    assert repr(url) in lines[0] and why in lines[0], lines
 
 
 def test_unreachable_vehicle_times_out_naming_it(tmp_path: Path) -> None:

@@ -387,13 +387,21 @@ class Station:
 
 
 def check_fleet(config: FlightConfig) -> None:
-    """Refuse, before opening anything, what cannot fly: no URL, or two vehicles with one
-    sysid on one link."""
+    """Refuse, before opening anything, what cannot fly: no URL, a malformed URL, or two
+    vehicles with one sysid on one link."""
+    from gcs_formation.errors import UrlError
+    from gcs_formation.mavlink.url import parse_url
+
     seen: dict[tuple[str, int], str] = {}
-    for v in config.vehicles:
+    for i, v in enumerate(config.vehicles):
         if v.url is None or v.sysid is None:
             raise GcsError(f"{config.source}: vehicles: {v.name} has no url/sysid "
                            "(needed to fly; `simulate` does not need them)")
+        try:
+            parse_url(v.url)
+        except UrlError as exc:
+            # Say which file and vehicle hold the bad URL, not only the URL itself.
+            raise UrlError(f"{config.source}: vehicles[{i}].url ({v.name}): {exc}") from None
         key = (v.url, v.sysid)
         if key in seen:
             raise GcsError(f"{config.source}: vehicles: {seen[key]} and {v.name} both use "
