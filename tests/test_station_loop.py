@@ -9,6 +9,7 @@ stale_after_s (+ one tick) of its last report and the others must hold.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 from pathlib import Path
 
@@ -131,6 +132,61 @@ def test_non_finite_setpoint_is_never_sent() -> None:
     assert plants[2].sent == 0 and plants[0].sent == 5
     assert loop.held
     assert any(e.kind == "refused" for e in loop.events)
+
+
+class _Corrupting:
+    """The real controller, with member 2's acceleration replaced by ``bad`` (a fault in the
+    law or its inputs), so that the loop's own checks are what stands between it and a send."""
+
+    def __init__(self, ctl, bad: np.ndarray):
+        self.ctl, self.bad = ctl, bad
+
+    def tick(self, *args, **kw):
+        sp = self.ctl.tick(*args, **kw)
+        acc = sp.accel_mps2.copy()
+        acc[2] = self.bad
+        return dataclasses.replace(sp, accel_mps2=acc)
+
+    def __getattr__(self, name):
+        return getattr(self.ctl, name)
+
+
+@pytest.mark.parametrize("safety", ["loop only", "station"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_from_the_controller_is_never_sent(safety: str, bad: float) -> None:
+    from gcs_formation.station.core import Station
+
+    cfg_file = load_config(DATA)
+    cfg = flight_config(cfg_file)
+    clock = StationClock()
+    plants = [Plant(n, clock, s) for n, s in zip(cfg.names, cfg.starts_m, strict=True)]
+    fn = Station(cfg_file)._safety if safety == "station" else None
+    loop = _loop(cfg, clock, plants, safety_fn=fn)
+    loop.controller = _Corrupting(loop.controller, np.array([0.0, bad, 0.0]))
+    for _ in range(5):
+        loop.tick(clock.now_s())  # Plant.send_setpoint_enu asserts what it gets is finite
+    assert plants[2].sent == 0 and plants[0].sent == 5 and plants[1].sent == 5
+    assert loop.held
+    refused = [e for e in loop.events if e.kind == "refused"]
+    assert refused and all(e.vehicle == cfg.names[2] for e in refused)
+    assert "non-finite" in refused[0].detail
+
+
+def test_over_limit_from_the_controller_is_clamped_before_it_is_sent() -> None:
+    from gcs_formation.station.core import Station
+
+    cfg_file = load_config(DATA)
+    cfg = flight_config(cfg_file)
+    clock = StationClock()
+    plants = [Plant(n, clock, s) for n, s in zip(cfg.names, cfg.starts_m, strict=True)]
+    loop = _loop(cfg, clock, plants, safety_fn=Station(cfg_file)._safety)
+    loop.controller = _Corrupting(loop.controller, np.array([300.0, -400.0, 0.0]))
+    for _ in range(3):
+        loop.tick(clock.now_s())
+    assert plants[2].sent == 3
+    sent = plants[2].acc
+    assert np.linalg.norm(sent) == pytest.approx(cfg_file.limits.accel_mps2)
+    assert np.allclose(sent / np.linalg.norm(sent), [0.6, -0.8, 0.0])  # direction kept
 
 
 def test_never_heard_vehicle_is_out_at_the_first_tick() -> None:
