@@ -10,6 +10,7 @@ import asyncio
 import logging
 import math
 import sys
+from typing import NoReturn
 
 from sim_bridge.errors import SimBridgeError
 from sim_bridge.fleet import build_fleet, load_yaml
@@ -26,8 +27,16 @@ FAULT_FLAGS = {
 }
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse without the usage dump on a bad flag: one line, exit status 2 (as for a bad
+    fleet file), the usage stays one ``--help`` away."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def make_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="sim-bridge", description=__doc__.splitlines()[0])
+    p = _OneLineParser(prog="sim-bridge", description=__doc__.splitlines()[0])
     p.add_argument("--vehicles", type=int, help="number of vehicles (default 1)")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), help="personality (default px4)")
     p.add_argument("--link", choices=("udp", "tcp"),

@@ -139,8 +139,16 @@ def load_yaml(path: str | Path) -> dict:
         data = yaml.safe_load(p.read_text(encoding="utf-8"))
     except OSError as exc:
         raise FleetError(f"cannot read fleet file: {exc.strerror}", file=str(p)) from exc
+    except UnicodeDecodeError as exc:
+        raise FleetError(f"cannot read fleet file: not UTF-8 text ({exc.reason} at byte "
+                         f"{exc.start})", file=str(p)) from exc
     except yaml.YAMLError as exc:
-        raise FleetError(f"not valid YAML: {exc}", file=str(p)) from exc
+        # PyYAML's message spans several lines (context, a source excerpt): keep it to one.
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise FleetError(f"{where}not valid YAML ({' '.join(str(problem).split())})",
+                         file=str(p)) from exc
     if data is None:
         data = {}
     if not isinstance(data, dict):

@@ -95,6 +95,26 @@ def test_bad_fleet_file_is_one_line_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "sim_bridge", "--fleet", str(bad)],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "faults.loss_in" in r.stderr
+    bad.write_text("vehicles: [\n")                       # YAML syntax: one line, not PyYAML's 4
+    r = subprocess.run([sys.executable, "-m", "sim_bridge", "--fleet", str(bad)],
+                       capture_output=True, text=True, timeout=30)
+    assert (r.returncode, r.stderr) == (2, f"sim-bridge: error: {bad}: line 2, column 1: not "
+                                        "valid YAML (expected the node content, but found "
+                                        "'<stream end>')\n")
+    bad.write_bytes(b"\xff\xfe")                            # not text: no traceback
+    r = subprocess.run([sys.executable, "-m", "sim_bridge", "--fleet", str(bad)],
+                       capture_output=True, text=True, timeout=30)
+    assert (r.returncode, r.stderr) == (2, f"sim-bridge: error: {bad}: cannot read fleet file: "
+                                        "not UTF-8 text (invalid start byte at byte 0)\n")
+
+
+def test_bad_flag_is_one_line_error():
+    for argv, msg in ((["--vehicles", "abc"], "argument --vehicles: invalid int value: 'abc'"),
+                      (["--bogus"], "unrecognized arguments: --bogus")):
+        r = subprocess.run([sys.executable, "-m", "sim_bridge", *argv],
+                           capture_output=True, text=True, timeout=30)
+        assert (r.returncode, r.stdout) == (2, "")
+        assert r.stderr == f"sim-bridge: error: {msg} (see sim-bridge --help)\n"
 
 
 def test_fleet_yaml_mixed_personalities(tmp_path):
