@@ -172,6 +172,22 @@ def test_console_script_exit_status_and_no_traceback(tmp_path: Path) -> None:
     assert proc.stdout == ""
 
 
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["simulate", str(PAPER), "--dt", "nan"],
+     "argument --dt: expected a positive finite number (got 'nan') "
+     "(see gcs-formation simulate --help)"),
+    (["simulate", str(PAPER), "--seed", "x"],
+     "argument --seed: invalid int value: 'x' (see gcs-formation simulate --help)"),
+    (["simulate", str(PAPER), "--bogus"],
+     "unrecognized arguments: --bogus (see gcs-formation --help)"),
+])
+def test_bad_flag_is_one_line_not_a_usage_dump(argv: list[str], expected: str) -> None:
+    proc = subprocess.run([sys.executable, "-m", "gcs_formation", *argv],
+                          capture_output=True, text=True, timeout=60)
+    assert (proc.returncode, proc.stdout) == (2, "")
+    assert proc.stderr == f"gcs-formation: error: {expected}\n"
+
+
 def test_paper_file_holds_tables_1_to_3_exactly() -> None:
     c = load_config(PAPER)
     assert c.gains == PAPER_GAINS

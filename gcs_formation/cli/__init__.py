@@ -12,6 +12,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from gcs_formation import __version__
 from gcs_formation.errors import GcsError
@@ -20,8 +21,16 @@ from gcs_formation.errors import GcsError
 SUBCOMMANDS = ["simulate", "fly", "run", "operator", "demo"]
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse without the usage dump on a bad flag: one line ``gcs-formation: error: ...``,
+    exit status 2, like every other user error. Sub-command parsers inherit the class."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"gcs-formation: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="gcs-formation",
         description="Fly PX4 and ArduPilot multicopters in formation over MAVLink.",
     )
