@@ -51,6 +51,14 @@ def test_unknown_url_scheme_or_malformed_url(tmp_path: Path, url: str, why: str)
     assert repr(url) in lines[0] and why in lines[0], lines
 
 
+def test_flying_without_an_acceleration_cap_is_refused(tmp_path: Path) -> None:
+    path = write(tmp_path, lambda r: r["limits"].update(accel_mps2=None))
+    rc, lines = fly(path)
+    assert rc == 2
+    assert lines == [f"gcs-formation: error: {path}: limits.accel_mps2: required to fly "
+                     "(every setpoint's acceleration is capped at it, e.g. 5.0)"]
+
+
 def test_unreachable_vehicle_times_out_naming_it(tmp_path: Path) -> None:
     path = write(tmp_path, lambda r: None)  # nobody sends to these ports
     rc, lines = fly(path)

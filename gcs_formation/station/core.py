@@ -387,11 +387,15 @@ class Station:
 
 
 def check_fleet(config: FlightConfig) -> None:
-    """Refuse, before opening anything, what cannot fly: no URL, a malformed URL, or two
-    vehicles with one sysid on one link."""
+    """Refuse, before opening anything, what cannot fly: no acceleration cap, no URL, a
+    malformed URL, or two vehicles with one sysid on one link."""
     from gcs_formation.errors import UrlError
     from gcs_formation.mavlink.url import parse_url
 
+    if config.limits.accel_mps2 is None:
+        # `simulate` may run uncapped; real vehicles never get an uncapped acceleration.
+        raise GcsError(f"{config.source}: limits.accel_mps2: required to fly (every setpoint's "
+                       "acceleration is capped at it, e.g. 5.0)")
     seen: dict[tuple[str, int], str] = {}
     for i, v in enumerate(config.vehicles):
         if v.url is None or v.sysid is None:
