@@ -148,6 +148,9 @@ async def fly_px4(url: str) -> None:
         await until(tel.subscribe_velocity_ned,
                     lambda v: math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < 0.3, 30,
                     "hover after takeoff")
+        # ... at MIS_TAKEOFF_ALT, not merely above it (the estimate the autopilot holds).
+        hover = await until(tel.subscribe_position, lambda _: True, 10, "position")
+        assert hover.relative_altitude_m == pytest.approx(takeoff_alt, abs=0.3)
 
         # Offboard: a zero-acceleration stream first (PX4 refuses OFFBOARD without one).
         await start_offboard(offboard, AccelerationNed(0.0, 0.0, 0.0))
