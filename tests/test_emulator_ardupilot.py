@@ -118,6 +118,12 @@ def test_ardupilot_guided_rules_type_mask_timeout_and_no_takeoff_from_setpoints(
         c.pump(1.0)
         lp = latest_fresh(c, "LOCAL_POSITION_NED")
         assert abs(lp.vx) < 0.5 and abs(lp.vy) < 0.5
+        # In the air, outside GUIDED (LOITER): a valid velocity target is ignored.
+        assert c.set_mode_apm(LOITER) == mavlink.MAV_RESULT_ACCEPTED
+        ignored0 = latest_fresh(c, "LOCAL_POSITION_NED")
+        stream_for(c, 1.0, type_mask=VEL_ONLY, vel=(3.0, 0, 0))
+        lp = latest_fresh(c, "LOCAL_POSITION_NED")
+        assert abs(lp.vx) < 0.5 and abs(lp.x - ignored0.x) < 1.0, (ignored0.x, lp.x, lp.vx)
     rejected = sb.stats[1]["reasons"].get("invalid_setpoint", 0)
     assert rejected >= 3
     assert sb.stats[1]["sp_ignored"] > 0
