@@ -145,6 +145,22 @@ def test_yaml_syntax_error_names_the_line(tmp_path: Path,
     assert err.count("\n") == 1
 
 
+def test_duplicate_key_is_refused_not_silently_overridden(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "dup.yaml"
+    f.write_text("vehicles: [{name: a, offset_m: [0, 0, 0]}]\n"
+                 "leader: {target_m: [1, 1, 1]}\n"
+                 "gains: {alpha: 10, gamma: 2, alpha: 20}\n")
+    status, err = _run_cli(f, capsys)
+    assert (status, err) == (2, f"gcs-formation: error: {f}: line 3, column 30: expected valid "
+                                "YAML (got duplicate key 'alpha')\n")
+    # A '<<' merge overridden by an explicit key is YAML's own idiom, not a duplicate.
+    f.write_text("vehicles: [{name: a, offset_m: [0, 0, 0]}]\n"
+                 "leader: {target_m: [1, 1, 1]}\n"
+                 "gains: {<<: {alpha: 10, gamma: 2}, alpha: 20}\n")
+    assert load_config(f).gains.alpha == 20
+
+
 def test_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     f = tmp_path / "nope.yaml"
     status, err = _run_cli(f, capsys)
