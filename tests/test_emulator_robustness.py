@@ -101,6 +101,11 @@ def test_bad_fleet_file_is_one_line_error(tmp_path):
     assert (r.returncode, r.stderr) == (2, f"sim-bridge: error: {bad}: line 2, column 1: not "
                                         "valid YAML (expected the node content, but found "
                                         "'<stream end>')\n")
+    bad.write_text("count: 3\ncount: 1\n")                # not silently the last one
+    r = subprocess.run([sys.executable, "-m", "sim_bridge", "--fleet", str(bad)],
+                       capture_output=True, text=True, timeout=30)
+    assert (r.returncode, r.stderr) == (2, f"sim-bridge: error: {bad}: line 2, column 1: not "
+                                        "valid YAML (duplicate key 'count')\n")
     bad.write_bytes(b"\xff\xfe")                            # not text: no traceback
     r = subprocess.run([sys.executable, "-m", "sim_bridge", "--fleet", str(bad)],
                        capture_output=True, text=True, timeout=30)
