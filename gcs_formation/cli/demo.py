@@ -254,7 +254,7 @@ def truth_report(path: Path, st: Any) -> dict[str, Any] | None:
 def print_table(report: dict[str, Any], columns: list[tuple[str, dict[str, Any]]]) -> None:
     """The metrics: the MAVLink report (from telemetry) and the other columns, with each
     column's difference to the offline run when there is one."""
-    from gcs_formation.cli.fly import _fmt, _rel
+    from gcs_formation.cli.fly import _fmt, _rel, link_summary
     from gcs_formation.report import METRIC_KEYS
 
     offline = dict(columns).get("offline")
@@ -274,8 +274,4 @@ def print_table(report: dict[str, Any], columns: list[tuple[str, dict[str, Any]]
           "offline: gcs-formation's simulator with the same loop)")
     link = report.get("link")
     if link:
-        print(f"loop: {link.get('achieved_rate_hz', 0):.1f} Hz achieved, "
-              f"{link.get('overruns', 0)} overruns, jitter p99 "
-              f"{1000 * link.get('jitter_p99_s', 0):.1f} ms, telemetry age p99 "
-              f"{1000 * link.get('telemetry_age_p99_s', 0):.1f} ms, packets lost "
-              f"{link.get('packets_lost', 0)} (station time)")
+        print(link_summary(link))

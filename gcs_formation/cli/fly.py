@@ -287,11 +287,7 @@ def print_metrics(report: dict[str, Any], out: TextIO | None = None,
         print(line, file=out)
     link = report.get("link")
     if link:
-        print(f"loop: {link.get('achieved_rate_hz', 0):.1f} Hz achieved, "
-              f"{link.get('overruns', 0)} overruns, jitter p99 "
-              f"{1000 * link.get('jitter_p99_s', 0):.1f} ms, telemetry age p99 "
-              f"{1000 * link.get('telemetry_age_p99_s', 0):.1f} ms, packets lost "
-              f"{link.get('packets_lost', 0)} (station time)", file=out)
+        print(link_summary(link), file=out)
 
 
 def _fmt(v: Any) -> str:
@@ -312,3 +308,12 @@ def _rel(a: Any, b: Any) -> str:
 
 __all__ = ["SafetyError", "add_flight_arguments", "build_report", "fly", "print_metrics",
            "register", "run_fly"]
+
+
+def link_summary(link: dict[str, Any]) -> str:
+    """One line of the report's ``link`` statistics (station time)."""
+    return (f"loop: {link.get('achieved_rate_hz', 0):.1f} Hz achieved, "
+            f"{link.get('overruns', 0)} overruns, jitter p99 "
+            f"{1000 * link.get('jitter_p99_s', 0):.1f} ms, telemetry age p99 "
+            f"{1000 * link.get('telemetry_age_p99_s', 0):.1f} ms, packets lost "
+            f"{link.get('packets_lost', 0)} (station time)")
