@@ -34,6 +34,7 @@ from sim_bridge.autopilot.base import (
     Autopilot,
     Sender,
     Setpoint,
+    firmware_version,
     pint,
     setpoint_yaw,
 )
@@ -64,9 +65,6 @@ STREAM_GROUPS = {
 LAND_DISARM_DELAY_S = 1.0
 
 
-def apm_version(major: int, minor: int, patch: int) -> int:
-    return (major << 24) | (minor << 16) | (patch << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
-
 
 class ArduPilot(Autopilot):
     name = "ardupilot"
@@ -76,7 +74,7 @@ class ArduPilot(Autopilot):
     sysid_param = "SYSID_THISMAV"
     arm_refused_result = FAILED
     mode_refused_result = FAILED
-    flight_sw_version = apm_version(4, 5, 7)
+    flight_sw_version = firmware_version(4, 5, 7)
     capabilities = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                     | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                     | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED

@@ -94,6 +94,11 @@ class Setpoint:
         return None
 
 
+def firmware_version(major: int, minor: int, patch: int) -> int:
+    """AUTOPILOT_VERSION.flight_sw_version: major.minor.patch and an official release type."""
+    return (major << 24) | (minor << 16) | (patch << 8) | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
+
+
 def setpoint_yaw(msg: Any) -> float | None:
     """The yaw target of a SET_POSITION_TARGET_LOCAL_NED, or None (ignored or not finite)."""
     if msg.type_mask & YAW_BIT or not math.isfinite(msg.yaw):

@@ -32,6 +32,7 @@ from sim_bridge.autopilot.base import (
     Autopilot,
     Sender,
     Setpoint,
+    firmware_version,
     pint,
     setpoint_yaw,
 )
@@ -58,9 +59,6 @@ PX4_ONBOARD_RATES_HZ = {
 }
 
 
-def px4_version(major: int, minor: int, patch: int) -> int:
-    return (major << 24) | (minor << 16) | (patch << 8) | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
-
 
 class PX4(Autopilot):
     name = "px4"
@@ -70,7 +68,7 @@ class PX4(Autopilot):
     sysid_param = "MAV_SYS_ID"
     arm_refused_result = TEMP_REJECTED
     mode_refused_result = TEMP_REJECTED
-    flight_sw_version = px4_version(1, 14, 0)
+    flight_sw_version = firmware_version(1, 14, 0)
     capabilities = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
                     | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
