@@ -297,6 +297,11 @@ class Link:
         label = f"tcp {addr[0]}:{addr[1]}"
         key = ("tcp", addr[0], addr[1])
         peer = self._new_peer(key, label, lambda d: self._tcp_write(writer, d))
+        await self._tcp_session(peer, reader, writer)
+
+    async def _tcp_session(self, peer: _Peer, reader: asyncio.StreamReader,
+                           writer: asyncio.StreamWriter) -> None:
+        """Read ``peer``'s connection until it ends, then retire the peer and close it."""
         try:
             await self._tcp_read(peer, reader)
         finally:
@@ -348,13 +353,7 @@ class Link:
             peer = self._new_peer(("tcp", spec.host, spec.port), f"tcp {spec.host}:{spec.port}",
                                   lambda d, w=writer: self._tcp_write(w, d))
             self._local_address = writer.get_extra_info("sockname")[:2]
-            try:
-                await self._tcp_read(peer, reader)
-            finally:
-                self._retire(peer)
-                writer.close()
-                with contextlib.suppress(Exception):
-                    await writer.wait_closed()
+            await self._tcp_session(peer, reader, writer)
             log.info("%s: connection closed, reconnecting", spec.url)
             await asyncio.sleep(backoff)
 
