@@ -149,7 +149,8 @@ def run(cmd: list[str], *, env: dict[str, str] | None = None, log: Path | None =
 class SitlFleet:
     """Start the kit's instances for ``slots``; stop them on exit (always)."""
 
-    def __init__(self, slots: list[Slot], workdir: Path):
+    def __init__(self, slots: list[Slot], workdir: Path, nice: int = -10):
+        self.nice = nice
         self.slots = slots
         self.workdir = workdir
         self.kinds = sorted({s.autopilot for s in slots})
@@ -165,12 +166,14 @@ class SitlFleet:
                                * math.cos(math.radians(lat)))
                     env = {"PX4_FRESH": "1", "PX4_HOME_LAT": f"{lat:.7f}",
                            "PX4_HOME_LON": f"{lon:.7f}", "PX4_HOME_ALT": f"{alt:.2f}",
-                           "PX4_HOME_SPACING_M": f"{spacing:.3f}", "PX4_GCS_PORT": "off"}
+                           "PX4_HOME_SPACING_M": f"{spacing:.3f}", "PX4_GCS_PORT": "off",
+                           "PX4_NICE": str(self.nice)}
                     run(["bash", str(KIT / "px4" / "start.sh"), str(len(mine))], env=env,
                         log=self.workdir / "px4-start.log", timeout=180)
                 else:
                     env = {"SITL_HOME_LAT": f"{lat:.7f}", "SITL_HOME_LON": f"{lon:.7f}",
-                           "SITL_HOME_ALT": f"{alt:.1f}", "SITL_HOME_HDG": "0"}
+                           "SITL_HOME_ALT": f"{alt:.1f}", "SITL_HOME_HDG": "0",
+                           "SITL_NICE": str(self.nice)}
                     run(["bash", str(KIT / "ardupilot" / "start.sh"), str(len(mine))], env=env,
                         log=self.workdir / "ardupilot-start.log", timeout=120)
             self.started = time.monotonic()
@@ -188,7 +191,8 @@ class SitlFleet:
             time.sleep(left)
 
     def stop(self) -> None:
-        for kind in ("px4", "ardupilot"):
+        # Only the kinds this fleet started: the other kit's instances may be someone else's.
+        for kind in self.kinds:
             with contextlib.suppress(Exception):
                 run(["bash", str(KIT / kind / "stop.sh")], check=False, timeout=60)
 
@@ -318,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--columns", default="sitl,emulator,offline")
     p.add_argument("--hold", type=float, default=20.0,
                    help="hold at the target this long (s) before landing (default 20)")
+    p.add_argument("--sitl-nice", type=int, default=-10,
+                   help="nice level of the SITL processes (default -10: a real vehicle has its "
+                        "own CPU; a loaded 2-core machine otherwise starves PX4's estimator)")
     p.add_argument("--output", type=Path, default=Path("sitl-output"))
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
@@ -348,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     if "sitl" in cols:
         for r in range(a.runs):
             label = f"sitl{r + 1}"
-            with SitlFleet(slots, out) as fleet:
+            with SitlFleet(slots, out, nice=a.sitl_nice) as fleet:
                 fleet.wait_armable()
                 columns.append((label, fly(flight_path, out, label, a.hold)))
     if "emulator" in cols:
