@@ -31,6 +31,7 @@ __all__ = [
     "Geodetic",
     "Geofence",
     "Limits",
+    "SafetyConfig",
     "StationConfig",
     "VehicleConfig",
     "load_config",
@@ -43,6 +44,7 @@ SETPOINT_FORMS = ("accel", "vel_accel", "pos_vel_accel")
 GAIN_PROFILES = ("config", "flight")
 AUTOPILOTS = ("px4", "ardupilot")
 TOPOLOGY_KINDS = ("ring", "chain", "complete", "none")
+SAFETY_ACTIONS = ("hold", "land", "none")
 
 # Gains that are divided by somewhere in the law: zero is as wrong as negative.
 _STRICTLY_POSITIVE_GAINS = frozenset({"b", "d_o", "r_goal", "sal_delta"})
@@ -121,6 +123,32 @@ class StationConfig:
     control_socket: str | None = None
 
 
+@dataclass(frozen=True, kw_only=True)
+class SafetyConfig:
+    """What the station's safety supervisor (``gcs_formation.station.supervisor``) does when
+    what it measures breaks a limit. Times are station seconds.
+
+    ``action``: the first breach (separation < ``limits.collision_distance_m``, a vehicle inside
+    an obstacle, a speed above ``limits.speed_mps`` × (1 + ``speed_margin``), a formation error
+    above ``formation_error_max_m``): ``hold`` (the formation holds, the offending vehicles
+    leave it and hover), ``land`` (every vehicle lands) or ``none`` (logged only).
+    ``second_action``: every later breach. ``debounce_s``: a condition must hold this long on
+    every tick before it is a breach; ``clear_s``: an ongoing breach is reported once, and
+    again only after it has been clear this long. ``tracking_error_max_m`` /
+    ``tracking_timeout_s``: a vehicle farther than this from the position setpoint sent to it
+    for this long is out of the formation (None: off).
+    """
+
+    action: Literal["hold", "land", "none"] = "hold"
+    second_action: Literal["hold", "land", "none"] = "land"
+    debounce_s: float = 0.1
+    clear_s: float = 1.0
+    speed_margin: float = 0.1
+    formation_error_max_m: float | None = None
+    tracking_error_max_m: float | None = 0.4
+    tracking_timeout_s: float = 1.0
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Geofence:
     """Where the vehicles may be, in ENU metres around the formation origin.
@@ -163,6 +191,7 @@ class FlightConfig:
     station: StationConfig
     geofence: Geofence | None
     switch_overrides: Mapping[str, Any] = field(default_factory=dict)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -592,10 +621,36 @@ def _geofence(ctx: _Ctx, raw: Any) -> Geofence | None:
     return Geofence(kind="cylinder", radius_m=radius, min_alt_m=lo_alt, max_alt_m=hi_alt)
 
 
+def _safety(ctx: _Ctx, raw: Any) -> SafetyConfig:
+    keys = [f.name for f in dataclasses.fields(SafetyConfig)]
+    m = _mapping(ctx, {} if raw is None else raw, "safety", keys)
+    d = SafetyConfig()
+    return SafetyConfig(
+        action=_choice(ctx, m.get("action", d.action), "safety.action",  # type: ignore[arg-type]
+                       SAFETY_ACTIONS),
+        second_action=_choice(ctx, m.get("second_action", d.second_action),  # type: ignore[arg-type]
+                              "safety.second_action", SAFETY_ACTIONS),
+        debounce_s=_number(ctx, m.get("debounce_s", d.debounce_s), "safety.debounce_s",
+                           minimum=0.0),
+        clear_s=_number(ctx, m.get("clear_s", d.clear_s), "safety.clear_s", minimum=0.0),
+        speed_margin=_number(ctx, m.get("speed_margin", d.speed_margin), "safety.speed_margin",
+                             minimum=0.0),
+        formation_error_max_m=_opt_number(ctx, m.get("formation_error_max_m"),
+                                          "safety.formation_error_max_m", minimum=0.0,
+                                          strict=True),
+        tracking_error_max_m=_opt_number(ctx, m.get("tracking_error_max_m",
+                                                    d.tracking_error_max_m),
+                                         "safety.tracking_error_max_m", minimum=0.0,
+                                         strict=True),
+        tracking_timeout_s=_number(ctx, m.get("tracking_timeout_s", d.tracking_timeout_s),
+                                   "safety.tracking_timeout_s", minimum=0.0),
+    )
+
+
 # --------------------------------------------------------------------------- entry points
 
 TOP_LEVEL_KEYS = ("name", "origin", "leader", "vehicles", "topology", "gains", "obstacles",
-                  "limits", "control", "switches", "station", "geofence")
+                  "limits", "control", "switches", "station", "geofence", "safety")
 
 
 def parse_config(data: Any, *, source: str | Path = "<config>") -> FlightConfig:
@@ -624,7 +679,7 @@ def parse_config(data: Any, *, source: str | Path = "<config>") -> FlightConfig:
         variant=control.variant, obstacles=_obstacles(ctx, m.get("obstacles")),
         limits=_limits(ctx, m.get("limits")), control=control,
         station=_station(ctx, m.get("station")), geofence=_geofence(ctx, m.get("geofence")),
-        switch_overrides=overrides,
+        switch_overrides=overrides, safety=_safety(ctx, m.get("safety")),
     )
 
 
