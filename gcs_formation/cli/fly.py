@@ -225,6 +225,7 @@ def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
         "vehicles": st.status_rows(),
         "events": st.events,
     }
+    report["safety"] = st.safety_summary()
     link: dict[str, Any] = {}
     if loop is not None:
         link.update(loop.stats())

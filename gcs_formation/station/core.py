@@ -92,6 +92,11 @@ class Station:
         self.events: list[str] = []
         self.formation_started = asyncio.Event()
         self.lost = asyncio.Event()
+        #: Set by the first safety-supervisor event (a breach, or a vehicle out of the formation
+        #: for leaving its setpoint mode / not following): ``fly`` then holds and lands.
+        self.safety_event = asyncio.Event()
+        self.supervisor: Any = None
+        self.safety_land_task: asyncio.Task[Any] | None = None
         self._stack: contextlib.AsyncExitStack | None = None
         self._tg: asyncio.TaskGroup | None = None
         self._loop_task: asyncio.Task[None] | None = None
@@ -211,11 +216,13 @@ class Station:
                                               + self.shift_m, settings=self.settings,
                                               seed=cfg.control.seed)
         self.controller.hold()  # the reference waits at the start until `start`
+        self.supervisor = build_supervisor(cfg, law)
         period = 1.0 / cfg.station.rate_hz
         self.loop = FormationLoop(
             self.members, self.controller, clock=self.clock, period_s=period,
             stale_after_s=cfg.station.stale_after_s, safety_fn=self._safety,
-            recorder=self.log, on_stale=self._on_stale, on_hold=self._on_hold)
+            recorder=self.log, on_stale=self._on_stale, on_hold=self._on_hold,
+            supervisor=self.supervisor, on_safety=self._on_safety)
 
     # ------------------------------------------------------------------ safety hooks
 
@@ -243,6 +250,73 @@ class Station:
         self.lost.set()
         if self._tg is not None:
             self._tg.create_task(self._quiet(m, "hold", m.vehicle.hold()), name=f"hold {m.name}")
+
+    def _on_safety(self, breach: Any, action: str) -> None:
+        """The supervisor's event: log it (names, figures, action) and command the vehicles
+        without blocking the loop (the loop itself takes them out and holds the formation)."""
+        self.safety_event.set()
+        if action == "out":
+            m = self.members[breach.indices[0]]
+            m.state = "out"
+            if breach.kind == "mode":
+                # Someone (a pilot, another GCS, its own failsafe) put it in another mode:
+                # that mode is in charge now; commanding hold would override it.
+                self.note(f"safety: {breach.text}; out of the formation, no longer streamed")
+            else:
+                self.note(f"safety: {breach.text}; out of the formation, commanding hold")
+                self._command_hold(m)
+            return
+        if action == "hold":
+            who = ", ".join(breach.vehicles)
+            self.note(f"safety: {breach.kind}: {breach.text}; the formation holds, {who} out "
+                      "of it, commanding hold")
+            for i in breach.indices:
+                m = self.members[i]
+                if self.loop is None or self.loop.active[i]:
+                    m.state = "held"
+                    self._command_hold(m)
+        elif action == "land":
+            self.note(f"safety: {breach.kind}: {breach.text}; landing every vehicle")
+            self._land_all()
+        else:
+            self.note(f"safety: {breach.kind}: {breach.text}; no action (safety.action none)")
+
+    def _command_hold(self, m: Member) -> None:
+        if self._tg is not None:
+            self.expect_mode_change(m)
+            self._tg.create_task(self._quiet(m, "hold", m.vehicle.hold()), name=f"hold {m.name}")
+
+    def _land_all(self) -> None:
+        if self.safety_land_task is not None or self._tg is None:
+            return
+        from gcs_formation.station import mission
+
+        async def land_all() -> None:
+            try:
+                await mission.land(self)
+            except GcsError as exc:
+                self.note(f"safety: landing failed: {exc}")
+
+        self.safety_land_task = self._tg.create_task(land_all(), name="safety land")
+
+    def expect_mode_change(self, m: Member) -> None:
+        """Call before the station changes ``m``'s mode itself: not a safety breach."""
+        if self.loop is not None:
+            self.loop.expect_mode_change(m.index)
+
+    def safety_summary(self) -> dict[str, Any]:
+        """The report's ``safety`` key: the supervisor's settings and every event."""
+        cfg = self.config.safety
+        sup = self.supervisor
+        return {"action": cfg.action, "second_action": cfg.second_action,
+                "debounce_s": cfg.debounce_s, "clear_s": cfg.clear_s,
+                "speed_margin": cfg.speed_margin,
+                "speed_bound_mps": sup.speed_bound_mps if sup is not None else None,
+                "formation_error_max_m": cfg.formation_error_max_m,
+                "tracking_error_max_m": cfg.tracking_error_max_m,
+                "tracking_timeout_s": cfg.tracking_timeout_s,
+                "incidents": sup.incidents if sup is not None else 0,
+                "events": [b.as_dict() for b in sup.history] if sup is not None else []}
 
     def _on_hold(self, reason: str) -> None:
         self.note(f"formation holding: {reason}")
@@ -471,6 +545,18 @@ def loop_settings(config: FlightConfig, form: str | None = None, shift_m: Any = 
     if form is not None and form != settings.setpoint_form:
         settings = settings.replace(setpoint_form=form)
     return settings
+
+
+def build_supervisor(config: FlightConfig, law: Any) -> Any:
+    """The safety supervisor for ``config``, with ``law``'s obstacles (the flight frame: moved
+    up by the start altitude, like the positions it checks)."""
+    from gcs_formation.station.supervisor import Supervisor
+
+    return Supervisor(config.names, offsets_m=config.offsets_m,
+                      collision_distance_m=config.limits.collision_distance_m,
+                      speed_limit_mps=config.limits.speed_mps,
+                      obstacle_centers_m=law.obstacles.centers_m,
+                      obstacle_radii_m=law.obstacles.radii_m, config=config.safety)
 
 
 def shifted_law(config: FlightConfig, shift_m: np.ndarray, settings: Any = None) -> Any:

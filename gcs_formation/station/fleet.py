@@ -54,6 +54,14 @@ class Member:
         return MemberState(pos_m=pl.to_common(lp.pos_ned_m), vel_mps=pl.vec_to_common(
             lp.vel_ned_mps), stamp_mono=lp.received_s)
 
+    def setpoint_mode(self) -> tuple[bool | None, str | None]:
+        """(the last HEARTBEAT shows the mode in which setpoints are obeyed — PX4 OFFBOARD,
+        ArduPilot GUIDED —, that mode's name); (None, None) before the first HEARTBEAT."""
+        mode = self.vehicle.telemetry.mode
+        if mode is None:
+            return None, None
+        return bool(self.vehicle.autopilot.is_offboard(mode)), mode
+
     # -- setpoints -------------------------------------------------------------------------
 
     def send_setpoint_enu(self, *, pos_m: np.ndarray | None, vel_mps: np.ndarray | None,

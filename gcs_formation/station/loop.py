@@ -8,10 +8,17 @@ One tick (DESIGN.md "The station's loop"):
    ``stale_after_s`` (or never arrived) is taken **out of the formation** (the controller's
    ``active`` mask), commanded to hold (``on_stale``) and the whole formation holds (the leader
    reference stops, ``controller.hold()``); it does not come back by itself;
-3. ``FormationController.tick`` (prediction by age, the law, clamps);
-4. safety: NaN refusal and the acceleration / speed clamps again, the geofence on every
+3. the safety supervisor (``supervisor.Supervisor``, once ``supervising`` is set: from the
+   moment the vehicles were switched to OFFBOARD/GUIDED) checks the measurements against the
+   limits — separation, obstacles, speed, formation error, the position setpoints sent on the
+   previous tick, the vehicles' modes — and applies the action it decides: ``hold`` takes the
+   offending vehicles out of the formation (``on_safety`` commands them to hover) and holds
+   the formation; ``land`` holds it and the station lands everything; a vehicle that left its
+   setpoint mode or stopped following its setpoints is taken out like a stale one;
+4. ``FormationController.tick`` (prediction by age, the law, clamps);
+5. safety: NaN refusal and the acceleration / speed clamps again, the geofence on every
    position setpoint (a second line of defence: nothing non-finite or over-limit leaves);
-5. send to every active member that is streaming, in the setpoint form of its autopilot.
+6. send to every active member that is streaming, in the setpoint form of its autopilot.
 
 The loop knows nothing of MAVLink: a member is anything with :class:`LoopMember`'s methods
 (``gcs_formation.station.fleet`` wraps a MAVLink ``Vehicle``), so the benchmark and the tests
@@ -62,6 +69,9 @@ class LoopMember(Protocol):
     def send_setpoint_enu(self, *, pos_m: np.ndarray | None, vel_mps: np.ndarray | None,
                           accel_mps2: np.ndarray) -> None: ...
 
+    # Optional: ``setpoint_mode() -> (in the setpoint mode: bool | None, mode name)``; a member
+    # without it is never checked for leaving OFFBOARD/GUIDED.
+
 
 @dataclass
 class LoopEvent:
@@ -69,7 +79,10 @@ class LoopEvent:
 
     t_s: float
     vehicle: str
-    kind: str  # "stale" (taken out of the formation), "refused" (non-finite setpoint held)
+    # "stale" (taken out of the formation), "refused" (non-finite setpoint held), a safety
+    # supervisor kind ("separation", "obstacle", "speed", "formation_error": breaches;
+    # "tracking", "mode": taken out of the formation), "tick_error"
+    kind: str
     detail: str
     age_s: float | None = None  # for "stale": the telemetry's age when the vehicle was taken out
 
@@ -106,6 +119,11 @@ class FormationLoop:
     is taken out (the station commands it to hold, without blocking the loop).
     ``safety_fn(i, pos, vel, acc) -> (pos, vel, acc)`` checks one member's setpoint (raises
     ``SafetyError`` on a non-finite value) — the station passes ``gcs_formation.safety``'s.
+    ``supervisor``: a ``supervisor.Supervisor`` (checks run once ``supervising`` is set);
+    ``on_safety(breach, action)`` is called for each breach or out-of-formation event it
+    reports, before the loop applies the action (``action``: ``hold``, ``land``, ``none`` for a
+    breach; ``out`` for a tracking / mode event), so that the station logs it and commands
+    the vehicles.
     """
 
     def __init__(
@@ -120,6 +138,8 @@ class FormationLoop:
         recorder: Callable[..., None] | None = None,
         on_stale: Callable[[int], None] | None = None,
         on_hold: Callable[[str], None] | None = None,
+        supervisor: Any = None,
+        on_safety: Callable[[Any, str], None] | None = None,
     ):
         self.members = list(members)
         n = len(self.members)
@@ -131,6 +151,11 @@ class FormationLoop:
         self.recorder = recorder
         self.on_stale = on_stale
         self.on_hold = on_hold
+        self.supervisor = supervisor
+        self.on_safety = on_safety
+        self.supervising = False
+        self.last_sent_pos = np.full((n, 3), np.nan)
+        self.last_sent_s = np.nan
         self.active = np.ones(n, dtype=bool)
         self.streaming = np.zeros(n, dtype=bool)
         self.events: list[LoopEvent] = []
@@ -164,16 +189,78 @@ class FormationLoop:
         age = np.where(self._seen, self.last_age, np.inf)
         return self.last_pos.copy(), self.last_vel.copy(), age
 
-    def take_out(self, i: int, now_s: float, why: str, age_s: float | None = None) -> None:
-        """Remove member ``i`` from the formation, hold the formation, tell the station."""
+    def take_out(self, i: int, now_s: float, why: str, age_s: float | None = None,
+                 kind: str = "stale") -> None:
+        """Remove member ``i`` from the formation, hold the formation, tell the station
+        (``on_stale`` for a stale member; the supervisor's events go through ``on_safety``)."""
         if not self.active[i]:
             return
         self.active[i] = False
         self.streaming[i] = False
-        self.events.append(LoopEvent(now_s, self.members[i].name, "stale", why, age_s))
+        if self.supervisor is not None:
+            self.supervisor.forget(i)
+        if kind == "stale":
+            self.events.append(LoopEvent(now_s, self.members[i].name, "stale", why, age_s))
         self.hold_formation(f"{self.members[i].name} out of the formation: {why}")
-        if self.on_stale is not None:
+        if kind == "stale" and self.on_stale is not None:
             self.on_stale(i)
+
+    def expect_mode_change(self, i: int) -> None:
+        """The station is about to change member ``i``'s mode (land, RTL, hold): the
+        supervisor must not take that for the vehicle leaving OFFBOARD/GUIDED."""
+        if self.supervisor is not None:
+            self.supervisor.expect_mode_change(i)
+
+    def supervise(self, now_s: float, pos: np.ndarray, vel: np.ndarray, age: np.ndarray
+                  ) -> list[Any]:
+        """Run the supervisor on this tick's measurements and apply what it decides."""
+        sup = self.supervisor
+        if sup is None or not self.supervising:
+            return []
+        flown = self.active & self.streaming
+        known = np.isfinite(age) & (age <= self.stale_after_s)
+        slots = None
+        if self.last_setpoints is not None:
+            slots = np.asarray(self.last_setpoints.leader_pos_m, dtype=float) + sup.offsets_m
+        mode_ok, modes = self._modes()
+        # The setpoints were sent at the previous tick; each measurement is ``age`` old now.
+        dt = np.where(np.isfinite(age), self.last_sent_s - now_s + age, 0.0)
+        breaches = sup.check(now_s, pos, vel, flown, known=known, slots_m=slots,
+                             setpoint_pos_m=self.last_sent_pos, setpoint_dt_s=dt,
+                             mode_ok=mode_ok, modes=modes)
+        if not breaches:
+            return breaches
+        action = sup.decide(breaches)
+        for b in breaches:
+            self.events.append(LoopEvent(now_s, ",".join(b.vehicles), b.kind, b.text))
+            if self.on_safety is not None:
+                self.on_safety(b, action if b.escalates else "out")
+        for b in breaches:
+            if not b.escalates:
+                self.take_out(b.indices[0], now_s, b.text, kind=b.kind)
+            elif action == "hold":
+                for i in b.indices:
+                    self.take_out(i, now_s, b.text, kind=b.kind)
+            elif action == "land":
+                self.hold_formation(f"{b.kind}: {b.text}; landing")
+        return breaches
+
+    def _modes(self) -> tuple[np.ndarray | None, list[str | None] | None]:
+        """Which members' last HEARTBEAT shows their setpoint mode (None if none can say)."""
+        ok = np.zeros(len(self.members), dtype=bool)
+        names: list[str | None] = []
+        any_known = False
+        for i, m in enumerate(self.members):
+            fn = getattr(m, "setpoint_mode", None)
+            state, name = fn() if fn is not None else (None, None)
+            names.append(name)
+            if state is not None:
+                any_known = True
+                ok[i] = bool(state)
+        if not any_known:
+            return None, None
+        # A member that cannot say is never armed (ok stays False until it reports True).
+        return ok, names
 
     def hold_formation(self, reason: str) -> None:
         if not self.held:
@@ -194,6 +281,7 @@ class FormationLoop:
             why = ("no telemetry yet" if not np.isfinite(a)
                    else f"telemetry {a:.3f} s old > {self.stale_after_s:g} s")
             self.take_out(int(i), now_s, why, float(a) if np.isfinite(a) else None)
+        self.supervise(now_s, pos, vel, age)
         if not self.active.any():
             return None
         # Inactive members' ages may be inf; the controller ignores them but wants finite input.
@@ -201,6 +289,7 @@ class FormationLoop:
         sp = self.controller.tick(now_s, pos, vel, use_age, self.active.copy())
         self.ages.add(age[self.active])
         self.last_setpoints = sp
+        sent_pos = np.full((len(self.members), 3), np.nan)
         for i, m in enumerate(self.members):
             if not (self.active[i] and self.streaming[i]):
                 continue
@@ -218,6 +307,10 @@ class FormationLoop:
                 self.hold_formation(f"{m.name}: setpoint refused: {exc}")
                 continue
             m.send_setpoint_enu(pos_m=p, vel_mps=v, accel_mps2=a)
+            if p is not None:
+                sent_pos[i] = p
+        self.last_sent_pos = sent_pos
+        self.last_sent_s = now_s
         if self.recorder is not None:
             self.recorder(now_s, pos, vel, self.active.copy(), sp)
         self.last_age = age
@@ -267,6 +360,8 @@ class FormationLoop:
         out.update(self.ages.summary())
         out["stale_events"] = [e.__dict__ for e in self.events if e.kind == "stale"]
         out["refused_setpoints"] = sum(1 for e in self.events if e.kind == "refused")
+        out["safety_events"] = [e.__dict__ for e in self.events
+                                if e.kind not in ("stale", "refused", "tick_error")]
         out["tick_errors"] = self.tick_errors
         return out
 

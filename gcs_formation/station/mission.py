@@ -163,6 +163,8 @@ async def start(st: Station, vehicle: str | None = None, *,
         m.state = "offboard"
         return "OFFBOARD, streaming"
     results = await st.each([m for m in st.members if loop.active[m.index]], switch)
+    # From here on the vehicles fly on our setpoints: the safety supervisor watches them.
+    loop.supervising = True
     if not results_ok(results):
         # Do not fly a partial formation: hold everything that did switch.
         loop.hold_formation("not every vehicle accepted OFFBOARD/GUIDED")
@@ -170,10 +172,11 @@ async def start(st: Station, vehicle: str | None = None, *,
         return results
     st.state = "assembling"
     try:
-        await st.wait_for("assemble on the start slots", lambda: assembled(st), assemble_timeout_s)
+        await st.wait_for("assemble on the start slots",
+                          lambda: assembled(st) or st.safety_event.is_set(), assemble_timeout_s)
     except GcsError as exc:
         st.note(f"{exc}; starting anyway")
-    if loop.held and st.lost.is_set():
+    if loop.held and (st.lost.is_set() or st.safety_event.is_set()):
         st.state = "holding"
         return results
     st.log.start(st.clock.now_s())
@@ -211,6 +214,7 @@ async def _leave(st: Station, vehicle: str | None, what: str) -> list[Result]:
     loop = st.loop
 
     async def one(m: Member) -> str:
+        st.expect_mode_change(m)
         await (m.vehicle.land() if what == "land" else m.vehicle.rtl())
         # Only once the vehicle is out of OFFBOARD/GUIDED may its stream stop.
         if loop is not None:
@@ -251,12 +255,14 @@ async def abort(st: Station, vehicle: str | None = None) -> list[Result]:
 
 def _land_or_hold(st: Station) -> Any:
     async def one(m: Member) -> str:
+        st.expect_mode_change(m)
         try:
             await m.vehicle.land()
             m.state = "landing"
             return "landing"
         except GcsError as exc:
             # No vehicle may be left in OFFBOARD/GUIDED without its stream: try hold.
+            st.expect_mode_change(m)
             await m.vehicle.hold()
             m.state = "holding"
             return f"LAND refused ({exc}); holding instead"
@@ -332,7 +338,11 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
         if st.lost.is_set():
             summary["lost"] = [e.vehicle for e in st.loop.events if e.kind == "stale"]
             st.note(f"vehicle lost: holding {opts.hold_on_loss_s:g} s, then landing")
-            await st.clock.sleep(opts.hold_on_loss_s)
+            await _hold_before_landing(st, opts.hold_on_loss_s)
+            break
+        if st.safety_event.is_set():
+            st.note(f"safety event: holding {opts.hold_on_loss_s:g} s, then landing")
+            await _hold_before_landing(st, opts.hold_on_loss_s)
             break
         elapsed = now - t_start
         if opts.duration_s is not None:
@@ -364,9 +374,20 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
     st.log.stop()
     if st.loop is not None:
         st.loop.hold_formation("mission: landing")
-    await land(st)
+    if st.safety_land_task is not None:
+        # The supervisor is already landing everything (a second breach, or action land).
+        await st.safety_land_task
+    else:
+        await land(st)
     await wait_landed(st)
     return summary
+
+
+async def _hold_before_landing(st: Station, hold_s: float) -> None:
+    """Hold ``hold_s`` station seconds, or less if the supervisor starts landing meanwhile."""
+    deadline = st.clock.now_s() + hold_s
+    while st.clock.now_s() < deadline and st.safety_land_task is None:
+        await st.clock.sleep(0.05)
 
 
 PROGRESS_EVERY_S = 10.0
@@ -425,6 +446,8 @@ async def safe_end(st: Station, *, hold_s: float = 1.0) -> None:
         await st.clock.sleep(hold_s)
     else:
         st.note("interrupted: vehicles hold, then land")
+        for m in airborne:
+            st.expect_mode_change(m)
         await st.each(airborne, _hold_one)
         await st.clock.sleep(hold_s)
     results = await st.each(airborne, _land_or_hold(st))
