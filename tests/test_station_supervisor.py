@@ -41,6 +41,7 @@ def nominal() -> tuple[np.ndarray, np.ndarray]:
 
 
 ALL = np.ones(3, dtype=bool)
+AHEAD = np.array([0.45, 0.0, 0.0])  # a position setpoint this far ahead of the vehicle
 
 
 def run(s: Supervisor, ticks: int, pos: np.ndarray, vel: np.ndarray, t0: float = 0.0,
@@ -122,7 +123,7 @@ def test_tracking_fires_when_a_vehicle_stops_following_not_when_it_lags() -> Non
     the controller's model radius pins it); b lags its setpoint by the same 0.45 m but moves
     with its slot (PX4 SIH's ≈ 0.5 s lag); c follows."""
     s = sup(tracking_error_max_m=0.4, tracking_timeout_s=1.0)
-    pos0, vel0 = nominal()
+    pos0, _ = nominal()
     step = np.array([0.5, 0.0, 0.0]) * T
     stuck = pos0[0].copy()
     out = []
@@ -134,7 +135,7 @@ def test_tracking_fires_when_a_vehicle_stops_following_not_when_it_lags() -> Non
         pos[1] = slots[1] - [0.45, 0, 0]
         vel = np.tile([0.5, 0.0, 0.0], (3, 1))
         vel[0] = 0.0
-        sp = pos + [0.45, 0, 0]
+        sp = pos + AHEAD
         sp[2] = slots[2]
         out = s.check(k * T, pos, vel, ALL, slots_m=slots, setpoint_pos_m=sp,
                       setpoint_dt_s=np.zeros(3))
@@ -148,7 +149,7 @@ def test_tracking_fires_when_a_vehicle_stops_following_not_when_it_lags() -> Non
     # The same far setpoint while the formation is at rest: nothing can be told.
     s2 = sup(tracking_error_max_m=0.4)
     pos, vel = nominal()
-    sp = pos + [0.45, 0, 0]
+    sp = pos + AHEAD
     assert run(s2, 200, pos, vel, slots_m=pos, setpoint_pos_m=sp) == []
     # No position setpoint sent (NaN rows), or the check off: nothing.
     assert run(sup(), 200, pos, vel, slots_m=pos + step * 100,

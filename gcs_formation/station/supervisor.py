@@ -114,34 +114,47 @@ class Breach:
         return out
 
 
+def _norm(a: np.ndarray) -> np.ndarray:
+    """Row norms over the last axis (cheaper than ``np.linalg.norm`` on small arrays)."""
+    return np.sqrt((a * a).sum(axis=-1))
+
+
 class _Debounce:
-    """Per-element debounce and report-once latch over a boolean array of fixed shape."""
+    """Per-element debounce and report-once latch over a boolean array of fixed shape.
+
+    Start times are +inf when not running, so ``now - since`` is -inf there. Nominal flight
+    has nothing true and nothing pending: that case costs one ``any()``.
+    """
 
     def __init__(self, shape: tuple[int, ...]):
-        self.since = np.full(shape, np.nan)      # first tick of the current run of trues
-        self.clear = np.full(shape, np.nan)      # first tick of the current run of falses
+        self.since = np.full(shape, np.inf)      # first tick of the current run of trues
+        self.clear = np.full(shape, np.inf)      # first tick of the current run of falses
         self.reported = np.zeros(shape, dtype=bool)
+        self._none = np.zeros(shape, dtype=bool)
+        self._idle = True                        # no run of trues, nothing reported
 
     def update(self, now_s: float, cond: np.ndarray, hold_s: float, clear_s: float
                ) -> np.ndarray:
         """Elements whose breach starts now (held ``hold_s``, not reported since cleared)."""
-        self.since[cond & np.isnan(self.since)] = now_s
-        self.since[~cond] = np.nan
-        with np.errstate(invalid="ignore"):
-            fire = cond & ~self.reported & (now_s - self.since >= hold_s - _EPS)
+        if self._idle and not cond.any():
+            return self._none
+        self.since[cond & np.isinf(self.since)] = now_s
+        self.since[~cond] = np.inf
+        fire = cond & ~self.reported & (now_s - self.since >= hold_s - _EPS)
         self.reported |= fire
-        self.clear[~self.reported | cond] = np.nan
-        self.clear[self.reported & ~cond & np.isnan(self.clear)] = now_s
-        with np.errstate(invalid="ignore"):
-            rearm = self.reported & ~cond & (now_s - self.clear >= clear_s - _EPS)
+        self.clear[~self.reported | cond] = np.inf
+        self.clear[self.reported & ~cond & np.isinf(self.clear)] = now_s
+        rearm = self.reported & ~cond & (now_s - self.clear >= clear_s - _EPS)
         self.reported[rearm] = False
-        self.clear[rearm] = np.nan
+        self.clear[rearm] = np.inf
+        self._idle = not (self.reported.any() or cond.any())
         return fire
 
     def forget(self, index: Any) -> None:
-        self.since[index] = np.nan
-        self.clear[index] = np.nan
+        self.since[index] = np.inf
+        self.clear[index] = np.inf
         self.reported[index] = False
+        self._idle = not (self.reported.any() or np.isfinite(self.since).any())
 
 
 class Supervisor:
@@ -179,7 +192,7 @@ class Supervisor:
         self._speed = _Debounce((n,))
         self._formation = _Debounce((n,))
         self._tracking = _Debounce((n,))
-        self._far_since = np.full(n, np.nan)
+        self._far_since = np.full(n, np.inf)
         self._track_hist: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
         self._mode_armed = np.zeros(n, dtype=bool)
         self.incidents = 0
@@ -239,11 +252,13 @@ class Supervisor:
         i, j = self._iu
         if not len(i):
             return []
-        d = np.linalg.norm(pos[i] - pos[j], axis=1)
+        d = _norm(pos[i] - pos[j])
         pair = (act[i] | act[j]) & ok[i] & ok[j]
         bound = self.collision_distance_m
         fire = self._separation.update(now_s, pair & (d < bound), self.config.debounce_s,
                                        self.config.clear_s)
+        if not fire.any():
+            return []
         out = []
         for k in np.flatnonzero(fire):
             a, b = int(i[k]), int(j[k])
@@ -258,10 +273,12 @@ class Supervisor:
                          ) -> list[Breach]:
         if not len(self.obstacle_radii_m):
             return []
-        d = np.linalg.norm(pos[:, None, :] - self.obstacle_centers_m[None, :, :], axis=2)
+        d = _norm(pos[:, None, :] - self.obstacle_centers_m[None, :, :])
         r = self.obstacle_radii_m[None, :]
         fire = self._obstacle.update(now_s, flown[:, None] & (d < r), self.config.debounce_s,
                                      self.config.clear_s)
+        if not fire.any():
+            return []
         out = []
         for v, o in zip(*np.nonzero(fire), strict=True):
             name, k = self.names[int(v)], int(self._obstacle_index[o])
@@ -276,9 +293,11 @@ class Supervisor:
         bound = self.speed_bound_mps
         if bound is None:
             return []
-        speed = np.linalg.norm(vel, axis=1)
+        speed = _norm(vel)
         fire = self._speed.update(now_s, flown & (speed > bound), self.config.debounce_s,
                                   self.config.clear_s)
+        if not fire.any():
+            return []
         out = []
         for v in np.flatnonzero(fire):
             name = self.names[int(v)]
@@ -292,9 +311,11 @@ class Supervisor:
                          flown: np.ndarray) -> list[Breach]:
         bound = self.config.formation_error_max_m
         assert bound is not None
-        err = np.linalg.norm(pos - slots, axis=1)
+        err = _norm(pos - slots)
         cond = flown & np.isfinite(err) & (err > bound)
         fire = self._formation.update(now_s, cond, self.config.debounce_s, self.config.clear_s)
+        if not fire.any():
+            return []
         out = []
         for v in np.flatnonzero(fire):
             name = self.names[int(v)]
@@ -316,16 +337,17 @@ class Supervisor:
         while len(hist) > 1 and hist[1][0] <= now_s - timeout + _EPS:
             hist.popleft()
         t0, pos0, slots0 = hist[0]
-        err = np.linalg.norm(sp - at, axis=1)
+        err = _norm(sp - at)
         far = flown & np.isfinite(err) & (err > bound)
-        self._far_since[far & np.isnan(self._far_since)] = now_s
-        self._far_since[~far] = np.nan
-        moved = np.linalg.norm(pos - pos0, axis=1)
-        slot_moved = np.linalg.norm(slots - slots0, axis=1)
-        with np.errstate(invalid="ignore"):
-            long_far = far & (now_s - self._far_since >= timeout - _EPS)
+        self._far_since[far & np.isinf(self._far_since)] = now_s
+        self._far_since[~far] = np.inf
+        moved = _norm(pos - pos0)
+        slot_moved = _norm(slots - slots0)
+        long_far = far & (now_s - self._far_since >= timeout - _EPS)
         stopped = (now_s - t0 >= timeout - _EPS) & (moved < TRACKING_PROGRESS * slot_moved)
         fire = self._tracking.update(now_s, long_far & stopped, 0.0, cfg.clear_s)
+        if not fire.any():
+            return []
         out = []
         for v in np.flatnonzero(fire):
             name = self.names[int(v)]
@@ -364,7 +386,7 @@ class Supervisor:
         self._speed.forget(index)
         self._formation.forget(index)
         self._tracking.forget(index)
-        self._far_since[index] = np.nan
+        self._far_since[index] = np.inf
 
     def decide(self, breaches: Sequence[Breach]) -> str | None:
         """The action for the escalating breaches of one tick (one incident): ``action`` for
