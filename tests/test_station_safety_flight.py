@@ -100,7 +100,10 @@ def fly(tmp: Path, path: Path, fleet: dict[str, Any], *args: str,
 
 
 def all_landed(rep: dict[str, Any]) -> bool:
-    return all(v["landed"] == "on_ground" and not v["armed"] for v in rep["run"]["vehicles"])
+    """Every vehicle down and disarmed, and every hold / land the station commanded accepted."""
+    failed = [e for e in rep["run"]["events"] if "failed" in e]
+    return not failed and all(v["landed"] == "on_ground" and not v["armed"]
+                              for v in rep["run"]["vehicles"])
 
 
 def safety_events(rep: dict[str, Any]) -> list[tuple[str, tuple[str, ...]]]:
