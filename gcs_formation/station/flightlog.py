@@ -36,6 +36,8 @@ class FlightLog:
         self.pos: list[np.ndarray] = []
         self.vel: list[np.ndarray] = []
         self.acc: list[np.ndarray] = []
+        self.pos_sp: list[np.ndarray] = []    # the model position / velocity sent (NaN: none)
+        self.vel_sp: list[np.ndarray] = []
         self.leader: list[np.ndarray] = []
         self.active: list[np.ndarray] = []
         self.loop_closure: list[bool] = []
@@ -62,6 +64,11 @@ class FlightLog:
         self.pos.append(np.array(pos, dtype=float))
         self.vel.append(np.array(vel, dtype=float))
         self.acc.append(np.array(sp.accel_mps2, dtype=float))
+        n = len(self.names)
+        self.pos_sp.append(np.full((n, 3), np.nan) if sp.pos_m is None
+                           else np.array(sp.pos_m, dtype=float))
+        self.vel_sp.append(np.full((n, 3), np.nan) if sp.vel_mps is None
+                           else np.array(sp.vel_mps, dtype=float))
         self.leader.append(np.array(sp.leader_pos_m, dtype=float))
         self.active.append(np.array(active, dtype=bool))
         self.loop_closure.append(bool(sp.loop_closure_active))
@@ -89,7 +96,9 @@ class FlightLog:
         np.savez_compressed(path, names=np.array(self.names), times_s=tr.times_s,
                             positions_m=tr.positions_m, leader_pos_m=tr.leader_pos_m,
                             velocities_mps=tr.velocities_mps, accels_mps2=tr.accels_mps2,
-                            active=np.stack(self.active), loop_closure=tr.loop_closure)
+                            active=np.stack(self.active), loop_closure=tr.loop_closure,
+                            setpoint_pos_m=np.stack(self.pos_sp) - self.shift_m,
+                            setpoint_vel_mps=np.stack(self.vel_sp))
 
 
 def write_json(path: str | Path, obj: Any) -> None:
