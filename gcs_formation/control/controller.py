@@ -38,9 +38,14 @@ the same numbers (docs/contracts.md "Sampled loop", docs/loop-design.md):
    by tracking the models' position and velocity. Use it with ``pos_vel_accel`` for an
    autopilot whose acceleration response is slow or open-loop (PX4: docs/loop-design.md).
    The measurement still bounds the model (``model_radius_*``), so a vehicle that cannot
-   follow pulls its model (and the formation's view of it) along.
+   follow pulls its model (and the formation's view of it) along. The repulsion acts on the
+   models too: evaluated on the measurements it closes the steep obstacle potential through
+   the vehicle's tracking lag, and that limit-cycles at the edge of its range (measured on
+   ArduCopter SITL and the emulator: docs/loop-design.md "Real SITL"). What the vehicles
+   really do is watched by the station's safety supervisor (station/supervisor.py).
 
-8. **Drag feed-forward** (``drag_ff_per_s`` D, default 0): the acceleration sent is
+8. **Drag feed-forward** (``drag_ff_per_s`` D, default 0; one value, or one per vehicle for a
+   mixed fleet): the acceleration sent is
    u + D·v (v the velocity the law used), capped again. An airframe with linear drag D loses
    exactly that; without it the autopilot's velocity integrator must build it up in cruise and
    unwind it when the formation stops, which shows as a transient formation error (PX4 SIH:
@@ -105,12 +110,15 @@ class LoopSettings:
     model_radius_m: float = 0.5
     model_radius_mps: float = 0.5
     law_input: Literal["measured", "model"] = "measured"
-    drag_ff_per_s: float = 0.0
+    drag_ff_per_s: float | tuple[float, ...] = 0.0
     setpoint_lead_s: float = 0.0
     geofence: Any = None
     fence_margin_m: float = 1.0
     fence_push_mps2: float = 2.0
     hold_decel_mps2: float = 1.0
+    #: Per vehicle: a tighter cap on the command than ``accel_limit_mps2`` (what that
+    #: vehicle's autopilot can follow; a mixed fleet has one per autopilot). None: none.
+    vehicle_accel_limit_mps2: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float | None, allow_none: bool = False) -> None:
@@ -130,9 +138,15 @@ class LoopSettings:
         positive("speed_limit_mps", self.speed_limit_mps, allow_none=True)
         positive("internal_step_s", self.internal_step_s, allow_none=True)
         for name in ("integral_gain_s3", "integral_band_m", "integral_limit_mps2",
-                     "model_radius_m", "model_radius_mps", "fence_push_mps2", "drag_ff_per_s",
+                     "model_radius_m", "model_radius_mps", "fence_push_mps2",
                      "setpoint_lead_s"):
             non_negative(name, getattr(self, name))
+        drag = self.drag_ff_per_s
+        for i, d in enumerate(drag if isinstance(drag, tuple) else (drag,)):
+            non_negative("drag_ff_per_s" if not isinstance(drag, tuple)
+                         else f"drag_ff_per_s[{i}]", d)
+        for i, cap in enumerate(self.vehicle_accel_limit_mps2 or ()):
+            positive(f"vehicle_accel_limit_mps2[{i}]", cap)
         positive("fence_margin_m", self.fence_margin_m)
         positive("hold_decel_mps2", self.hold_decel_mps2)
         if self.law_input not in ("measured", "model"):
@@ -195,6 +209,17 @@ class FormationController:
         self.n = law.n
         self.rng = np.random.default_rng(seed)
         self.h = float(self.settings.internal_step_s or DEFAULT_INTERNAL_STEP_S)
+        s = self.settings
+        for name, value in (("drag_ff_per_s", s.drag_ff_per_s),
+                            ("vehicle_accel_limit_mps2", s.vehicle_accel_limit_mps2)):
+            if isinstance(value, tuple) and len(value) != self.n:
+                raise SafetyError(f"loop settings: {name}: expected {self.n} values, one per "
+                                  f"vehicle (got {len(value)})")
+        # (n, 1) / (n,) per-vehicle arrays, whatever form the settings give them in.
+        self._drag = np.broadcast_to(np.asarray(s.drag_ff_per_s, dtype=float).reshape(-1, 1),
+                                     (self.n, 1))
+        self._caps = (None if s.vehicle_accel_limit_mps2 is None
+                      else np.asarray(s.vehicle_accel_limit_mps2, dtype=float))
         x0 = np.array(leader_start_m, dtype=np.float64).reshape(3)
         safety.refuse_non_finite("leader_start_m", x0)
         self._xd = x0
@@ -356,9 +381,10 @@ class FormationController:
             if s.setpoint_form == "pos_vel_accel":
                 pos_sp = mx + mv * lead + 0.5 * u * lead * lead
         a_out = u
-        if s.drag_ff_per_s > 0:
+        drag = self._drag
+        if np.any(drag > 0):
             # The airframe loses drag·v; ask for it so the autopilot's integrator need not.
-            a_out = safety.clamp_accel_norm(u + s.drag_ff_per_s * lv, s.accel_limit_mps2)
+            a_out = safety.clamp_accel_norm(u + drag * lv, s.accel_limit_mps2)
             a_out[~act] = 0.0
         # Latch a hold position for vehicles leaving the formation.
         leaving = self._was_active & ~act
@@ -409,7 +435,12 @@ class FormationController:
             u = safety.fence_push(u, x, v, s.geofence, margin_m=s.fence_margin_m,
                                   push_mps2=s.fence_push_mps2)
         u = safety.limit_speed(u, v, s.period_s, s.speed_limit_mps)
-        return safety.clamp_accel_norm(u, s.accel_limit_mps2)
+        u = safety.clamp_accel_norm(u, s.accel_limit_mps2)
+        if self._caps is not None:
+            norm = np.linalg.norm(u, axis=1)
+            over = norm > self._caps
+            u[over] *= (self._caps[over] / norm[over])[:, None]
+        return u
 
     def _model_state(self, x: np.ndarray, v: np.ndarray, act: np.ndarray, dt: float
                      ) -> tuple[np.ndarray, np.ndarray]:

@@ -142,8 +142,13 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
     # ArduPilot jerk-limits (5 m/s^3) every acceleration it is given: a loop closed through
     # that diverges; its own kinematic target + position loop tracks the ideal model.
     # Drag feed-forward makes it worse (its target integrates the extra acceleration).
+    # GUIDED shapes its kinematic target at WPNAV_ACCEL (2.5 m/s^2 by default,
+    # mode_guided.cpp set_max_speed_accel_NE_cm): a model that asks more runs away from the
+    # target, the model radius drags it back and ArduCopter SITL limit-cycled (3 m/s^2 cap:
+    # 1.7 m error from the start, a vehicle inside an obstacle); 90 % of it flies the chevron
+    # at 0.067 m (docs/loop-design.md "Real SITL").
     "ardupilot": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
-                  "drag_ff_per_s": 0.0},
+                  "drag_ff_per_s": 0.0, "accel_limit_mps2": 2.25},
 }
 #: Setpoint form per autopilot (the station's ``FLIGHT_SETPOINT_FORMS`` lookup).
 DEFAULT_SETPOINT_FORM: dict[str, str] = {k: v["setpoint_form"] for k, v in LOOP_PROFILES.items()}
@@ -441,16 +446,19 @@ def gains_for_config(config: object, settings: LoopSettings | None = None) -> Ga
                         base=config.gains)  # type: ignore[attr-defined]
 
 
-def loop_settings(config: object, autopilot: str | None = None, *,
+def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, *,
                   gains: Gains | None = None) -> LoopSettings:
     """The ``LoopSettings`` a flight of ``config`` runs with: the station and the simulator.
 
     Period: ``control.loop_period_s`` (else ``1 / station.rate_hz``); ``predict``, the limits
-    and the geofence from the file. ``autopilot`` ("px4" | "ardupilot") applies that
-    autopilot's measured profile (``LOOP_PROFILES``: setpoint form, law input, integral
-    action, drag feed-forward); None keeps the file's ``control.setpoint_form`` with the law
-    on the measurements. Integral action, where a profile asks for it, is k_i = k_p /
-    ``INTEGRAL_TIME_S`` with k_p from ``gains`` (default ``gains_for_config(config)``).
+    and the geofence from the file. ``autopilot`` ("px4" | "ardupilot", or one per vehicle
+    for a mixed fleet) applies that autopilot's measured profile (``LOOP_PROFILES``: setpoint
+    form, law input, integral action, drag feed-forward, the acceleration its own guidance
+    follows); None keeps the file's ``control.setpoint_form`` with the law on the
+    measurements. A mixed fleet gets each vehicle's drag feed-forward and acceleration cap
+    (the setpoint form and law input must agree, as they do). Integral action, where a
+    profile asks for it, is k_i = k_p / ``INTEGRAL_TIME_S`` with k_p from ``gains`` (default
+    ``gains_for_config(config)``).
     """
     control = config.control  # type: ignore[attr-defined]
     limits = getattr(config, "limits", None)
@@ -461,20 +469,43 @@ def loop_settings(config: object, autopilot: str | None = None, *,
     form = control.setpoint_form
     law_input = "measured"
     ki = 0.0
-    drag = 0.0
-    if autopilot is not None:
-        if autopilot not in LOOP_PROFILES:
-            raise SafetyError(f"autopilot: expected one of {', '.join(LOOP_PROFILES)} "
-                              f"(got {autopilot!r})")
-        prof = LOOP_PROFILES[autopilot]
+    drag: float | tuple[float, ...] = 0.0
+    accel = getattr(limits, "accel_mps2", None)
+    caps: tuple[float, ...] | None = None
+    radii: dict[str, float] = {}
+    per_vehicle = [autopilot] if isinstance(autopilot, str) or autopilot is None \
+        else list(autopilot)
+    if per_vehicle and per_vehicle[0] is not None:
+        for ap in per_vehicle:
+            if ap not in LOOP_PROFILES:
+                raise SafetyError(f"autopilot: expected one of {', '.join(LOOP_PROFILES)} "
+                                  f"(got {ap!r})")
+        profs = [LOOP_PROFILES[ap] for ap in per_vehicle]
+        prof = profs[0]
+        for key in ("setpoint_form", "law_input", "integral"):
+            if any(p.get(key) != prof.get(key) for p in profs):
+                raise SafetyError(f"a mixed fleet needs one {key} for every autopilot "
+                                  f"({', '.join(sorted(set(per_vehicle)))} differ)")
         form, law_input = prof["setpoint_form"], prof["law_input"]
-        drag = float(prof.get("drag_ff_per_s", 0.0))
+        radii = {k: float(prof[k]) for k in ("model_radius_m", "model_radius_mps") if k in prof}
+        # The autopilot's own guidance acceleration limit bounds what its model may ask.
+        own = [float(p["accel_limit_mps2"]) if p.get("accel_limit_mps2") is not None
+               else math.inf for p in profs]
+        if len(set(per_vehicle)) == 1:
+            drag = float(prof.get("drag_ff_per_s", 0.0))
+            if math.isfinite(own[0]):
+                accel = own[0] if accel is None else min(float(accel), own[0])
+        else:
+            drag = tuple(float(p.get("drag_ff_per_s", 0.0)) for p in profs)
+            file_cap = math.inf if accel is None else float(accel)
+            if any(math.isfinite(c) and c < file_cap for c in own):
+                caps = tuple(min(c, file_cap) for c in own)
         if prof.get("integral"):
             g = gains_for_config(config) if gains is None else gains
             ki = follower_loop_gains(g)[0] / INTEGRAL_TIME_S
     return LoopSettings(period_s=float(period), predict=bool(getattr(control, "predict", True)),
-                        setpoint_form=form, law_input=law_input,
-                        accel_limit_mps2=getattr(limits, "accel_mps2", None),
+                        setpoint_form=form, law_input=law_input, **radii,
+                        accel_limit_mps2=accel, vehicle_accel_limit_mps2=caps,
                         speed_limit_mps=getattr(limits, "speed_mps", None),
                         integral_gain_s3=ki, drag_ff_per_s=drag,
                         geofence=getattr(config, "geofence", None))

@@ -297,6 +297,10 @@ def run_simulation(
         from gcs_formation.control.tuning import gains_for_config, loop_settings
         gains = gains_for_config(config, loop_settings(config, autopilot).replace(
             period_s=loop.period_s, predict=loop.predict))
+    if settings is None and autopilot is not None and accel_limit_mps2 is ...:
+        # The autopilot's own acceleration limit (LOOP_PROFILES), as the station flies it.
+        from gcs_formation.control.tuning import loop_settings
+        accel_limit_mps2 = loop_settings(config, autopilot).accel_limit_mps2
     accel_limit = config.limits.accel_mps2 if accel_limit_mps2 is ... else accel_limit_mps2
     speed_limit = config.limits.speed_mps if speed_limit_mps is ... else speed_limit_mps
     lag = ctl.plant_lag_s if plant_lag_s is None else plant_lag_s

@@ -488,21 +488,26 @@ def check_fleet(config: FlightConfig) -> None:
 
 
 def fleet_autopilot(config: FlightConfig) -> str:
-    """The autopilot whose loop profile the formation flies (the first vehicle's; a mixed
-    fleet flies one profile: loop-design's forms carry position, velocity and acceleration, which
-    both autopilots accept)."""
+    """The first vehicle's autopilot (what the offline simulator's plant models for a mixed
+    fleet; the station itself flies each vehicle's own profile: :func:`fleet_autopilots`)."""
     return config.vehicles[0].autopilot or "px4"
+
+
+def fleet_autopilots(config: FlightConfig) -> list[str]:
+    """Each vehicle's autopilot (px4 where the file does not say)."""
+    return [v.autopilot or "px4" for v in config.vehicles]
 
 
 def station_settings(config: FlightConfig) -> Any:
     """The controller's ``LoopSettings`` for flight: loop-design's ``tuning.loop_settings`` for
-    the fleet's autopilot when the file flies the flight profile (setpoint form, law input,
-    drag feed-forward, period 1/rate, limits, geofence), else the file's own form."""
+    each vehicle's autopilot when the file flies the flight profile (setpoint form, law input,
+    drag feed-forward and acceleration cap per vehicle, period 1/rate, limits, geofence),
+    else the file's own form."""
     from gcs_formation.control import tuning
 
     fc = flight_config(config)
-    autopilot = fleet_autopilot(config) if config.control.gain_profile == "flight" else None
-    return tuning.loop_settings(fc, autopilot)
+    autopilots = fleet_autopilots(config) if config.control.gain_profile == "flight" else None
+    return tuning.loop_settings(fc, autopilots)
 
 
 def loop_profile(config: FlightConfig, autopilot: str) -> dict[str, Any]:
