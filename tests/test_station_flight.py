@@ -165,3 +165,37 @@ def test_ctrl_c_in_flight_leaves_every_vehicle_holding_or_landing(tmp_path: Path
                 assert hb.custom_mode == 9 or not armed, (sysid, hb.custom_mode, armed)
             finally:
                 conn.close()
+
+
+@pytest.mark.slow
+def test_mixed_fleet_flies_each_vehicles_own_profile(tmp_path: Path) -> None:
+    """PX4 and ArduPilot vehicles in one formation (one sim-bridge, one personality per
+    vehicle): each gets its own autopilot's mode switch and profile (drag feed-forward for
+    PX4, ArduPilot's guidance acceleration cap), and the formation flies and lands."""
+    raw = yaml.safe_load(DATA.read_text())
+    kinds = ["px4", "ardupilot", "px4"]
+    ports, base = free_udp_ports(3), free_tcp_base(3)
+    vehicles = []
+    for i, (v, kind) in enumerate(zip(raw["vehicles"], kinds, strict=True)):
+        port = ports[i] if kind == "px4" else base + 10 * i
+        v["autopilot"] = kind
+        v["url"] = (f"udpin://127.0.0.1:{port}" if kind == "px4" else f"tcp://127.0.0.1:{port}")
+        vehicles.append({"name": v["name"], "sysid": v["sysid"], "autopilot": kind,
+                         "link": "udp" if kind == "px4" else "tcp", "port": port,
+                         "offset_m": [float(v["start_m"][1]), float(v["start_m"][0])]})
+    path = tmp_path / "flight.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    fleet = {"home": list(HOME), "model": "calibrated", "speedup": 2.0, "ready_after_s": 1.0,
+             "vehicles": vehicles}
+    report = tmp_path / "report.json"
+    with EmulatorProcess(fleet, workdir=tmp_path):
+        rc, _, err = finish(gcs("fly", str(path), "--speedup", "2", "--start-alt", "2",
+                                "--no-table", "--report", str(report), "--hold", "2"), 240)
+    assert rc == 0, err[-3000:]
+    rep = json.loads(report.read_text())
+    assert rep["settings"]["autopilots"] == {"a": "px4", "b": "ardupilot", "c": "px4"}
+    assert rep["run"]["completed"], rep["run"]["events"]
+    assert not rep["safety"]["events"], rep["safety"]
+    assert rep["collisions"] == 0 and rep["min_separation_m"] > 1.0
+    assert rep["post_avoidance_error_mean_m"] < 0.3
+    assert all(v["landed"] == "on_ground" and not v["armed"] for v in rep["run"]["vehicles"])
