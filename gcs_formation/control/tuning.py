@@ -142,11 +142,14 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
     # ArduPilot jerk-limits (5 m/s^3) every acceleration it is given: a loop closed through
     # that diverges; its own kinematic target + position loop tracks the ideal model.
     # Drag feed-forward makes it worse (its target integrates the extra acceleration).
-    # GUIDED shapes its kinematic target at WPNAV_ACCEL (2.5 m/s^2 by default,
-    # mode_guided.cpp set_max_speed_accel_NE_cm): a model that asks more runs away from the
-    # target, the model radius drags it back and ArduCopter SITL limit-cycled (3 m/s^2 cap:
-    # 1.7 m error from the start, a vehicle inside an obstacle); 90 % of it flies the chevron
-    # at 0.067 m (docs/loop-design.md "Real SITL").
+    # GUIDED feeds the setpoint through a kinematic shaper (AP_Math/control.cpp
+    # shape_pos_vel_accel_xy): its correction toward our target is capped at WPNAV_ACCEL
+    # (2.5 m/s^2), the feed-forward passes on top, and the total is rate-limited at
+    # PSC_JERK_XY (5 m/s^3). A model saturating at 3 m/s^2 in bang-bang reversals needs far
+    # more jerk than that: ArduCopter SITL lagged, the model radius dragged the models back,
+    # and the chevron limit-cycled from the start (1.7 m error, a vehicle inside an
+    # obstacle). Capped at 90 % of WPNAV_ACCEL the gather converges and the flight holds
+    # 0.067 m (docs/sitl.md).
     "ardupilot": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
                   "drag_ff_per_s": 0.0, "accel_limit_mps2": 2.25},
 }
