@@ -43,3 +43,86 @@ def test_demo_command_flies_lands_and_writes_its_outputs(tmp_path: Path) -> None
     assert off["settings"]["autopilot"] == "ardupilot"
     assert off["arrival_time_s"] == pytest.approx(rep["arrival_time_s"], abs=0.5)
     assert "offline" in r.stdout
+
+
+def _scenario_with(tmp_path: Path, **sections: dict) -> Path:
+    """station-three.yaml with some top-level sections replaced, written to ``tmp_path``."""
+    import yaml
+
+    raw = yaml.safe_load(DATA.read_text(encoding="utf-8"))
+    raw.update(sections)
+    path = tmp_path / "scenario.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+@pytest.mark.slow
+def test_demo_scenario_flies_the_files_own_limits_and_loop(tmp_path: Path) -> None:
+    # Issue 7: a file with limits {accel 3, speed 2.5, collision 0.1} and its own flight loop
+    # got the demo's 5 m/s² cap (and the demo's loop). Through the real CLI.
+    import yaml
+
+    src = _scenario_with(
+        tmp_path, limits={"accel_mps2": 3.0, "speed_mps": 2.5, "collision_distance_m": 0.1},
+        control={"variant": "improved", "gain_profile": "flight", "loop_period_s": 0.025,
+                 "latency_s": 0.03, "plant_lag_s": 0.04, "setpoint_form": "vel_accel",
+                 "predict": True, "seed": 0},
+        station={"rate_hz": 40, "stale_after_s": 0.5, "connect_timeout_s": 30})
+    out = tmp_path / "demo-output"
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs_formation", "demo", "--scenario", str(src),
+         "--autopilot", "ardupilot", "--model", "ideal", "--speedup", "2", "--start-alt", "2",
+         "--output", str(out), "--no-table"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"demo: acceleration cap 3 m/s² (from {src}: limits.accel_mps2)" in r.stderr
+    assert (f"demo: loop: flight gain profile, 40 Hz, latency 0.03 s, plant lag 0.04 s (from "
+            f"{src}: control.gain_profile flight") in r.stderr
+    flown = yaml.safe_load((out / "flight.yaml").read_text())
+    assert flown["limits"] == {"accel_mps2": 3.0, "speed_mps": 2.5, "collision_distance_m": 0.1}
+    assert flown["control"]["loop_period_s"] == 0.025
+    assert flown["control"]["latency_s"] == 0.03 and flown["control"]["plant_lag_s"] == 0.04
+    assert flown["station"]["rate_hz"] == 40
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["settings"]["accel_limit_mps2"] == 3.0
+    assert rep["settings"]["speed_limit_mps"] == 2.5
+    assert rep["settings"]["rate_hz"] == 40
+    assert rep["link"]["period_s"] == pytest.approx(0.025)
+    assert rep["peak_accel_mps2"] <= 3.0 + 1e-6
+    assert rep["run"]["completed"]
+
+
+def test_demo_flight_yaml_gives_the_paper_file_the_demo_flight_settings(tmp_path: Path) -> None:
+    # The paper's file is the offline reproduction's (gain_profile config, continuous loop, no
+    # latency or lag, no cap): the demo flies it with its own flight settings and 5 m/s².
+    from gcs_formation.cli.demo import demo_flight_yaml, scenario_file
+
+    notes: list[str] = []
+    raw = demo_flight_yaml(scenario_file(), autopilot="ardupilot", urls=["tcp://x:1"] * 5,
+                           notes=notes)
+    assert raw["limits"]["accel_mps2"] == 5.0
+    assert raw["limits"]["speed_mps"] is None and raw["limits"]["collision_distance_m"] == 0.2
+    c = raw["control"]
+    assert (c["gain_profile"], c["loop_period_s"], c["latency_s"], c["plant_lag_s"]) == \
+        ("flight", 0.02, 0.02, 0.05)
+    assert raw["station"]["rate_hz"] == 50.0
+    assert [v["sysid"] for v in raw["vehicles"]] == [1, 2, 3, 4, 5]
+    assert {v["autopilot"] for v in raw["vehicles"]} == {"ardupilot"}
+    assert "sets no limits.accel_mps2" in notes[0] and "demo's default" in notes[0]
+    assert "has control.gain_profile config" in notes[1]
+
+
+def test_demo_flight_yaml_fills_only_what_a_flight_file_leaves_out(tmp_path: Path) -> None:
+    from gcs_formation.cli.demo import demo_flight_yaml
+
+    src = _scenario_with(tmp_path, limits={"speed_mps": 2.0},
+                         control={"gain_profile": "flight", "loop_period_s": 0.04},
+                         station={"stale_after_s": 0.7})
+    notes: list[str] = []
+    raw = demo_flight_yaml(src, autopilot="px4", urls=["udpin://x:1"] * 3, notes=notes)
+    assert raw["limits"] == {"speed_mps": 2.0, "accel_mps2": 5.0}
+    assert raw["control"]["loop_period_s"] == 0.04
+    assert raw["station"] == {"stale_after_s": 0.7, "rate_hz": 25.0}  # from the period
+    assert (raw["control"]["latency_s"], raw["control"]["plant_lag_s"]) == (0.02, 0.05)
+    assert "the demo's control.latency_s, control.plant_lag_s" in notes[1]

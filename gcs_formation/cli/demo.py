@@ -6,6 +6,9 @@ station's flight gain profile at 50 Hz and a 5 m/s² acceleration cap, lands, st
 emulator, prints the metrics table and writes ``report.json``, ``plot.png`` and the flight file
 it flew (``flight.yaml``) to ``./demo-output/``. ``--compare`` also runs the offline simulator
 with the same loop settings and prints both columns (``offline-report.json``).
+``--scenario FILE`` flies another scenario with its own limits (the 5 m/s² cap only if it has
+none) and, if it is a flight file (``gain_profile: flight``), its own loop settings; stderr
+says which cap and loop it flies and where they came from.
 """
 
 from __future__ import annotations
@@ -77,27 +80,79 @@ def register(subparsers: Any) -> None:
     p.add_argument("--compare", action="store_true",
                    help="also run the offline simulator with the same loop and print both")
     p.add_argument("--scenario", metavar="FILE", default=None,
-                   help="another scenario YAML instead of vehicles/paper-five.yaml")
+                   help="another scenario YAML instead of vehicles/paper-five.yaml (flown with "
+                        "its own limits and, for a gain_profile: flight file, its own loop)")
     add_flight_arguments(p)
     p.set_defaults(func=run_demo, speedup=1.0)
 
 
-def demo_flight_yaml(src: Path, *, autopilot: str, urls: list[str]) -> dict[str, Any]:
-    """The scenario as the demo flies it: urls, autopilot, the flight loop settings."""
+def demo_flight_yaml(src: Path, *, autopilot: str, urls: list[str],
+                     notes: list[str] | None = None) -> dict[str, Any]:
+    """The scenario as the demo flies it: the emulator's urls and sysids, ``autopilot``, and
+    the flight loop.
+
+    The file's own ``limits`` are kept (acceleration cap, speed, collision distance); only a
+    file without ``limits.accel_mps2`` gets the demo's 5 m/s² (``fly`` would refuse it).
+    A flight file (``control.gain_profile: flight``) keeps its own ``loop_period_s``,
+    ``latency_s``, ``plant_lag_s`` and ``station.rate_hz``; a key it leaves out gets the
+    demo's value (the emulator's: 50 Hz, 0.02 s, 0.05 s). Any other file (the paper's:
+    ``gain_profile: config``, a continuous loop, no latency or lag — the offline
+    reproduction's settings) is flown with the demo's flight settings, all four. ``notes``
+    (if given) receives one line per choice, saying where each value came from.
+    """
     raw = yaml.safe_load(src.read_text(encoding="utf-8"))
-    for v, url in zip(raw["vehicles"], urls, strict=True):
+    out = notes if notes is not None else []
+    for i, (v, url) in enumerate(zip(raw["vehicles"], urls, strict=True)):
         v["url"] = url
-        v["sysid"] = raw["vehicles"].index(v) + 1
+        v["sysid"] = i + 1
         v["autopilot"] = autopilot
-    control = dict(raw.get("control") or {})
-    control.update(gain_profile="flight", loop_period_s=1.0 / DEMO_RATE_HZ,
-                   latency_s=DEMO_LATENCY_S, plant_lag_s=DEMO_PLANT_LAG_S)
-    raw["control"] = control
     limits = dict(raw.get("limits") or {})
-    limits["accel_mps2"] = DEMO_ACCEL_LIMIT_MPS2
+    if limits.get("accel_mps2") is None:
+        limits["accel_mps2"] = DEMO_ACCEL_LIMIT_MPS2
+        out.append(f"acceleration cap {DEMO_ACCEL_LIMIT_MPS2:g} m/s² (the demo's default: "
+                   f"{src} sets no limits.accel_mps2)")
+    else:
+        out.append(f"acceleration cap {float(limits['accel_mps2']):g} m/s² "
+                   f"(from {src}: limits.accel_mps2)")
     raw["limits"] = limits
+    control = dict(raw.get("control") or {})
     station = dict(raw.get("station") or {})
-    station["rate_hz"] = DEMO_RATE_HZ
+    if control.get("gain_profile") == "flight":
+        # Already a flight file: its own loop is the one to fly; what it leaves out is the
+        # demo's (the emulator's figures), a rate or period given alone implies the other.
+        mine, demo = [], []
+        lp = control.get("loop_period_s")
+        if station.get("rate_hz") is not None:
+            mine.append("station.rate_hz")
+        elif lp is not None:
+            station["rate_hz"] = 1.0 / float(lp)
+        else:
+            station["rate_hz"] = DEMO_RATE_HZ
+            demo.append("station.rate_hz")
+        if lp is not None:
+            mine.append("control.loop_period_s")
+        else:
+            control["loop_period_s"] = 1.0 / float(station["rate_hz"])
+        for key, value in (("latency_s", DEMO_LATENCY_S), ("plant_lag_s", DEMO_PLANT_LAG_S)):
+            if control.get(key) is None:
+                control[key] = value
+                demo.append(f"control.{key}")
+            else:
+                mine.append(f"control.{key}")
+        origin = f"from {src}: control.gain_profile flight" + "".join(f", {k}" for k in mine)
+        if demo:
+            origin += f"; the demo's {', '.join(demo)}"
+    else:
+        was = control.get("gain_profile") or "config"
+        control.update(gain_profile="flight", loop_period_s=1.0 / DEMO_RATE_HZ,
+                       latency_s=DEMO_LATENCY_S, plant_lag_s=DEMO_PLANT_LAG_S)
+        station["rate_hz"] = DEMO_RATE_HZ
+        origin = (f"the demo's flight settings: {src} has control.gain_profile {was}, "
+                  "not flight")
+    out.append(f"loop: flight gain profile, {float(station['rate_hz']):g} Hz, latency "
+               f"{float(control['latency_s']):g} s, plant lag {float(control['plant_lag_s']):g} s "
+               f"({origin})")
+    raw["control"] = control
     raw["station"] = station
     raw["name"] = f"{raw.get('name', 'demo')}-{autopilot}"
     return raw
@@ -117,8 +172,12 @@ def run_demo(args: argparse.Namespace) -> int:
         udp_ports, tcp_base = free_udp_ports(n), free_tcp_base(n)
     urls = station_urls(n, autopilot=args.autopilot, udp_ports=udp_ports, tcp_base=tcp_base)
     flight_path = out / "flight.yaml"
+    notes: list[str] = []
     flight_path.write_text(yaml.safe_dump(
-        demo_flight_yaml(src, autopilot=args.autopilot, urls=urls), sort_keys=False))
+        demo_flight_yaml(src, autopilot=args.autopilot, urls=urls, notes=notes),
+        sort_keys=False))
+    for line in notes:
+        print(f"gcs-formation: demo: {line}", file=sys.stderr, flush=True)
     config = load_config(flight_path)
     origin = config.origin
     home = ((origin.lat_deg, origin.lon_deg, origin.alt_m) if origin is not None
