@@ -126,3 +126,88 @@ def test_demo_flight_yaml_fills_only_what_a_flight_file_leaves_out(tmp_path: Pat
     assert raw["station"] == {"stale_after_s": 0.7, "rate_hz": 25.0}  # from the period
     assert (raw["control"]["latency_s"], raw["control"]["plant_lag_s"]) == (0.02, 0.05)
     assert "the demo's control.latency_s, control.plant_lag_s" in notes[1]
+
+
+def _slipped_flight(tmp_path: Path, *, with_vehicle_times: bool):
+    """A 30 s record of station-three's vehicles whose emulator fell 0.6 s behind at station
+    t = 15 s (what sim-bridge does when it cannot keep up: it runs slower, never jumps), and
+    the emulator's truth file. Telemetry = truth at the sample's simulated time."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from gcs_formation.config import load_config
+    from gcs_formation.frames import CommonFrame
+    from gcs_formation.station.flightlog import FlightLog
+
+    cfg = load_config(DATA)
+    n = len(cfg.names)
+    origin = (cfg.origin.lat_deg, cfg.origin.lon_deg, cfg.origin.alt_m)
+
+    def true_enu(i: int, t: np.ndarray) -> np.ndarray:
+        return np.stack([1.5 * i + np.sin(0.5 * t), 0.3 * t, 2.0 + 0.1 * i + 0 * t], axis=-1)
+
+    def true_vel(t: np.ndarray) -> np.ndarray:
+        return np.stack([0.5 * np.cos(0.5 * t), 0.3 + 0 * t, 0 * t], axis=-1)
+
+    ts = np.arange(0.0, 40.0, 0.02)  # the truth recorder's simulated times (50 Hz)
+    rows = {k: [] for k in ("t_s", "sysid", "n_m", "e_m", "d_m", "vn_mps", "ve_mps", "vd_mps")}
+    for i in range(n):
+        enu, vel = true_enu(i, ts), true_vel(ts)
+        rows["t_s"].append(ts)
+        rows["sysid"].append(np.full(ts.size, i + 1))
+        for key, col, sign in (("n", 1, 1), ("e", 0, 1), ("d", 2, -1)):
+            rows[f"{key}_m"].append(sign * enu[:, col])
+            rows[f"v{key}_mps"].append(sign * vel[:, col])
+    truth = tmp_path / "truth.npz"
+    np.savez(truth, **{k: np.concatenate(v) for k, v in rows.items()},
+             home_sysid=np.arange(1, n + 1), home_lat_deg=np.full(n, origin[0]),
+             home_lon_deg=np.full(n, origin[1]), home_alt_m=np.full(n, origin[2]))
+    log = FlightLog(cfg.names)
+    log.start(0.0)
+    leader = np.asarray(cfg.leader_start_m, dtype=float)
+    for t in np.arange(0.0, 30.0, 0.02):
+        sim = t + (3.0 if t < 15.0 else 2.4)
+        pos = np.stack([true_enu(i, np.array(sim)) for i in range(n)])
+        sp = SimpleNamespace(accel_mps2=np.zeros((n, 3)), leader_pos_m=leader,
+                             loop_closure_active=False)
+        vel = np.stack([true_vel(np.array(sim))] * n)
+        log(t, pos, vel, np.ones(n, dtype=bool), sp,
+            sample_s=np.full(n, sim) if with_vehicle_times else None)
+    st = SimpleNamespace(trajectory=log.trajectory(), log=log, members=list(range(n)),
+                         config=cfg, frame=CommonFrame(origin), shift_m=np.zeros(3))
+    return truth, st
+
+
+def test_truth_column_reads_each_tick_at_its_samples_emulator_time(tmp_path: Path) -> None:
+    # At --speedup 2 on a busy machine the emulator falls behind speedup x wall time (its
+    # physics loop slips instead of jumping); the truth column assumed a constant clock offset
+    # and misplaced every tick after the slip. It now reads the truth at each telemetry
+    # sample's own simulated time (LOCAL_POSITION_NED.time_boot_ms).
+    from gcs_formation.cli.demo import truth_report
+    from gcs_formation.report import compute_metrics
+
+    truth, st = _slipped_flight(tmp_path, with_vehicle_times=True)
+    out = truth_report(truth, st)
+    assert out is not None and out["clock"] == "vehicle"
+    assert out["leader_track_misfit_m"] < 1e-3
+    cfg = st.config
+    tel = compute_metrics(st.trajectory, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
+                          obstacle_centers_m=cfg.obstacles.centers_m,
+                          obstacle_radii_m=cfg.obstacles.radii_m, influence_m=cfg.gains.d_o,
+                          collision_distance_m=cfg.limits.collision_distance_m)
+    for k in ("post_avoidance_error_mean_m", "final_error_max_m", "min_separation_m",
+              "min_obstacle_clearance_m", "max_deformation_m", "peak_speed_mps"):
+        assert out[k] == pytest.approx(tel[k], rel=1e-3, abs=1e-4), k
+
+
+def test_truth_column_without_vehicle_times_falls_back_to_one_fitted_offset(
+        tmp_path: Path) -> None:
+    # What the single offset does with that slip: the ticks on one side of it are off by
+    # 0.6 s of motion (here up to ~0.3 m), which the report says (clock: fitted).
+    from gcs_formation.cli.demo import truth_report
+
+    truth, st = _slipped_flight(tmp_path, with_vehicle_times=False)
+    out = truth_report(truth, st)
+    assert out is not None and out["clock"] == "fitted"
+    assert out["leader_track_misfit_m"] > 0.05

@@ -251,11 +251,19 @@ def offline_report(config: Any, autopilot: str,
 
 
 def truth_report(path: Path, st: Any) -> dict[str, Any] | None:
-    """The report's metrics from the emulator's *true* states (``--truth``), on the station's
-    tick times and with its leader reference: what the vehicles really flew, without the
-    telemetry's estimate error. The emulator's clock (sim time) and the station's differ by
-    a constant (both run at the same speedup): found as the shift that best lays the leader's
-    true track onto its telemetry."""
+    """The report's metrics from the emulator's *true* states (``--truth``: positions and
+    velocities), with the station's leader reference: what the vehicles really flew, without
+    the telemetry's estimate error.
+
+    Each tick's telemetry carries the emulator's simulated time of its sample
+    (``LOCAL_POSITION_NED.time_boot_ms``, kept by the flight log): the true state is read at
+    exactly that time (``clock: "vehicle"``). Only if some tick has no such time, the
+    emulator's clock is taken to differ from the station's by a constant, found as the shift
+    that best lays the leader's true track onto its telemetry (``clock: "fitted"``). That
+    constant holds only while the emulator keeps up: when it cannot, it runs slower rather
+    than jumping (``sim-bridge``'s physics loop), its time falls behind ``speedup ×`` wall
+    time and a single shift misplaces every tick after the slip — which at ``--speedup 2``
+    on a busy machine happens in most flights."""
     import numpy as np
 
     from gcs_formation.report import Trajectory, compute_metrics
@@ -276,8 +284,10 @@ def truth_report(path: Path, st: Any) -> dict[str, Any] | None:
             rows = data["sysid"] == sysid
             ts = data["t_s"][rows]
             ned = np.stack([data["n_m"][rows], data["e_m"][rows], data["d_m"][rows]], axis=1)
-            enu = st.frame.place(homes[sysid]).to_common(ned) - st.shift_m
-            true_pos.append((ts, enu))
+            vel = np.stack([data["vn_mps"][rows], data["ve_mps"][rows], data["vd_mps"][rows]],
+                           axis=1)
+            place = st.frame.place(homes[sysid])
+            true_pos.append((ts, place.to_common(ned) - st.shift_m, place.vec_to_common(vel)))
     except (OSError, KeyError, ValueError) as exc:
         print(f"gcs-formation: demo: truth file not usable ({exc})", file=sys.stderr)
         return None
@@ -285,28 +295,40 @@ def truth_report(path: Path, st: Any) -> dict[str, Any] | None:
     def resample(ts: np.ndarray, enu: np.ndarray, t: np.ndarray) -> np.ndarray:
         return np.stack([np.interp(t, ts, enu[:, k]) for k in range(3)], axis=1)
 
-    ts0, enu0 = true_pos[0]
     tel0 = traj.positions_m[:, 0, :]
+    vt = st.log.vehicle_times_s() if hasattr(st.log, "vehicle_times_s") else None
+    extra: dict[str, Any] = {}
+    if vt is not None and vt.shape == (len(t_abs), n) and np.isfinite(vt).all():
+        at = [vt[:, i] for i in range(n)]
+        extra["clock"] = "vehicle"
+    else:
+        ts0, enu0, _ = true_pos[0]
 
-    def misfit(c: float) -> float:
-        return float(np.mean(np.linalg.norm(resample(ts0, enu0, t_abs + c) - tel0, axis=1)))
+        def misfit(c: float) -> float:
+            return float(np.mean(np.linalg.norm(resample(ts0, enu0, t_abs + c) - tel0, axis=1)))
 
-    coarse = np.arange(ts0[0] - t_abs[0] - 5.0, ts0[-1] - t_abs[0], 0.1)
-    if coarse.size == 0:
-        return None
-    best = min(coarse, key=misfit)
-    fine = np.arange(best - 0.15, best + 0.15, 0.001)
-    offset = float(min(fine, key=misfit))
-    pos = np.stack([resample(ts, enu, t_abs + offset) for ts, enu in true_pos], axis=1)
+        coarse = np.arange(ts0[0] - t_abs[0] - 5.0, ts0[-1] - t_abs[0], 0.1)
+        if coarse.size == 0:
+            return None
+        best = min(coarse, key=misfit)
+        fine = np.arange(best - 0.15, best + 0.15, 0.001)
+        offset = float(min(fine, key=misfit))
+        at = [t_abs + offset] * n
+        extra.update(clock="fitted", clock_offset_s=offset)
+    pos = np.stack([resample(ts, enu, t) for (ts, enu, _), t in zip(true_pos, at, strict=True)],
+                   axis=1)
+    vel = np.stack([resample(ts, v, t) for (ts, _, v), t in zip(true_pos, at, strict=True)],
+                   axis=1)
     cfg = st.config
     true_traj = Trajectory(times_s=traj.times_s, positions_m=pos, leader_pos_m=traj.leader_pos_m,
-                           accels_mps2=traj.accels_mps2, loop_closure=traj.loop_closure)
+                           velocities_mps=vel, accels_mps2=traj.accels_mps2,
+                           loop_closure=traj.loop_closure)
     out = compute_metrics(
         true_traj, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
         obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
         influence_m=cfg.gains.d_o, collision_distance_m=cfg.limits.collision_distance_m)
-    out["clock_offset_s"] = offset
-    out["leader_track_misfit_m"] = misfit(offset)
+    out.update(extra)
+    out["leader_track_misfit_m"] = float(np.mean(np.linalg.norm(pos[:, 0, :] - tel0, axis=1)))
     return out
 
 
@@ -329,7 +351,7 @@ def print_table(report: dict[str, Any], columns: list[tuple[str, dict[str, Any]]
             line += "".join(f"  {_rel(c.get(k), offline.get(k)):>14}" for name, c in cols
                             if name != "offline")
         print(line)
-    print("(mavlink: from telemetry; truth: the emulator's true states on the same ticks; "
+    print("(mavlink: from telemetry; truth: the emulator's true states at the same samples; "
           "offline: gcs-formation's simulator with the same loop)")
     link = report.get("link")
     if link:

@@ -51,8 +51,12 @@ class Member:
         lp = self.vehicle.telemetry.local_position
         if lp is None:
             return None
+        # time_boot_ms counts whole milliseconds (truncated): the sample is half a one later
+        # on average.
+        boot = lp.time_boot_ms
         return MemberState(pos_m=pl.to_common(lp.pos_ned_m), vel_mps=pl.vec_to_common(
-            lp.vel_ned_mps), stamp_mono=lp.received_s)
+            lp.vel_ned_mps), stamp_mono=lp.received_s,
+            sample_time_s=None if boot is None else (boot + 0.5) / 1000.0)
 
     # -- setpoints -------------------------------------------------------------------------
 

@@ -39,6 +39,7 @@ class FlightLog:
         self.leader: list[np.ndarray] = []
         self.active: list[np.ndarray] = []
         self.loop_closure: list[bool] = []
+        self.sample_s: list[np.ndarray] = []
         self.t0: float | None = None
         self.recording = False
 
@@ -51,8 +52,9 @@ class FlightLog:
         self.recording = False
 
     def __call__(self, now_s: float, pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
-                 sp: Any) -> None:
-        """The loop's recorder hook (see ``FormationLoop``)."""
+                 sp: Any, sample_s: np.ndarray | None = None) -> None:
+        """The loop's recorder hook (see ``FormationLoop``). ``sample_s`` (n,): each recorded
+        state's time on its vehicle's own clock (NaN or None where unknown)."""
         if not self.recording or sp is None:
             return
         self._count += 1
@@ -65,6 +67,8 @@ class FlightLog:
         self.leader.append(np.array(sp.leader_pos_m, dtype=float))
         self.active.append(np.array(active, dtype=bool))
         self.loop_closure.append(bool(sp.loop_closure_active))
+        self.sample_s.append(np.full(len(self.names), np.nan) if sample_s is None
+                             else np.array(sample_s, dtype=float))
 
     def __len__(self) -> int:
         return len(self.t)
@@ -83,13 +87,22 @@ class FlightLog:
             loop_closure=np.asarray(self.loop_closure, dtype=bool),
         )
 
+    def vehicle_times_s(self) -> np.ndarray:
+        """(T, n) when each recorded state was sampled, on its vehicle's own clock
+        (``LOCAL_POSITION_NED.time_boot_ms``; the emulator's simulated time); NaN where the
+        telemetry carried none."""
+        if not self.sample_s:
+            return np.full((0, len(self.names)), np.nan)
+        return np.stack(self.sample_s)
+
     def save_npz(self, path: str | Path) -> None:
         """Raw arrays (scenario frame) for later analysis."""
         tr = self.trajectory()
         np.savez_compressed(path, names=np.array(self.names), times_s=tr.times_s,
                             positions_m=tr.positions_m, leader_pos_m=tr.leader_pos_m,
                             velocities_mps=tr.velocities_mps, accels_mps2=tr.accels_mps2,
-                            active=np.stack(self.active), loop_closure=tr.loop_closure)
+                            active=np.stack(self.active), loop_closure=tr.loop_closure,
+                            vehicle_time_s=self.vehicle_times_s())
 
 
 def write_json(path: str | Path, obj: Any) -> None:

@@ -44,11 +44,14 @@ FORM_FIELDS: dict[str, tuple[bool, bool]] = {
 @dataclass(frozen=True)
 class MemberState:
     """A member's latest state in the common ENU frame: (3,) arrays, ``stamp_mono`` in
-    ``time.monotonic()`` seconds (the receive time of the position message)."""
+    ``time.monotonic()`` seconds (the receive time of the position message) and, when the
+    message carries one, ``sample_time_s``: the vehicle's own clock when it took the sample
+    (``LOCAL_POSITION_NED.time_boot_ms``; the emulator's simulated time)."""
 
     pos_m: np.ndarray
     vel_mps: np.ndarray
     stamp_mono: float
+    sample_time_s: float | None = None
 
 
 class LoopMember(Protocol):
@@ -101,8 +104,9 @@ class FormationLoop:
 
     ``controller`` is a ``gcs_formation.control.controller.FormationController`` (anything with
     its ``tick/hold/resume``). ``streaming`` (per member) gates what is sent: ArduPilot must not
-    receive a setpoint while its takeoff climbs. ``recorder(now_s, pos, vel, active, sp)`` is
-    called after each tick (the flight log). ``on_stale(index)`` is called once when a member
+    receive a setpoint while its takeoff climbs. ``recorder(now_s, pos, vel, active, sp,
+    sample_s=...)`` is called after each tick (the flight log); ``sample_s`` (n,) is each
+    state's ``sample_time_s`` (NaN where unknown). ``on_stale(index)`` is called once when a member
     is taken out (the station commands it to hold, without blocking the loop).
     ``safety_fn(i, pos, vel, acc) -> (pos, vel, acc)`` checks one member's setpoint (raises
     ``SafetyError`` on a non-finite value) — the station passes ``gcs_formation.safety``'s.
@@ -138,6 +142,7 @@ class FormationLoop:
         self.last_pos = np.zeros((n, 3))
         self.last_vel = np.zeros((n, 3))
         self.last_age = np.full(n, np.inf)
+        self.last_sample_s = np.full(n, np.nan)
         self._seen = np.zeros(n, dtype=bool)
         self.held = False
         self.last_setpoints: Any = None
@@ -159,6 +164,8 @@ class FormationLoop:
                 self.last_vel[i] = v
                 # A packet read after ``now_s`` was taken is "fresh", not from the future.
                 self.last_age[i] = max(0.0, now_s - self.clock.from_monotonic(st.stamp_mono))
+                self.last_sample_s[i] = (np.nan if st.sample_time_s is None
+                                         else float(st.sample_time_s))
                 self._seen[i] = True
             # A non-finite report keeps the previous one: it ages and goes stale if it persists.
         age = np.where(self._seen, self.last_age, np.inf)
@@ -219,7 +226,8 @@ class FormationLoop:
                 continue
             m.send_setpoint_enu(pos_m=p, vel_mps=v, accel_mps2=a)
         if self.recorder is not None:
-            self.recorder(now_s, pos, vel, self.active.copy(), sp)
+            self.recorder(now_s, pos, vel, self.active.copy(), sp,
+                          sample_s=self.last_sample_s.copy())
         self.last_age = age
         self.ticks += 1
         return sp
