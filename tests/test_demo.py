@@ -211,3 +211,40 @@ def test_truth_column_without_vehicle_times_falls_back_to_one_fitted_offset(
     out = truth_report(truth, st)
     assert out is not None and out["clock"] == "fitted"
     assert out["leader_track_misfit_m"] > 0.05
+
+
+#: The formation's figures a flight at --speedup 2 must reproduce from speedup 1 (issue 7).
+#: Not the commanded-acceleration peaks: a single tick's transient, not the flight.
+SPEEDUP_METRICS = ("arrival_time_s", "post_avoidance_error_mean_m", "max_deformation_m",
+                   "min_obstacle_clearance_m", "min_separation_m", "collisions",
+                   "peak_speed_mps")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_demo_at_speedup_2_flies_like_speedup_1(tmp_path: Path, autopilot: str) -> None:
+    # The same short flight against the calibrated emulator at --speedup 1 and 2: every
+    # formation metric within 20 % (or the comparison's absolute floor, mm for the errors).
+    # stale_after_s is raised so that a stall of this shared machine (0.25 s of wall time is
+    # 0.5 station s at speedup 2) cannot end one of the two flights early.
+    from gcs_formation.simulate.compare import compare_metrics
+
+    src = _scenario_with(tmp_path, station={"sysid": 255, "compid": 190, "rate_hz": 50,
+                                            "stale_after_s": 2.0, "connect_timeout_s": 30})
+    reports = {}
+    for k in ("1", "2"):
+        out = tmp_path / f"speedup-{k}"
+        r = subprocess.run(
+            [sys.executable, "-m", "gcs_formation", "demo", "--scenario", str(src),
+             "--autopilot", autopilot, "--speedup", k, "--start-alt", "2",
+             "--output", str(out), "--no-table"],
+            capture_output=True, text=True, timeout=300, cwd=tmp_path,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        assert r.returncode == 0, r.stderr[-3000:]
+        reports[k] = json.loads((out / "report.json").read_text())
+        assert reports[k]["settings"]["speedup"] == float(k)
+        assert reports[k]["truth_metrics"]["clock"] == "vehicle"
+    rows = {row["metric"]: row for row in compare_metrics(reports["1"], reports["2"])}
+    bad = {m: (rows[m]["mavlink"], rows[m]["offline"]) for m in SPEEDUP_METRICS
+           if not rows[m]["agrees"]}
+    assert not bad, f"speedup 1 vs 2 ({autopilot}): {bad}"
