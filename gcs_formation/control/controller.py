@@ -41,7 +41,7 @@ the same numbers (docs/contracts.md "Sampled loop", docs/loop-design.md):
    follow pulls its model (and the formation's view of it) along. The repulsion acts on the
    models too: evaluated on the measurements it closes the steep obstacle potential through
    the vehicle's tracking lag, and that limit-cycles at the edge of its range (measured on
-   ArduCopter SITL and the emulator: docs/loop-design.md "Real SITL"). What the vehicles
+   ArduCopter SITL and the emulator: docs/sitl.md). What the vehicles
    really do is watched by the station's safety supervisor (station/supervisor.py).
 
 8. **Drag feed-forward** (``drag_ff_per_s`` D, default 0; one value, or one per vehicle for a

@@ -475,7 +475,6 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
     drag: float | tuple[float, ...] = 0.0
     accel = getattr(limits, "accel_mps2", None)
     caps: tuple[float, ...] | None = None
-    radii: dict[str, float] = {}
     per_vehicle = [autopilot] if isinstance(autopilot, str) or autopilot is None \
         else list(autopilot)
     if per_vehicle and per_vehicle[0] is not None:
@@ -490,7 +489,6 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
                 raise SafetyError(f"a mixed fleet needs one {key} for every autopilot "
                                   f"({', '.join(sorted(set(per_vehicle)))} differ)")
         form, law_input = prof["setpoint_form"], prof["law_input"]
-        radii = {k: float(prof[k]) for k in ("model_radius_m", "model_radius_mps") if k in prof}
         # The autopilot's own guidance acceleration limit bounds what its model may ask.
         own = [float(p["accel_limit_mps2"]) if p.get("accel_limit_mps2") is not None
                else math.inf for p in profs]
@@ -507,7 +505,7 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
             g = gains_for_config(config) if gains is None else gains
             ki = follower_loop_gains(g)[0] / INTEGRAL_TIME_S
     return LoopSettings(period_s=float(period), predict=bool(getattr(control, "predict", True)),
-                        setpoint_form=form, law_input=law_input, **radii,
+                        setpoint_form=form, law_input=law_input,
                         accel_limit_mps2=accel, vehicle_accel_limit_mps2=caps,
                         speed_limit_mps=getattr(limits, "speed_mps", None),
                         integral_gain_s3=ki, drag_ff_per_s=drag,
