@@ -6,7 +6,7 @@ key path and what was expected (``FILE: vehicles[2].offset_m: expected a list of
 2 items)``), raised as :class:`gcs_formation.errors.ConfigError`. Nothing downstream re-checks.
 
 Units are SI and carried in key names; positions are ENU metres relative to the formation origin.
-Every key, its type, default and meaning is documented in the README section "Configuration".
+Every key, its type, default and meaning is documented in docs/config.md.
 """
 
 from __future__ import annotations

@@ -86,7 +86,7 @@ def free_tcp_base(n: int) -> int:
 
 
 def parse_stats(lines: list[str]) -> dict[int, dict[str, Any]]:
-    """The exit table (README.md, sim-bridge "Stats") as {sysid: {column: value, reasons: {}}}."""
+    """The exit table (docs/sim-bridge.md, "Stats") as {sysid: {column: value, reasons: {}}}."""
     out: dict[int, dict[str, Any]] = {}
     header: list[str] | None = None
     for line in lines:
