@@ -121,14 +121,15 @@ def test_formation_error_breach_is_off_by_default() -> None:
 def test_tracking_fires_when_a_vehicle_stops_following_not_when_it_lags() -> None:
     """The formation moves at 0.5 m/s. a stopped (its setpoint pinned 0.45 m ahead of it, as
     the controller's model radius pins it); b lags its setpoint by the same 0.45 m but moves
-    with its slot (PX4 SIH's ≈ 0.5 s lag); c follows."""
-    s = sup(tracking_error_max_m=0.4, tracking_timeout_s=1.0)
+    with its slot (PX4 SIH's ≈ 0.5 s lag); c follows. Over 2 s the slot moves 1 m, beyond
+    twice the bound, so a stopped vehicle can be told from a wandering one."""
+    s = sup(tracking_error_max_m=0.4, tracking_timeout_s=2.0)
     pos0, _ = nominal()
     step = np.array([0.5, 0.0, 0.0]) * T
     stuck = pos0[0].copy()
     out = []
     k = 0
-    while not out and k < 200:
+    while not out and k < 400:
         slots = pos0 + step * k
         pos = slots.copy()
         pos[0] = stuck
@@ -141,11 +142,21 @@ def test_tracking_fires_when_a_vehicle_stops_following_not_when_it_lags() -> Non
                       setpoint_dt_s=np.zeros(3))
         k += 1
     assert [(b.kind, b.vehicles) for b in out] == [("tracking", ("a",))]
-    assert out[0].t_s == pytest.approx(1.0)                     # far for the timeout
+    assert out[0].t_s == pytest.approx(2.0)                     # far for the timeout
     assert not out[0].escalates
     assert out[0].text == ("a not following its setpoints: 0.45 m from its position setpoint "
-                           "for 1 s (> safety.tracking_error_max_m 0.4 m), moved 0.00 m while "
-                           "its slot moved 0.50 m")
+                           "for 2 s (> safety.tracking_error_max_m 0.4 m), moved 0.00 m while "
+                           "its slot moved 1.00 m")
+    # Over 1 s the slot moves only 0.5 m (< 2 x 0.4 m): a wandering vehicle (PX4 SIH) could
+    # look the same, so nothing fires.
+    s1 = sup(tracking_error_max_m=0.4, tracking_timeout_s=1.0)
+    for k in range(300):
+        slots = pos0 + step * k
+        pos = slots.copy()
+        pos[0] = stuck
+        sp = pos + AHEAD
+        assert s1.check(k * T, pos, np.zeros((3, 3)), ALL, slots_m=slots, setpoint_pos_m=sp,
+                        setpoint_dt_s=np.zeros(3)) == []
     # The same far setpoint while the formation is at rest: nothing can be told.
     s2 = sup(tracking_error_max_m=0.4)
     pos, vel = nominal()

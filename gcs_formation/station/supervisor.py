@@ -31,7 +31,8 @@ whose telemetry is fresh (``known``):
     a vehicle whose position stops following its setpoints: farther than
     ``tracking_error_max_m`` from the position setpoint last sent to it (the measurement moved
     along its velocity to the setpoint's time) on every tick for ``tracking_timeout_s``, *and*
-    in that time it covered less than a quarter of the distance its slot covered. Why the
+    in that time its slot moved at least twice that bound while the vehicle covered less than
+    a quarter of the slot's distance. Why the
     second part: the station's model-based position setpoint never leads the measurement by
     more than the controller's model radius (``LoopSettings.model_radius_m``, 0.5 m), so a
     vehicle that merely lags (PX4 SIH tracks a trajectory ≈ 0.5 s late: at 1 m/s that is the
@@ -344,7 +345,10 @@ class Supervisor:
         moved = _norm(pos - pos0)
         slot_moved = _norm(slots - slots0)
         long_far = far & (now_s - self._far_since >= timeout - _EPS)
-        stopped = (now_s - t0 >= timeout - _EPS) & (moved < TRACKING_PROGRESS * slot_moved)
+        # Only a slot that moved well beyond the bound tells a stopped vehicle from a wandering
+        # one (PX4 SIH's own hold wanders 0.4 m: docs/sitl.md).
+        stopped = ((now_s - t0 >= timeout - _EPS) & (slot_moved >= 2.0 * bound)
+                   & (moved < TRACKING_PROGRESS * slot_moved))
         fire = self._tracking.update(now_s, long_far & stopped, 0.0, cfg.clear_s)
         if not fire.any():
             return []
