@@ -146,7 +146,7 @@ class SafetyConfig:
     speed_margin: float = 0.1
     formation_error_max_m: float | None = None
     tracking_error_max_m: float | None = 0.4
-    tracking_timeout_s: float = 3.0
+    tracking_timeout_s: float = 5.0
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

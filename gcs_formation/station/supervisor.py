@@ -32,7 +32,7 @@ whose telemetry is fresh (``known``):
     ``tracking_error_max_m`` from the position setpoint last sent to it (the measurement moved
     along its velocity to the setpoint's time) on every tick for ``tracking_timeout_s``, *and*
     in that time its slot moved at least twice that bound while the vehicle covered less than
-    a quarter of the slot's distance. Why the
+    a tenth of the slot's distance. Why the
     second part: the station's model-based position setpoint never leads the measurement by
     more than the controller's model radius (``LoopSettings.model_radius_m``, 0.5 m), so a
     vehicle that merely lags (PX4 SIH tracks a trajectory ≈ 0.5 s late: at 1 m/s that is the
@@ -78,7 +78,7 @@ OUT_KINDS = ("tracking", "mode")
 _EPS = 1e-9
 #: ``tracking``: a vehicle far from its setpoint "stopped following" if it covered less than
 #: this fraction of the distance its slot covered over ``tracking_timeout_s``.
-TRACKING_PROGRESS = 0.25
+TRACKING_PROGRESS = 0.1
 
 
 @dataclass(frozen=True)
