@@ -244,7 +244,7 @@ def hold_stats(log: Path, report: dict[str, Any]) -> dict[str, Any]:
 
 
 def emulator_flight(src: Path, slots: list[Slot], spacing: float, out: Path,
-                    hold_s: float) -> dict[str, Any]:
+                    hold_s: float, noise: str = "none") -> dict[str, Any]:
     """The same file through sim-bridge: one emulated vehicle per slot, same home, same
     personality, on free ports."""
     from gcs_formation.station.emulator import EmulatorProcess, free_tcp_base, free_udp_ports
@@ -260,7 +260,7 @@ def emulator_flight(src: Path, slots: list[Slot], spacing: float, out: Path,
         urls.append(f"udpin://127.0.0.1:{port}" if s.autopilot == "px4"
                     else f"tcp://127.0.0.1:{port}")
     fleet = {"autopilot": slots[0].autopilot, "model": "calibrated", "ready_after_s": 2.0,
-             "vehicles": vehicles}
+             "noise": noise, "vehicles": vehicles}
     path = out / "emulator-flight.yaml"
     path.write_text(yaml.safe_dump(flight_yaml(src, slots, spacing, urls=urls),
                                    sort_keys=False))
@@ -320,6 +320,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--px4", type=int, default=3, help="PX4 vehicles in a mixed fleet (3)")
     p.add_argument("--runs", type=int, default=1, help="SITL flights (default 1)")
     p.add_argument("--columns", default="sitl,emulator,offline")
+    p.add_argument("--emulator-noise", choices=("none", "sitl"), default="none",
+                   help="the emulator's estimate noise (sitl: each personality's SITL-like "
+                        "estimator error; PX4 SIH's is large, docs/sitl.md)")
     p.add_argument("--hold", type=float, default=20.0,
                    help="hold at the target this long (s) before landing (default 20)")
     p.add_argument("--sitl-nice", type=int, default=-10,
@@ -359,7 +362,8 @@ def main(argv: list[str] | None = None) -> int:
                 fleet.wait_armable()
                 columns.append((label, fly(flight_path, out, label, a.hold)))
     if "emulator" in cols:
-        columns.append(("emulator", emulator_flight(src, slots, spacing, out, a.hold)))
+        columns.append(("emulator", emulator_flight(src, slots, spacing, out, a.hold,
+                                                    a.emulator_noise)))
     if "offline" in cols:
         t_f = next((c.get("run", {}).get("formation_time_s") for _, c in columns
                     if c.get("run", {}).get("formation_time_s")), None)
