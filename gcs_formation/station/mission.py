@@ -42,7 +42,11 @@ from gcs_formation.station.core import Result, Station, results_ok
 from gcs_formation.station.fleet import Member
 
 CLIMB_TOL_M = 0.3
-"""A takeoff is done when the vehicle is this close to its takeoff altitude."""
+"""A takeoff is done when the vehicle is this close to its takeoff altitude..."""
+CLIMB_SETTLED_TOL_M = 1.0
+"""...or this close and no longer climbing: PX4 climbs to an AMSL altitude from its GPS home
+(SIH's GPS altitude noise is 0.5 m), so it may settle up to ~0.5 m off the local-frame goal;
+the formation's assembly then takes every vehicle to its slot's altitude."""
 ASSEMBLE_TOL_M = 0.1
 """Assembly is done when every vehicle is this close to its slot (and slower than 0.2 m/s)."""
 STREAM_BEFORE_SWITCH_S = 0.5
@@ -121,8 +125,7 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
         await m.vehicle.takeoff(alts[m.name], wait=False)  # we wait on our own clock
         m.state = "taking off"
         goal = ground[m.name] + alts[m.name]
-        await st.wait_for(f"climb to {alts[m.name]:.2f} m",
-                          lambda: abs(st.positions_m()[m.index, 2] - goal) < CLIMB_TOL_M,
+        await st.wait_for(f"climb to {alts[m.name]:.2f} m", lambda: _climbed(st, m, goal),
                           timeout_s, [m])
         m.state = "airborne"
         return f"at {alts[m.name]:.2f} m above home"
@@ -130,6 +133,17 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
     if results_ok(results) and all(m.state == "airborne" for m in st.members):
         st.state = "airborne"
     return results
+
+
+def _climbed(st: Station, m: Member, goal_up_m: float) -> bool:
+    dz = abs(float(st.positions_m()[m.index, 2]) - goal_up_m)
+    if dz < CLIMB_TOL_M:
+        return True
+    state = m.latest_state()
+    landed = m.telemetry.landed
+    return (dz < CLIMB_SETTLED_TOL_M and state is not None
+            and abs(float(state.vel_mps[2])) < 0.1
+            and (landed is None or landed.state == "in_air"))
 
 
 async def start(st: Station, vehicle: str | None = None, *,
