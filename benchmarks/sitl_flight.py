@@ -97,8 +97,8 @@ def layout(names: list[str], kind: str, n_px4: int) -> tuple[list[Slot], float]:
     return slots, spacing
 
 
-def flight_yaml(src: Path, slots: list[Slot], spacing: float, *, urls: list[str] | None = None
-                ) -> dict[str, Any]:
+def flight_yaml(src: Path, slots: list[Slot], spacing: float, *, urls: list[str] | None = None,
+                sysids: list[int] | None = None) -> dict[str, Any]:
     """The file as flown: urls/sysids/autopilots per slot, origin at vehicle 0's home, starts
     on the homes (the file's own start_m are replaced: SITL homes lie on one line)."""
     raw = yaml.safe_load(src.read_text(encoding="utf-8"))
@@ -106,7 +106,7 @@ def flight_yaml(src: Path, slots: list[Slot], spacing: float, *, urls: list[str]
     raw["origin"] = {"lat_deg": lat, "lon_deg": lon, "alt_m": alt}
     for k, (v, s) in enumerate(zip(raw["vehicles"], slots, strict=True)):
         v["url"] = urls[k] if urls is not None else s.url
-        v["sysid"] = s.sysid
+        v["sysid"] = sysids[k] if sysids is not None else s.sysid
         v["autopilot"] = s.autopilot
         v["start_m"] = [round(k * spacing, 3), 0.0, 0.0]
     station = dict(raw.get("station") or {})
@@ -254,7 +254,9 @@ def emulator_flight(src: Path, slots: list[Slot], spacing: float, out: Path,
     vehicles, urls = [], []
     for k, s in enumerate(slots):
         port = udp[k] if s.autopilot == "px4" else tcp + 10 * k
-        vehicles.append({"name": s.name, "sysid": s.sysid, "autopilot": s.autopilot,
+        # One emulator process serves the whole fleet: sysids must be distinct there, while
+        # the kit numbers each autopilot's instances from 1.
+        vehicles.append({"name": s.name, "sysid": k + 1, "autopilot": s.autopilot,
                          "link": "udp" if s.autopilot == "px4" else "tcp", "port": port,
                          "home": list(s.home)})
         urls.append(f"udpin://127.0.0.1:{port}" if s.autopilot == "px4"
@@ -262,7 +264,8 @@ def emulator_flight(src: Path, slots: list[Slot], spacing: float, out: Path,
     fleet = {"autopilot": slots[0].autopilot, "model": "calibrated", "ready_after_s": 2.0,
              "noise": noise, "vehicles": vehicles}
     path = out / "emulator-flight.yaml"
-    path.write_text(yaml.safe_dump(flight_yaml(src, slots, spacing, urls=urls),
+    path.write_text(yaml.safe_dump(flight_yaml(src, slots, spacing, urls=urls,
+                                               sysids=list(range(1, n + 1))),
                                    sort_keys=False))
     with EmulatorProcess(fleet, workdir=out):
         return fly(path, out, "emulator", hold_s)
