@@ -137,6 +137,7 @@ def _slipped_flight(tmp_path: Path, *, with_vehicle_times: bool):
     import numpy as np
 
     from gcs_formation.config import load_config
+    from gcs_formation.control.controller import Setpoints
     from gcs_formation.frames import CommonFrame
     from gcs_formation.station.flightlog import FlightLog
 
@@ -169,8 +170,9 @@ def _slipped_flight(tmp_path: Path, *, with_vehicle_times: bool):
     for t in np.arange(0.0, 30.0, 0.02):
         sim = t + (3.0 if t < 15.0 else 2.4)
         pos = np.stack([true_enu(i, np.array(sim)) for i in range(n)])
-        sp = SimpleNamespace(accel_mps2=np.zeros((n, 3)), leader_pos_m=leader,
-                             loop_closure_active=False)
+        sp = Setpoints(accel_mps2=np.zeros((n, 3)), vel_mps=None, pos_m=None,
+                       leader_pos_m=leader, leader_vel_mps=np.zeros(3),
+                       loop_closure_active=False)
         vel = np.stack([true_vel(np.array(sim))] * n)
         log(t, pos, vel, np.ones(n, dtype=bool), sp,
             sample_s=np.full(n, sim) if with_vehicle_times else None)
