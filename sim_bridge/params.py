@@ -62,6 +62,9 @@ APM_DEFAULTS: list[tuple[str, float, int]] = [
     ("DISARM_DELAY", 10, INT8),              # s landed before auto-disarm (0 = never)
     ("PILOT_SPEED_UP", 250, INT16),          # cm/s
     ("WPNAV_SPEED", 1000, REAL32),           # cm/s
+    # cm/s^2, GUIDED's shaper limit; stations read it (the personality's shaper keeps its
+    # fitted shape_accel_xy_mps2, 2.48 m/s^2, whatever is set here)
+    ("WPNAV_ACCEL", 250, REAL32),
     ("WPNAV_SPEED_UP", 250, REAL32),         # cm/s (guided takeoff climb)
     ("WPNAV_SPEED_DN", 150, REAL32),         # cm/s
     ("LAND_SPEED", 50, INT16),               # cm/s final descent

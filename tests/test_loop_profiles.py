@@ -11,7 +11,12 @@ import pytest
 
 from gcs_formation.config import load_config
 from gcs_formation.control.controller import FormationController, LoopSettings
-from gcs_formation.control.tuning import LOOP_PROFILES, gains_for_config, loop_settings
+from gcs_formation.control.tuning import (
+    GUIDANCE_ACCEL_SHARE,
+    LOOP_PROFILES,
+    gains_for_config,
+    loop_settings,
+)
 from gcs_formation.errors import SafetyError
 from gcs_formation.station.core import station_settings
 
@@ -27,8 +32,8 @@ def _chevron(autopilots: list[str], accel: float | None = 3.0):
 
 
 def test_ardupilot_models_stay_within_guided_acceleration():
-    ap = LOOP_PROFILES["ardupilot"]["accel_limit_mps2"]
-    assert ap < 2.5  # WPNAV_ACCEL's default, with a margin
+    ap = GUIDANCE_ACCEL_SHARE * LOOP_PROFILES["ardupilot"]["guidance_accel_mps2"]
+    assert ap == pytest.approx(2.25)  # 90 % of WPNAV_ACCEL's default
     s = station_settings(_chevron(["ardupilot"] * 5, accel=3.0))
     assert s.accel_limit_mps2 == pytest.approx(ap) and s.vehicle_accel_limit_mps2 is None
     # A tighter file cap wins; PX4 keeps the file's.
@@ -41,7 +46,7 @@ def test_a_mixed_fleet_gets_each_autopilots_drag_and_cap():
     s = station_settings(cfg)
     assert s.setpoint_form == "pos_vel_accel" and s.law_input == "model"
     assert s.accel_limit_mps2 == 3.0
-    ap_cap = LOOP_PROFILES["ardupilot"]["accel_limit_mps2"]
+    ap_cap = GUIDANCE_ACCEL_SHARE * LOOP_PROFILES["ardupilot"]["guidance_accel_mps2"]
     assert s.vehicle_accel_limit_mps2 == (3.0, 3.0, 3.0, ap_cap, ap_cap)
     px4_drag = LOOP_PROFILES["px4"]["drag_ff_per_s"]
     assert s.drag_ff_per_s == (px4_drag,) * 3 + (0.0, 0.0)
@@ -59,7 +64,7 @@ def test_the_controller_applies_per_vehicle_caps_and_drag():
     sp = ctl.tick(0.0, pos, vel, np.zeros(5), np.ones(5, dtype=bool))
     sp = ctl.tick(0.02, pos, vel, np.zeros(5), np.ones(5, dtype=bool))
     norm = np.linalg.norm(sp.accel_mps2, axis=1)
-    ap_cap = LOOP_PROFILES["ardupilot"]["accel_limit_mps2"]
+    ap_cap = GUIDANCE_ACCEL_SHARE * LOOP_PROFILES["ardupilot"]["guidance_accel_mps2"]
     assert np.all(norm[3:] <= ap_cap + 1e-9) and np.all(norm[3:] > ap_cap - 1e-6)
     # PX4 rows: capped at the file's 3 m/s^2 after the drag feed-forward was added.
     assert np.all(norm[:3] <= 3.0 + 1e-9) and np.all(norm[:3] > ap_cap)
@@ -74,5 +79,17 @@ def test_per_vehicle_settings_are_checked():
         LoopSettings(drag_ff_per_s=(1.0, -1.0))
     with pytest.raises(SafetyError, match=r"vehicle_accel_limit_mps2\[0\]"):
         LoopSettings(vehicle_accel_limit_mps2=(0.0,))
+    with pytest.raises(SafetyError, match="guidance_accel_mps2: expected 5 values"):
+        loop_settings(load_config(CHEVRON), ["ardupilot"] * 5, guidance_accel_mps2=[1.0])
+
+
+def test_the_guidance_limit_read_from_each_vehicle_sets_its_cap():
+    """A vehicle tuned softer than ArduPilot's default (WPNAV_ACCEL 100 cm/s^2) gets 0.9 m/s^2;
+    one whose read failed (None) keeps the default's 2.25; PX4 has none of its own."""
+    cfg = _chevron(["ardupilot", "ardupilot", "px4", "px4", "px4"])
+    s = station_settings(cfg, [1.0, None, None, None, None])
+    assert s.vehicle_accel_limit_mps2 == pytest.approx((0.9, 2.25, 3.0, 3.0, 3.0))
+    same = station_settings(_chevron(["ardupilot"] * 5), [1.0] * 5)
+    assert same.accel_limit_mps2 == pytest.approx(0.9) and same.vehicle_accel_limit_mps2 is None
     with pytest.raises(SafetyError, match="autopilot"):
         loop_settings(load_config(CHEVRON), ["px4", "inav"])

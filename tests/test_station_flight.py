@@ -194,6 +194,11 @@ def test_mixed_fleet_flies_each_vehicles_own_profile(tmp_path: Path) -> None:
     assert rc == 0, err[-3000:]
     rep = json.loads(report.read_text())
     assert rep["settings"]["autopilots"] == {"a": "px4", "b": "ardupilot", "c": "px4"}
+    # WPNAV_ACCEL read from the ArduPilot vehicle (250 cm/s^2), its model capped at 90 % of it.
+    assert rep["settings"]["guidance_accel_mps2"] == {"a": None, "b": 2.5, "c": None}
+    caps = rep["settings"]["model_accel_cap_mps2"]
+    assert caps["b"] == pytest.approx(2.25) and caps["a"] == caps["c"] == raw["limits"][
+        "accel_mps2"]
     assert rep["run"]["completed"], rep["run"]["events"]
     assert not rep["safety"]["events"], rep["safety"]
     assert rep["collisions"] == 0 and rep["min_separation_m"] > 1.0

@@ -215,6 +215,8 @@ def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
         "gain_profile": cfg.control.gain_profile, "predict": cfg.control.predict,
         "setpoint_forms": {m.name: m.setpoint_form for m in st.members},
         "autopilots": {m.name: m.autopilot for m in st.members},
+        "guidance_accel_mps2": {m.name: m.guidance_accel_mps2 for m in st.members},
+        "model_accel_cap_mps2": model_caps(st),
     }
     report["run"] = {
         "samples": len(st.log),
@@ -236,6 +238,16 @@ def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
     report["link"] = link
     st.trajectory = traj  # type: ignore[attr-defined]
     return report
+
+
+def model_caps(st: Station) -> dict[str, float | None]:
+    """The acceleration cap each vehicle's model flew with (file cap, or its autopilot's)."""
+    s = getattr(st, "settings", None)
+    if s is None:
+        return {}
+    caps = s.vehicle_accel_limit_mps2
+    return {m.name: (s.accel_limit_mps2 if caps is None else float(caps[i]))
+            for i, m in enumerate(st.members)}
 
 
 def write_outputs(outcome: dict[str, Any], *, report: str | None, plot: str | None,

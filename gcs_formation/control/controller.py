@@ -146,7 +146,10 @@ class LoopSettings:
             non_negative("drag_ff_per_s" if not isinstance(drag, tuple)
                          else f"drag_ff_per_s[{i}]", d)
         for i, cap in enumerate(self.vehicle_accel_limit_mps2 or ()):
-            positive(f"vehicle_accel_limit_mps2[{i}]", cap)
+            # inf: no cap of its own for that vehicle (a PX4 beside ArduPilots, no file cap).
+            if isinstance(cap, bool) or not float(cap) > 0:
+                raise SafetyError(f"loop settings: vehicle_accel_limit_mps2[{i}]: expected a "
+                                  f"number > 0 (got {cap!r})")
         positive("fence_margin_m", self.fence_margin_m)
         positive("hold_decel_mps2", self.hold_decel_mps2)
         if self.law_input not in ("measured", "model"):

@@ -149,10 +149,14 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
     # more jerk than that: ArduCopter SITL lagged, the model radius dragged the models back,
     # and the chevron limit-cycled from the start (1.7 m error, a vehicle inside an
     # obstacle). Capped at 90 % of WPNAV_ACCEL the gather converges and the flight holds
-    # 0.067 m (docs/sitl.md).
+    # 0.067 m (docs/sitl.md). The station reads WPNAV_ACCEL from each vehicle; this is its
+    # default (AC_WPNav.cpp WPNAV_ACCELERATION, 250 cm/s^2), used when the read fails.
     "ardupilot": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
-                  "drag_ff_per_s": 0.0, "accel_limit_mps2": 2.25},
+                  "drag_ff_per_s": 0.0, "guidance_accel_mps2": 2.5},
 }
+#: Share of an autopilot's own guidance acceleration limit (``guidance_accel_mps2``,
+#: ArduPilot's WPNAV_ACCEL) that its model may ask for.
+GUIDANCE_ACCEL_SHARE = 0.9
 #: Setpoint form per autopilot (the station's ``FLIGHT_SETPOINT_FORMS`` lookup).
 DEFAULT_SETPOINT_FORM: dict[str, str] = {k: v["setpoint_form"] for k, v in LOOP_PROFILES.items()}
 FLIGHT_SETPOINT_FORMS = DEFAULT_SETPOINT_FORM
@@ -450,7 +454,8 @@ def gains_for_config(config: object, settings: LoopSettings | None = None) -> Ga
 
 
 def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, *,
-                  gains: Gains | None = None) -> LoopSettings:
+                  gains: Gains | None = None,
+                  guidance_accel_mps2: Sequence[float | None] | None = None) -> LoopSettings:
     """The ``LoopSettings`` a flight of ``config`` runs with: the station and the simulator.
 
     Period: ``control.loop_period_s`` (else ``1 / station.rate_hz``); ``predict``, the limits
@@ -459,7 +464,10 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
     form, law input, integral action, drag feed-forward, the acceleration its own guidance
     follows); None keeps the file's ``control.setpoint_form`` with the law on the
     measurements. A mixed fleet gets each vehicle's drag feed-forward and acceleration cap
-    (the setpoint form and law input must agree, as they do). Integral action, where a
+    (the setpoint form and law input must agree, as they do). ``guidance_accel_mps2`` (one per
+    vehicle, None = the profile's default): the guidance acceleration limit read from each
+    vehicle (ArduPilot's WPNAV_ACCEL); its model is capped at ``GUIDANCE_ACCEL_SHARE`` of it.
+    Integral action, where a
     profile asks for it, is k_i = k_p / ``INTEGRAL_TIME_S`` with k_p from ``gains`` (default
     ``gains_for_config(config)``).
     """
@@ -490,9 +498,15 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
                                   f"({', '.join(sorted(set(per_vehicle)))} differ)")
         form, law_input = prof["setpoint_form"], prof["law_input"]
         # The autopilot's own guidance acceleration limit bounds what its model may ask.
-        own = [float(p["accel_limit_mps2"]) if p.get("accel_limit_mps2") is not None
-               else math.inf for p in profs]
-        if len(set(per_vehicle)) == 1:
+        read = list(guidance_accel_mps2) if guidance_accel_mps2 is not None else []
+        if read and len(read) != len(profs):
+            raise SafetyError(f"guidance_accel_mps2: expected {len(profs)} values, one per "
+                              f"vehicle (got {len(read)})")
+        own = []
+        for k, p in enumerate(profs):
+            g = read[k] if read and read[k] is not None else p.get("guidance_accel_mps2")
+            own.append(GUIDANCE_ACCEL_SHARE * float(g) if g is not None else math.inf)
+        if len(set(per_vehicle)) == 1 and len(set(own)) == 1:
             drag = float(prof.get("drag_ff_per_s", 0.0))
             if math.isfinite(own[0]):
                 accel = own[0] if accel is None else min(float(accel), own[0])

@@ -144,6 +144,7 @@ class Station:
             self.members.append(Member(i, v.name, vehicle, autopilot, forms[autopilot]))
         await self._wait_connected(st.connect_timeout_s)
         self._place_in_frame()
+        await self._read_guidance_limits()
         self._build_controller()
         self.state = "connected"
 
@@ -204,11 +205,34 @@ class Station:
             m.origin_offset_m = np.asarray(m.placement.offset_m, dtype=float)
             m.state = "connected"
 
+    async def _read_guidance_limits(self) -> None:
+        """Each ArduPilot vehicle's WPNAV_ACCEL (its GUIDED shaper's acceleration limit): its
+        model is capped below it (``tuning.LOOP_PROFILES``, docs/sitl.md). Read, not assumed:
+        a vehicle tuned softer than the default would otherwise be asked for more than it
+        follows. A failed read keeps the default, and says so."""
+        async def one(m: Member) -> None:
+            if m.autopilot != "ardupilot":
+                return
+            try:
+                value = float(await m.vehicle.get_param("WPNAV_ACCEL", timeout_s=1.0,
+                                                        retries=2))
+            except GcsError as exc:
+                self.note(f"{m.name}: WPNAV_ACCEL not read ({exc}); assuming ArduPilot's "
+                          "default 250 cm/s^2")
+                return
+            if not (value > 0 and value < 1e4):
+                self.note(f"{m.name}: WPNAV_ACCEL = {value:g} cm/s^2 is not usable; assuming "
+                          "ArduPilot's default 250 cm/s^2")
+                return
+            m.guidance_accel_mps2 = value / 100.0
+
+        await asyncio.gather(*(one(m) for m in self.members))
+
     def _build_controller(self) -> None:
         from gcs_formation.control.controller import FormationController
 
         cfg = self.config
-        self.settings = station_settings(cfg)
+        self.settings = station_settings(cfg, [m.guidance_accel_mps2 for m in self.members])
         for m in self.members:
             m.setpoint_form = self.settings.setpoint_form
         law = shifted_law(cfg, self.shift_m, self.settings)
@@ -498,16 +522,18 @@ def fleet_autopilots(config: FlightConfig) -> list[str]:
     return [v.autopilot or "px4" for v in config.vehicles]
 
 
-def station_settings(config: FlightConfig) -> Any:
+def station_settings(config: FlightConfig,
+                     guidance_accel_mps2: Sequence[float | None] | None = None) -> Any:
     """The controller's ``LoopSettings`` for flight: loop-design's ``tuning.loop_settings`` for
     each vehicle's autopilot when the file flies the flight profile (setpoint form, law input,
     drag feed-forward and acceleration cap per vehicle, period 1/rate, limits, geofence),
-    else the file's own form."""
+    else the file's own form. ``guidance_accel_mps2``: what each vehicle reported as its
+    guidance acceleration limit (ArduPilot's WPNAV_ACCEL, m/s^2; None: the default)."""
     from gcs_formation.control import tuning
 
     fc = flight_config(config)
     autopilots = fleet_autopilots(config) if config.control.gain_profile == "flight" else None
-    return tuning.loop_settings(fc, autopilots)
+    return tuning.loop_settings(fc, autopilots, guidance_accel_mps2=guidance_accel_mps2)
 
 
 def loop_profile(config: FlightConfig, autopilot: str) -> dict[str, Any]:

@@ -37,6 +37,9 @@ class Member:
         self.sent = 0
         self.send_failures = 0
         self.state = "connecting"
+        #: The autopilot's guidance acceleration limit as read from it (ArduPilot WPNAV_ACCEL,
+        #: m/s^2); None: not read (the profile's default applies).
+        self.guidance_accel_mps2: float | None = None
 
     # -- telemetry -------------------------------------------------------------------------
 
