@@ -511,12 +511,6 @@ def check_fleet(config: FlightConfig) -> None:
         seen[key] = v.name
 
 
-def fleet_autopilot(config: FlightConfig) -> str:
-    """The first vehicle's autopilot (what the offline simulator's plant models for a mixed
-    fleet; the station itself flies each vehicle's own profile: :func:`fleet_autopilots`)."""
-    return config.vehicles[0].autopilot or "px4"
-
-
 def fleet_autopilots(config: FlightConfig) -> list[str]:
     """Each vehicle's autopilot (px4 where the file does not say)."""
     return [v.autopilot or "px4" for v in config.vehicles]

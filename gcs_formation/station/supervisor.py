@@ -60,7 +60,7 @@ after it has been clear on every tick for ``clear_s`` (default 1 s).
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -290,41 +290,35 @@ class Supervisor:
                 f"< radius {r[0, o]:g} m)", obstacle=k))
         return out
 
+    def _per_vehicle(self, kind: str, debounce: _Debounce, cond: np.ndarray,
+                     value: np.ndarray, bound: float, now_s: float,
+                     text: Callable[[str, float], str]) -> list[Breach]:
+        """One breach per vehicle whose ``cond`` has held for ``debounce_s`` (reported once)."""
+        fire = debounce.update(now_s, cond, self.config.debounce_s, self.config.clear_s)
+        return [Breach(kind, (self.names[int(v)],), (int(v),), float(value[v]), bound, now_s,
+                       text(self.names[int(v)], float(value[v])))
+                for v in np.flatnonzero(fire)]
+
     def _check_speed(self, now_s: float, vel: np.ndarray, flown: np.ndarray) -> list[Breach]:
         bound = self.speed_bound_mps
         if bound is None:
             return []
         speed = _norm(vel)
-        fire = self._speed.update(now_s, flown & (speed > bound), self.config.debounce_s,
-                                  self.config.clear_s)
-        if not fire.any():
-            return []
-        out = []
-        for v in np.flatnonzero(fire):
-            name = self.names[int(v)]
-            out.append(Breach(
-                "speed", (name,), (int(v),), float(speed[v]), bound, now_s,
-                f"{name} at {speed[v]:.2f} m/s > {bound:.3g} m/s (limits.speed_mps "
-                f"{self.speed_limit_mps:g} + {100 * self.config.speed_margin:g} %)"))
-        return out
+        return self._per_vehicle(
+            "speed", self._speed, flown & (speed > bound), speed, bound, now_s,
+            lambda name, x: f"{name} at {x:.2f} m/s > {bound:.3g} m/s (limits.speed_mps "
+                            f"{self.speed_limit_mps:g} + {100 * self.config.speed_margin:g} %)")
 
     def _check_formation(self, now_s: float, pos: np.ndarray, slots: np.ndarray,
                          flown: np.ndarray) -> list[Breach]:
         bound = self.config.formation_error_max_m
         assert bound is not None
         err = _norm(pos - slots)
-        cond = flown & np.isfinite(err) & (err > bound)
-        fire = self._formation.update(now_s, cond, self.config.debounce_s, self.config.clear_s)
-        if not fire.any():
-            return []
-        out = []
-        for v in np.flatnonzero(fire):
-            name = self.names[int(v)]
-            out.append(Breach(
-                "formation_error", (name,), (int(v),), float(err[v]), bound, now_s,
-                f"{name} {err[v]:.2f} m from its slot (> safety.formation_error_max_m "
-                f"{bound:g} m)"))
-        return out
+        return self._per_vehicle(
+            "formation_error", self._formation, flown & np.isfinite(err) & (err > bound), err,
+            bound, now_s,
+            lambda name, x: f"{name} {x:.2f} m from its slot (> safety.formation_error_max_m "
+                            f"{bound:g} m)")
 
     def _check_tracking(self, now_s: float, pos: np.ndarray, at: np.ndarray, sp: np.ndarray,
                         slots: np.ndarray, flown: np.ndarray) -> list[Breach]:
