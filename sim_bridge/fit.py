@@ -262,21 +262,38 @@ def replay_env(personality: str, reference: Path | None = None) -> Environment:
 
 
 def fit(personality: str, reference: Path | None = None, *, start: ResponseModel,
-        maxiter: int = 500, log=print) -> tuple[ResponseModel, dict[str, float]]:
+        maxiter: int = 500, log=print, steps: list[Path] | None = None,
+        keep_choice: bool = False, free: list[str] | None = None,
+        ) -> tuple[ResponseModel, dict[str, float]]:
     """Minimise the mean of squared per-segment rms velocity errors over the free
     parameters (bounded Powell, scipy) for each discrete choice; returns the best model and
-    its per-segment rms."""
+    its per-segment rms. ``steps``: recordings of :mod:`sim_bridge.step_replay` whose
+    segments join the cost (their velocity rms, and the position rms of the position form);
+    ``keep_choice``: only the start model's discrete choice; ``free``: only these of the
+    personality's free parameters (the rest stay at ``start``)."""
     from scipy.optimize import minimize  # fit-time only: scipy is not a runtime dependency
 
+    from sim_bridge import step_replay
+
+    step_recs = [step_replay.load(p) for p in steps or []]
+    step_recs = [r for r in step_recs if r.autopilot == personality]
     rec = load_reference(personality, reference)
     env = replay_env(personality, reference)
     if maxiter <= 0:  # evaluate only
         v, _ = replay(start, rec, env)
         return start, segment_rms(rec, v)
     names = list(FREE[personality])
+    if free:
+        unknown = sorted(set(free) - set(names))
+        if unknown:
+            raise ValueError(f"--free: {unknown[0]!r} is not a free parameter of {personality} "
+                             f"(expected some of {', '.join(names)})")
+        names = [n for n in names if n in free]
     bounds = [FREE[personality][n] for n in names]
     best: tuple[float, ResponseModel] | None = None
     (choice_name, options), = CHOICES[personality].items()
+    if keep_choice:
+        options = (getattr(start, choice_name),)
     for option in options:
         base = start.replace(**{choice_name: option})
         x0 = np.array([min(max(_get(base, n), lo), hi) for n, (lo, hi) in zip(
@@ -288,8 +305,10 @@ def fit(personality: str, reference: Path | None = None, *, start: ResponseModel
             except ValueError:
                 return 1e6
             v, _ = replay(m, rec, env)
-            r = np.array(list(segment_rms(rec, v).values()))
-            return float(np.mean(r ** 2))
+            r = list(segment_rms(rec, v).values())
+            for srec in step_recs:
+                r += step_replay.cost_terms(m, srec)
+            return float(np.mean(np.square(r)))
 
         res = minimize(cost, x0, method="Powell", bounds=bounds,
                        options={"maxfev": maxiter, "xtol": 1e-3, "ftol": 1e-6})
@@ -397,6 +416,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="only plot and print the tables of the current calibration")
     ap.add_argument("--from-scratch", action="store_true",
                     help="start from the defaults instead of the current calibration")
+    ap.add_argument("--steps", type=Path, nargs="+", default=None, metavar="NPZ",
+                    help="also fit to these step recordings (benchmarks/sitl_record.py)")
+    ap.add_argument("--keep-choice", action="store_true",
+                    help="fit only the current calibration's discrete choice")
+    ap.add_argument("--free", default=None, metavar="NAMES",
+                    help="comma-separated: fit only these free parameters")
     args = ap.parse_args(argv)
     reference = args.reference_flag or args.reference or default_reference_dir()
     for p in ("ardupilot", "px4"):
@@ -420,11 +445,15 @@ def main(argv: list[str] | None = None) -> int:
             start = None
         if start is None or args.from_scratch:
             start = STARTS[personality]
-        model, _ = fit(personality, reference, start=start, maxiter=args.maxiter)
+        model, _ = fit(personality, reference, start=start, maxiter=args.maxiter,
+                       steps=args.steps, keep_choice=args.keep_choice,
+                       free=args.free.split(",") if args.free else None)
         if model.yaw_follows_travel:
             model = fit_yaw(model, load_reference(personality, reference))
+        used = [FILES[personality]] + [p.name for p in args.steps or []
+                                       if p.name.startswith(f"sitl-{personality}-")]
         model = _rounded(model).replace(
-            notes=f"fitted by python -m sim_bridge.fit to {FILES[personality]}")
+            notes=f"fitted by python -m sim_bridge.fit to {', '.join(used)}")
         rec = load_reference(personality, reference)
         v, _ = replay(model, rec, replay_env(personality, reference))
         print(f"\n== {personality}: fitted parameters")
@@ -440,7 +469,7 @@ def main(argv: list[str] | None = None) -> int:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps({
                 "model": model.to_dict(),
-                "fit": {"reference": FILES[personality],
+                "fit": {"reference": FILES[personality], "steps": used[1:],
                         "segment_rms_mps": {k: round(x, 4) for k, x in segment_rms(
                             rec, v).items()}},
             }, indent=2) + "\n", encoding="utf-8")
