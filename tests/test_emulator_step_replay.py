@@ -12,10 +12,10 @@ with SIH's ground truth, its recorded EKF error injected (it flew on its estimat
 
 The tolerances (docs/emulator-models.md, "Step recordings"): per autopilot and form, the worst
 segment measured over both runs plus 20 %, rounded up to the centimetre. Two runs because SITL
-does not repeat itself exactly: PX4 SIH's worst acceleration-form segment was 0.19 m/s in one
-run and 0.29 m/s in the other (its hover-thrust trim, vertical, differs per run), ArduCopter's
-differ by < 0.01 m/s. The ideal model fails every one of them. The calibrations are the shipped
-ones (neither was refitted: the docs say why).
+does not repeat itself exactly: PX4 SIH's worst acceleration-form segment was 0.12 m/s in one
+run and 0.22 m/s in the other (its hover-thrust trim, vertical, differs per run), ArduCopter's
+differ by < 0.01 m/s. The ideal model fails every one of them. The PX4 calibration was refitted
+with run 1 (and the older reference); run 2 was not used by the fit.
 """
 
 from __future__ import annotations
@@ -34,13 +34,13 @@ RUNS = ("", "-run2")
 #: Per autopilot and form: (velocity rms m/s, position rms m) per segment. The position bound
 #: of the velocity and acceleration forms is on the displacement within the segment.
 #: Measured worst (run 1 / run 2), velocity m/s and position m:
-#: px4 pva 0.077/0.066, 0.146/0.051; vel_accel 0.160/0.100, 0.288/0.159; accel 0.194/0.292,
-#: 0.224/0.316; ardupilot pva 0.183/0.177, 0.132/0.124; vel_accel 0.044/0.046, 0.073/0.083;
+#: px4 pva 0.075/0.066, 0.139/0.046; vel_accel 0.157/0.099, 0.274/0.156; accel 0.124/0.224,
+#: 0.145/0.242; ardupilot pva 0.183/0.177, 0.132/0.124; vel_accel 0.044/0.046, 0.073/0.083;
 #: accel 0.050/0.052, 0.153/0.158.
 TOLERANCE = {
-    ("px4", "pos_vel_accel"): (0.10, 0.18),
-    ("px4", "vel_accel"): (0.20, 0.35),
-    ("px4", "accel"): (0.36, 0.38),
+    ("px4", "pos_vel_accel"): (0.10, 0.17),
+    ("px4", "vel_accel"): (0.19, 0.33),
+    ("px4", "accel"): (0.27, 0.30),
     ("ardupilot", "pos_vel_accel"): (0.22, 0.16),
     ("ardupilot", "vel_accel"): (0.06, 0.10),
     ("ardupilot", "accel"): (0.07, 0.19),
@@ -111,7 +111,7 @@ def test_the_recordings_hold_every_form_at_flight_scale(recs, autopilot: str, ru
 def test_px4_replay_needs_the_recorded_estimator_error(recs) -> None:
     # Without PX4's recorded EKF error the emulator's truth cannot follow SIH's truth: the
     # controller zeroed its estimate, not its truth (measured on run 1: pva 0.22-0.39 m/s and
-    # 0.68-1.20 m per segment; with the error injected 0.035-0.077 m/s, 0.018-0.146 m).
+    # 0.68-1.20 m per segment; with the error injected 0.035-0.075 m/s, 0.016-0.139 m).
     rec = recs["px4"]
     model = get_model("px4", "calibrated")
     with_err = step_replay.segment_errors(rec, step_replay.replay(model, rec, "pos_vel_accel"))

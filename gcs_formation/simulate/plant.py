@@ -76,10 +76,11 @@ class PlantModel:
 #: Named plant models (``--plant``). ``ideal`` is the default and the paper reproduction's.
 PLANTS: dict[str, PlantModel] = {
     "ideal": PlantModel(name="ideal"),
-    # sim_bridge/calibration/px4.json (fitted to px4-step-responses-groundtruth.csv).
+    # sim_bridge/calibration/px4.json (fitted to px4-step-responses-groundtruth.csv and the SIH
+    # step recording tests/data/sitl-px4-steps.npz).
     "px4": PlantModel(
-        name="px4", delay_s=0.1071, lag_s=0.123, plant_gain=0.9932, drag_per_s=0.9569,
-        disturbance_mps2=(-0.0041, 0.0107, 0.2644), accel_ff_gain=1.0,
+        name="px4", delay_s=0.11, lag_s=0.1358, plant_gain=1.0215, drag_per_s=1.0154,
+        disturbance_mps2=(-0.0137, -0.0009, 0.202), accel_ff_gain=1.0,
         pos_p=(0.95, 0.95, 1.0), vel_p=(1.8, 1.8, 4.0), vel_i=(0.4, 0.4, 2.0),
         vel_d=(0.2, 0.2, 0.0), integ_limit_mps2=6.0, reset_integrator_in_accel=True),
     # sim_bridge/calibration/ardupilot.json numbers; AC_PosControl's kinematic target.
