@@ -184,6 +184,24 @@ class Setpoints:
     held: bool = False
 
 
+def _fence_bounds(fence: Any, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The box the leader reference may fly in so every slot stays in a box geofence."""
+    lo = getattr(fence, "min_m", None)
+    hi = getattr(fence, "max_m", None)
+    if getattr(fence, "kind", None) == "cylinder" and fence.radius_m is not None:
+        # The box inscribed in the cylinder's disc: conservative, and a box is what the
+        # planner's grid is.
+        r = float(fence.radius_m) / math.sqrt(2.0)
+        z_lo = -1e3 if fence.min_alt_m is None else float(fence.min_alt_m)
+        z_hi = 1e3 if fence.max_alt_m is None else float(fence.max_alt_m)
+        lo, hi = (-r, -r, z_lo), (r, r, z_hi)
+    if lo is None or hi is None:
+        return None
+    off = np.asarray(offsets, dtype=float)
+    return (np.asarray(lo, dtype=float) - off.min(axis=0),
+            np.asarray(hi, dtype=float) - off.max(axis=0))
+
+
 def _clip_norm(d: np.ndarray, radius: float) -> np.ndarray:
     """Rows of d scaled down to at most ``radius`` in norm."""
     if radius <= 0:
@@ -242,6 +260,11 @@ class FormationController:
         self._last_seen = np.full((self.n, 3), np.nan)   # last finite predicted position
         self._last_now: float | None = None
         self.ticks = 0
+        fence = self.settings.geofence
+        bounds = None if fence is None else _fence_bounds(fence, law.offsets_m)
+        self._bounds = bounds
+        #: The leader reference's escape of local minima (None: off or no obstacles).
+        self.escape = law.escape(x0, bounds_m=bounds)
 
     # -- the operator's reference -------------------------------------------------------------
 
@@ -270,6 +293,8 @@ class FormationController:
         target = np.array(target_m, dtype=np.float64).reshape(3)
         safety.refuse_non_finite("target_m", target)
         self.law = self.law.with_target(target)
+        t = self._t0 + self._steps * self.h if self._t_ref is not None else 0.0
+        self.escape = self.law.escape(self._xd, t_s=t, bounds_m=self._bounds)
         self._ad = self._reference_accel()
 
     def _reference_accel(self) -> np.ndarray:
@@ -281,7 +306,10 @@ class FormationController:
             mag = min(self.settings.hold_decel_mps2, speed / self.h)
             self._lc = False
             return -mag * self._vd / speed
-        out = self.law.leader(self._xd, self._vd, self.rng)
+        goal = None
+        if self.escape is not None:
+            goal = self.escape.goal(self._steps * self.h, self._xd)
+        out = self.law.leader(self._xd, self._vd, self.rng, goal_m=goal)
         self._lc = bool(out.loop_closure_active)
         return np.array(out.accel_mps2, dtype=np.float64)
 

@@ -167,6 +167,11 @@ class Switches:
     the leader cruises at terminal speed).
     ``signed_loop_noise``: the loop-closure noise M is drawn in [-1, 1]^3 instead of [0, 1]^3.
     ``min_d_safe`` (m): the effective inter-vehicle range is max(gains.d_safe, min_d_safe).
+    ``escape``: stall detection and a navigation function over the known obstacles take the
+    leader reference out of real local minima (cups, walls, U-corridors) where the loop
+    closure cannot, and a target that cannot be reached is reported and held (escape.py).
+    ``saturation_priority``: under the acceleration cap the obstacle and inter-vehicle
+    repulsion get the cap first and formation-keeping what is left (law.py).
     """
 
     target_near_scaled: bool
@@ -176,6 +181,8 @@ class Switches:
     loop_trigger_excludes_damping: bool
     signed_loop_noise: bool
     min_d_safe: float
+    escape: bool = False
+    saturation_priority: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -217,6 +224,6 @@ class Switches:
             return cls(target_near_scaled=True, obstacle_gradient=True,
                        repulsion_corrected=True, relative_damping=True,
                        loop_trigger_excludes_damping=True, signed_loop_noise=True,
-                       min_d_safe=0.5)
+                       min_d_safe=0.5, escape=True, saturation_priority=True)
         raise ControlInputError(
             f"variant: expected 'paper', 'improved' or 'printed', got {variant!r}")

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .consensus import LaplacianOperator, consensus_term, tracking_term
+from .escape import Escape, make_escape
 from .forces import (
     Obstacles,
     damping,
@@ -97,16 +98,29 @@ class FormationLaw:
                             adjacency=self.adjacency, pinning=self.pinning,
                             obstacles=self.obstacles, target_m=target_m)
 
-    def leader(self, x_d: np.ndarray, v_d: np.ndarray,
-               rng: np.random.Generator) -> LeaderOutput:
-        """F_l at the leader reference (x_d m, v_d m/s, both (3,)); the caller integrates it."""
+    def leader(self, x_d: np.ndarray, v_d: np.ndarray, rng: np.random.Generator, *,
+               goal_m: np.ndarray | None = None) -> LeaderOutput:
+        """F_l at the leader reference (x_d m, v_d m/s, both (3,)); the caller integrates it.
+
+        ``goal_m``: the escape's sub-goal instead of the target (see ``escape``).
+        """
         x_d = check_vector("x_d", x_d)
         v_d = check_vector("v_d", v_d)
         if not isinstance(rng, np.random.Generator):
             raise ControlInputError(
                 f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
         return leader_accel(x_d, v_d, self.target_m, self.obstacles, self.gains,
-                            self.switches, rng)
+                            self.switches, rng, goal=goal_m)
+
+    def escape(self, start_m: np.ndarray, *, t_s: float = 0.0,
+               bounds_m: tuple[np.ndarray, np.ndarray] | None = None) -> Escape | None:
+        """The escape of local minima for a reference starting at ``start_m``, or None when
+        the switch is off or there are no obstacles (escape.py)."""
+        if not self.switches.escape:
+            return None
+        return make_escape(obstacles=self.obstacles, target_m=self.target_m, gains=self.gains,
+                           gradient=self.switches.obstacle_gradient, offsets_m=self.offsets_m,
+                           start_m=start_m, t_s=t_s, bounds_m=bounds_m)
 
     def vehicles(self, x: np.ndarray, v: np.ndarray, x_d: np.ndarray, v_d: np.ndarray,
                  a_d: np.ndarray, *, active: np.ndarray | None = None) -> np.ndarray:

@@ -54,8 +54,20 @@ def loop_closure(f_t: np.ndarray, f_o: np.ndarray, f_k: np.ndarray, *, alpha6: f
 
 
 def leader_accel(x_d: np.ndarray, v_d: np.ndarray, target: np.ndarray, obstacles: Obstacles,
-                 gains: Gains, switches: Switches, rng: np.random.Generator) -> LeaderOutput:
-    """F_l = F_t + F_o + F_k + F_h at the leader reference (x_d m, v_d m/s, both (3,))."""
+                 gains: Gains, switches: Switches, rng: np.random.Generator,
+                 goal: np.ndarray | None = None) -> LeaderOutput:
+    """F_l = F_t + F_o + F_k + F_h at the leader reference (x_d m, v_d m/s, both (3,)).
+
+    ``goal`` (3,): a sub-goal of the escape (escape.py) that F_t pulls towards instead of the
+    target; the loop closure is off then (the path, not a random push, leaves the minimum).
+    """
+    if goal is not None:
+        f_t = target_attraction(x_d, goal, alpha1=gains.alpha1, d_tmin=gains.d_tmin,
+                                r_goal=gains.r_goal if switches.target_near_scaled else None)
+        f_o = obstacle_repulsion(x_d, obstacles, alpha4=gains.alpha4, d_o=gains.d_o,
+                                 gradient=switches.obstacle_gradient)
+        return LeaderOutput(accel_mps2=f_t + f_o + damping(v_d, alpha5=gains.alpha5),
+                            loop_closure_active=False)
     f_t = target_attraction(x_d, target, alpha1=gains.alpha1, d_tmin=gains.d_tmin,
                             r_goal=gains.r_goal if switches.target_near_scaled else None)
     f_o = obstacle_repulsion(x_d, obstacles, alpha4=gains.alpha4, d_o=gains.d_o,

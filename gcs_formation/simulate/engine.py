@@ -113,6 +113,11 @@ class SimResult:
     stopped_early: bool
     diverged: bool
     wall_s: float
+    #: The leader reference's escape of local minima (control/escape.py): its events as
+    #: ``{"t_s", "kind", "detail"}`` and its mode at the end (``free``, ``escaping``,
+    #: ``unreachable``; None when the escape was off or there were no obstacles).
+    escape_events: list[dict[str, Any]] = field(default_factory=list)
+    escape_mode: str | None = None
     _metrics: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def trajectory(self) -> Trajectory:
@@ -155,6 +160,7 @@ class SimResult:
             "final_distance_m": self.final_leader_distance_m,
             "min_obstacle_clearance_m": self.leader_min_obstacle_clearance_m,
         }
+        out["escape"] = {"mode": self.escape_mode, "events": list(self.escape_events)}
         out["run"] = {
             "steps": self.steps,
             "simulated_s": self.simulated_s,
@@ -357,6 +363,7 @@ def run_simulation(
             factory=controller_factory, settings=settings)
         echo["controller"] = name
         echo["setpoint_form"] = form
+        ctx.escape = getattr(controller, "escape", None)
         ctx.run_sampled(controller, every=every, delay=delay)
     wall = time.perf_counter() - wall0
     t, x, v, u, xd, vd, lc = ctx.rec.arrays()
@@ -370,7 +377,10 @@ def run_simulation(
         collision_distance_m=config.limits.collision_distance_m,
         variant=config.variant, settings=echo, steps=ctx.steps_done,
         simulated_s=ctx.steps_done * dt_s, stopped_early=ctx.stopped_early,
-        diverged=ctx.diverged, wall_s=wall)
+        diverged=ctx.diverged, wall_s=wall,
+        escape_events=[] if ctx.escape is None else [
+            {"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in ctx.escape.events],
+        escape_mode=None if ctx.escape is None else ctx.escape.mode)
 
 
 def station_settings(config: FlightConfig, autopilot: str | None) -> Any:
@@ -410,6 +420,7 @@ class _Run:
     steps_done: int = 0
     stopped_early: bool = False
     diverged: bool = False
+    escape: Any = None
     rec: _Recorder = field(init=False)
 
     def __post_init__(self) -> None:
@@ -449,10 +460,14 @@ class _Run:
         xd = self.config.leader_start_m.copy()
         vd = np.zeros(3)
         every, check = rec.every, self.check_every
+        self.escape = esc = law.escape(xd)
+        goal = None
         k = 0
         try:
             for k in range(self.n_steps):
-                out = leader(xd, vd, rng)
+                if esc is not None:
+                    goal = esc.goal(k * dt, xd)
+                out = leader(xd, vd, rng, goal_m=goal)
                 ad = out.accel_mps2
                 u = plant.cap(plant.command(vehicles(x, v, xd, vd, ad), v, x))
                 if k % every == 0:

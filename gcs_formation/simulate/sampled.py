@@ -68,13 +68,19 @@ class ReferenceController:
         self.vd = np.zeros(3)
         self.t: float | None = None
         self.last_u = np.zeros((law.n, 3))
+        self.escape = law.escape(self.xd)
+        self._t_ref = 0.0
+
+    def _leader(self) -> Any:
+        goal = None if self.escape is None else self.escape.goal(self._t_ref, self.xd)
+        return self.law.leader(self.xd, self.vd, self.rng, goal_m=goal)
 
     def _advance(self, now_s: float) -> None:
         """Integrate the reference to ``now_s``; F_l is evaluated once per fine step (at the
         step's start, as the continuous loop does), so loop-closure draws match it too."""
         if self.t is None:
             self.t = now_s
-            self.out = self.law.leader(self.xd, self.vd, self.rng)
+            self.out = self._leader()
             return
         span = now_s - self.t
         steps = max(1, math.ceil(span / self.h - 1e-9)) if span > 0 else 0
@@ -83,7 +89,8 @@ class ReferenceController:
             for _ in range(steps):
                 self.vd += self.out.accel_mps2 * h
                 self.xd += self.vd * h
-                self.out = self.law.leader(self.xd, self.vd, self.rng)
+                self._t_ref += h
+                self.out = self._leader()
         self.t = now_s
 
     def tick(self, now_s: float, pos_m: np.ndarray, vel_mps: np.ndarray, age_s: np.ndarray,
