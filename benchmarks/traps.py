@@ -24,9 +24,9 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gcs_formation.config import parse_config  # noqa: E402
-from gcs_formation.simulate import station_run  # noqa: E402
-from gcs_formation.simulate.traps import FAMILIES, scene  # noqa: E402
+from gcs_formation.config import parse_config
+from gcs_formation.simulate import station_run
+from gcs_formation.simulate.traps import FAMILIES, scene
 
 DURATION_S = 400.0
 

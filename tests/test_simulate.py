@@ -17,7 +17,7 @@ import pytest
 
 from gcs_formation.cli import main
 from gcs_formation.config import load_config, parse_config
-from gcs_formation.errors import ConfigError
+from gcs_formation.errors import ConfigError, SafetyError
 from gcs_formation.report.metrics import METRIC_KEYS
 from gcs_formation.simulate import SampledLoop, run_simulation
 from gcs_formation.simulate.sampled import ReferenceController, ReferenceSetpoints
@@ -100,8 +100,11 @@ def test_sampled_loop_at_50hz_with_paper_gains_is_unstable() -> None:
     config = load_config(PAPER)
     kw: dict[str, Any] = {"variant": "paper", "dt_s": 0.001, "duration_s": 10.0,
                           "stop_when_settled": False}
-    sampled = run_simulation(config, loop=SampledLoop(period_s=0.02), **kw)
+    with pytest.raises(SafetyError, match=r"sampled loop UNSTABLE.*gain_profile: flight"):
+        run_simulation(config, loop=SampledLoop(period_s=0.02), **kw)
+    sampled = run_simulation(config, loop=SampledLoop(period_s=0.02), force=True, **kw)
     continuous = run_simulation(config, loop=None, **kw)
+    assert not sampled.settings["stable"] and continuous.settings["stable"]
     assert sampled.settings["loop"] == "sampled" and sampled.settings["loop_period_s"] == 0.02
 
     def median_accel(r: Any, t0: float, t1: float) -> float:
@@ -200,7 +203,7 @@ def test_reference_controller_matches_the_continuous_loop_at_one_step() -> None:
 
 
 def test_report_echoes_settings_and_run(tmp_path: Path) -> None:
-    r = _cli_report(tmp_path, str(PAPER), "--dt", "0.002", "--duration", "1",
+    r = _cli_report(tmp_path, str(PAPER), "--dt", "0.001", "--duration", "0.5",
                     "--accel-limit", "5", "--seed", "3")
     assert list(r)[:len(METRIC_KEYS)] == list(METRIC_KEYS)
     assert r["variant"] == "improved" and r["settings"]["seed"] == 3
@@ -258,7 +261,7 @@ def test_flight_gain_profile_is_stable_at_50hz_where_the_papers_gains_are_not() 
 
 
 def test_cli_prints_a_table_and_a_progress_bar(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["simulate", str(PAPER), "--dt", "0.002", "--duration", "0.5", "--progress"]) == 0
+    assert main(["simulate", str(PAPER), "--dt", "0.001", "--duration", "0.5", "--progress"]) == 0
     out, err = capsys.readouterr()
     for key in METRIC_KEYS:
         assert any(line.split()[0] == key for line in out.splitlines())

@@ -177,7 +177,7 @@ def test_check_stability_accepts_the_flight_profile_and_refuses_the_paper_gains(
     assert "stable" in report.verdict and "T=0.02" in report.verdict
     paper = _config(tmp_path, loop_period_s=0.02, latency_s=0.02, plant_lag_s=0.05,
                     gain_profile="config")
-    with pytest.raises(SafetyError, match=r"UNSTABLE.*refusing to fly"):
+    with pytest.raises(SafetyError, match=r"UNSTABLE.*refusing to run it"):
         check_stability(paper)
     forced = check_stability(paper, force=True)
     assert not forced.stable and forced.spectral_radius > 1 and forced.gain_margin < 1

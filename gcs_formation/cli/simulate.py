@@ -87,6 +87,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--gain-profile", choices=("config", "flight"),
                    help="gains from the file or the flight profile (default: "
                         "control.gain_profile)")
+    p.add_argument("--force", action="store_true",
+                   help="run a loop the stability check refuses (for study: it will oscillate "
+                        "or diverge)")
     p.add_argument("--no-loop-closure", action="store_true",
                    help="disable the leader's loop-closure force (eta = 0)")
     p.add_argument("--seed", type=int, metavar="N", help="loop-closure seed (default: "
@@ -219,12 +222,15 @@ def run(args: argparse.Namespace) -> int:
             plant=args.plant or args.autopilot or "ideal", autopilot=args.autopilot,
             loop_closure=not args.no_loop_closure, stop_when_settled=not args.no_early_stop,
             settle_hold_s=args.settle_hold,
-            record_every=args.record_every, seed=args.seed, progress=bar)
+            record_every=args.record_every, seed=args.seed, progress=bar, force=args.force)
     finally:
         if bar is not None:
             bar.close()
     report = result.report()
     report["file"] = str(config.source)
+    verdict = report["settings"].get("stability")
+    if verdict:
+        print(f"gcs-formation: stability check: {verdict}", file=sys.stderr)
     print(format_table(report))
     if args.report:
         _write(args.report, "--report", lambda p: p.write_text(

@@ -241,6 +241,12 @@ class FormationController:
                                      (self.n, 1))
         self._caps = (None if s.vehicle_accel_limit_mps2 is None
                       else np.asarray(s.vehicle_accel_limit_mps2, dtype=float))
+        # The cap each vehicle's command is held to (None: uncapped), for the law's priority
+        # of repulsion over formation-keeping under saturation.
+        each = np.full(self.n, np.inf if s.accel_limit_mps2 is None else s.accel_limit_mps2)
+        if self._caps is not None:
+            each = np.minimum(each, self._caps)
+        self._cap_each = each if np.isfinite(each).all() else None
         x0 = np.array(leader_start_m, dtype=np.float64).reshape(3)
         safety.refuse_non_finite("leader_start_m", x0)
         self._xd = x0
@@ -396,7 +402,7 @@ class FormationController:
             mx, mv = self._model_state(x, v, act, dt)
         lx, lv = (mx, mv) if s.law_input == "model" else (x, v)
         assert lx is not None and lv is not None
-        u = self.law.vehicles(lx, lv, xd, vd, ad, active=act)
+        u = self.law.vehicles(lx, lv, xd, vd, ad, active=act, accel_limit_mps2=self._cap_each)
         if s.integral_gain_s3 > 0:
             u = u - self._integral(lx - slots, act, dt)
         u[~act] = 0.0

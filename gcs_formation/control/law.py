@@ -123,13 +123,19 @@ class FormationLaw:
                            start_m=start_m, t_s=t_s, bounds_m=bounds_m)
 
     def vehicles(self, x: np.ndarray, v: np.ndarray, x_d: np.ndarray, v_d: np.ndarray,
-                 a_d: np.ndarray, *, active: np.ndarray | None = None) -> np.ndarray:
+                 a_d: np.ndarray, *, active: np.ndarray | None = None,
+                 accel_limit_mps2: float | np.ndarray | None = None) -> np.ndarray:
         """u_i for every vehicle, (n, 3) ENU m/s^2.
 
         ``x``, ``v``: (n, 3) positions (m) and velocities (m/s); ``x_d``, ``v_d``, ``a_d``: (3,)
         the leader reference's state and its acceleration F_l. ``active`` (n,) bool, optional:
         inactive vehicles are removed from the graph and from the repulsion (as sources and as
-        receivers) and get u = 0; None means all active.
+        receivers) and get u = 0; None means all active. ``accel_limit_mps2`` (a number, or
+        (n,) per vehicle): the cap the command will be held to. With the switch
+        ``saturation_priority`` the obstacle and inter-vehicle repulsion get the cap first and
+        formation-keeping (tracking, consensus, F_b, damping, a_d) the largest share of it that
+        still fits along its own direction; without it (or without a cap) u is the plain sum,
+        which the caller's norm cap may then scale as a whole.
         """
         n = self.n
         x = check_rows("x", x, n=n)
@@ -150,15 +156,53 @@ class FormationLaw:
         u = a_d - tracking_term(e_x, e_v, self.pinning, alpha=g.alpha, gamma=g.gamma, a=g.a,
                                 delta=g.delta)
         u -= consensus_term(x, v, self.offsets_m, self._graph, gamma=g.gamma, active=mask)
-        f = g.k1 * formation_attraction(x, slots, alpha2=g.alpha2, d_bmin=g.d_bmin)
+        u += g.k1 * formation_attraction(x, slots, alpha2=g.alpha2, d_bmin=g.d_bmin)
+        u += g.k4 * damping(v, alpha5=g.alpha5, v_ref=v_d if s.relative_damping else None)
+        rep = np.zeros_like(u)
         if g.k2 != 0:
-            f += g.k2 * vehicle_repulsion(x, alpha3=g.alpha3, d_safe=self.d_safe_m,
-                                          corrected=s.repulsion_corrected, active=mask)
+            rep += g.k2 * vehicle_repulsion(x, alpha3=g.alpha3, d_safe=self.d_safe_m,
+                                            corrected=s.repulsion_corrected, active=mask)
         if g.k3 != 0 and len(self.obstacles):
-            f += g.k3 * obstacle_repulsion(x, self.obstacles, alpha4=g.alpha4, d_o=g.d_o,
-                                           gradient=s.obstacle_gradient)
-        f += g.k4 * damping(v, alpha5=g.alpha5, v_ref=v_d if s.relative_damping else None)
-        u += f
+            rep += g.k3 * obstacle_repulsion(x, self.obstacles, alpha4=g.alpha4, d_o=g.d_o,
+                                             gradient=s.obstacle_gradient)
+        if accel_limit_mps2 is not None and s.saturation_priority:
+            u = prioritised_sum(rep, u, accel_limit_mps2)
+        else:
+            u += rep
         if mask is not None:
             u[~mask] = 0.0
         return u
+
+
+def prioritised_sum(first: np.ndarray, second: np.ndarray,
+                    limit: float | np.ndarray) -> np.ndarray:
+    """The sum ``w = first + second`` per row, held to the norm ``limit`` with ``first``'s
+    direction served first.
+
+    Where w fits, w. Where it does not and w still points away along ``first`` (n = its unit
+    vector, w·n > 0), the component along n is kept (up to the cap) and only the rest, across
+    n, is scaled into what the cap leaves; otherwise (the law itself moves against the
+    repulsion) the plain norm cap. A plain norm cap of the sum shrinks the outward component
+    with everything else, so a strong pull along an obstacle's side towards a slot behind it
+    squeezes the avoidance out of a saturated command; here the cap never weakens the
+    repulsion's effect below what the uncapped law asks (continuous in w: both branches agree
+    on the cap's boundary and at w·n = 0).
+    """
+    cap = np.broadcast_to(np.asarray(limit, dtype=np.float64), (first.shape[0],))
+    w = first + second
+    w2 = np.einsum("ij,ij->i", w, w)
+    over = w2 > cap * cap
+    if not over.any():
+        return w
+    r_norm = np.sqrt(np.einsum("ij,ij->i", first, first))
+    n = first / np.where(r_norm > 0, r_norm, 1.0)[:, None]
+    wn = np.einsum("ij,ij->i", w, n)
+    wp = w - wn[:, None] * n
+    un = np.minimum(wn, cap)
+    room = np.sqrt(np.maximum(cap * cap - un * un, 0.0))
+    wp_norm = np.sqrt(np.einsum("ij,ij->i", wp, wp))
+    sp = np.where(wp_norm > room, room / np.where(wp_norm > 0, wp_norm, 1.0), 1.0)
+    kept = un[:, None] * n + sp[:, None] * wp
+    plain = w * (cap / np.sqrt(np.where(over, w2, 1.0)))[:, None]
+    served = over & (wn > 0) & (r_norm > 0)
+    return np.where(served[:, None], kept, np.where(over[:, None], plain, w))

@@ -79,6 +79,7 @@ __all__ = [
     "FlightProfile",
     "StabilityReport",
     "check_stability",
+    "continuous_loop_matrix",
     "flight_gains",
     "follower_loop_gains",
     "gains_for_config",
@@ -86,7 +87,9 @@ __all__ = [
     "loop_settings",
     "max_stable_kv",
     "max_stable_latency",
+    "plant_lags",
     "sampled_loop_matrix",
+    "saturated_recovery",
     "spectral_radius",
     "spectral_radius_kpkv",
 ]
@@ -530,14 +533,100 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
 # The pre-flight check
 # ---------------------------------------------------------------------------------------------
 
+def continuous_loop_matrix(kp: float, kv: float, dt_s: float,
+                           lag_s: float | Sequence[float]) -> np.ndarray:
+    """The one-step map of the offline continuous loop (per axis), exactly as
+    ``simulate.engine`` integrates it: u = −k_p·e − k_v·ė from the state at the step's start,
+    each lag stage y += (u − y)·(1 − e^(−dt/τ)) (cascaded, in order), then the semi-implicit
+    Euler v += a·dt, x += v·dt. State z = [e, ė, stages...]."""
+    lags = [float(t) for t in _lags(lag_s) if t > 0]
+    g = [-math.expm1(-dt_s / t) for t in lags]
+    ns = 2 + len(lags)
+    m = np.zeros((ns, ns))
+    u_row = np.zeros(ns)
+    u_row[0], u_row[1] = -kp, -kv
+    prev = u_row
+    for k, gk in enumerate(g):
+        row = np.zeros(ns)
+        row[2 + k] = 1.0 - gk
+        row += gk * prev
+        m[2 + k] = row
+        prev = row
+    a_row = prev                       # what reaches the airframe this step
+    m[1] = np.eye(ns)[1] + dt_s * a_row
+    m[0] = np.eye(ns)[0] + dt_s * m[1]
+    return m
+
+
+def _law_1d(gains: Gains, e: float, de: float, lam: float = 0.0) -> float:
+    """The follower's common-mode law on one axis (plus Laplacian mode ``lam``), no repulsion."""
+    def sal1(x: float, p: float) -> float:
+        return p * x * max(abs(x), gains.delta) ** (gains.a - 1.0)
+
+    return -(sal1(e, gains.alpha) + sal1(de, gains.alpha * gains.gamma)
+             + gains.k1 * gains.alpha2 * e * (abs(e) >= gains.d_bmin)
+             + gains.k4 * gains.alpha5 * de + lam * (e + gains.gamma * de))
+
+
+def saturated_recovery(gains: Gains, *, period_s: float | None, dt_s: float, latency_s: float,
+                       lag_s: float | Sequence[float], accel_limit_mps2: float | None,
+                       predict: bool = True, error_m: float = 1.0,
+                       duration_s: float = 30.0) -> tuple[bool, float]:
+    """Fly the follower's own law (sal, F_b, damping; one axis, no repulsion) from a slot
+    error of ``error_m`` through the plant's lags, the loop's sampling and latency and the
+    acceleration cap; return (recovered, the largest |e| over the last quarter of the run).
+
+    This is the large-signal half of the check: the linear analysis holds in sal's linear
+    zone only, and a saturated loop behind a lag can limit-cycle although it is linearly
+    stable. Recovered: the error ends below 1 % of the start (or 1 mm) and stays there.
+    """
+    h = min(dt_s, 0.001) if period_s is None else min(0.001, period_s)
+    every = 1 if period_s is None else max(1, round(period_s / h))
+    delay = round(latency_s / h)
+    lags = [float(t) for t in _lags(lag_s) if t > 0]
+    gs = [-math.expm1(-h / t) for t in lags]
+    stages = [0.0] * len(lags)
+    e, de = float(error_m), 0.0
+    hist = [(e, de)] * (delay + 1)
+    u = u_prev = 0.0
+    n = max(1, round(duration_s / h))
+    tail = 0.0
+    cap = math.inf if accel_limit_mps2 is None else float(accel_limit_mps2)
+    for k in range(n):
+        hist.append((e, de))
+        if k % every == 0:
+            me, mde = hist[-1 - delay]
+            if predict and latency_s > 0:
+                me, mde = me + mde * latency_s + 0.5 * u_prev * latency_s ** 2, \
+                    mde + u_prev * latency_s
+            u_prev = u
+            u = max(-cap, min(cap, _law_1d(gains, me, mde)))
+        if len(hist) > delay + 2:
+            hist.pop(0)
+        a = u
+        for i, gk in enumerate(gs):
+            stages[i] += (a - stages[i]) * gk
+            a = stages[i]
+        de += a * h
+        e += de * h
+        if not (math.isfinite(e) and abs(e) < 1e6):
+            return False, math.inf
+        if k >= 0.75 * n:
+            tail = max(tail, abs(e))
+    return tail <= max(0.01 * abs(error_m), 1e-3), tail
+
+
 @dataclass(frozen=True)
 class StabilityReport:
-    """What the station prints before take-off.
+    """What the station prints before take-off, and ``simulate`` before it runs.
 
     ``spectral_radius`` of the worst Laplacian mode; ``kp``/``kv`` the common-mode loop gains;
     ``kv_max`` the largest stable velocity gain at this T, L, τ (same k_p/k_v law);
-    ``gain_margin`` = kv_max / kv (> 1 stable); ``stable`` ρ < 1; ``verdict`` one line;
-    ``max_latency_s`` the largest telemetry age these gains survive (common mode, up to 1 s).
+    ``gain_margin`` = kv_max / kv (> 1 stable); ``stable`` ρ < 1 and the saturated recovery;
+    ``verdict`` one line; ``max_latency_s`` the largest telemetry age these gains survive
+    (common mode, up to 1 s); ``loop`` "sampled" or "continuous"; ``recovered`` whether the
+    large-signal run under the cap came back (``recovery_tail_m`` its residual);
+    ``suggestion`` the gains that would be stable for this loop (when it is not).
     """
 
     spectral_radius: float
@@ -552,50 +641,170 @@ class StabilityReport:
     stable: bool
     verdict: str
     max_latency_s: float = math.inf
+    loop: str = "sampled"
+    lags_s: tuple[float, ...] = ()
+    recovered: bool = True
+    recovery_tail_m: float = 0.0
+    suggestion: str = ""
+
+
+def plant_lags(config: object, plant: object = None) -> tuple[float, ...]:
+    """The vehicle's acceleration lags (s) for the check: ``plant``'s first-order stages
+    (any object with ``delay_s`` and ``lag_s``, e.g. a ``simulate.plant.PlantModel``; ``lag_s``
+    None means the file's ``control.plant_lag_s``), or the file's ``control.plant_lag_s``."""
+    lag = float(config.control.plant_lag_s)  # type: ignore[attr-defined]
+    if plant is None:
+        return (lag,)
+    own = getattr(plant, "lag_s", None)
+    return tuple(t for t in (float(getattr(plant, "delay_s", 0.0)),
+                             lag if own is None else float(own)) if t > 0) or (0.0,)
+
+
+def _suggest(config: object, *, step: float, continuous: bool, latency: float,
+             lags: tuple[float, ...], predict: bool, cap: float | None, dt_s: float,
+             period: float | None, adjacency: Any) -> str:
+    """The flight profile's gains for this loop, written as the file's keys, checked to pass.
+
+    The file describes the vehicle by one lag (``control.plant_lag_s``); the profile derived
+    for the sum of the real lags may still fail on the real chain, so the lag given to it
+    grows until the gains pass both parts of the check on the real chain."""
+    lag_eq = max(sum(lags), 1e-3)
+    modes = laplacian_modes(adjacency)
+    common_ok: float | None = None
+    worst_mode = 0.0
+
+    def rho_of(fg: Gains, lam: float) -> float:
+        kp_, kv_ = follower_loop_gains(fg, laplacian_eig=lam)
+        if continuous:
+            return float(np.max(np.abs(np.linalg.eigvals(
+                continuous_loop_matrix(kp_, kv_, dt_s, lags)))))
+        return spectral_radius_kpkv(kp_, kv_, step, latency, lags, predict=predict)
+
+    for _ in range(12):
+        try:
+            fg = flight_gains(step, latency, lag_eq, predict=predict, accel_limit_mps2=cap,
+                              relative_damping=bool(config.switches.relative_damping),  # type: ignore[attr-defined]
+                              base=config.gains)  # type: ignore[attr-defined]
+        except (SafetyError, ValueError):
+            break
+        recovers = all(
+            saturated_recovery(fg, period_s=period, dt_s=dt_s, latency_s=latency, lag_s=lags,
+                               accel_limit_mps2=cap, predict=predict, error_m=e0)[0]
+            for e0 in (1.0, 5.0))
+        if recovers and rho_of(fg, 0.0) < 1.0:
+            bad = [lam for lam in modes if rho_of(fg, lam) >= 1.0]
+            if not bad:
+                fkp, fkv = follower_loop_gains(fg)
+                keys = f"gain_profile: flight, plant_lag_s: {lag_eq:.3g}"
+                if continuous:
+                    keys += f", loop_period_s: {step:g}"
+                return (f"gains that are stable for this loop: control: {{{keys}}} "
+                        f"(k_p={fkp:.3g} s^-2, k_v={fkv:.3g} s^-1: alpha={fg.alpha:.4g}, "
+                        f"gamma={fg.gamma:.4g}, sal_delta={fg.delta:.4g}, k1={fg.k1:.4g}, "
+                        f"k4={fg.k4:.4g})")
+            common_ok = common_ok or lag_eq
+            worst_mode = max(worst_mode, max(bad))
+        lag_eq *= 1.5
+    if common_ok is not None:
+        return (f"the flight profile stabilises the formation's common mode here "
+                f"(control.gain_profile: flight, plant_lag_s: {common_ok:.3g}) but not the "
+                f"consensus term's Laplacian mode {worst_mode:g} of this topology through these "
+                "lags: fly the law on the ideal model (the station's autopilot profiles, "
+                "simulate --autopilot) or use a sparser topology")
+    return "no stable flight profile found for this loop"
 
 
 def check_stability(config: object, *, gains: Gains | None = None, force: bool = False,
-                    settings: LoopSettings | None = None) -> StabilityReport:
-    """Pre-flight check of a ``FlightConfig``'s sampled loop; raises SafetyError if ρ ≥ 1.
+                    settings: LoopSettings | None = None, plant: object = None,
+                    dt_s: float = 0.001, period_s: float | Any | None = ...,
+                    latency_s: float | None = None,
+                    accel_limit_mps2: float | Any | None = ...) -> StabilityReport:
+    """The one stability check of every loop the product runs; raises SafetyError if the loop
+    cannot be stable (``force`` returns the report instead, for an operator who insists).
 
-    ``gains`` defaults to ``gains_for_config(config)``. ``force`` returns the (unstable) report
-    instead of raising, for an operator who insists. A continuous (offline) config has no
-    sampled loop and is reported stable with ρ = 0. ``settings`` (the loop that will fly):
-    its period replaces the file's, and with ``law_input == "model"`` the law's loop is the
+    The loop: sampled at ``settings.period_s`` (the station's), else at ``period_s`` (``...``:
+    the file's ``control.loop_period_s``), else continuous at ``dt_s`` (the offline
+    simulator's step). The vehicle: ``plant`` (a ``simulate.plant`` model: its delay and lag
+    stages, see ``plant_lags``) or the file's ``control.plant_lag_s``; ``latency_s`` (default
+    the file's) for a sampled loop. With ``settings.law_input == "model"`` the law's loop is the
     ideal model sampled at T (no latency, no lag: the autopilot closes the vehicle's loop
-    onboard), which is what is checked then.
+    onboard). Two parts, both must pass: the linearised loop in sal's linear zone (spectral
+    radius of the exact one-period map, every Laplacian mode) and a large-signal run of the
+    follower's own law from 1 m and 5 m errors through the lags and the acceleration cap
+    (``accel_limit_mps2``; ``...``: the settings' or the file's). When it fails the verdict
+    names the flight profile's gains for the same loop, which pass.
     """
     control = config.control  # type: ignore[attr-defined]
     g = gains_for_config(config, settings) if gains is None else gains
-    period = control.loop_period_s if settings is None else settings.period_s
-    latency = float(control.latency_s)
-    lag = float(control.plant_lag_s)
-    predict = bool(getattr(control, "predict", True))
+    if settings is not None:
+        period = settings.period_s
+    elif period_s is ...:
+        period = control.loop_period_s
+    else:
+        period = period_s
+    latency = float(control.latency_s if latency_s is None else latency_s)
+    lags = plant_lags(config, plant)
+    predict = bool(getattr(control, "predict", True)) if settings is None else settings.predict
     on_model = settings is not None and settings.law_input == "model"
     if on_model:
-        latency, lag = 0.0, 0.0
+        latency, lags = 0.0, (0.0,)
+    if accel_limit_mps2 is ...:
+        limits = getattr(config, "limits", None)
+        cap = (settings.accel_limit_mps2 if settings is not None
+               else getattr(limits, "accel_mps2", None))
+    else:
+        cap = accel_limit_mps2
     kp, kv = follower_loop_gains(g)
-    if period is None:
-        return StabilityReport(0.0, kp, kv, math.inf, math.inf, 0.0, latency, lag, predict, True,
-                               "continuous loop (offline): no sampled-loop check")
     adjacency = getattr(config, "adjacency", None)
-    rho = spectral_radius(g, period, latency, lag, predict=predict, adjacency=adjacency)
+    continuous = period is None
+    if continuous:
+        latency = 0.0
+        rho = 0.0
+        for lam in laplacian_modes(adjacency):
+            kpl, kvl = follower_loop_gains(g, laplacian_eig=lam)
+            m = continuous_loop_matrix(kpl, kvl, dt_s, lags)
+            rho = max(rho, float(np.max(np.abs(np.linalg.eigvals(m)))))
+        step = float(dt_s)
+    else:
+        rho = spectral_radius(g, period, latency, lags, predict=predict, adjacency=adjacency)
+        step = float(period)
     ratio = kp / kv**2 if kv > 0 else 0.0
     zeta = 1.0 / math.sqrt(4 * ratio) if ratio > 0 else DAMPING_RATIO
-    kv_max = max_stable_kv(period, latency, lag, predict=predict, damping_ratio=zeta)
+    kv_max = max_stable_kv(step, latency, lags, predict=predict, damping_ratio=zeta)
     margin = kv_max / kv if kv > 0 else math.inf
-    stable = rho < 1.0
-    # With the law on the model the link latency is not in the law's loop at all.
-    max_lat = math.inf if on_model else max_stable_latency(kp, kv, period, lag,
-                                                           predict=predict)
+    recovered, tail = True, 0.0
+    if rho < 1.0:
+        for e0 in (1.0, 5.0):
+            ok, res = saturated_recovery(g, period_s=period, dt_s=dt_s, latency_s=latency,
+                                         lag_s=lags, accel_limit_mps2=cap, predict=predict,
+                                         error_m=e0)
+            tail = max(tail, res)
+            recovered = recovered and ok
+    stable = rho < 1.0 and recovered
+    max_lat = math.inf if (on_model or continuous) else max_stable_latency(
+        kp, kv, period, lags, predict=predict)
     word = "stable" if stable else "UNSTABLE"
+    kind = "continuous loop" if continuous else "sampled loop"
     where = " (law on the ideal model)" if on_model else ""
-    tail = "" if on_model else f", stable up to L={max_lat:.3g} s"
-    verdict = (f"sampled loop {word}{where}: spectral radius {rho:.3f} at T={period:g} s, "
-               f"L={latency:g} s, lag={lag:g} s (k_p={kp:.3g} s^-2, k_v={kv:.3g} s^-1, "
-               f"gain margin {margin:.2f}x{tail})")
-    report = StabilityReport(rho, kp, kv, kv_max, margin, float(period), latency, lag, predict,
-                             stable, verdict, max_lat)
+    lag_txt = "+".join(f"{t:g}" for t in lags)
+    at = f"dt={dt_s:g} s" if continuous else f"T={period:g} s, L={latency:g} s"
+    cap_txt = "no cap" if cap is None else f"cap {cap:g} m/s^2"
+    tail_txt = "" if (on_model or continuous) else f", stable up to L={max_lat:.3g} s"
+    sat = "" if rho >= 1.0 else (
+        f"; from 1 m and 5 m errors under {cap_txt}: "
+        + ("recovers" if recovered else f"does NOT recover (residual {tail:.3g} m)"))
+    verdict = (f"{kind} {word}{where}: spectral radius {rho:.3f} at {at}, lag={lag_txt} s "
+               f"(k_p={kp:.3g} s^-2, k_v={kv:.3g} s^-1, gain margin {margin:.2f}x{tail_txt})"
+               f"{sat}")
+    suggestion = ""
+    if not stable:
+        suggestion = _suggest(config, step=step, continuous=continuous, latency=latency,
+                              lags=lags, predict=predict, cap=cap, dt_s=dt_s,
+                              period=period, adjacency=adjacency)
+    report = StabilityReport(rho, kp, kv, kv_max, margin, float(step), latency,
+                             float(sum(lags)), predict, stable, verdict, max_lat,
+                             loop="continuous" if continuous else "sampled", lags_s=lags,
+                             recovered=recovered, recovery_tail_m=tail, suggestion=suggestion)
     if not stable and not force:
-        raise SafetyError(f"{verdict}; refusing to fly (use gain_profile: flight, or force)")
+        raise SafetyError(f"{verdict}; refusing to run it; {suggestion} (or --force)")
     return report

@@ -236,6 +236,7 @@ def run_simulation(
     record_every: int = 1,
     seed: int | None = None,
     progress: ProgressFn | None = None,
+    force: bool = False,
 ) -> SimResult:
     """Fly ``config`` offline and return the recorded trajectories.
 
@@ -268,6 +269,12 @@ def run_simulation(
     their final slots for ``settle_hold_s`` (checked every 0.1 s). ``record_every``: keep every
     k-th step. ``seed``: the loop-closure generator (None = ``control.seed``). ``progress``
     is called as ``progress(simulated_s, duration_s)`` about 200 times per run.
+
+    Before it runs, the loop goes through the product's one stability check
+    (``control.tuning.check_stability``: this loop, this plant's lags, this cap): a loop that
+    cannot be stable raises ``SafetyError`` with the reason and the gains that would be
+    stable, unless ``force`` (then the verdict is in ``report()["settings"]["stability"]``).
+    A ``controller_factory``'s controller is the caller's, not the law's loop: not refused.
     """
     if not (math.isfinite(dt_s) and dt_s > 0):
         raise ConfigError(f"expected a positive number of seconds (got {dt_s!r})", key_path="dt")
@@ -350,6 +357,8 @@ def run_simulation(
                duration=duration_s)
     wall0 = time.perf_counter()
     if loop is None:
+        _check(echo, config, law, force=force, settings=None, plant=plant, dt_s=dt_s,
+               loop=None, accel_limit=accel_limit)
         ctx.run_continuous(np.random.default_rng(rng_seed))
     else:
         every = _steps(loop.period_s, dt_s, "loop period")
@@ -363,6 +372,11 @@ def run_simulation(
             factory=controller_factory, settings=settings)
         echo["controller"] = name
         echo["setpoint_form"] = form
+        used = getattr(controller, "settings", None)
+        # A caller's own controller (a test hook) is not the law's loop: nothing to check.
+        _check(echo, config, law, force=force or controller_factory is not None,
+               settings=used if hasattr(used, "law_input") else None, plant=plant, dt_s=dt_s,
+               loop=loop, accel_limit=accel_limit)
         ctx.escape = getattr(controller, "escape", None)
         ctx.run_sampled(controller, every=every, delay=delay)
     wall = time.perf_counter() - wall0
@@ -381,6 +395,20 @@ def run_simulation(
         escape_events=[] if ctx.escape is None else [
             {"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in ctx.escape.events],
         escape_mode=None if ctx.escape is None else ctx.escape.mode)
+
+
+def _check(echo: dict[str, Any], config: FlightConfig, law: FormationLaw, *, force: bool,
+           settings: Any, plant: PlantModel, dt_s: float, loop: SampledLoop | None,
+           accel_limit: float | None) -> None:
+    """The product's one stability check for the loop about to run (raises unless force)."""
+    from gcs_formation.control.tuning import check_stability
+
+    report = check_stability(
+        config, gains=law.gains, force=force, settings=settings, plant=plant, dt_s=dt_s,
+        period_s=None if loop is None else loop.period_s,
+        latency_s=None if loop is None else loop.latency_s, accel_limit_mps2=accel_limit)
+    echo["stability"] = report.verdict
+    echo["stable"] = report.stable
 
 
 def station_settings(config: FlightConfig, autopilot: str | None) -> Any:
@@ -469,7 +497,8 @@ class _Run:
                     goal = esc.goal(k * dt, xd)
                 out = leader(xd, vd, rng, goal_m=goal)
                 ad = out.accel_mps2
-                u = plant.cap(plant.command(vehicles(x, v, xd, vd, ad), v, x))
+                u = plant.cap(plant.command(
+                    vehicles(x, v, xd, vd, ad, accel_limit_mps2=plant.limit), v, x))
                 if k % every == 0:
                     rec.put(k * dt, x, v, u, xd, vd, out.loop_closure_active)
                 if k % check == 0 and self._check(k, x, v, xd):

@@ -103,7 +103,8 @@ class ReferenceController:
             age = np.asarray(age_s, dtype=float)[:, None]
             x = x + v * age + 0.5 * self.last_u * age**2
             v = v + self.last_u * age
-        u = self.law.vehicles(x, v, self.xd, self.vd, out.accel_mps2, active=active)
+        u = self.law.vehicles(x, v, self.xd, self.vd, out.accel_mps2, active=active,
+                              accel_limit_mps2=self.accel_limit)
         if not np.isfinite(u).all():
             raise ValueError("non-finite acceleration")
         if self.speed_limit is not None:
