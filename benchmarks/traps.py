@@ -66,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--random", type=int, default=100, metavar="N",
                    help="random dense fields (seeds 0..N-1), flown with the escape on")
     p.add_argument("--modes", default="escape,loop-closure")
+    p.add_argument("--random-damping", type=float, default=50.0, metavar="A5",
+                   help="the random fields' leader damping alpha5 (default 50, Table 1: "
+                        "0.2 m/s; 10: 1 m/s)")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--json", metavar="OUT")
     args = p.parse_args(argv)
@@ -75,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         if f not in FAMILIES:
             p.error(f"--families: unknown family {f!r} (expected {', '.join(FAMILIES)})")
     jobs = [(f, prm, m) for f in families for prm in FAMILIES[f] for m in modes]
-    jobs += [("random_field", {"seed": s}, "escape") for s in range(args.random)]
+    jobs += [("random_field", {"seed": s, "leader_damping_per_s": args.random_damping},
+              "escape") for s in range(args.random)]
     print(f"traps: {len(jobs)} flights on {args.jobs} processes", file=sys.stderr, flush=True)
     results: list[dict[str, Any]] = []
     t0 = time.perf_counter()

@@ -3,7 +3,8 @@
 Each function returns a flight-file mapping (``parse_config`` turns it into a
 ``FlightConfig``) with the paper's five-vehicle formation (offsets of Table 2), the paper's
 gains and the station's loop (flight gain profile, 50 Hz, the emulator's latency and lag,
-a 5 m/s² cap). Obstacles are points or spheres. The families are the local minima users meet
+a 5 m/s² cap), the leader reference damped for 1 m/s (``LEADER_DAMPING_PER_S``). Obstacles
+are points or spheres. The families are the local minima users meet
 (docs/control.md "Escape of local minima"):
 
 - ``cup``: a spherical shell of points 1 m apart, open towards the start, the target behind it
@@ -33,9 +34,16 @@ _OFFSETS = [[0, 0, 0], [0.25, 0, 0.5], [0.5, 0.5, 0], [0.75, 0, 1], [1, 1, 0]]
 _NAMES = ["leader", "follower1", "follower2", "follower3", "follower4"]
 
 
+#: The leader reference's damping: Table 1's α5 = 50 s⁻¹ cruises at α1·d_tmin/α5 = 0.2 m/s;
+#: 10 s⁻¹ gives 1 m/s, a realistic speed, and flights five times shorter.
+LEADER_DAMPING_PER_S = 10.0
+
+
 def _base(name: str, start: list[float], target: list[float],
-          obstacles: list[dict[str, Any]], seed: int = 0) -> dict[str, Any]:
+          obstacles: list[dict[str, Any]], seed: int = 0,
+          leader_damping_per_s: float = LEADER_DAMPING_PER_S) -> dict[str, Any]:
     return {
+        "gains": {"alpha5": leader_damping_per_s},
         "name": name,
         "leader": {"start_m": start, "target_m": target},
         "vehicles": [{"name": n, "offset_m": o,
@@ -132,9 +140,12 @@ def enclosed(radius_m: float = 3.0, spacing_m: float = 0.8, seed: int = 0) -> di
     return _base("enclosed", [0, 0, 0], c.tolist(), _points(pts), seed)
 
 
-def random_field(seed: int, count: int = 14, box_m: float = 16.0) -> dict[str, Any]:
+def random_field(seed: int, count: int = 14, box_m: float = 16.0,
+                 leader_damping_per_s: float = 50.0) -> dict[str, Any]:
     """A seeded dense field: ``count`` spheres (radius 0.3–1.2 m) between the start (origin)
-    and the target (box, box, box/2), none within 2.5 m of either end."""
+    and the target (box, box, box/2), none within 2.5 m of either end. The leader reference
+    has Table 1's damping by default (the paper scenario's 0.2–0.3 m/s, where its
+    millimetre-level accuracy is claimed); ``leader_damping_per_s=10`` flies it at 1 m/s."""
     rng = np.random.default_rng(seed)
     start = np.zeros(3)
     target = np.array([box_m, box_m, box_m / 2])
@@ -145,7 +156,8 @@ def random_field(seed: int, count: int = 14, box_m: float = 16.0) -> dict[str, A
         if min(np.linalg.norm(p - start), np.linalg.norm(p - target)) - r < 2.5:
             continue
         obstacles.append({"center_m": [round(float(q), 4) for q in p], "radius_m": round(r, 3)})
-    return _base(f"random-{seed}", start.tolist(), target.tolist(), obstacles, seed)
+    return _base(f"random-{seed}", start.tolist(), target.tolist(), obstacles, seed,
+                 leader_damping_per_s)
 
 
 #: Family name → list of parameter sets (what the tests and ``benchmarks/traps.py`` fly).

@@ -246,7 +246,8 @@ class Station:
             self.members, self.controller, clock=self.clock, period_s=period,
             stale_after_s=cfg.station.stale_after_s, safety_fn=self._safety,
             recorder=self.log, on_stale=self._on_stale, on_hold=self._on_hold,
-            supervisor=self.supervisor, on_safety=self._on_safety)
+            supervisor=self.supervisor, on_safety=self._on_safety,
+            on_escape=self._on_escape)
 
     # ------------------------------------------------------------------ safety hooks
 
@@ -341,6 +342,9 @@ class Station:
                 "tracking_timeout_s": cfg.tracking_timeout_s,
                 "incidents": sup.incidents if sup is not None else 0,
                 "events": [b.as_dict() for b in sup.history] if sup is not None else []}
+
+    def _on_escape(self, kind: str, detail: str) -> None:
+        self.note(f"leader reference: {detail}")
 
     def _on_hold(self, reason: str) -> None:
         self.note(f"formation holding: {reason}")

@@ -144,6 +144,7 @@ class FormationLoop:
         on_hold: Callable[[str], None] | None = None,
         supervisor: Any = None,
         on_safety: Callable[[Any, str], None] | None = None,
+        on_escape: Callable[[str, str], None] | None = None,
     ):
         self.members = list(members)
         n = len(self.members)
@@ -157,6 +158,9 @@ class FormationLoop:
         self.on_hold = on_hold
         self.supervisor = supervisor
         self.on_safety = on_safety
+        self.on_escape = on_escape
+        self._escape: Any = None
+        self._escape_seen = 0
         self.supervising = False
         self.last_sent_pos = np.full((n, 3), np.nan)
         self.last_sent_s = np.nan
@@ -269,6 +273,24 @@ class FormationLoop:
         # A member that cannot say is never armed (ok stays False until it reports True).
         return ok, names
 
+    def _escape_events(self, now_s: float) -> None:
+        """Report what the leader reference's escape of local minima did since the last tick
+        (a stall, the path it flies, arrival, an unreachable target: then the formation
+        holds)."""
+        esc = getattr(self.controller, "escape", None)
+        if esc is not self._escape:
+            self._escape, self._escape_seen = esc, 0
+        if esc is None or len(esc.events) == self._escape_seen:
+            return
+        for ev in esc.events[self._escape_seen:]:
+            self.events.append(LoopEvent(now_s, "leader reference", f"escape_{ev.kind}",
+                                         ev.detail))
+            if self.on_escape is not None:
+                self.on_escape(ev.kind, ev.detail)
+            if ev.kind == "unreachable":
+                self.hold_formation(f"target unreachable: {ev.detail}")
+        self._escape_seen = len(esc.events)
+
     def hold_formation(self, reason: str) -> None:
         if not self.held:
             self.held = True
@@ -294,6 +316,7 @@ class FormationLoop:
         # Inactive members' ages may be inf; the controller ignores them but wants finite input.
         use_age = np.where(self.active, age, 0.0)
         sp = self.controller.tick(now_s, pos, vel, use_age, self.active.copy())
+        self._escape_events(now_s)
         self.ages.add(age[self.active])
         self.last_setpoints = sp
         sent_pos = np.full((len(self.members), 3), np.nan)
@@ -369,7 +392,10 @@ class FormationLoop:
         out["stale_events"] = [e.__dict__ for e in self.events if e.kind == "stale"]
         out["refused_setpoints"] = sum(1 for e in self.events if e.kind == "refused")
         out["safety_events"] = [e.__dict__ for e in self.events
-                                if e.kind not in ("stale", "refused", "tick_error")]
+                                if e.kind not in ("stale", "refused", "tick_error")
+                                and not e.kind.startswith("escape_")]
+        out["escape_events"] = [e.__dict__ for e in self.events
+                                if e.kind.startswith("escape_")]
         out["tick_errors"] = self.tick_errors
         return out
 
