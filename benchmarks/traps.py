@@ -5,7 +5,8 @@
                                 [--json OUT]
 
 Every scene of ``gcs_formation.simulate.traps`` is flown with ``station_run(config, "px4")``
-(the station's exact loop settings and gains, PX4's plant model, 50 Hz) twice: with the
+(the station's exact loop settings and gains, PX4's plant model, 50 Hz, plant step 10 ms)
+twice: with the
 improved variant as shipped (``escape``: stall detection + navigation function) and with the
 escape switched off (the paper's loop closure alone). Prints per family the arrival rate, the
 mean arrival time, collisions, the closest approach to an obstacle and whether an
@@ -28,7 +29,10 @@ from gcs_formation.config import parse_config
 from gcs_formation.simulate import station_run
 from gcs_formation.simulate.traps import FAMILIES, scene
 
-DURATION_S = 400.0
+#: Simulated seconds per flight: trap families (leader at 1 m/s) arrive in under 60 s with the
+#: escape; random fields (Table 1's 0.2 m/s) in about 120 s.
+DURATION_S = {"random_field": 300.0}
+DEFAULT_DURATION_S = 200.0
 
 
 def fly(job: tuple[str, dict[str, Any], str]) -> dict[str, Any]:
@@ -38,7 +42,8 @@ def fly(job: tuple[str, dict[str, Any], str]) -> dict[str, Any]:
         raw["switches"] = {"escape": False}
     cfg = parse_config(raw, source=f"<{family} {params}>")
     t0 = time.perf_counter()
-    r = station_run(cfg, "px4", dt_s=0.005, duration_s=DURATION_S, record_every=4)
+    r = station_run(cfg, "px4", dt_s=0.01, record_every=4,
+                    duration_s=DURATION_S.get(family, DEFAULT_DURATION_S))
     rep = r.report()
     clearance = rep.get("min_obstacle_clearance_m")
     return {
