@@ -204,3 +204,24 @@ def test_mixed_fleet_flies_each_vehicles_own_profile(tmp_path: Path) -> None:
     assert rep["collisions"] == 0 and rep["min_separation_m"] > 1.0
     assert rep["post_avoidance_error_mean_m"] < 0.3
     assert all(v["landed"] == "on_ground" and not v["armed"] for v in rep["run"]["vehicles"])
+
+
+@pytest.mark.slow
+def test_an_unreachable_target_is_said_and_the_formation_holds(tmp_path: Path) -> None:
+    """Issue 8: a target inside an obstacle is reported at the start and the formation holds
+    where it is; it never wanders towards the obstacle."""
+    path, fleet, _ = scenario(tmp_path)
+    raw = yaml.safe_load(path.read_text())
+    raw["obstacles"].append({"center_m": raw["leader"]["target_m"], "radius_m": 0.8})
+    path.write_text(yaml.safe_dump(raw))
+    report = tmp_path / "report.json"
+    with EmulatorProcess(fleet, workdir=tmp_path):
+        rc, _, err = finish(gcs("fly", str(path), "--speedup", "2", "--start-alt", "2",
+                                "--no-table", "--report", str(report), "--duration", "6"), 240)
+    assert rc == 0, err[-3000:]
+    assert "is inside obstacle 1" in err and "formation holding: target unreachable" in err
+    rep = json.loads(report.read_text())
+    kinds = [e["kind"] for e in rep["link"]["escape_events"]]
+    assert kinds == ["escape_unreachable"], rep["link"]["escape_events"]
+    assert rep["arrival_time_s"] is None and rep["collisions"] == 0
+    assert all(v["landed"] == "on_ground" and not v["armed"] for v in rep["run"]["vehicles"])
