@@ -14,7 +14,7 @@ push of α6 = 1 m/s² cannot climb out of it. The improved variant therefore add
    with per-cell weights; it has no local minimum other than the target in its connected
    region, which is what makes a descent on it provably reach the target). Cells the reference
    cannot cross are blocked: inside an obstacle, or where the obstacle repulsion on the
-   reference exceeds half the target attraction it can muster (there the attraction cannot win,
+   reference exceeds half the target attraction it can muster, α1·d_tmin (there it cannot win,
    whatever the path says). Cells where some slot x_d + δ_i would feel an obstacle (closer
    than the formation's radius + d_o to a surface) cost ``soft_weight`` times more, so the
    path keeps the whole formation clear when there is room and squeezes it only when there is
@@ -60,7 +60,7 @@ class EscapeSettings:
     #: Cost factor of cells where a slot would be inside some obstacle's influence range.
     soft_weight: float = 20.0
     #: The repulsion on the reference may be at most this share of the attraction it can
-    #: muster towards a sub-goal (α1·min(d_tmin, lookahead)); beyond, cells are blocked.
+    #: muster towards a sub-goal (α1·d_tmin); beyond, cells are blocked.
     force_share: float = 0.5
     #: How many re-plans after stalls on the path before the target is declared unreachable.
     max_replans: int = 3
@@ -126,10 +126,11 @@ class NavigationField:
         for c, r in zip(centers, radii, strict=True):
             clearance = np.minimum(clearance, np.linalg.norm(flat - c, axis=1) - r)
         self.clearance = clearance.reshape(self.shape)
-        # What the reference can push through: its attraction towards a sub-goal at least
-        # ``reach`` away is α1·min(d_tmin, reach) (the near-target branch is constant).
+        # What the reference can push through: its attraction towards a sub-goal farther than
+        # r_goal is at least α1·d_tmin (the near-target branch is constant in magnitude, the
+        # far branch grows with the distance).
         self.reach = max(4.0 * self.cell, gains.r_goal * 2.0)
-        self.push = gains.alpha1 * min(gains.d_tmin, self.reach)
+        self.push = gains.alpha1 * gains.d_tmin
         force = np.zeros(flat.shape[0])
         near = clearance < gains.d_o
         if near.any():
