@@ -32,6 +32,7 @@ __all__ = [
     "Geofence",
     "Limits",
     "SafetyConfig",
+    "SigningConfig",
     "StationConfig",
     "VehicleConfig",
     "load_config",
@@ -45,6 +46,7 @@ GAIN_PROFILES = ("config", "flight")
 AUTOPILOTS = ("px4", "ardupilot")
 TOPOLOGY_KINDS = ("ring", "chain", "complete", "none")
 SAFETY_ACTIONS = ("hold", "land", "none")
+SIGNING_MODES = ("off", "sign", "require")
 
 # Gains that are divided by somewhere in the law: zero is as wrong as negative.
 _STRICTLY_POSITIVE_GAINS = frozenset({"b", "d_o", "r_goal", "sal_delta"})
@@ -78,6 +80,23 @@ class VehicleConfig:
     sysid: int | None = None
     compid: int = 1
     autopilot: Literal["px4", "ardupilot"] | None = None
+    #: This vehicle's MAVLink 2 signing key file (resolved against the flight file's folder);
+    #: None: ``station.signing.key_file``. Only the path: the key is read when flying.
+    signing_key_file: Path | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class SigningConfig:
+    """MAVLink 2 signing between the station and its vehicles.
+
+    ``mode``: ``off`` (nothing signed, nothing checked), ``sign`` (everything the station
+    sends is signed; what it receives is not checked) or ``require`` (signed both ways: what a
+    vehicle sends must be signed with its key and fresh, else it is dropped and counted).
+    ``key_file``: the key of every vehicle without its own ``vehicles[i].signing_key_file``.
+    """
+
+    mode: Literal["off", "sign", "require"] = "off"
+    key_file: Path | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -121,6 +140,7 @@ class StationConfig:
     stale_after_s: float = 0.5
     connect_timeout_s: float = 30.0
     control_socket: str | None = None
+    signing: SigningConfig = field(default_factory=SigningConfig)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -393,7 +413,17 @@ def _leader(ctx: _Ctx, raw: Any) -> tuple[np.ndarray, np.ndarray]:
     return start, _vector(ctx, m["target_m"], "leader.target_m")
 
 
-_VEHICLE_KEYS = ("name", "offset_m", "start_m", "url", "sysid", "compid", "autopilot")
+_VEHICLE_KEYS = ("name", "offset_m", "start_m", "url", "sysid", "compid", "autopilot",
+                 "signing_key_file")
+
+
+def _path(ctx: _Ctx, value: Any, path: str) -> Path:
+    """A file path from the flight file, relative to the flight file's folder."""
+    text = _string(ctx, value, path)
+    if "\0" in text:
+        raise ctx.fail(path, "a file path", value)
+    p = Path(text).expanduser()
+    return p if p.is_absolute() else Path(ctx.file).parent / p
 
 
 def _vehicles(ctx: _Ctx, raw: Any, leader_start: np.ndarray) -> tuple[VehicleConfig, ...]:
@@ -425,6 +455,8 @@ def _vehicles(ctx: _Ctx, raw: Any, leader_start: np.ndarray) -> tuple[VehicleCon
         compid = _integer(ctx, m.get("compid", 1), f"{p}.compid", 1, 255)
         autopilot = (None if m.get("autopilot") is None
                      else _choice(ctx, m["autopilot"], f"{p}.autopilot", AUTOPILOTS))
+        key_file = (None if m.get("signing_key_file") is None
+                    else _path(ctx, m["signing_key_file"], f"{p}.signing_key_file"))
         if url is not None and sysid is not None:
             key = (url, sysid)
             if key in links:
@@ -433,7 +465,8 @@ def _vehicles(ctx: _Ctx, raw: Any, leader_start: np.ndarray) -> tuple[VehicleCon
                                _Raw(f"{url} sysid {sysid}"))
             links[key] = k
         out.append(VehicleConfig(name=name, offset_m=offset, start_m=start, url=url,
-                                 sysid=sysid, compid=compid, autopilot=autopilot))
+                                 sysid=sysid, compid=compid, autopilot=autopilot,
+                                 signing_key_file=key_file))
     return tuple(out)
 
 
@@ -582,7 +615,30 @@ def _station(ctx: _Ctx, raw: Any) -> StationConfig:
         connect_timeout_s=_number(ctx, m.get("connect_timeout_s", d.connect_timeout_s),
                                   "station.connect_timeout_s", minimum=0.0, strict=True),
         control_socket=None if sock is None else _string(ctx, sock, "station.control_socket"),
+        signing=_signing(ctx, m.get("signing")),
     )
+
+
+def _signing(ctx: _Ctx, raw: Any) -> SigningConfig:
+    m = _mapping(ctx, {} if raw is None else raw, "station.signing", ("mode", "key_file"))
+    mode = _choice(ctx, m.get("mode", "off"), "station.signing.mode", SIGNING_MODES)
+    key = m.get("key_file")
+    return SigningConfig(mode=mode,  # type: ignore[arg-type]
+                         key_file=None if key is None
+                         else _path(ctx, key, "station.signing.key_file"))
+
+
+def _check_signing(ctx: _Ctx, station: StationConfig,
+                   vehicles: tuple[VehicleConfig, ...]) -> None:
+    """Signing on: every vehicle needs a key file, its own or the station's."""
+    if station.signing.mode == "off" or station.signing.key_file is not None:
+        return
+    for k, v in enumerate(vehicles):
+        if v.signing_key_file is None:
+            raise ctx.fail_text(f"vehicles[{k}].signing_key_file",
+                                f"expected a key file ({v.name} has none, and "
+                                f"station.signing.mode is {station.signing.mode} without "
+                                "station.signing.key_file)")
 
 
 def _geofence(ctx: _Ctx, raw: Any) -> Geofence | None:
@@ -672,13 +728,15 @@ def parse_config(data: Any, *, source: str | Path = "<config>") -> FlightConfig:
     control = _control(ctx, m.get("control"))
     overrides = _switch_overrides(ctx, m.get("switches"))
     switches = dataclasses.replace(Switches.for_variant(control.variant), **overrides)
+    station = _station(ctx, m.get("station"))
+    _check_signing(ctx, station, vehicles)
     return FlightConfig(
         source=Path(str(source)), name=name, origin=origin,
         leader_start_m=leader_start, leader_target_m=leader_target, vehicles=vehicles,
         adjacency=adjacency, pinning=pinning, gains=gains, switches=switches,
         variant=control.variant, obstacles=_obstacles(ctx, m.get("obstacles")),
         limits=_limits(ctx, m.get("limits")), control=control,
-        station=_station(ctx, m.get("station")), geofence=_geofence(ctx, m.get("geofence")),
+        station=station, geofence=_geofence(ctx, m.get("geofence")),
         switch_overrides=overrides, safety=_safety(ctx, m.get("safety")),
     )
 

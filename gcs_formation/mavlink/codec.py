@@ -56,10 +56,12 @@ class CodecStats:
 class PeerCodec:
     """Encoder + decoder for one peer.
 
-    Two pymavlink objects: the decoder never has a signing key (we do not require signed input,
-    and pymavlink's check records a stream's timestamp before verifying the HMAC, so a forged
-    packet could block a stream); the encoder signs outgoing packets when a key is given.
-    Corrupt frames become ``MAVLink_bad_data`` (robust parsing) and are counted, never raised.
+    Two pymavlink objects: the decoder never has a signing key (pymavlink's check records a
+    stream's timestamp before verifying the HMAC, so a forged packet could block a stream; the
+    link checks signatures itself, ``gcs_formation.mavlink.signing``); the encoder signs
+    outgoing packets when a key is given (per call: one peer may carry vehicles with different
+    keys). Corrupt frames become ``MAVLink_bad_data`` (robust parsing) and are counted, never
+    raised.
     """
 
     def __init__(self, src_system: int, src_component: int, signing_key: bytes | None = None,
@@ -67,13 +69,11 @@ class PeerCodec:
         self._rx = mavlink.MAVLink(None, src_system, src_component)
         self._rx.robust_parsing = True
         self._tx = mavlink.MAVLink(None, src_system, src_component)
-        if signing_key is not None:
-            if len(signing_key) != 32:
-                raise ValueError("a MAVLink 2 signing key is 32 bytes")
-            self._tx.signing.secret_key = signing_key
-            self._tx.signing.sign_outgoing = True
-            self._tx.signing.link_id = link_id & 0xFF
-            self._tx.signing.timestamp = int((time.time() - _SIGNING_EPOCH_S) * 100_000)
+        self._tx.signing.link_id = link_id & 0xFF
+        self._tx.signing.timestamp = int((time.time() - _SIGNING_EPOCH_S) * 100_000)
+        self.signing_key = signing_key
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("a MAVLink 2 signing key is 32 bytes")
         self.stats = CodecStats()
         self._last_seq: dict[tuple[int, int], int] = {}
         # Per (sysid, compid): [packets, backward sequence jumps] in the current window.
@@ -86,16 +86,40 @@ class PeerCodec:
         """The pymavlink object whose ``*_encode`` methods build messages for this peer."""
         return self._tx
 
-    def decode(self, data: bytes) -> list[Any]:
-        """Feed received bytes; return the complete, valid messages they finish (maybe none)."""
-        self.stats.bytes_received += len(data)
+    def _reset_parser(self) -> None:
+        self._rx.buf = bytearray()
+        self._rx.buf_index = 0
+        self._rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+    def _parse(self, data: bytes) -> list[Any]:
         try:
-            msgs = self._rx.parse_buffer(data) or []
+            return self._rx.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some malformed headers even when robust
             self.stats.corrupt_frames += 1
-            self._rx.buf = bytearray()
-            self._rx.buf_index = 0
+            self._reset_parser()
             return []
+
+    def decode(self, data: bytes, *, datagram: bool = False) -> list[Any]:
+        """Feed received bytes; return the complete, valid messages they finish (maybe none).
+
+        ``datagram``: ``data`` is one whole UDP datagram. Senders put whole frames in a
+        datagram (PX4, ArduPilot, MAVSDK); a partial frame left over from the previous one is
+        either the head of a frame split by some bridge, or junk (a corrupt length byte) that
+        would swallow this datagram's real frames. So when the left-over head does not make
+        a valid frame with this datagram, it is dropped and the datagram parsed alone.
+        """
+        self.stats.bytes_received += len(data)
+        rx = self._rx
+        if datagram and len(rx.buf) - rx.buf_index > 0:
+            head = bytes(rx.buf[rx.buf_index:])
+            self._reset_parser()
+            msgs = self._parse(head + data)
+            if msgs and msgs[0].get_type() == "BAD_DATA":
+                self.stats.corrupt_frames += 1
+                self._reset_parser()
+                msgs = self._parse(data)
+        else:
+            msgs = self._parse(data)
         good = []
         for m in msgs:
             if m.get_type() in ("BAD_DATA", "UNKNOWN"):
@@ -128,10 +152,27 @@ class PeerCodec:
     def _backward(self, key: tuple[int, int]) -> None:
         self._seq_window.setdefault(key, [0, 0])[1] += 1
 
-    def encode(self, msg: Any) -> bytes:
-        """Serialise one message built with :attr:`encoder`; advances the sequence number."""
-        buf = msg.pack(self._tx)
-        self._tx.seq = (self._tx.seq + 1) % 256
+    def encode(self, msg: Any, key: bytes | bool | None = True) -> bytes:
+        """Serialise one message built with :attr:`encoder`; advances the sequence number.
+
+        ``key``: the 32-byte signing key for this packet, ``None`` for unsigned, ``True``
+        (default) for the codec's own ``signing_key``.
+        """
+        tx = self._tx
+        if key is True:
+            key = self.signing_key
+        if key is None or key is False:
+            tx.signing.sign_outgoing = False
+        else:
+            tx.signing.secret_key = key
+            tx.signing.sign_outgoing = True
+            # Never behind the wall clock (pymavlink only adds 1 per packet): a station that
+            # restarts must not reuse the timestamps of its previous run.
+            now = int((time.time() - _SIGNING_EPOCH_S) * 100_000)
+            if tx.signing.timestamp < now:
+                tx.signing.timestamp = now
+        buf = msg.pack(tx)
+        tx.seq = (tx.seq + 1) % 256
         self.stats.packets_sent += 1
         self.stats.bytes_sent += len(buf)
         return bytes(buf)

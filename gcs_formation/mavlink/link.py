@@ -32,6 +32,7 @@ from typing import Any, Protocol
 
 from gcs_formation.errors import LinkError, VehicleError
 from gcs_formation.mavlink.codec import PeerCodec, mav
+from gcs_formation.mavlink.signing import REJECT_REASONS, SigningKey, Verifier
 from gcs_formation.mavlink.tasks import TaskSet
 from gcs_formation.mavlink.url import LinkSpec, parse_url
 
@@ -101,12 +102,16 @@ class Link:
     """A MAVLink transport by URL. See the module docstring; not re-entrant.
 
     ``sysid``/``compid`` are the station's own ids (default 255/190, what ArduPilot's GCS
-    failsafe listens to). ``signing_key`` (32 bytes) signs every outgoing packet (MAVLink 2).
+    failsafe listens to). ``signing_key`` (32 bytes) signs every outgoing packet (MAVLink 2);
+    :meth:`set_signing` gives one system its own key and, with ``require``, drops whatever
+    that system sends unsigned, wrongly signed or replayed. ``tap(frame, outgoing)`` is
+    called with every raw frame sent and every valid frame received (the flight log).
     """
 
     def __init__(self, url: str | LinkSpec, *, sysid: int = 255, compid: int = 190,
                  heartbeat_hz: float = 1.0, signing_key: bytes | None = None,
-                 reconnect_max_s: float = 5.0):
+                 reconnect_max_s: float = 5.0,
+                 tap: Callable[[bytes, bool], None] | None = None):
         self.spec = url if isinstance(url, LinkSpec) else parse_url(url)
         if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
             raise LinkError(f"{self.spec.url}: station sysid/compid must be 1..255 / 0..255 "
@@ -139,6 +144,11 @@ class Link:
         self._serial_out = bytearray()
         self._local_address: tuple[str, int] | None = None
         self._connect_error: str | None = None
+        self.tap = tap
+        self._keys: dict[int, bytes] = {}              # sysid -> its signing key
+        self._verifiers: dict[int, Verifier] = {}      # sysid -> check (require mode)
+        self._rejected: dict[int, dict[str, int]] = {}
+        self._reject_logged: dict[tuple[int, str], int] = {}
 
     # ----------------------------------------------------------------- lifecycle
     async def __aenter__(self) -> Link:
@@ -288,7 +298,7 @@ class Link:
             if peer is None:
                 peer = self._new_peer(key, f"udp {addr[0]}:{addr[1]}",
                                       lambda d, a=addr: self._udp_send(d, a))
-        self._receive(peer, data)
+        self._receive(peer, data, datagram=True)
 
     # TCP server
     async def _tcp_accept(self, reader: asyncio.StreamReader,
@@ -446,18 +456,29 @@ class Link:
             asyncio.get_running_loop().remove_writer(fd)
 
     # ----------------------------------------------------------------- receive path
-    def _receive(self, peer: _Peer, data: bytes) -> None:
+    def _receive(self, peer: _Peer, data: bytes, datagram: bool = False) -> None:
         now = time.monotonic()
         peer.last_rx_s = now
-        msgs = peer.codec.decode(data)
+        msgs = peer.codec.decode(data, datagram=datagram)
         if peer.codec.interleaved:
             for sysid, _ in list(peer.codec.interleaved):
                 self._conflict(sysid, [f"{peer.label} (two interleaved packet sequences)"])
             peer.codec.interleaved.clear()
+        tap = self.tap
         for msg in msgs:
             sysid = msg.get_srcSystem()
             if sysid == self.sysid and msg.get_srcComponent() == self.compid:
                 continue  # our own packets echoed by a broadcast or a router
+            verifier = self._verifiers.get(sysid)
+            if verifier is not None:
+                # Before anything else looks at it: an unsigned HEARTBEAT must not even
+                # count as a second peer claiming the sysid.
+                reason = verifier.check(msg.get_msgbuf())
+                if reason is not None:
+                    self._reject(sysid, reason, peer, msg)
+                    continue
+            if tap is not None:
+                tap(msg.get_msgbuf(), False)
             if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
                 self._heartbeat_seen(peer, msg, now)
             elif sysid not in self._routes:
@@ -472,6 +493,16 @@ class Link:
             except Exception:
                 log.exception("%s: handler for sysid %d failed on %s", self.spec.url, sysid,
                               msg.get_type())
+
+    def _reject(self, sysid: int, reason: str, peer: _Peer, msg: Any) -> None:
+        counts = self._rejected.setdefault(sysid, dict.fromkeys(REJECT_REASONS, 0))
+        counts[reason] += 1
+        n = counts[reason]
+        # The first few, then every power of ten: a flood must not flood the log too.
+        if n <= 3 or (n & (n - 1) == 0 and n >= 1024) or n in (10, 100, 1000, 10000):
+            name = self._listeners.get(sysid, (f"sysid {sysid}", None))[0]
+            log.warning("%s: dropped %s %s from %s on %s (%d so far)", name, reason,
+                        msg.get_type(), peer.label, self.spec.url, n)
 
     def _heartbeat_seen(self, peer: _Peer, msg: Any, now: float) -> None:
         sysid = msg.get_srcSystem()
@@ -533,6 +564,40 @@ class Link:
         if entry is not None and entry[1] is listener:
             del self._listeners[sysid]
 
+    def set_signing(self, sysid: int, key: SigningKey | bytes | None, *,
+                    require: bool = False) -> None:
+        """Sign what goes to ``sysid`` with ``key`` (None: the link's default); with
+        ``require``, drop what ``sysid`` sends unless it is signed with ``key`` and fresh
+        (counted per reason in :meth:`signing_rejected`, logged)."""
+        secret = key.secret if isinstance(key, SigningKey) else key
+        if secret is None:
+            self._keys.pop(sysid, None)
+        else:
+            self._keys[sysid] = secret
+        if require:
+            if secret is None:
+                raise LinkError(f"{self.spec.url}: sysid {sysid}: require signing needs a key")
+            self._verifiers[sysid] = Verifier(SigningKey(secret, f"sysid {sysid}"))
+        else:
+            self._verifiers.pop(sysid, None)
+        self._rejected.setdefault(sysid, dict.fromkeys(REJECT_REASONS, 0))
+
+    def signing_rejected(self, sysid: int) -> dict[str, int]:
+        """Packets from ``sysid`` dropped by the signing check, per reason."""
+        return dict(self._rejected.get(sysid) or dict.fromkeys(REJECT_REASONS, 0))
+
+    def _key_for(self, sysid: int | None) -> bytes | None:
+        if sysid is not None and sysid in self._keys:
+            return self._keys[sysid]
+        return self.signing_key
+
+    def _write(self, peer: _Peer, msg: Any, key: bytes | None) -> bool:
+        data = peer.codec.encode(msg, key)
+        ok = peer.write(data)
+        if ok and self.tap is not None:
+            self.tap(data, True)
+        return ok
+
     def describe_silence(self) -> str:
         """Why a system may be missing, for a timeout message: what the link did hear."""
         if self._connect_error is not None:
@@ -573,12 +638,12 @@ class Link:
         if sysid is None:
             ok = False
             for peer in list(self._peers.values()):
-                ok = peer.write(peer.codec.encode(msg)) or ok
+                ok = self._write(peer, msg, self.signing_key) or ok
             return ok
         peer = self._routes.get(sysid)
         if peer is None and self.spec.kind in ("udpout", "tcp", "serial") and self._peers:
             peer = next(iter(self._peers.values()))
-        if peer is None or not peer.write(peer.codec.encode(msg)):
+        if peer is None or not self._write(peer, msg, self._key_for(sysid)):
             self._send_dropped += 1
             return False
         return True
@@ -602,6 +667,17 @@ class Link:
         return mav.MAVLink_heartbeat_message(
             mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3)
 
+    def _heartbeat_keys(self, peer: _Peer) -> list[bytes | None]:
+        """One HEARTBEAT per key the systems behind ``peer`` expect (a signed vehicle drops
+        one signed with another vehicle's key); all the link's keys before any is routed."""
+        routed = [s for s, p in self._routes.items() if p is peer]
+        keys = ({self._key_for(s) for s in routed} if routed
+                else {*self._keys.values(), self.signing_key} if self._keys
+                else {self.signing_key})
+        if len(keys) > 1:
+            keys.discard(None)
+        return sorted(keys, key=lambda k: k or b"")
+
     async def _heartbeat_loop(self) -> None:
         period = 1.0 / self.heartbeat_hz
         start = time.monotonic()
@@ -611,7 +687,8 @@ class Link:
             for peer in list(self._peers.values()):
                 if self.spec.kind == "udpin" and now - peer.last_rx_s > UDP_PEER_IDLE_S:
                     continue
-                peer.write(peer.codec.encode(self.heartbeat_message()))
+                for key in self._heartbeat_keys(peer):
+                    self._write(peer, self.heartbeat_message(), key)
             n += 1
             # Scheduled against the start so that the rate does not drift.
             await asyncio.sleep(max(0.0, start + n * period - time.monotonic()))
