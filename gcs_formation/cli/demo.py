@@ -27,6 +27,7 @@ from gcs_formation.cli.fly import (
     add_flight_arguments,
     check_numbers,
     fly,
+    tlog_path,
     write_outputs,
 )
 from gcs_formation.config import load_config
@@ -79,6 +80,11 @@ def register(subparsers: Any) -> None:
                         "instead of free ones")
     p.add_argument("--compare", action="store_true",
                    help="also run the offline simulator with the same loop and print both")
+    p.add_argument("--signing", choices=("off", "sign", "require"), default="off",
+                   help="MAVLink 2 signing: a fresh random key in OUTPUT/signing.key (mode "
+                        "600), given to the emulator; sign: the station signs what it sends, "
+                        "require: and drops unsigned, forged and replayed telemetry "
+                        "(default off)")
     p.add_argument("--scenario", metavar="FILE", default=None,
                    help="another scenario YAML instead of vehicles/paper-five.yaml (flown with "
                         "its own limits and, for a gain_profile: flight file, its own loop)")
@@ -173,9 +179,19 @@ def run_demo(args: argparse.Namespace) -> int:
     urls = station_urls(n, autopilot=args.autopilot, udp_ports=udp_ports, tcp_base=tcp_base)
     flight_path = out / "flight.yaml"
     notes: list[str] = []
-    flight_path.write_text(yaml.safe_dump(
-        demo_flight_yaml(src, autopilot=args.autopilot, urls=urls, notes=notes),
-        sort_keys=False))
+    raw = demo_flight_yaml(src, autopilot=args.autopilot, urls=urls, notes=notes)
+    key_hex = None
+    if args.signing != "off":
+        from gcs_formation.mavlink.signing import write_key_file
+
+        key = write_key_file(out / "signing.key")
+        key_hex = key.secret.hex()
+        station = dict(raw.get("station") or {})
+        station["signing"] = {"mode": args.signing, "key_file": "signing.key"}
+        raw["station"] = station
+        notes.append(f"signing: {args.signing}, a new key in {out / 'signing.key'} "
+                     "(the emulator signs and requires it too)")
+    flight_path.write_text(yaml.safe_dump(raw, sort_keys=False))
     for line in notes:
         print(f"gcs-formation: demo: {line}", file=sys.stderr, flush=True)
     config = load_config(flight_path)
@@ -185,16 +201,19 @@ def run_demo(args: argparse.Namespace) -> int:
     fleet = fleet_for(list(config.names), config.starts_m, autopilot=args.autopilot,
                       home=home, udp_ports=udp_ports, tcp_base=tcp_base, speedup=args.speedup,
                       model=args.model, extra={"ready_after_s": 2.0,
-                                               **({"noise": args.noise} if args.noise else {})})
+                                               **({"noise": args.noise} if args.noise else {}),
+                                               **({"signing_key": key_hex} if key_hex else {})})
     print(f"gcs-formation: demo: starting sim-bridge ({n} x {args.autopilot}, {args.model} "
           f"model, speedup {args.speedup:g})", file=sys.stderr, flush=True)
     t0 = time.monotonic()
     truth_path = out / "truth.npz"
+    tlog = tlog_path(args, out / "flight.tlog")
     with EmulatorProcess(fleet, workdir=out, truth=truth_path) as emu:
         try:
             outcome = asyncio.run(fly(config, FlyOptions(hold_s=5.0),
                                       start_alt_m=args.start_alt, speedup=args.speedup,
-                                      force=args.force, live_table=not args.no_table))
+                                      force=args.force, live_table=not args.no_table,
+                                      tlog=tlog))
         except asyncio.CancelledError:
             print("gcs-formation: interrupted before take-off", file=sys.stderr)
             return 130

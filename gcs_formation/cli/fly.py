@@ -41,6 +41,27 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    help="fly even if the pre-flight stability check says the loop is unstable")
     p.add_argument("--no-table", action="store_true",
                    help="no live status table while connecting")
+    p.add_argument("--tlog", metavar="PATH", default=None,
+                   help="write the flight log (every MAVLink frame in and out, the events; "
+                        ".tlog) here (default: fly/run logs/NAME-UTCTIME.tlog, demo "
+                        "OUTPUT/flight.tlog)")
+    p.add_argument("--no-tlog", action="store_true", help="write no .tlog")
+
+
+def tlog_path(args: argparse.Namespace, default: Path) -> Path | None:
+    """The .tlog this run writes (``--tlog``, ``--no-tlog``, else ``default``)."""
+    if getattr(args, "no_tlog", False):
+        return None
+    return Path(args.tlog) if getattr(args, "tlog", None) else default
+
+
+def default_tlog(config: FlightConfig) -> Path:
+    """``logs/NAME-YYYYmmdd-HHMMSS.tlog`` (UTC): a new file per flight, so that a crash's log
+    is never overwritten by the next run."""
+    import time
+
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in config.name)
+    return Path("logs") / f"{safe}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}.tlog"
 
 
 def register(subparsers: Any) -> None:
@@ -94,10 +115,11 @@ def run_fly(args: argparse.Namespace) -> int:
     config = load_config(args.file)
     opts = FlyOptions(duration_s=args.duration, hold_s=args.hold,
                       max_duration_s=args.max_duration, hold_on_loss_s=args.hold_on_loss)
+    tlog = tlog_path(args, default_tlog(config))
     try:
         outcome = asyncio.run(fly(config, opts, start_alt_m=args.start_alt,
                                   speedup=args.speedup, force=args.force,
-                                  live_table=not args.no_table))
+                                  live_table=not args.no_table, tlog=tlog))
     except asyncio.CancelledError:  # Ctrl-C before anything flew (while connecting)
         print("gcs-formation: interrupted before take-off", file=sys.stderr)
         return 130
@@ -111,10 +133,11 @@ def run_fly(args: argparse.Namespace) -> int:
 
 async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, speedup: float,
               force: bool = False, live_table: bool = True,
-              out: TextIO | None = None) -> dict[str, Any]:
+              out: TextIO | None = None, tlog: Path | None = None) -> dict[str, Any]:
     """The whole mission; returns ``{"report": ..., "station": Station, "interrupted": bool}``.
 
     SIGINT/SIGTERM cancel the mission; the cleanup holds, then lands every airborne vehicle.
+    ``tlog``: where the flight's .tlog goes (None: none).
     """
     out = out if out is not None else sys.stderr
     preflight(config, force=force, out=out)
@@ -124,8 +147,10 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
     signals = _Signals(loop, me)
     outcome: dict[str, Any] = {"interrupted": False}
     try:
+        if tlog is not None:
+            print(f"gcs-formation: flight log: {tlog}", file=out, flush=True)
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
-                           out=out, live_table=live_table) as st:
+                           out=out, live_table=live_table, tlog=tlog) as st:
             outcome["station"] = st
             try:
                 summary = await fly_mission(st, opts)
@@ -235,7 +260,10 @@ def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
     link["packets_lost"] = sum(v.get("packets_lost", 0) for v in link["links"].values())
     link["setpoints_sent"] = sum(m.sent for m in st.members)
     link["setpoints_dropped"] = sum(m.send_failures for m in st.members)
+    link["signing"] = {"mode": cfg.station.signing.mode, "rejected": st.signing_rejected()}
     report["link"] = link
+    if st.tlog is not None:
+        report["tlog"] = {"path": str(st.tlog.path), "records": st.tlog.records}
     st.trajectory = traj  # type: ignore[attr-defined]
     return report
 

@@ -15,7 +15,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from gcs_formation.cli.fly import _Signals, add_flight_arguments, check_numbers, preflight
+from gcs_formation.cli.fly import (
+    _Signals,
+    add_flight_arguments,
+    check_numbers,
+    default_tlog,
+    preflight,
+    tlog_path,
+)
 from gcs_formation.config import FlightConfig, load_config
 from gcs_formation.errors import GcsError
 from gcs_formation.station import mission
@@ -42,7 +49,8 @@ def run_station(args: argparse.Namespace) -> int:
     path = Path(args.socket or config.station.control_socket or default_socket_path())
     try:
         asyncio.run(serve(config, path, start_alt_m=args.start_alt, speedup=args.speedup,
-                          force=args.force, live_table=not args.no_table))
+                          force=args.force, live_table=not args.no_table,
+                          tlog=tlog_path(args, default_tlog(config))))
     except asyncio.CancelledError:
         return 130
     return 0
@@ -92,7 +100,8 @@ class Operator:
 
 
 async def serve(config: FlightConfig, path: Path, *, start_alt_m: float, speedup: float,
-                force: bool = False, live_table: bool = True) -> None:
+                force: bool = False, live_table: bool = True,
+                tlog: Path | None = None) -> None:
     out = sys.stderr
     preflight(config, force=force, out=out)
     me = asyncio.current_task()
@@ -100,7 +109,7 @@ async def serve(config: FlightConfig, path: Path, *, start_alt_m: float, speedup
     signals = _Signals(asyncio.get_running_loop(), me)
     try:
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
-                           out=out, live_table=live_table) as st:
+                           out=out, live_table=live_table, tlog=tlog) as st:
             try:
                 async with ControlServer(path, Operator(st)):
                     st.note(f"station ready: {len(st.members)} vehicles; control socket {path}")

@@ -602,6 +602,11 @@ class Link:
         """Why a system may be missing, for a timeout message: what the link did hear."""
         if self._connect_error is not None:
             return f"cannot connect: {self._connect_error}"
+        dropped = {k: sum(c[k] for c in self._rejected.values()) for k in REJECT_REASONS}
+        if any(dropped.values()):
+            what = ", ".join(f"{n} {k}" for k, n in dropped.items() if n)
+            hint = " (a wrong key?)" if dropped["bad_signature"] else ""
+            return f"dropped by the signing check: {what}{hint}"
         if self._systems:
             return f"heard on this link: sysid {', '.join(map(str, sorted(self._systems)))}"
         if self.stats().packets_received:

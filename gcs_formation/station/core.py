@@ -22,12 +22,13 @@ import dataclasses
 import sys
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
 from gcs_formation.config import FlightConfig
-from gcs_formation.errors import GcsError, SafetyError, VehicleError, VehicleTimeout
+from gcs_formation.errors import ConfigError, GcsError, SafetyError, VehicleError, VehicleTimeout
 from gcs_formation.station.clock import StationClock
 from gcs_formation.station.fleet import Member
 from gcs_formation.station.flightlog import FlightLog
@@ -70,12 +71,13 @@ class Station:
 
     ``config``: the validated flight file. ``clock``: the station clock (speedup for the
     emulator). ``start_alt_m``: the start altitude. ``out``: where the live table and the
-    progress lines go (stderr by default).
+    progress lines go (stderr by default). ``tlog``: write every MAVLink frame in and out, the
+    events and the formation's reference to this ``.tlog`` (``gcs_formation.station.tlog``).
     """
 
     def __init__(self, config: FlightConfig, *, clock: StationClock | None = None,
                  start_alt_m: float = DEFAULT_START_ALT_M, out: TextIO | None = None,
-                 live_table: bool = True):
+                 live_table: bool = True, tlog: str | Path | None = None):
         self.config = config
         self.clock = clock or StationClock()
         self.start_alt_m = float(start_alt_m)
@@ -102,6 +104,10 @@ class Station:
         self._loop_task: asyncio.Task[None] | None = None
         self._loop_stop = asyncio.Event()
         self._frame: Any = None
+        self.tlog_path = Path(tlog) if tlog is not None else None
+        self.tlog: Any = None
+        self.keys: list[Any] = []
+        self._recorder: Any = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -109,6 +115,7 @@ class Station:
         if self._stack is not None:
             raise RuntimeError("Station is not re-entrant")
         check_fleet(self.config)
+        self.keys = signing_keys(self.config)
         self._stack = contextlib.AsyncExitStack()
         try:
             await self._open()
@@ -128,12 +135,27 @@ class Station:
         assert self._stack is not None
         st = self.config.station
         self.state = "connecting"
+        tap = None
+        if self.tlog_path is not None:
+            from gcs_formation.station.tlog import FlightRecorder
+
+            self._recorder = FlightRecorder(self, self.tlog_path)
+            self.tlog = await self._stack.enter_async_context(self._recorder.writer)
+            self._recorder.write_header()
+            tap = self.tlog.record
         for v in self.config.vehicles:
             assert v.url is not None
             if v.url not in self.links:
                 self.links[v.url] = await self._stack.enter_async_context(
-                    Link(v.url, sysid=st.sysid, compid=st.compid))
+                    Link(v.url, sysid=st.sysid, compid=st.compid, tap=tap))
+        require = st.signing.mode == "require"
+        for v, key in zip(self.config.vehicles, self.keys, strict=True):
+            if key is not None:
+                assert v.url is not None and v.sysid is not None
+                self.links[v.url].set_signing(v.sysid, key, require=require)
         self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
+        if st.signing.mode == "require":
+            self._tg.create_task(self._watch_signing(), name="signing watch")
         forms = setpoint_forms(self.config)
         for i, v in enumerate(self.config.vehicles):
             assert v.url is not None and v.sysid is not None
@@ -242,10 +264,11 @@ class Station:
         self.controller.hold()  # the reference waits at the start until `start`
         self.supervisor = build_supervisor(cfg, law)
         period = 1.0 / cfg.station.rate_hz
+        recorder = self.log if self._recorder is None else self._recorder.tick
         self.loop = FormationLoop(
             self.members, self.controller, clock=self.clock, period_s=period,
             stale_after_s=cfg.station.stale_after_s, safety_fn=self._safety,
-            recorder=self.log, on_stale=self._on_stale, on_hold=self._on_hold,
+            recorder=recorder, on_stale=self._on_stale, on_hold=self._on_hold,
             supervisor=self.supervisor, on_safety=self._on_safety)
 
     # ------------------------------------------------------------------ safety hooks
@@ -356,7 +379,33 @@ class Station:
     def note(self, text: str) -> None:
         """A progress line for the operator (and the report's event list)."""
         self.events.append(f"t={self.clock.now_s():.2f}s {text}")
+        if self.tlog is not None:
+            self.tlog.event(text)
         print(f"gcs-formation: {text}", file=self.out, flush=True)
+
+    # ------------------------------------------------------------------ signing
+
+    def signing_rejected(self) -> dict[str, dict[str, int]]:
+        """Per vehicle: telemetry dropped by the signing check, per reason (require mode)."""
+        out: dict[str, dict[str, int]] = {}
+        for v in self.config.vehicles:
+            link = self.links.get(v.url) if v.url is not None else None
+            if link is not None and v.sysid is not None:
+                out[v.name] = link.signing_rejected(v.sysid)
+        return out
+
+    async def _watch_signing(self) -> None:
+        """Once a second (wall time), a progress line per vehicle whose dropped count grew:
+        the operator must know someone is injecting, or that a key is wrong."""
+        seen: dict[str, int] = {}
+        while True:
+            await asyncio.sleep(1.0)
+            for name, counts in self.signing_rejected().items():
+                total = sum(counts.values())
+                if total > seen.get(name, 0):
+                    seen[name] = total
+                    detail = ", ".join(f"{n} {k}" for k, n in counts.items() if n)
+                    self.note(f"{name}: signing: dropped {detail} so far")
 
     # ------------------------------------------------------------------ the loop task
 
@@ -459,10 +508,16 @@ class Station:
             ekf = "origin" if tel.origin is not None else ("no-origin" if tel.status else None)
             batt = tel.battery.remaining_pct if tel.battery is not None else None
             active = bool(self.loop.active[i]) if self.loop is not None else None
-            rows.append({"vehicle": m.name, "link": link, "mode": tel.mode, "armed": tel.armed,
-                         "gps": gps, "ekf": ekf, "battery": batt, "age_s": age,
-                         "in_formation": active, "state": m.state,
-                         "landed": tel.landed.state if tel.landed is not None else None})
+            row = {"vehicle": m.name, "link": link, "mode": tel.mode, "armed": tel.armed,
+                   "gps": gps, "ekf": ekf, "battery": batt, "age_s": age,
+                   "in_formation": active, "state": m.state,
+                   "landed": tel.landed.state if tel.landed is not None else None}
+            if self.config.station.signing.mode == "require":
+                v = self.config.vehicles[m.index]
+                lk = self.links.get(v.url)
+                row["signing_rejected"] = (sum(lk.signing_rejected(v.sysid).values())
+                                           if lk is not None else 0)
+            rows.append(row)
         return rows
 
     def status(self) -> dict[str, Any]:
@@ -509,6 +564,32 @@ def check_fleet(config: FlightConfig) -> None:
             raise GcsError(f"{config.source}: vehicles: {seen[key]} and {v.name} both use "
                            f"sysid {v.sysid} on {v.url}; give each vehicle its own sysid")
         seen[key] = v.name
+
+
+def signing_keys(config: FlightConfig) -> list[Any]:
+    """Each vehicle's signing key (``SigningKey``; None with signing off), read from its key
+    file; a missing, unsafe (group/other access) or malformed file is a one-line
+    ``ConfigError`` naming the flight file, the key and the problem (never the key)."""
+    from gcs_formation.mavlink.signing import KeyFileError, load_key_file
+
+    sig = config.station.signing
+    if sig.mode == "off":
+        return [None] * len(config.vehicles)
+    cache: dict[Path, Any] = {}
+    keys = []
+    for i, v in enumerate(config.vehicles):
+        path = v.signing_key_file or sig.key_file
+        where = (f"vehicles[{i}].signing_key_file" if v.signing_key_file is not None
+                 else "station.signing.key_file")
+        if path is None:  # the loader refuses this already; keep the message if not
+            raise ConfigError("expected a key file", file=str(config.source), key_path=where)
+        if path not in cache:
+            try:
+                cache[path] = load_key_file(path)
+            except KeyFileError as exc:
+                raise ConfigError(str(exc), file=str(config.source), key_path=where) from None
+        keys.append(cache[path])
+    return keys
 
 
 def fleet_autopilots(config: FlightConfig) -> list[str]:
@@ -600,4 +681,4 @@ def shifted_law(config: FlightConfig, shift_m: np.ndarray, settings: Any = None)
 
 
 __all__ = ["DEFAULT_START_ALT_M", "Result", "SafetyError", "Station", "VehicleError",
-           "check_fleet", "results_ok", "scenario_shift"]
+           "check_fleet", "results_ok", "scenario_shift", "signing_keys"]

@@ -129,7 +129,12 @@ class EmulatorProcess:
 
     def __enter__(self) -> EmulatorProcess:
         fleet_path = self.workdir / "fleet.yaml"
-        fleet_path.write_text(yaml.safe_dump(self.fleet, sort_keys=False))
+        # Owner-only: the fleet may carry the signing key (never on a command line, where
+        # every user's `ps` would show it).
+        fd = os.open(fleet_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.fchmod(fd, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(yaml.safe_dump(self.fleet, sort_keys=False))
         cmd = [sys.executable, "-m", "sim_bridge", "--fleet", str(fleet_path), *self.args]
         if self.truth is not None:
             cmd += ["--truth", str(self.truth)]
