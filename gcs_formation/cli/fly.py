@@ -23,6 +23,7 @@ from gcs_formation.station.core import (
     DEFAULT_START_ALT_M,
     Station,
     flight_config,
+    signing_keys,
     station_settings,
 )
 from gcs_formation.station.flightlog import write_json
@@ -140,6 +141,7 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
     ``tlog``: where the flight's .tlog goes (None: none).
     """
     out = out if out is not None else sys.stderr
+    signing_keys(config)  # a bad key file fails here, before anything is printed or opened
     preflight(config, force=force, out=out)
     me = asyncio.current_task()
     assert me is not None

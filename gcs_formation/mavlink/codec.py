@@ -126,28 +126,36 @@ class PeerCodec:
                 if m.get_type() == "BAD_DATA":
                     self.stats.corrupt_frames += 1
                 continue
-            self.stats.packets_received += 1
-            key = (m.get_srcSystem(), m.get_srcComponent())
-            seq = m.get_seq()
-            last = self._last_seq.get(key)
-            if last is not None:
-                gap = (seq - last - 1) % 256
-                if gap < 128:  # a larger "gap" is a reordering or a restart, not loss
-                    self.stats.packets_lost += gap
-                else:
-                    self._backward(key)
-            self._last_seq[key] = seq
-            window = self._seq_window.setdefault(key, [0, 0])
-            window[0] += 1
-            if window[0] >= 64:
-                # One sender's sequence only goes back on a reboot (and on UDP reordering,
-                # rare); two senders with one sysid on one peer (a radio carrying two
-                # vehicles) go back on about every other packet.
-                if window[1] >= 16:
-                    self.interleaved.add(key)
-                window[0] = window[1] = 0
             good.append(m)
         return good
+
+    def account(self, m: Any) -> None:
+        """Count one accepted message and follow its sender's sequence (loss, interleaving).
+
+        Separate from :meth:`decode` because the link calls it only for what it keeps: a
+        replayed or forged frame dropped by the signing check must not look like a second
+        sender's sequence, nor hide a loss.
+        """
+        self.stats.packets_received += 1
+        key = (m.get_srcSystem(), m.get_srcComponent())
+        seq = m.get_seq()
+        last = self._last_seq.get(key)
+        if last is not None:
+            gap = (seq - last - 1) % 256
+            if gap < 128:  # a larger "gap" is a reordering or a restart, not loss
+                self.stats.packets_lost += gap
+            else:
+                self._backward(key)
+        self._last_seq[key] = seq
+        window = self._seq_window.setdefault(key, [0, 0])
+        window[0] += 1
+        if window[0] >= 64:
+            # One sender's sequence only goes back on a reboot (and on UDP reordering,
+            # rare); two senders with one sysid on one peer (a radio carrying two
+            # vehicles) go back on about every other packet.
+            if window[1] >= 16:
+                self.interleaved.add(key)
+            window[0] = window[1] = 0
 
     def _backward(self, key: tuple[int, int]) -> None:
         self._seq_window.setdefault(key, [0, 0])[1] += 1

@@ -459,24 +459,26 @@ class Link:
     def _receive(self, peer: _Peer, data: bytes, datagram: bool = False) -> None:
         now = time.monotonic()
         peer.last_rx_s = now
-        msgs = peer.codec.decode(data, datagram=datagram)
-        if peer.codec.interleaved:
-            for sysid, _ in list(peer.codec.interleaved):
-                self._conflict(sysid, [f"{peer.label} (two interleaved packet sequences)"])
-            peer.codec.interleaved.clear()
+        codec = peer.codec
+        msgs = codec.decode(data, datagram=datagram)
         tap = self.tap
         for msg in msgs:
             sysid = msg.get_srcSystem()
-            if sysid == self.sysid and msg.get_srcComponent() == self.compid:
-                continue  # our own packets echoed by a broadcast or a router
             verifier = self._verifiers.get(sysid)
             if verifier is not None:
                 # Before anything else looks at it: an unsigned HEARTBEAT must not even
-                # count as a second peer claiming the sysid.
+                # count as a second peer claiming the sysid, a replay not as a second sender.
                 reason = verifier.check(msg.get_msgbuf())
                 if reason is not None:
                     self._reject(sysid, reason, peer, msg)
                     continue
+            codec.account(msg)
+            if codec.interleaved:
+                for sid, _ in list(codec.interleaved):
+                    self._conflict(sid, [f"{peer.label} (two interleaved packet sequences)"])
+                codec.interleaved.clear()
+            if sysid == self.sysid and msg.get_srcComponent() == self.compid:
+                continue  # our own packets echoed by a broadcast or a router
             if tap is not None:
                 tap(msg.get_msgbuf(), False)
             if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:

@@ -108,6 +108,7 @@ class Station:
         self.tlog: Any = None
         self.keys: list[Any] = []
         self._recorder: Any = None
+        self._signing_task: asyncio.Task[None] | None = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -126,6 +127,8 @@ class Station:
 
     async def __aexit__(self, *exc_info: object) -> None:
         await self.stop_loop()
+        if self._signing_task is not None:
+            self._signing_task.cancel()  # the TaskGroup would wait for it for ever
         if self._stack is not None:
             await self._stack.aclose()
 
@@ -155,7 +158,8 @@ class Station:
                 self.links[v.url].set_signing(v.sysid, key, require=require)
         self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         if st.signing.mode == "require":
-            self._tg.create_task(self._watch_signing(), name="signing watch")
+            self._signing_task = self._tg.create_task(self._watch_signing(),
+                                                      name="signing watch")
         forms = setpoint_forms(self.config)
         for i, v in enumerate(self.config.vehicles):
             assert v.url is not None and v.sysid is not None
