@@ -8,6 +8,7 @@ signing; this module is the only place in gcs_formation that imports pymavlink's
 
 from __future__ import annotations
 
+import math
 import os
 
 os.environ["MAVLINK20"] = "1"
@@ -41,6 +42,17 @@ def result_name(result: int) -> str:
     return enum_name("MAV_RESULT", result)
 
 
+#: Telemetry whose numbers the station uses: a frame with a NaN/inf there is not a sample
+#: (PX4 and ArduPilot never send one), so it is dropped and counted as invalid before anything
+#: (telemetry, the sender's sequence) sees it. Other messages may carry NaN by convention
+#: ("unused" command parameters, HOME_POSITION's approach vector): left alone.
+FINITE_FIELDS: dict[int, tuple[str, ...]] = {
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("x", "y", "z", "vx", "vy", "vz"),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: ("roll", "pitch", "yaw", "rollspeed", "pitchspeed",
+                                      "yawspeed"),
+}
+
+
 @dataclass
 class CodecStats:
     """Counters of one peer's codec (mutable, owned by the link)."""
@@ -48,6 +60,8 @@ class CodecStats:
     packets_received: int = 0
     bytes_received: int = 0
     corrupt_frames: int = 0
+    invalid_frames: int = 0
+    unknown_frames: int = 0
     packets_sent: int = 0
     bytes_sent: int = 0
     packets_lost: int = 0
@@ -106,7 +120,8 @@ class PeerCodec:
         datagram (PX4, ArduPilot, MAVSDK); a partial frame left over from the previous one is
         either the head of a frame split by some bridge, or junk (a corrupt length byte) that
         would swallow this datagram's real frames. So when the left-over head does not make
-        a valid frame with this datagram, it is dropped and the datagram parsed alone.
+        a valid frame with this datagram, it is dropped and the datagram parsed alone (a
+        frame split over three or more datagrams is lost).
         """
         self.stats.bytes_received += len(data)
         rx = self._rx
@@ -114,7 +129,9 @@ class PeerCodec:
             head = bytes(rx.buf[rx.buf_index:])
             self._reset_parser()
             msgs = self._parse(head + data)
-            if msgs and msgs[0].get_type() == "BAD_DATA":
+            # pymavlink returns an unknown message id unchecked (no CRC extra to check it
+            # with): no evidence that the head was real either.
+            if not msgs or isinstance(msgs[0], mavlink.MAVLink_bad_data | mavlink.MAVLink_unknown):
                 self.stats.corrupt_frames += 1
                 self._reset_parser()
                 msgs = self._parse(data)
@@ -122,9 +139,17 @@ class PeerCodec:
             msgs = self._parse(data)
         good = []
         for m in msgs:
-            if m.get_type() in ("BAD_DATA", "UNKNOWN"):
-                if m.get_type() == "BAD_DATA":
-                    self.stats.corrupt_frames += 1
+            if isinstance(m, mavlink.MAVLink_bad_data):
+                self.stats.corrupt_frames += 1
+                continue
+            if isinstance(m, mavlink.MAVLink_unknown):
+                # A message id this dialect lacks: its CRC cannot be checked, so its content
+                # cannot be trusted (and a garbled frame looks just like it).
+                self.stats.unknown_frames += 1
+                continue
+            names = FINITE_FIELDS.get(m.get_msgId())
+            if names is not None and not all(math.isfinite(getattr(m, f)) for f in names):
+                self.stats.invalid_frames += 1
                 continue
             good.append(m)
         return good

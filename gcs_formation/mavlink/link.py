@@ -67,6 +67,10 @@ class LinkStats:
     bytes_sent: int
     send_dropped: int
     reconnects: int
+    #: Well-formed frames with NaN/inf where the station reads numbers (dropped).
+    invalid_frames: int = 0
+    #: Frames of a message id the dialect lacks (their CRC cannot be checked; dropped).
+    unknown_frames: int = 0
 
 
 @dataclass(frozen=True)
@@ -273,6 +277,8 @@ class Link:
         r.packets_received += s.packets_received
         r.bytes_received += s.bytes_received
         r.corrupt_frames += s.corrupt_frames
+        r.invalid_frames += s.invalid_frames
+        r.unknown_frames += s.unknown_frames
         r.packets_lost += s.packets_lost
         r.packets_sent += s.packets_sent
         r.bytes_sent += s.bytes_sent
@@ -666,7 +672,9 @@ class Link:
             packets_lost=sum(x.packets_lost for x in s),
             packets_sent=sum(x.packets_sent for x in s),
             bytes_sent=sum(x.bytes_sent for x in s),
-            send_dropped=self._send_dropped, reconnects=self._reconnects)
+            send_dropped=self._send_dropped, reconnects=self._reconnects,
+            invalid_frames=sum(x.invalid_frames for x in s),
+            unknown_frames=sum(x.unknown_frames for x in s))
 
     # ----------------------------------------------------------------- heartbeat
     def heartbeat_message(self) -> Any:
