@@ -9,9 +9,14 @@ with every vehicle streaming, the reference held. Printed per fleet size:
 - ``cost/vehicle``: mean tick time (compute + send, wall) divided by the number of vehicles;
 - ``tick mean`` / ``tick p99``: wall time of one tick;
 - ``rate``: ticks per second achieved (target 50 Hz) and ``overruns``;
-- ``age p99``: telemetry age at use (what the controller predicts over).
+- ``age p99``: telemetry age at use (what the controller predicts over);
+- ``CPU``: the station process's CPU time over the run (receive path, tick, tlog, signing)
+  as a share of one core.
 
-Usage: ``python3 benchmarks/bench_station.py [--sizes 5,25,100] [--seconds 10]``.
+Usage: ``python3 benchmarks/bench_station.py [--sizes 5,25,100] [--seconds 10] [--tlog]
+[--signing require]``: ``--tlog`` writes the flight log as ``fly`` does (a .tlog of every frame,
+in a temporary folder), ``--signing sign|require`` signs both ways with a random key (the
+emulator too).
 Numbers depend on the machine and on its load; the emulator's own cost shares the cores.
 """
 
@@ -60,31 +65,45 @@ def fleet_yaml(n: int, ports: list[int]) -> dict:
     return base
 
 
-async def measure(cfg, seconds: float) -> dict:
+async def measure(cfg, seconds: float, tlog: Path | None = None) -> dict:
     quiet = io.StringIO()  # the station's progress lines are not part of the table
-    async with Station(cfg, clock=StationClock(), live_table=False, out=quiet) as st:
+    kw = {"tlog": tlog} if tlog is not None else {}
+    async with Station(cfg, clock=StationClock(), live_table=False, out=quiet, **kw) as st:
         loop = st.loop
         assert loop is not None
         loop.streaming[:] = True
         st.start_loop()
+        c0 = time.process_time()
         await asyncio.sleep(seconds)
         stats = loop.stats()
+        stats["cpu_share"] = (time.process_time() - c0) / seconds
         await st.stop_loop()
     return stats
 
 
-def run(n: int, seconds: float) -> dict:
+def run(n: int, seconds: float, tlog: bool = False, signing: str = "off") -> dict:
+    import os
+
     ports = free_udp_ports(n)
     with tempfile.TemporaryDirectory(prefix="bench-station-") as tmp:
         raw = fleet_yaml(n, ports)
+        extra = {"ready_after_s": 0.5}
+        if signing != "off":
+            key = os.urandom(32)
+            keyfile = Path(tmp) / "bench.key"
+            keyfile.write_text(key.hex())
+            keyfile.chmod(0o600)
+            raw["station"]["signing"] = {"mode": signing, "key_file": str(keyfile)}
+            extra["signing_key"] = key.hex()
         path = Path(tmp) / "fleet.yaml"
         path.write_text(yaml.safe_dump(raw))
         cfg = load_config(path)
         fleet = fleet_for(list(cfg.names), cfg.starts_m, autopilot="px4", home=HOME,
-                          udp_ports=ports, model="ideal", extra={"ready_after_s": 0.5})
+                          udp_ports=ports, model="ideal", extra=extra)
         with EmulatorProcess(fleet, workdir=Path(tmp), ready_timeout_s=120):
             t0 = time.monotonic()
-            stats = asyncio.run(measure(cfg, seconds))
+            stats = asyncio.run(measure(cfg, seconds, Path(tmp) / "bench.tlog" if tlog
+                                        else None))
             stats["wall_s"] = time.monotonic() - t0
     return stats
 
@@ -93,16 +112,20 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="5,25,100")
     ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--tlog", action="store_true", help="write the .tlog as fly does")
+    ap.add_argument("--signing", choices=("off", "sign", "require"), default="off")
     args = ap.parse_args()
     sizes = [int(x) for x in args.sizes.split(",")]
+    print(f"# tlog {'on' if args.tlog else 'off'}, signing {args.signing}")
     print(f"{'vehicles':>8} {'cost/vehicle':>13} {'tick mean':>10} {'tick p99':>9} "
-          f"{'rate':>8} {'overruns':>8} {'age p99':>8}")
+          f"{'rate':>8} {'overruns':>8} {'age p99':>8} {'CPU':>6}")
     for n in sizes:
-        s = run(n, args.seconds)
+        s = run(n, args.seconds, tlog=args.tlog, signing=args.signing)
         mean = 1e3 * s["tick_time_mean_s"]
         print(f"{n:>8} {mean / n:>10.3f} ms {mean:>7.2f} ms "
               f"{1e3 * s['tick_time_p99_s']:>6.2f} ms {s['achieved_rate_hz']:>5.1f} Hz "
-              f"{s['overruns']:>8} {1e3 * s['telemetry_age_p99_s']:>5.0f} ms", flush=True)
+              f"{s['overruns']:>8} {1e3 * s['telemetry_age_p99_s']:>5.0f} ms "
+              f"{100 * s['cpu_share']:>5.1f}%", flush=True)
     return 0
 
 

@@ -3,7 +3,8 @@
 Shared by ``tests/test_station_fuzz.py`` (a few thousand frames) and
 ``benchmarks/fuzz_station.py`` (100,000 frames, and a table). The frames reach the station's
 ``udpin`` port through :class:`tests.udp_relay.UdpRelay` from the *vehicle's own peer* (what a
-corrupting radio delivers), one per datagram, or glued after a real datagram, of these kinds
+corrupting radio delivers), one per datagram, or (every tenth) glued after the real frames of
+a datagram, of these kinds
 (seeded):
 
 * ``random``: 1-300 random bytes (a third start with a MAVLink magic byte);
@@ -12,15 +13,18 @@ corrupting radio delivers), one per datagram, or glued after a real datagram, of
 * ``bad_crc``: a valid frame with a wrong checksum;
 * ``bad_len``: a valid frame whose length byte is wrong (longer or shorter);
 * ``unknown_msgid``: a well-framed MAVLink 2 frame of a message id the dialect lacks;
-* ``nan``: a valid LOCAL_POSITION_NED / ATTITUDE / HOME_POSITION *from the vehicle itself*
-  (its sysid and compid 1, correct CRC) with NaN or infinite fields;
-* ``other_sysid``: valid frames of random message types and field values from sysids that are
-  no vehicle of the fleet (MAVLink 1 and 2): demultiplexing, unknown systems;
+* ``nan``: a valid LOCAL_POSITION_NED / ATTITUDE *from the vehicle itself* (its sysid and
+  compid 1, correct CRC) with NaN or infinite fields;
+* ``other_sysid``: valid frames of random message types and field values (NaN, inf, huge,
+  random ints and chars) from sysids that are no vehicle of the fleet: demultiplexing,
+  unknown systems;
 * ``mav1``: the same in MAVLink 1 framing, bit-flipped.
 
-Valid frames from the vehicle's own sysid with *finite* values are not fuzz but spoofing (a
-HEARTBEAT with another mode takes the vehicle out of the formation, as it should on an unsigned
-link): signing (``station.signing.mode: require``) is the defence, tested apart.
+Valid frames from the vehicle's own sysid with *finite* values (or with NaN in a message the
+station does not drop, HOME_POSITION's) are not fuzz but spoofing: a HEARTBEAT with another
+mode takes the vehicle out of the formation, a burst with foreign sequence numbers reads as
+two vehicles with one sysid and stops the station, as they should on an unsigned link; signing
+(``station.signing.mode: require``) is the defence, tested apart.
 """
 
 from __future__ import annotations
@@ -87,7 +91,7 @@ class StationFuzzer:
     def _nan_msg(self) -> bytes:
         r = self.rng
         self.v2.seq = r.randrange(256)
-        kind = r.randrange(3)
+        kind = r.randrange(2)
         nan = [math.nan, math.inf, -math.inf]
         if kind == 0:
             vals = [r.gauss(0, 5) for _ in range(6)]
@@ -97,10 +101,6 @@ class StationFuzzer:
         elif kind == 1:
             m = mavlink.MAVLink_attitude_message(r.randrange(1 << 31), *(
                 r.choice(nan) for _ in range(6)))
-        else:
-            m = mavlink.MAVLink_home_position_message(
-                473977420, 85455940, 488000, *(r.choice(nan) for _ in range(3)),
-                [r.choice(nan)] * 4, *(r.choice(nan) for _ in range(3)))
         return bytes(m.pack(self.v2))
 
     def _value(self, ftype: str, alen: int) -> Any:
@@ -142,8 +142,8 @@ class StationFuzzer:
             return r.choice(self.foreign)
         base = bytearray(r.choice(self.foreign1 if kind == "mav1" else self.pool))
         if kind in ("flip", "mav1"):
-            for _ in range(r.randrange(1, 4)):
-                i = r.randrange(len(base) * 8)
+            # Distinct bits: flipping one twice would give back a valid frame (a spoof).
+            for i in r.sample(range(len(base) * 8), r.randrange(1, 4)):
                 base[i // 8] ^= 1 << (i % 8)
         elif kind == "truncated":
             base = base[: r.randrange(1, len(base))]
@@ -164,7 +164,7 @@ class StationFuzzer:
 def fuzz_into(relay: Any, fuzzers: list[StationFuzzer], total: int, duration_s: float,
               stop: threading.Event, sent: Counter[str]) -> None:
     """Spread ``total`` frames over ``duration_s`` (wall) across the relay's vehicles; every
-    tenth is glued after a copy of the vehicle's last real datagram instead of alone."""
+    tenth is glued after the real frames of the vehicle's next datagram instead of alone."""
     per = total // len(fuzzers)
     batches = [f.frames(per) for f in fuzzers]
     for _, counts in batches:
@@ -176,10 +176,10 @@ def fuzz_into(relay: Any, fuzzers: list[StationFuzzer], total: int, duration_s: 
         for i, (frames, _) in enumerate(batches):
             if stop.is_set():
                 return
-            data = frames[j]
-            if j % 10 == 9 and relay.recent[i]:
-                data = relay.recent[i][-1] + data  # the real frames first, junk at the end
-            relay.inject(i, data)
+            if j % 10 == 9:
+                relay.glue(i, frames[j])  # after the real frames of the next datagram
+            else:
+                relay.inject(i, frames[j])
             k += 1
         ahead = t0 + k / rate - time.monotonic()
         if ahead > 0:

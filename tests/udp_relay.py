@@ -5,7 +5,8 @@ Stands where a radio or a router would: ``sim-bridge`` (PX4 style) sends vehicle
 socket per vehicle, so the station sees the relay as that vehicle's peer, and forwards the
 station's answers back. :meth:`inject` sends bytes to the station from that same socket (the
 same peer as the real vehicle: what a corrupting radio or an attacker on the link does);
-:meth:`spoof` sends from a separate socket (a third process on the station's port).
+:meth:`spoof` sends from a separate socket (a third process on the station's port);
+:meth:`glue` appends bytes to the vehicle's next real datagram.
 The last frames from each vehicle are kept (``recent``) for replay tests.
 """
 
@@ -39,6 +40,7 @@ class UdpRelay:
                                                        for _ in station_ports]
         self.forwarded = [0] * len(station_ports)
         self.injected = 0
+        self._tails: list[list[bytes]] = [[] for _ in station_ports]
         self._spoofer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._spoofer.bind((host, 0))
         self._stop = threading.Event()
@@ -69,6 +71,8 @@ class UdpRelay:
                     self._vehicle_addr[i] = addr
                     self.recent[i].append(data)
                     with self._lock, contextlib.suppress(OSError):
+                        if self._tails[i]:
+                            data = data + self._tails[i].pop(0)
                         self._out[i].sendto(data, (self.host, self.station_ports[i]))
                     self.forwarded[i] += 1
                 else:
@@ -82,6 +86,14 @@ class UdpRelay:
         """Send ``data`` to the station as one datagram from vehicle ``i``'s peer."""
         with self._lock, contextlib.suppress(OSError):
             self._out[i].sendto(data, (self.host, self.station_ports[i]))
+        self.injected += 1
+
+    def glue(self, i: int, data: bytes) -> None:
+        """Append ``data`` to the next real datagram of vehicle ``i`` (junk after real frames,
+        in one datagram: what a corrupting bridge delivers)."""
+        with self._lock:
+            if len(self._tails[i]) < 100:
+                self._tails[i].append(data)
         self.injected += 1
 
     def spoof(self, i: int, data: bytes) -> None:
