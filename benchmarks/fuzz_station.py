@@ -49,7 +49,8 @@ def main() -> int:
     for name, frames in (("clean", 0), ("fuzzed", args.frames)):
         with tempfile.TemporaryDirectory(prefix=f"fuzz-station-{name}-") as tmp:
             print(f"flying {name} ...", file=sys.stderr, flush=True)
-            runs[name] = fly_fuzzed(Path(tmp), frames=frames, duration_s=20.0 + args.hold,
+            # The fuzz ends before the landing does, so that every frame reaches the station.
+            runs[name] = fly_fuzzed(Path(tmp), frames=frames, duration_s=12.0 + args.hold,
                                     seed=args.seed, hold_s=args.hold, timeout_s=600)
     fz = runs["fuzzed"]
     print(f"fuzz frames sent: {fz['injected']} (asked {args.frames}), by kind:")
@@ -76,7 +77,15 @@ def main() -> int:
                   for v in r["report"].get("run", {}).get("vehicles", []))
               for r in (runs["clean"], fz)]
     print(f"{'landed and disarmed':<30} {landed[0]:>10}/3 {landed[1]:>10}/3")
+    done = [bool(r["report"].get("run", {}).get("completed")) for r in (runs["clean"], fz)]
+    print(f"{'mission completed':<30} {done[0]!s:>12} {done[1]!s:>12}")
+    for key in ("stale_events", "safety_events"):
+        vals = [len(r["report"].get("link", {}).get(key, [])) for r in (runs["clean"], fz)]
+        print(f"{key:<30} {vals[0]:>12} {vals[1]:>12}")
     print(f"{'meets the bars':<30} {ok(runs['clean'])!s:>12} {ok(fz)!s:>12}")
+    for e in fz["report"].get("run", {}).get("events", []):
+        if "safety" in e or "out of the formation" in e or "failed" in e:
+            print(f"  fuzzed: {e}")
     if "Traceback" in fz["stderr"]:
         print(fz["stderr"][-3000:], file=sys.stderr)
         return 1
