@@ -229,3 +229,11 @@ def test_signing_config_errors(tmp_path: Path) -> None:
         v["signing_key_file"] = f"{v['name']}.key"
     cfg = parse_config(raw, source=tmp_path / "f.yaml")
     assert cfg.vehicles[1].signing_key_file == tmp_path / "b.key"
+
+
+def test_status_table_shows_signing_drops_only_when_required() -> None:
+    from gcs_formation.station.status import format_table
+
+    head = format_table([{"vehicle": "a", "signing_rejected": 7}]).splitlines()
+    assert head[0].split()[-1] == "SIG-DROPPED" and head[1].split()[-1] == "7"
+    assert "SIG-DROPPED" not in format_table([{"vehicle": "a"}])

@@ -38,10 +38,23 @@ def _cell(key: str, value: Any) -> str:
     return str(value)
 
 
+#: Shown only when the rows carry it (``station.signing.mode: require``): telemetry packets
+#: dropped by the signing check so far.
+SIGNING_COLUMN = ("signing_rejected", "SIG-DROPPED")
+
+
+def columns(rows: Sequence[dict[str, Any]]) -> tuple[tuple[str, str], ...]:
+    """The table's columns for ``rows``."""
+    if any(SIGNING_COLUMN[0] in r for r in rows):
+        return (*COLUMNS, SIGNING_COLUMN)
+    return COLUMNS
+
+
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
     """Fixed-width text table of ``rows`` (no trailing newline)."""
-    cells = [[_cell(k, row.get(k)) for k, _ in COLUMNS] for row in rows]
-    heads = [h for _, h in COLUMNS]
+    cols = columns(rows)
+    cells = [[_cell(k, row.get(k)) for k, _ in cols] for row in rows]
+    heads = [h for _, h in cols]
     widths = [max([len(h)] + [len(c[i]) for c in cells]) for i, h in enumerate(heads)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(heads, widths, strict=True)).rstrip()]
     for c in cells:
@@ -71,11 +84,12 @@ class LiveTable:
             self.stream.write(text + "\n")
             self._drawn_lines = text.count("\n") + 1
         else:
+            cols = columns(rows)
             for row in rows:
                 # Age changes every redraw: leave it out of the change test.
                 key = str(row.get("vehicle"))
                 line = "  ".join(
-                    f"{h.lower()}={_cell(k, row.get(k))}" for k, h in COLUMNS if k != "age_s"
+                    f"{h.lower()}={_cell(k, row.get(k))}" for k, h in cols if k != "age_s"
                 )
                 if self._last.get(key) != line:
                     self._last[key] = line
