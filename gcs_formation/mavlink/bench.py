@@ -2,8 +2,9 @@
 
 Prints a table: decoding a LOCAL_POSITION_NED frame, the snapshot update per message,
 ``send_setpoint``, and the COMMAND_LONG → COMMAND_ACK round trip over localhost UDP against a
-minimal pymavlink responder in the same process. Figures are per call, on this machine, as it
-is loaded at the time; they are shown, never asserted.
+minimal pymavlink responder in the same process; and what the flight log and signing add per
+frame: the tlog tap, signing a frame, checking a signature. Figures are per call, on this
+machine, as it is loaded at the time; they are shown, never asserted.
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ class _Responder(asyncio.DatagramProtocol):
 
     def send(self, msg: Any) -> None:
         self.transport.sendto(bytes(msg.pack(self.tx)), self.station)
+        # pack() does not advance the sequence: a sender stuck at one number looks like
+        # two interleaved senders to the link (every packet a backward jump).
+        self.tx.seq = (self.tx.seq + 1) % 256
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         for m in self.rx.parse_buffer(data) or []:
@@ -54,6 +58,7 @@ async def _run(n: int) -> list[tuple[str, str]]:
     codec = PeerCodec(255, 190)
     decode_us = _per_call_us(lambda: codec.decode(frame), n)
     rows = [("decode LOCAL_POSITION_NED frame", f"{decode_us:.1f} us")]
+    rows += _signing_and_tlog(n)
     loop = asyncio.get_running_loop()
     async with Link("udpin://127.0.0.1:0") as link:
         transport, _ = await loop.create_datagram_endpoint(
@@ -82,6 +87,35 @@ async def _run(n: int) -> list[tuple[str, str]]:
         finally:
             transport.close()
     return rows
+
+
+def _signing_and_tlog(n: int) -> list[tuple[str, str]]:
+    import os
+    import tempfile
+
+    from gcs_formation.mavlink.signing import SigningKey, Verifier
+    from gcs_formation.mavlink.tlog import TlogWriter
+
+    key = os.urandom(32)
+    sp = mav.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 3072, *([0.1] * 11))
+    plain, signed = PeerCodec(255, 190), PeerCodec(255, 190, key)
+    enc_us = _per_call_us(lambda: plain.encode(sp), n)
+    sig_us = _per_call_us(lambda: signed.encode(sp), n)
+    frame = PeerCodec(1, 1, key).encode(mav.MAVLink_local_position_ned_message(1, 1, 2, 3, 4,
+                                                                               5, 6))
+    verifier = Verifier(SigningKey(key))
+
+    def verify() -> None:
+        verifier.check(frame)
+        verifier._streams.clear()  # the same frame again would be a replay
+
+    with tempfile.TemporaryDirectory() as tmp:
+        w = TlogWriter(os.path.join(tmp, "bench.tlog"))
+        tap_us = _per_call_us(lambda: w.record(frame, False), n)
+        w.close()
+    return [("encode setpoint, unsigned / signed", f"{enc_us:.1f} us / {sig_us:.1f} us"),
+            ("check a signature (require)", f"{_per_call_us(verify, n):.1f} us"),
+            ("tlog tap per frame (buffered)", f"{tap_us:.2f} us")]
 
 
 def main(argv: list[str] | None = None) -> int:
