@@ -113,6 +113,40 @@ def test_require_drops_unsigned_forged_and_replayed_telemetry(tmp_path: Path) ->
             asyncio.run(_attack(relay, key))
 
 
+async def _two_keys(port: int, keys: list[bytes]) -> None:
+    from gcs_formation.mavlink import Link, Vehicle
+
+    async with Link(f"udpin://127.0.0.1:{port}") as link:
+        for sysid, key in zip((1, 2), keys, strict=True):
+            link.set_signing(sysid, key, require=True)
+        async with Vehicle(link, 1, name="a", autopilot="px4") as a, \
+                Vehicle(link, 2, name="b", autopilot="px4") as b:
+            # Each acknowledges the station's commands: each got packets signed with its key.
+            await asyncio.gather(a.connect(20), b.connect(20))
+            for v in (a, b):
+                await v.wait_for(lambda t: t.local_position is not None, 10, "position")
+                ack = await v.request_message(mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+                assert ack.result == 0
+            assert link.signing_rejected(1) == link.signing_rejected(2) == {
+                "unsigned": 0, "bad_signature": 0, "replay": 0}
+
+
+@pytest.mark.slow
+def test_two_vehicles_with_their_own_keys_on_one_link(tmp_path: Path) -> None:
+    keys = [os.urandom(32), os.urandom(32)]
+    port = free_udp_ports(1)[0]
+    fleets = [fleet_for([name], [[0.0, 2.0 * i, 0.0]], autopilot="px4", home=HOME,
+                        udp_ports=[port], model="ideal",
+                        extra={"ready_after_s": 0.5, "signing_key": key.hex()},
+                        vehicle_extra={0: {"sysid": i + 1}})
+              for i, (name, key) in enumerate(zip(("a", "b"), keys, strict=True))]
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    with EmulatorProcess(fleets[0], workdir=tmp_path / "a"), \
+            EmulatorProcess(fleets[1], workdir=tmp_path / "b"):
+        asyncio.run(_two_keys(port, keys))
+
+
 def _spoofer(port: int, stop: threading.Event, sent: list[int]) -> None:
     """A real pymavlink client on vehicle b's TCP link, streaming 5 m/s setpoints as the
     station (sysid 255, compid 190): half unsigned, half signed with a wrong key."""

@@ -507,7 +507,7 @@ class Link:
         counts[reason] += 1
         n = counts[reason]
         # The first few, then every power of ten: a flood must not flood the log too.
-        if n <= 3 or (n & (n - 1) == 0 and n >= 1024) or n in (10, 100, 1000, 10000):
+        if n <= 3 or (n >= 10 and 10 ** (len(str(n)) - 1) == n):
             name = self._listeners.get(sysid, (f"sysid {sysid}", None))[0]
             log.warning("%s: dropped %s %s from %s on %s (%d so far)", name, reason,
                         msg.get_type(), peer.label, self.spec.url, n)
@@ -651,7 +651,9 @@ class Link:
         if sysid is None:
             ok = False
             for peer in list(self._peers.values()):
-                ok = self._write(peer, msg, self.signing_key) or ok
+                # Once per key the systems behind the peer expect, like the HEARTBEAT.
+                for key in self._heartbeat_keys(peer):
+                    ok = self._write(peer, msg, key) or ok
             return ok
         peer = self._routes.get(sysid)
         if peer is None and self.spec.kind in ("udpout", "tcp", "serial") and self._peers:
