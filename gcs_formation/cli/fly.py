@@ -149,8 +149,6 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
     signals = _Signals(loop, me)
     outcome: dict[str, Any] = {"interrupted": False}
     try:
-        if tlog is not None:
-            print(f"gcs-formation: flight log: {tlog}", file=out, flush=True)
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
                            out=out, live_table=live_table, tlog=tlog) as st:
             outcome["station"] = st

@@ -145,6 +145,7 @@ class Station:
             self._recorder = FlightRecorder(self, self.tlog_path)
             self.tlog = await self._stack.enter_async_context(self._recorder.writer)
             self._recorder.write_header()
+            print(f"gcs-formation: flight log: {self.tlog_path}", file=self.out, flush=True)
             tap = self.tlog.record
         for v in self.config.vehicles:
             assert v.url is not None
