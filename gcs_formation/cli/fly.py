@@ -57,12 +57,14 @@ def tlog_path(args: argparse.Namespace, default: Path) -> Path | None:
 
 
 def default_tlog(config: FlightConfig) -> Path:
-    """``logs/NAME-YYYYmmdd-HHMMSS.tlog`` (UTC): a new file per flight, so that a crash's log
-    is never overwritten by the next run."""
+    """``logs/NAME-YYYYmmdd-HHMMSS.tlog`` (UTC; the folder ``$GCS_FORMATION_LOG_DIR`` if set):
+    a new file per flight, so that a crash's log is never overwritten by the next run."""
+    import os
     import time
 
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in config.name)
-    return Path("logs") / f"{safe}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}.tlog"
+    folder = Path(os.environ.get("GCS_FORMATION_LOG_DIR") or "logs")
+    return folder / f"{safe}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}.tlog"
 
 
 def register(subparsers: Any) -> None:
