@@ -271,3 +271,61 @@ def test_status_table_shows_signing_drops_only_when_required() -> None:
     head = format_table([{"vehicle": "a", "signing_rejected": 7}]).splitlines()
     assert head[0].split()[-1] == "SIG-DROPPED" and head[1].split()[-1] == "7"
     assert "SIG-DROPPED" not in format_table([{"vehicle": "a"}])
+
+
+def _inject(relay: UdpRelay, stop: threading.Event, sent: list[int]) -> None:
+    """Into vehicle a's link, from its own peer, every 20 ms: an unsigned and a forged
+    spoofed position, and an authentic frame of a seen 1-2 s before (a replay)."""
+    while not stop.is_set():
+        relay.inject(0, fake_position())
+        relay.inject(0, fake_position(key=b"\x05" * 32))
+        old = [f for f in relay.frames(0) if f[2] & 1]
+        if len(old) > 100:
+            relay.inject(0, old[0])
+        sent[0] += 1
+        time.sleep(0.02)
+
+
+@pytest.mark.slow
+def test_signed_flight_drops_injected_telemetry_and_reports_it(tmp_path: Path) -> None:
+    raw = yaml.safe_load((Path(__file__).parent / "data" / "station-three.yaml").read_text())
+    ports = free_udp_ports(3)
+    for v, port in zip(raw["vehicles"], ports, strict=True):
+        v["url"] = f"udpin://127.0.0.1:{port}"
+    key = write_key_file(tmp_path / "fleet.key")
+    raw["station"]["signing"] = {"mode": "require", "key_file": "fleet.key"}
+    path = tmp_path / "flight.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    report = tmp_path / "report.json"
+    stop, sent = threading.Event(), [0]
+    with UdpRelay(ports) as relay:
+        fleet = fleet_for([v["name"] for v in raw["vehicles"]],
+                          [v["start_m"] for v in raw["vehicles"]], autopilot="px4", home=HOME,
+                          udp_ports=relay.vehicle_ports, model="calibrated",
+                          extra={"ready_after_s": 1.0, "signing_key": key.secret.hex()})
+        with EmulatorProcess(fleet, workdir=tmp_path):
+            p = gcs("fly", str(path), "--start-alt", "2", "--no-table", "--report",
+                    str(report), "--hold", "2", "--tlog", str(tmp_path / "flight.tlog"))
+            attacker = threading.Thread(target=_inject, args=(relay, stop, sent), daemon=True)
+            attacker.start()
+            try:
+                rc, _, err = finish(p, 240)
+            finally:
+                stop.set()
+                attacker.join(timeout=5)
+    assert rc == 0, err[-3000:]
+    rep = json.loads(report.read_text())
+    assert rep["run"]["completed"] and rep["collisions"] == 0, rep["run"]["events"]
+    assert rep["min_separation_m"] > 1.0 and rep["post_avoidance_error_mean_m"] < 0.3
+    assert rep["peak_speed_mps"] < 3.0 + 1e-6  # no spoofed 1000 m position was used
+    assert all(v["landed"] == "on_ground" and not v["armed"] for v in rep["run"]["vehicles"])
+    rejected = rep["link"]["signing"]["rejected"]
+    assert sent[0] > 100
+    # (the attacker goes on for a moment after the station has closed its links)
+    assert rejected["a"]["unsigned"] >= 0.9 * sent[0], rejected
+    assert rejected["a"]["bad_signature"] >= 0.9 * sent[0], rejected
+    assert rejected["a"]["replay"] > 50, rejected
+    assert sum(rejected["b"].values()) == sum(rejected["c"].values()) == 0
+    assert any(e.split(" ", 1)[1].startswith("a: signing: dropped")
+               for e in rep["run"]["events"]), rep["run"]["events"]
+    assert "a: signing: dropped" in err  # the progress line
