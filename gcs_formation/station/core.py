@@ -28,11 +28,12 @@ from typing import Any, TextIO
 import numpy as np
 
 from gcs_formation.config import FlightConfig
-from gcs_formation.errors import ConfigError, GcsError, SafetyError, VehicleError, VehicleTimeout
+from gcs_formation.errors import GcsError, SafetyError, VehicleError, VehicleTimeout
 from gcs_formation.station.clock import StationClock
 from gcs_formation.station.fleet import Member
 from gcs_formation.station.flightlog import FlightLog
 from gcs_formation.station.loop import FormationLoop
+from gcs_formation.station.signing import signing_keys
 from gcs_formation.station.status import LiveTable
 
 
@@ -392,25 +393,14 @@ class Station:
 
     def signing_rejected(self) -> dict[str, dict[str, int]]:
         """Per vehicle: telemetry dropped by the signing check, per reason (require mode)."""
-        out: dict[str, dict[str, int]] = {}
-        for v in self.config.vehicles:
-            link = self.links.get(v.url) if v.url is not None else None
-            if link is not None and v.sysid is not None:
-                out[v.name] = link.signing_rejected(v.sysid)
-        return out
+        from gcs_formation.station.signing import rejected
+
+        return rejected(self)
 
     async def _watch_signing(self) -> None:
-        """Once a second (wall time), a progress line per vehicle whose dropped count grew:
-        the operator must know someone is injecting, or that a key is wrong."""
-        seen: dict[str, int] = {}
-        while True:
-            await asyncio.sleep(1.0)
-            for name, counts in self.signing_rejected().items():
-                total = sum(counts.values())
-                if total > seen.get(name, 0):
-                    seen[name] = total
-                    detail = ", ".join(f"{n} {k}" for k, n in counts.items() if n)
-                    self.note(f"{name}: signing: dropped {detail} so far")
+        from gcs_formation.station.signing import watch
+
+        await watch(self)
 
     # ------------------------------------------------------------------ the loop task
 
@@ -569,32 +559,6 @@ def check_fleet(config: FlightConfig) -> None:
             raise GcsError(f"{config.source}: vehicles: {seen[key]} and {v.name} both use "
                            f"sysid {v.sysid} on {v.url}; give each vehicle its own sysid")
         seen[key] = v.name
-
-
-def signing_keys(config: FlightConfig) -> list[Any]:
-    """Each vehicle's signing key (``SigningKey``; None with signing off), read from its key
-    file; a missing, unsafe (group/other access) or malformed file is a one-line
-    ``ConfigError`` naming the flight file, the key and the problem (never the key)."""
-    from gcs_formation.mavlink.signing import KeyFileError, load_key_file
-
-    sig = config.station.signing
-    if sig.mode == "off":
-        return [None] * len(config.vehicles)
-    cache: dict[Path, Any] = {}
-    keys = []
-    for i, v in enumerate(config.vehicles):
-        path = v.signing_key_file or sig.key_file
-        where = (f"vehicles[{i}].signing_key_file" if v.signing_key_file is not None
-                 else "station.signing.key_file")
-        if path is None:  # the loader refuses this already; keep the message if not
-            raise ConfigError("expected a key file", file=str(config.source), key_path=where)
-        if path not in cache:
-            try:
-                cache[path] = load_key_file(path)
-            except KeyFileError as exc:
-                raise ConfigError(str(exc), file=str(config.source), key_path=where) from None
-        keys.append(cache[path])
-    return keys
 
 
 def fleet_autopilots(config: FlightConfig) -> list[str]:
