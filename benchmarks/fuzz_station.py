@@ -1,7 +1,8 @@
 """100,000 fuzzed frames into the station's links while it flies, beside a clean flight.
 
-Flies tests/data/station-three.yaml (three PX4 vehicles, calibrated model, real time) through
-a UDP relay (tests/udp_relay.py) twice: once clean, once with ``--frames`` fuzz frames
+Flies tests/data/station-three.yaml (three PX4 vehicles over UDP, or with ``--autopilot
+ardupilot`` three ArduPilot vehicles over TCP; calibrated model, real time) through a relay
+(tests/udp_relay.py, tests/tcp_relay.py) twice: once clean, once with ``--frames`` fuzz frames
 (tests/station_fuzz.py: random bytes, bit flips, truncations, wrong CRCs, wrong lengths,
 unknown message ids, NaN telemetry from the vehicles themselves, foreign systems, MAVLink 1)
 sent from each vehicle's own peer over the flight. Prints what was sent, what the station
@@ -9,7 +10,8 @@ counted, and the flight's metrics side by side; exits 1 if the fuzzed flight cra
 did not complete or missed the bars (0 collisions, separation > 1 m, post-avoidance error
 < 0.3 m, all landed).
 
-Usage: ``python3 benchmarks/fuzz_station.py [--frames 100000] [--hold 20] [--seed 1]``.
+Usage: ``python3 benchmarks/fuzz_station.py [--frames 100000] [--hold 20] [--seed 1]
+[--autopilot px4|ardupilot]``.
 """
 
 from __future__ import annotations
@@ -44,6 +46,8 @@ def main() -> int:
                     help="hold at the target this long (s) so that the fuzz spreads over a "
                          "longer flight (default 20)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                    help="px4: the links are UDP; ardupilot: TCP (default px4)")
     args = ap.parse_args()
     runs = {}
     for name, frames in (("clean", 0), ("fuzzed", args.frames)):
@@ -51,7 +55,8 @@ def main() -> int:
             print(f"flying {name} ...", file=sys.stderr, flush=True)
             # The fuzz ends before the landing does, so that every frame reaches the station.
             runs[name] = fly_fuzzed(Path(tmp), frames=frames, duration_s=12.0 + args.hold,
-                                    seed=args.seed, hold_s=args.hold, timeout_s=600)
+                                    seed=args.seed, hold_s=args.hold, timeout_s=600,
+                                    autopilot=args.autopilot)
     fz = runs["fuzzed"]
     print(f"fuzz frames sent: {fz['injected']} (asked {args.frames}), by kind:")
     for k in KINDS:

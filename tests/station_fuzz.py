@@ -146,7 +146,12 @@ class StationFuzzer:
             for i in r.sample(range(len(base) * 8), r.randrange(1, 4)):
                 base[i // 8] ^= 1 << (i % 8)
         elif kind == "truncated":
-            base = base[: r.randrange(1, len(base))]
+            cut = r.randrange(1, len(base))
+            if cut == len(base) - 1 and base[-1] in (0xFD, 0xFE):
+                # The next real frame's magic byte would complete it into the original,
+                # valid frame: a spoof (1 in 128 of these), not a truncation.
+                cut -= 1
+            base = base[:cut]
         elif kind == "bad_crc":
             base[-2] ^= r.randrange(1, 256)
         elif kind == "bad_len":
@@ -192,30 +197,48 @@ def fly_fuzzed(tmp: Path, *, frames: int, duration_s: float, seed: int = 1,
                hold_s: float = 2.0) -> dict[str, Any]:
     """Fly the short three-vehicle scenario (tests/data/station-three.yaml) through a relay
     that injects ``frames`` fuzz frames over ``duration_s``; returns the report, what was
-    sent, the station's exit status, stderr and its CPU time."""
+    sent, the station's exit status, stderr and its CPU time. ``autopilot="px4"`` goes over
+    UDP (:class:`tests.udp_relay.UdpRelay`), ``"ardupilot"`` over TCP
+    (:class:`tests.tcp_relay.TcpRelay`: the junk lands between chunks of the byte stream)."""
     import json
 
     import yaml
 
-    from gcs_formation.station.emulator import EmulatorProcess, fleet_for, free_udp_ports
+    from gcs_formation.station.emulator import (
+        EmulatorProcess,
+        fleet_for,
+        free_tcp_base,
+        free_udp_ports,
+    )
+    from tests.tcp_relay import TcpRelay
     from tests.udp_relay import UdpRelay
 
     data = Path(__file__).parent / "data" / "station-three.yaml"
     raw = yaml.safe_load(data.read_text())
     n = len(raw["vehicles"])
-    ports = free_udp_ports(n)
-    for v, port in zip(raw["vehicles"], ports, strict=True):
-        v["url"] = f"udpin://127.0.0.1:{port}"
+    tcp = autopilot == "ardupilot"
+    if tcp:
+        base = free_tcp_base(n)
+        relay_cm: Any = TcpRelay([base + 10 * i for i in range(n)])
+        urls = [f"tcp://127.0.0.1:{p}" for p in relay_cm.station_ports]
+    else:
+        ports = free_udp_ports(n)
+        relay_cm = UdpRelay(ports)
+        urls = [f"udpin://127.0.0.1:{p}" for p in ports]
+    for v, url in zip(raw["vehicles"], urls, strict=True):
+        v["url"] = url
         v["autopilot"] = autopilot
     flight = tmp / "flight.yaml"
     flight.write_text(yaml.safe_dump(raw))
     sent: Counter[str] = Counter()
     stop = threading.Event()
     report = tmp / "report.json"
-    with UdpRelay(ports) as relay:
+    with relay_cm as relay:
         fleet = fleet_for([v["name"] for v in raw["vehicles"]],
                           [v["start_m"] for v in raw["vehicles"]], autopilot=autopilot,
-                          home=(47.397742, 8.545594, 488.0), udp_ports=relay.vehicle_ports,
+                          home=(47.397742, 8.545594, 488.0),
+                          udp_ports=None if tcp else relay.vehicle_ports,
+                          tcp_base=base if tcp else None,
                           model="calibrated", extra={"ready_after_s": 1.0})
         sysids = {int(v["sysid"]) for v in raw["vehicles"]}
         fuzzers = [StationFuzzer(seed * 100 + i, int(v["sysid"]), sysids)
