@@ -146,12 +146,10 @@ class StationFuzzer:
             for i in r.sample(range(len(base) * 8), r.randrange(1, 4)):
                 base[i // 8] ^= 1 << (i % 8)
         elif kind == "truncated":
-            cut = r.randrange(1, len(base))
-            if cut == len(base) - 1 and base[-1] in (0xFD, 0xFE):
-                # The next real frame's magic byte would complete it into the original,
-                # valid frame: a spoof (1 in 128 of these), not a truncation.
-                cut -= 1
-            base = base[:cut]
+            # At least 3 bytes short: a frame one byte short is completed into the original,
+            # valid frame by whatever byte comes next with probability 1/256 (a real frame's
+            # magic 0xFD after a UDP datagram, any byte on TCP) — a spoof, not a truncation.
+            base = base[: r.randrange(1, len(base) - 2)]
         elif kind == "bad_crc":
             base[-2] ^= r.randrange(1, 256)
         elif kind == "bad_len":
