@@ -23,6 +23,7 @@ from gcs_formation.station.core import (
     DEFAULT_START_ALT_M,
     Station,
     flight_config,
+    signing_keys,
     station_settings,
 )
 from gcs_formation.station.flightlog import write_json
@@ -41,6 +42,29 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    help="fly even if the pre-flight stability check says the loop is unstable")
     p.add_argument("--no-table", action="store_true",
                    help="no live status table while connecting")
+    p.add_argument("--tlog", metavar="PATH", default=None,
+                   help="write the flight log (every MAVLink frame in and out, the events; "
+                        ".tlog) here (default: fly/run logs/NAME-UTCTIME.tlog, demo "
+                        "OUTPUT/flight.tlog)")
+    p.add_argument("--no-tlog", action="store_true", help="write no .tlog")
+
+
+def tlog_path(args: argparse.Namespace, default: Path) -> Path | None:
+    """The .tlog this run writes (``--tlog``, ``--no-tlog``, else ``default``)."""
+    if getattr(args, "no_tlog", False):
+        return None
+    return Path(args.tlog) if getattr(args, "tlog", None) else default
+
+
+def default_tlog(config: FlightConfig) -> Path:
+    """``logs/NAME-YYYYmmdd-HHMMSS.tlog`` (UTC; the folder ``$GCS_FORMATION_LOG_DIR`` if set):
+    a new file per flight, so that a crash's log is never overwritten by the next run."""
+    import os
+    import time
+
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in config.name)
+    folder = Path(os.environ.get("GCS_FORMATION_LOG_DIR") or "logs")
+    return folder / f"{safe}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}.tlog"
 
 
 def register(subparsers: Any) -> None:
@@ -94,10 +118,11 @@ def run_fly(args: argparse.Namespace) -> int:
     config = load_config(args.file)
     opts = FlyOptions(duration_s=args.duration, hold_s=args.hold,
                       max_duration_s=args.max_duration, hold_on_loss_s=args.hold_on_loss)
+    tlog = tlog_path(args, default_tlog(config))
     try:
         outcome = asyncio.run(fly(config, opts, start_alt_m=args.start_alt,
                                   speedup=args.speedup, force=args.force,
-                                  live_table=not args.no_table))
+                                  live_table=not args.no_table, tlog=tlog))
     except asyncio.CancelledError:  # Ctrl-C before anything flew (while connecting)
         print("gcs-formation: interrupted before take-off", file=sys.stderr)
         return 130
@@ -111,12 +136,14 @@ def run_fly(args: argparse.Namespace) -> int:
 
 async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, speedup: float,
               force: bool = False, live_table: bool = True,
-              out: TextIO | None = None) -> dict[str, Any]:
+              out: TextIO | None = None, tlog: Path | None = None) -> dict[str, Any]:
     """The whole mission; returns ``{"report": ..., "station": Station, "interrupted": bool}``.
 
     SIGINT/SIGTERM cancel the mission; the cleanup holds, then lands every airborne vehicle.
+    ``tlog``: where the flight's .tlog goes (None: none).
     """
     out = out if out is not None else sys.stderr
+    signing_keys(config)  # a bad key file fails here, before anything is printed or opened
     preflight(config, force=force, out=out)
     me = asyncio.current_task()
     assert me is not None
@@ -125,7 +152,7 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
     outcome: dict[str, Any] = {"interrupted": False}
     try:
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
-                           out=out, live_table=live_table) as st:
+                           out=out, live_table=live_table, tlog=tlog) as st:
             outcome["station"] = st
             try:
                 summary = await fly_mission(st, opts)
@@ -235,7 +262,10 @@ def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
     link["packets_lost"] = sum(v.get("packets_lost", 0) for v in link["links"].values())
     link["setpoints_sent"] = sum(m.sent for m in st.members)
     link["setpoints_dropped"] = sum(m.send_failures for m in st.members)
+    link["signing"] = {"mode": cfg.station.signing.mode, "rejected": st.signing_rejected()}
     report["link"] = link
+    if st.tlog is not None:
+        report["tlog"] = {"path": str(st.tlog.path), "records": st.tlog.records}
     st.trajectory = traj  # type: ignore[attr-defined]
     return report
 
