@@ -68,13 +68,17 @@ def test_table1_gains_on_a_real_response_are_refused_before_they_run(plant: str)
 
 def test_the_suggested_gains_pass_the_check_on_the_real_lags() -> None:
     cfg = load_config(PAPER)
-    report = check_stability(cfg, plant=PLANTS["px4"], force=True)
+    report = check_stability(cfg, plant=PLANTS["ardupilot"], force=True)
     assert not report.stable and "plant_lag_s:" in report.suggestion
     lag = float(report.suggestion.split("plant_lag_s: ")[1].split(",")[0])
     g = flight_gains(0.001, 0.0, lag, accel_limit_mps2=None, base=cfg.gains,
                      relative_damping=cfg.switches.relative_damping)
-    again = check_stability(cfg, gains=g, plant=PLANTS["px4"])
+    again = check_stability(cfg, gains=g, plant=PLANTS["ardupilot"])
     assert again.stable and again.recovered
+    # PX4's slower response: the profile holds the common mode but not the ring's stiffest
+    # Laplacian mode, and the refusal says so instead of naming gains that would fail.
+    px4 = check_stability(cfg, plant=PLANTS["px4"], force=True)
+    assert "Laplacian mode" in px4.suggestion and "ideal model" in px4.suggestion
 
 
 def test_a_saturated_limit_cycle_is_caught_although_the_linear_loop_is_stable() -> None:
