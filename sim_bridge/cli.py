@@ -24,6 +24,19 @@ FAULT_FLAGS = {
     "restore_at_s": ("--restore-at", "sim time at which a cut link comes back"),
     "freeze_at_s": ("--freeze-at", "sim time at which the position estimate freezes"),
     "freeze_for_s": ("--freeze-for", "how long the estimate stays frozen (default: for ever)"),
+    "jump_at_s": ("--jump-at", "sim time at which the reported position jumps"),
+    "jump_for_s": ("--jump-for", "how long the reported position stays offset (default: for "
+                                 "ever)"),
+    "jump_north_m": ("--jump-north", "the jump's north offset, m"),
+    "jump_east_m": ("--jump-east", "the jump's east offset, m"),
+    "leave_mode_at_s": ("--leave-mode-at", "sim time from which the vehicle leaves OFFBOARD/"
+                                           "GUIDED for its hold mode (once)"),
+    "wind_north_mps": ("--wind-north", "steady wind, north component of the air's velocity, "
+                                       "m/s"),
+    "wind_east_mps": ("--wind-east", "steady wind, east component of the air's velocity, m/s"),
+    "gust_std_mps": ("--gust", "gusts: rms per horizontal axis, m/s"),
+    "battery_at_s": ("--battery-at", "sim time at which the battery drops to --battery-pct"),
+    "battery_pct": ("--battery-pct", "remaining charge after --battery-at, percent"),
 }
 
 

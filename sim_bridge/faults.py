@@ -13,6 +13,12 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+#: Keys that are a time (sim s) or None (the fault is off).
+TIME_KEYS = ("cut_at_s", "restore_at_s", "freeze_at_s", "jump_at_s", "leave_mode_at_s",
+             "battery_at_s")
+#: Durations that may be ``inf`` (for ever).
+FOR_EVER_KEYS = ("freeze_for_s", "jump_for_s")
+
 
 @dataclass(frozen=True, kw_only=True)
 class FaultSpec:
@@ -23,6 +29,17 @@ class FaultSpec:
     cut_at_s / restore_at_s: the link carries nothing in [cut_at_s, restore_at_s).
     freeze_at_s / freeze_for_s: the reported position/velocity estimate stays at its value of
     freeze_at_s for freeze_for_s seconds (inf = for ever); the true state moves on.
+    jump_at_s / jump_for_s, jump_north_m / jump_east_m: the reported position is offset by
+    (north, east) metres from jump_at_s for jump_for_s seconds (inf = for ever), as after a GPS
+    glitch that the estimator took in; the autopilot still flies on the true state.
+    leave_mode_at_s: the first time the vehicle is in its setpoint mode (PX4 OFFBOARD, ArduPilot
+    GUIDED) at or after this time it leaves it for its hold mode (PX4 AUTO.LOITER, ArduPilot
+    LOITER), as when a pilot flips the mode switch: from then on it ignores setpoints.
+    wind_north_mps / wind_east_mps, gust_std_mps: steady wind (the air's velocity, NED) and
+    gusts (rms per horizontal axis, physics ``Environment``), from the start; they act through
+    the model's drag (nothing on the ``ideal`` model, which has none).
+    battery_at_s / battery_pct: the battery's remaining charge drops to battery_pct at
+    battery_at_s (a failing cell); before, it drains while armed (``vehicle.BATTERY_DRAIN``).
     """
 
     loss_in: float = 0.0
@@ -33,6 +50,16 @@ class FaultSpec:
     restore_at_s: float | None = None
     freeze_at_s: float | None = None
     freeze_for_s: float = math.inf
+    jump_at_s: float | None = None
+    jump_for_s: float = math.inf
+    jump_north_m: float = 0.0
+    jump_east_m: float = 0.0
+    leave_mode_at_s: float | None = None
+    wind_north_mps: float = 0.0
+    wind_east_mps: float = 0.0
+    gust_std_mps: float = 0.0
+    battery_at_s: float | None = None
+    battery_pct: float = 0.0
 
     def validate(self) -> list[tuple[str, str]]:
         """Problems as (key, message); empty when valid."""
@@ -41,11 +68,18 @@ class FaultSpec:
             v = getattr(self, name)
             if not (0.0 <= v <= 1.0):
                 bad.append((name, f"expected a probability in [0, 1] (got {v})"))
-        for name in ("latency_s", "jitter_s", "freeze_for_s"):
+        for name in ("latency_s", "jitter_s", "freeze_for_s", "jump_for_s", "gust_std_mps"):
             v = getattr(self, name)
-            if not (v >= 0.0) or (math.isinf(v) and name != "freeze_for_s"):
+            if not (v >= 0.0) or (math.isinf(v) and name not in FOR_EVER_KEYS):
                 bad.append((name, f"expected a finite number >= 0 (got {v})"))
-        for name in ("cut_at_s", "restore_at_s", "freeze_at_s"):
+        for name in ("jump_north_m", "jump_east_m", "wind_north_mps", "wind_east_mps"):
+            v = getattr(self, name)
+            if not math.isfinite(v):
+                bad.append((name, f"expected a finite number (got {v})"))
+        if not (0.0 <= self.battery_pct <= 100.0):
+            bad.append(("battery_pct", f"expected a percentage in [0, 100] (got "
+                                       f"{self.battery_pct})"))
+        for name in TIME_KEYS:
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v >= 0.0):
                 bad.append((name, f"expected a time >= 0 in seconds (got {v})"))
@@ -55,6 +89,11 @@ class FaultSpec:
                 and self.restore_at_s <= self.cut_at_s):
             bad.append(("restore_at_s", "must be after cut_at_s"))
         return bad
+
+    @property
+    def wind(self) -> bool:
+        """Whether the vehicle flies in wind or gusts (its physics environment changes)."""
+        return bool(self.wind_north_mps or self.wind_east_mps or self.gust_std_mps)
 
     @property
     def active(self) -> bool:
@@ -72,6 +111,7 @@ class FaultInjector:
         self.spec = spec
         self._rng = np.random.default_rng(seed)
         self._last_due = {"in": 0.0, "out": 0.0}
+        self._left_mode = False
 
     def link_up(self, now_s: float) -> bool:
         s = self.spec
@@ -99,3 +139,24 @@ class FaultInjector:
     def frozen(self, now_s: float) -> bool:
         s = self.spec
         return s.freeze_at_s is not None and s.freeze_at_s <= now_s < s.freeze_at_s + s.freeze_for_s
+
+    def jump_ned_m(self, now_s: float) -> tuple[float, float] | None:
+        """The (north, east) offset of the reported position at ``now_s``, or None."""
+        s = self.spec
+        if s.jump_at_s is not None and s.jump_at_s <= now_s < s.jump_at_s + s.jump_for_s:
+            return s.jump_north_m, s.jump_east_m
+        return None
+
+    def leave_mode_due(self, now_s: float) -> bool:
+        """True once, at the first call at or after ``leave_mode_at_s`` (the caller asks only
+        while the vehicle is in its setpoint mode)."""
+        s = self.spec
+        if s.leave_mode_at_s is None or now_s < s.leave_mode_at_s or self._left_mode:
+            return False
+        self._left_mode = True
+        return True
+
+    def battery_cap_pct(self, now_s: float) -> float | None:
+        """The most the battery can hold from now on (the failed cell), or None."""
+        s = self.spec
+        return s.battery_pct if s.battery_at_s is not None and now_s >= s.battery_at_s else None

@@ -16,7 +16,10 @@ Fleet YAML (every key optional; flags given on the command line override the top
     ready_after_s: 5.0        # simulated boot + GPS/EKF warm-up (sim s) before arming works
     seed: 0
     faults: {loss_in: 0.0, loss_out: 0.0, latency_s: 0.0, jitter_s: 0.0,
-             cut_at_s: null, restore_at_s: null, freeze_at_s: null, freeze_for_s: .inf}
+             cut_at_s: null, restore_at_s: null, freeze_at_s: null, freeze_for_s: .inf,
+             jump_at_s: null, jump_for_s: .inf, jump_north_m: 0, jump_east_m: 0,
+             leave_mode_at_s: null, wind_north_mps: 0, wind_east_mps: 0, gust_std_mps: 0,
+             battery_at_s: null, battery_pct: 0}
     vehicles:                 # per vehicle; each key overrides the top level for that vehicle
       - name: v1
         autopilot: ardupilot
@@ -37,7 +40,7 @@ from typing import Any
 import yaml
 
 from sim_bridge.errors import FleetError
-from sim_bridge.faults import FaultSpec
+from sim_bridge.faults import TIME_KEYS, FaultSpec
 from sim_bridge.geo import Geodetic, offset
 from sim_bridge.vehicle import VehicleSpec
 
@@ -120,7 +123,7 @@ def parse_faults(value: Any, key: str, file: str | None, base: FaultSpec | None 
         if k not in known:
             raise FleetError(f"unknown fault key (expected one of {', '.join(sorted(known))})",
                              file=file, key_path=f"{key}.{k}")
-        if v is None and k in ("cut_at_s", "restore_at_s", "freeze_at_s"):
+        if v is None and k in TIME_KEYS:
             kw[k] = None
             continue
         if isinstance(v, bool) or not isinstance(v, (int, float)):

@@ -35,13 +35,15 @@ class Plant:
     response model; ``noise`` 'none' (estimate = truth) or 'sitl' (NoiseModel.px4_sih /
     ardupilot_sitl, the SITL reference's estimator error). Properties
     are true values as fresh arrays: ``pos_ned_m``, ``vel_ned_mps``, ``acc_ned_mps2`` (3,);
-    ``on_ground``, ``yaw_rad``.
+    ``on_ground``, ``yaw_rad``. ``wind_ned_mps`` / ``gust_std_mps``: the air's steady
+    velocity and its gusts' rms per horizontal axis (physics ``Environment``).
     """
 
     backend = "physics"
 
     def __init__(self, personality: str, model: str = "calibrated", seed: int = 0,
-                 noise: str = "none") -> None:
+                 noise: str = "none", wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 gust_std_mps: float = 0.0) -> None:
         self.personality = personality
         self.model_name = model
         self._rng = np.random.default_rng(seed)
@@ -58,6 +60,11 @@ class Plant:
             self.noise = (physics.NoiseModel.px4_sih(seed=seed) if personality == "px4"
                           else physics.NoiseModel.ardupilot_sitl(seed=seed))
             self.env = physics.Environment(estimator_error=self.noise.estimator_error)
+        if any(wind_ned_mps) or gust_std_mps > 0:
+            # The wind fault (sim_bridge.faults): the air moves; it acts through the drag.
+            self.env = physics.Environment(wind_ned_mps=tuple(map(float, wind_ned_mps)),
+                                           gust_std_mps=float(gust_std_mps), seed=seed,
+                                           estimator_error=self.env.estimator_error)
         self.state = physics.initial_state((0.0, 0.0, 0.0), model=self.model)
 
     def step(self, cmd: Command, dt: float) -> None:

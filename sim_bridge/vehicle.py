@@ -69,7 +69,11 @@ class Vehicle:
         self.home = spec.home
         self.clock = clock
         self.stats = VehicleStats()
-        self.plant = Plant(spec.autopilot, spec.model, seed=spec.seed, noise=spec.noise)
+        f = spec.faults
+        self.plant = Plant(spec.autopilot, spec.model, seed=spec.seed, noise=spec.noise,
+                           wind_ned_mps=(f.wind_north_mps, f.wind_east_mps, 0.0),
+                           gust_std_mps=f.gust_std_mps)
+        self.battery_pct = 100.0
         self.faults = FaultInjector(spec.faults, seed=spec.seed + 7919)
         self.mav = make_sender(spec.sysid, 1)
         self.verifier = signing.Verifier(signing_key) if signing_key else None
@@ -198,6 +202,7 @@ class Vehicle:
             cmd = self.command if self.command is not None else IDLE
         self.command = cmd
         self.plant.step(cmd, dt)
+        self._drain_battery(now, dt)
         # The estimate is drawn lazily (only on ticks that send a position message); a frozen
         # estimate keeps the last one.
         self._est_stale = not self.faults.frozen(now)
@@ -216,12 +221,23 @@ class Vehicle:
             ep.end_batch()
             self._next_any = min(self.next_due.values(), default=math.inf)
 
+    def _drain_battery(self, now: float, dt: float) -> None:
+        if self.autopilot.armed:
+            self.battery_pct = max(0.0, self.battery_pct - BATTERY_DRAIN_PCT_PER_S * dt)
+        cap = self.faults.battery_cap_pct(now)
+        if cap is not None and self.battery_pct > cap:
+            self.battery_pct = cap
+
     # ------------------------------------------------------------------ estimate
     def _refresh_estimate(self) -> None:
         if self._est_stale:
             pos, vel = self.plant.estimate()
             # Python floats: the builders do scalar maths, which is slow on numpy scalars.
             self._est_pos, self._est_vel = pos.tolist(), vel.tolist()
+            jump = self.faults.jump_ned_m(self.clock.now())
+            if jump is not None:
+                self._est_pos[0] += jump[0]
+                self._est_pos[1] += jump[1]
             self._est_stale = False
 
     @property
@@ -251,8 +267,13 @@ class Vehicle:
         health = SENSORS_BASE
         if ready:
             health |= SENSORS_POSITION | M.MAV_SYS_STATUS_PREARM_CHECK
-        return M.MAVLink_sys_status_message(present, present, health, 200, 16200, 500, 90,
-                                            0, 0, 0, 0, 0, 0)
+        return M.MAVLink_sys_status_message(present, present, health, 200,
+                                            self._battery_mv(), 500,
+                                            round(self.battery_pct), 0, 0, 0, 0, 0, 0)
+
+    def _battery_mv(self) -> int:
+        """A 4S pack's voltage for the charge left: 3.5 V per cell empty, 4.2 V full."""
+        return int(4 * (3500 + 7 * self.battery_pct))
 
     def _extended_sys_state(self) -> Any:
         return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED,
@@ -313,10 +334,11 @@ class Vehicle:
             int(math.degrees(math.atan2(v[1], v[0])) % 360 * 100), 12 if ready else 0)
 
     def _battery_status(self) -> Any:
-        voltages = [4050, 4050, 4050, 4050] + [65535] * 6
+        cell = self._battery_mv() // 4
+        voltages = [cell] * 4 + [65535] * 6
         return M.MAVLink_battery_status_message(
             0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, voltages, 500, 100,
-            -1, 90)
+            -1, round(self.battery_pct))
 
     def _position_target_local_ned(self) -> Any:
         cmd = self.command
@@ -380,6 +402,9 @@ class Vehicle:
 
 
 FORCE_MASK_NONE = 0
+#: Battery drain while armed, percent per sim second: a 30-minute pack (the emulator has no
+#: power model; the charge matters only for the station's battery check and the fault).
+BATTERY_DRAIN_PCT_PER_S = 100.0 / 1800.0
 
 
 def _i16(x: float) -> int:

@@ -157,6 +157,13 @@ class ArduPilot(Autopilot):
             self.start_hold()
         return True
 
+    def in_setpoint_mode(self) -> bool:
+        return self.mode == GUIDED
+
+    def leave_setpoint_mode(self) -> None:
+        self.statustext(M.MAV_SEVERITY_WARNING, "Mode switch: LOITER")
+        self.set_flight_mode(LOITER)
+
     def cmd_set_mode(self, p: tuple, src: Sender) -> int:
         if not (pint(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
             return UNSUPPORTED

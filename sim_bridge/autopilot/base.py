@@ -476,6 +476,8 @@ class Autopilot:
             self.ready_announced = True
             self.on_ready()
         self.pers_update(now)
+        if self.in_setpoint_mode() and self.v.faults.leave_mode_due(now):
+            self.leave_setpoint_mode()
         if not self.armed:
             self.target_for_report = None
             return IDLE
@@ -493,6 +495,13 @@ class Autopilot:
 
     def on_ready(self) -> None:
         pass
+
+    def in_setpoint_mode(self) -> bool:
+        """In the mode where external setpoints are flown (PX4 OFFBOARD, ArduPilot GUIDED)."""
+        return False
+
+    def leave_setpoint_mode(self) -> None:
+        """The ``leave_mode_at_s`` fault: switch to the hold mode, as a pilot's switch does."""
 
     def pers_update(self, now: float) -> None:
         pass

@@ -141,6 +141,14 @@ class PX4(Autopilot):
         else:
             self.start_hold()
 
+    def in_setpoint_mode(self) -> bool:
+        return self.main_mode == OFFBOARD
+
+    def leave_setpoint_mode(self) -> None:
+        self.statustext(mavlink.MAV_SEVERITY_WARNING, "Switched to Hold by the mode switch")
+        self.setpoint = None
+        self.set_nav(AUTO, LOITER)
+
     def offboard_signal(self) -> bool:
         return self.now() - self.last_setpoint_s <= OFFBOARD_SIGNAL_S
 
