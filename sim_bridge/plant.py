@@ -13,7 +13,9 @@ With ``sitl`` the autopilot flies on its estimate, as real ones do: the environm
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+from collections.abc import Callable
 
 import numpy as np
 
@@ -43,7 +45,9 @@ class Plant:
 
     def __init__(self, personality: str, model: str = "calibrated", seed: int = 0,
                  noise: str = "none", wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 gust_std_mps: float = 0.0) -> None:
+                 gust_std_mps: float = 0.0,
+                 jump_ned_m: Callable[[float], tuple[float, float] | None] | None = None
+                 ) -> None:
         self.personality = personality
         self.model_name = model
         self._rng = np.random.default_rng(seed)
@@ -65,7 +69,22 @@ class Plant:
             self.env = physics.Environment(wind_ned_mps=tuple(map(float, wind_ned_mps)),
                                            gust_std_mps=float(gust_std_mps), seed=seed,
                                            estimator_error=self.env.estimator_error)
+        self._jump = jump_ned_m
+        if jump_ned_m is not None:
+            # The jump fault: the estimator took in a position offset; the loops fly on it.
+            base = self.env.estimator_error
+            self.env = dataclasses.replace(self.env, estimator_error=_with_jump(base, jump_ned_m))
         self.state = physics.initial_state((0.0, 0.0, 0.0), model=self.model)
+
+    def believed_pos_ned_m(self) -> np.ndarray:
+        """Where the autopilot believes it is (the true position plus a position jump in
+        progress): hold, land and OFFBOARD/GUIDED entry capture this, so that a vehicle whose
+        estimate jumped holds where it physically is."""
+        p = self.state.pos_ned_m
+        j = self._jump(self.state.time_s) if self._jump is not None else None
+        if j is not None:
+            p = p + np.array([j[0], j[1], 0.0])
+        return p
 
     def step(self, cmd: Command, dt: float) -> None:
         """Advance the true state by ``dt`` sim seconds under ``cmd``."""
@@ -98,3 +117,16 @@ class Plant:
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """What the autopilot's estimator reports: (pos (3,), vel (3,)) NED."""
         return physics.estimate(self.state, self.noise, self._rng)
+
+
+def _with_jump(base: Callable[[float], tuple] | None,
+               jump: Callable[[float], tuple[float, float] | None]) -> Callable[[float], tuple]:
+    zero = (0.0, 0.0, 0.0)
+
+    def err(t: float) -> tuple:
+        pe, ve, te = base(t) if base is not None else (zero, zero, zero)
+        j = jump(t)
+        if j is not None:
+            pe = (pe[0] + j[0], pe[1] + j[1], pe[2])
+        return pe, ve, te
+    return err

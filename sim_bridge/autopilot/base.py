@@ -288,7 +288,7 @@ class Autopilot:
         self.armed_at_s = self.now()
         self.airborne_since_arm = False
         self.landed_at_s = None
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
         self.statustext(mavlink.MAV_SEVERITY_INFO, self.armed_text())
         self.on_armed()
 
@@ -434,21 +434,21 @@ class Autopilot:
     # ---------------------------------------------------------------- flying
     def start_hold(self) -> None:
         self.behaviour = "hold"
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
 
     def start_land(self) -> None:
         self.behaviour = "land"
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
 
     def start_rtl(self) -> None:
         self.behaviour = "rtl"
         self.rtl_phase = "climb"
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
 
     def start_takeoff(self, height_m: float) -> None:
         self.behaviour = "takeoff"
         self.takeoff_alt_m = height_m
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
 
     # speeds (m/s), from parameters in the personality
     def takeoff_speed(self) -> float:

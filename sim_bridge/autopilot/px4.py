@@ -131,7 +131,7 @@ class PX4(Autopilot):
         self.failsafe = ""
         if main == OFFBOARD:
             self.behaviour = "setpoint"
-            self.hold_pos = self.v.plant.pos_ned_m.copy()
+            self.hold_pos = self.v.plant.believed_pos_ned_m()
         elif main == AUTO and sub == TAKEOFF:
             self.start_takeoff(self.takeoff_height())
         elif main == AUTO and sub == LAND:
