@@ -45,6 +45,7 @@ GAIN_PROFILES = ("config", "flight")
 AUTOPILOTS = ("px4", "ardupilot")
 TOPOLOGY_KINDS = ("ring", "chain", "complete", "none")
 SAFETY_ACTIONS = ("hold", "land", "none")
+LOST_LINK_FAILSAFES = ("keep", "land", "rtl")
 
 # Gains that are divided by somewhere in the law: zero is as wrong as negative.
 _STRICTLY_POSITIVE_GAINS = frozenset({"b", "d_o", "r_goal", "sal_delta"})
@@ -137,6 +138,17 @@ class SafetyConfig:
     again only after it has been clear this long. ``tracking_error_max_m`` /
     ``tracking_timeout_s``: a vehicle farther than this from the position setpoint sent to it
     for this long is out of the formation (None: off).
+
+    The flight-wide checks (docs/safety.md): ``jump_max_m``: a reported position that moved
+    this much farther than its velocity explains between two samples (a GPS/estimate jump)
+    takes the vehicle out of the formation (None: off). ``battery_low_pct``: a vehicle
+    reporting less charge leaves the formation and lands (None: off). ``leader_stall_s``: the
+    leader reference, released and not at its target, came less than 0.1 m closer to it in
+    this long: the formation holds (None: off). ``operator_timeout_s``: no operator heartbeat
+    (control socket) for this long while flying: every vehicle lands (None: off).
+    ``lost_link_failsafe``: what the station sets each autopilot's own GCS-loss failsafe to
+    before take-off (PX4 NAV_DLL_ACT, ArduPilot FS_GCS_ENABLE): ``keep`` (do not touch it),
+    ``land`` or ``rtl``.
     """
 
     action: Literal["hold", "land", "none"] = "hold"
@@ -147,6 +159,11 @@ class SafetyConfig:
     formation_error_max_m: float | None = None
     tracking_error_max_m: float | None = 0.4
     tracking_timeout_s: float = 5.0
+    jump_max_m: float | None = 1.0
+    battery_low_pct: float | None = 20.0
+    leader_stall_s: float | None = 30.0
+    operator_timeout_s: float | None = None
+    lost_link_failsafe: Literal["keep", "land", "rtl"] = "keep"
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -644,7 +661,25 @@ def _safety(ctx: _Ctx, raw: Any) -> SafetyConfig:
                                          strict=True),
         tracking_timeout_s=_number(ctx, m.get("tracking_timeout_s", d.tracking_timeout_s),
                                    "safety.tracking_timeout_s", minimum=0.0),
+        jump_max_m=_opt_number(ctx, m.get("jump_max_m", d.jump_max_m), "safety.jump_max_m",
+                               minimum=0.0, strict=True),
+        battery_low_pct=_opt_percent(ctx, m.get("battery_low_pct", d.battery_low_pct),
+                                     "safety.battery_low_pct"),
+        leader_stall_s=_opt_number(ctx, m.get("leader_stall_s", d.leader_stall_s),
+                                   "safety.leader_stall_s", minimum=0.0, strict=True),
+        operator_timeout_s=_opt_number(ctx, m.get("operator_timeout_s"),
+                                       "safety.operator_timeout_s", minimum=0.0, strict=True),
+        lost_link_failsafe=_choice(ctx, m.get("lost_link_failsafe",  # type: ignore[arg-type]
+                                              d.lost_link_failsafe),
+                                   "safety.lost_link_failsafe", LOST_LINK_FAILSAFES),
     )
+
+
+def _opt_percent(ctx: _Ctx, value: Any, path: str) -> float | None:
+    v = _opt_number(ctx, value, path, minimum=0.0)
+    if v is not None and v > 100.0:
+        raise ctx.fail(path, "a percentage in 0..100", value)
+    return v
 
 
 # --------------------------------------------------------------------------- entry points

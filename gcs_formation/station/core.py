@@ -279,6 +279,18 @@ class Station:
         """The supervisor's event: log it (names, figures, action) and command the vehicles
         without blocking the loop (the loop itself takes them out and holds the formation)."""
         self.safety_event.set()
+        if action == "land_vehicle":
+            m = self.members[breach.indices[0]]
+            m.state = "landing"
+            self.note(f"safety: {breach.kind}: {breach.text}; out of the formation, landing it")
+            if self._tg is not None:
+                self.expect_mode_change(m)
+                self._tg.create_task(self._quiet(m, "land", m.vehicle.land()),
+                                     name=f"land {m.name}")
+            return
+        if action == "hold_formation":
+            self.note(f"safety: {breach.kind}: {breach.text}; the formation holds")
+            return
         if action == "out":
             m = self.members[breach.indices[0]]
             m.state = "out"
@@ -581,7 +593,8 @@ def build_supervisor(config: FlightConfig, law: Any) -> Any:
                       collision_distance_m=config.limits.collision_distance_m,
                       speed_limit_mps=config.limits.speed_mps,
                       obstacle_centers_m=law.obstacles.centers_m,
-                      obstacle_radii_m=law.obstacles.radii_m, config=config.safety)
+                      obstacle_radii_m=law.obstacles.radii_m, config=config.safety,
+                      geofence=config.geofence, target_m=law.target_m)
 
 
 def shifted_law(config: FlightConfig, shift_m: np.ndarray, settings: Any = None) -> Any:

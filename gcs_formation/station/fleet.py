@@ -69,6 +69,11 @@ class Member:
             return None, None
         return bool(self.vehicle.autopilot.is_offboard(mode)), mode
 
+    def battery_pct(self) -> float | None:
+        """The charge left as the vehicle reports it (SYS_STATUS), percent; None: unknown."""
+        b = self.vehicle.telemetry.battery
+        return None if b is None else b.remaining_pct
+
     # -- setpoints -------------------------------------------------------------------------
 
     def send_setpoint_enu(self, *, pos_m: np.ndarray | None, vel_mps: np.ndarray | None,

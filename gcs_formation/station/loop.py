@@ -158,6 +158,8 @@ class FormationLoop:
         self.supervisor = supervisor
         self.on_safety = on_safety
         self.supervising = False
+        #: Seconds since the operator's last heartbeat (None: not watched); set by the station.
+        self.operator_age: Callable[[], float | None] | None = None
         self.last_sent_pos = np.full((n, 3), np.nan)
         self.last_sent_s = np.nan
         self.active = np.ones(n, dtype=bool)
@@ -232,25 +234,46 @@ class FormationLoop:
         mode_ok, modes = self._modes()
         # The setpoints were sent at the previous tick; each measurement is ``age`` old now.
         dt = np.where(np.isfinite(age), self.last_sent_s - now_s + age, 0.0)
+        leader = (None if self.last_setpoints is None
+                  else np.asarray(self.last_setpoints.leader_pos_m, dtype=float))
         breaches = sup.check(now_s, pos, vel, flown, known=known, slots_m=slots,
                              setpoint_pos_m=self.last_sent_pos, setpoint_dt_s=dt,
-                             mode_ok=mode_ok, modes=modes)
+                             mode_ok=mode_ok, modes=modes, sample_s=self.last_sample_s,
+                             battery_pct=self._batteries(), leader_pos_m=leader,
+                             released=not self.held,
+                             operator_age_s=(self.operator_age() if self.operator_age
+                                             is not None else None))
         if not breaches:
             return breaches
         action = sup.decide(breaches)
         for b in breaches:
-            self.events.append(LoopEvent(now_s, ",".join(b.vehicles), b.kind, b.text))
+            self.events.append(LoopEvent(now_s, ",".join(b.vehicles) or "*", b.kind, b.text))
             if self.on_safety is not None:
-                self.on_safety(b, action if b.escalates else "out")
+                self.on_safety(b, action if b.escalates else b.response)
         for b in breaches:
             if not b.escalates:
-                self.take_out(b.indices[0], now_s, b.text, kind=b.kind)
+                if b.response in ("out", "land_vehicle"):
+                    self.take_out(b.indices[0], now_s, b.text, kind=b.kind)
+                else:
+                    self.hold_formation(f"{b.kind}: {b.text}")
             elif action == "hold":
                 for i in b.indices:
                     self.take_out(i, now_s, b.text, kind=b.kind)
             elif action == "land":
                 self.hold_formation(f"{b.kind}: {b.text}; landing")
         return breaches
+
+    def _batteries(self) -> np.ndarray | None:
+        """Each member's reported charge, percent (NaN: not reported; None: no member can)."""
+        out = np.full(len(self.members), np.nan)
+        any_known = False
+        for i, m in enumerate(self.members):
+            fn = getattr(m, "battery_pct", None)
+            pct = fn() if fn is not None else None
+            if pct is not None:
+                out[i] = pct
+                any_known = True
+        return out if any_known else None
 
     def _modes(self) -> tuple[np.ndarray | None, list[str | None] | None]:
         """Which members' last HEARTBEAT shows their setpoint mode (None if none can say)."""

@@ -61,101 +61,22 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from gcs_formation.config import SafetyConfig
+from gcs_formation.station.breach import BREACH_KINDS, EPS, OUT_KINDS, RESPONSES, Breach
+from gcs_formation.station.breach import Debounce as _Debounce
+from gcs_formation.station.breach import norm as _norm
+from gcs_formation.station.watch import FlightWatch
 
-__all__ = ["BREACH_KINDS", "OUT_KINDS", "Breach", "Supervisor"]
+__all__ = ["BREACH_KINDS", "OUT_KINDS", "RESPONSES", "Breach", "Supervisor"]
 
-#: Kinds that escalate (the configured action, then the second action).
-BREACH_KINDS = ("separation", "obstacle", "speed", "formation_error")
-#: Kinds that take one vehicle out of the formation (like staleness), without escalating.
-OUT_KINDS = ("tracking", "mode")
-
-_EPS = 1e-9
+_EPS = EPS
 #: ``tracking``: a vehicle far from its setpoint "stopped following" if it covered less than
 #: this fraction of the distance its slot covered over ``tracking_timeout_s``.
 TRACKING_PROGRESS = 0.1
-
-
-@dataclass(frozen=True)
-class Breach:
-    """One breach (or out-of-formation event) as it started.
-
-    ``vehicles`` / ``indices``: who (two for ``separation``). ``value``: the measured figure
-    (m, m/s; for ``mode`` 0), ``bound``: the limit it broke (the speed bound includes the
-    margin). ``t_s``: station time. ``text``: the one-line account, names and figures.
-    """
-
-    kind: str
-    vehicles: tuple[str, ...]
-    indices: tuple[int, ...]
-    value: float
-    bound: float
-    t_s: float
-    text: str
-    obstacle: int | None = None
-    mode: str | None = None
-
-    @property
-    def escalates(self) -> bool:
-        return self.kind in BREACH_KINDS
-
-    def as_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"kind": self.kind, "vehicles": list(self.vehicles),
-                               "value": self.value, "bound": self.bound, "t_s": self.t_s,
-                               "text": self.text}
-        if self.obstacle is not None:
-            out["obstacle"] = self.obstacle
-        if self.mode is not None:
-            out["mode"] = self.mode
-        return out
-
-
-def _norm(a: np.ndarray) -> np.ndarray:
-    """Row norms over the last axis (cheaper than ``np.linalg.norm`` on small arrays)."""
-    return np.sqrt((a * a).sum(axis=-1))
-
-
-class _Debounce:
-    """Per-element debounce and report-once latch over a boolean array of fixed shape.
-
-    Start times are +inf when not running, so ``now - since`` is -inf there. Nominal flight
-    has nothing true and nothing pending: that case costs one ``any()``.
-    """
-
-    def __init__(self, shape: tuple[int, ...]):
-        self.since = np.full(shape, np.inf)      # first tick of the current run of trues
-        self.clear = np.full(shape, np.inf)      # first tick of the current run of falses
-        self.reported = np.zeros(shape, dtype=bool)
-        self._none = np.zeros(shape, dtype=bool)
-        self._idle = True                        # no run of trues, nothing reported
-
-    def update(self, now_s: float, cond: np.ndarray, hold_s: float, clear_s: float
-               ) -> np.ndarray:
-        """Elements whose breach starts now (held ``hold_s``, not reported since cleared)."""
-        if self._idle and not cond.any():
-            return self._none
-        self.since[cond & np.isinf(self.since)] = now_s
-        self.since[~cond] = np.inf
-        fire = cond & ~self.reported & (now_s - self.since >= hold_s - _EPS)
-        self.reported |= fire
-        self.clear[~self.reported | cond] = np.inf
-        self.clear[self.reported & ~cond & np.isinf(self.clear)] = now_s
-        rearm = self.reported & ~cond & (now_s - self.clear >= clear_s - _EPS)
-        self.reported[rearm] = False
-        self.clear[rearm] = np.inf
-        self._idle = not (self.reported.any() or cond.any())
-        return fire
-
-    def forget(self, index: Any) -> None:
-        self.since[index] = np.inf
-        self.clear[index] = np.inf
-        self.reported[index] = False
-        self._idle = not (self.reported.any() or np.isfinite(self.since).any())
 
 
 class Supervisor:
@@ -171,7 +92,8 @@ class Supervisor:
                  collision_distance_m: float, speed_limit_mps: float | None,
                  obstacle_centers_m: np.ndarray | None = None,
                  obstacle_radii_m: np.ndarray | None = None,
-                 config: SafetyConfig | None = None):
+                 config: SafetyConfig | None = None, geofence: Any = None,
+                 target_m: np.ndarray | None = None):
         self.names = tuple(names)
         n = len(self.names)
         self.offsets_m = np.asarray(offsets_m, dtype=float).reshape(n, 3)
@@ -198,6 +120,9 @@ class Supervisor:
         self._mode_armed = np.zeros(n, dtype=bool)
         self.incidents = 0
         self.history: list[Breach] = []
+        #: The policy's flight-wide checks (geofence, jumps, battery, leader stall, operator).
+        self.watch = FlightWatch(self.names, config=self.config, geofence=geofence)
+        self.target_m = None if target_m is None else np.asarray(target_m, dtype=float)
 
     @property
     def speed_bound_mps(self) -> float | None:
@@ -212,7 +137,9 @@ class Supervisor:
               *, known: np.ndarray | None = None, slots_m: np.ndarray | None = None,
               setpoint_pos_m: np.ndarray | None = None,
               setpoint_dt_s: np.ndarray | None = None, mode_ok: np.ndarray | None = None,
-              modes: Sequence[str | None] | None = None) -> list[Breach]:
+              modes: Sequence[str | None] | None = None, sample_s: np.ndarray | None = None,
+              battery_pct: np.ndarray | None = None, leader_pos_m: np.ndarray | None = None,
+              released: bool = False, operator_age_s: float | None = None) -> list[Breach]:
         """The breaches that start at ``now_s``.
 
         ``pos_m``/``vel_mps`` (n, 3) measured; ``active`` (n,) the vehicles the station flies;
@@ -245,6 +172,10 @@ class Supervisor:
                                         np.asarray(slots_m, dtype=float), flown)
         if mode_ok is not None:
             out += self._check_mode(now_s, np.asarray(mode_ok, dtype=bool), act, modes)
+        out += self.watch.check(now_s, pos, vel, flown, sample_s=sample_s,
+                                battery_pct=battery_pct, leader_pos_m=leader_pos_m,
+                                target_m=self.target_m, released=released,
+                                operator_age_s=operator_age_s)
         self.history.extend(out)
         return out
 
@@ -385,6 +316,7 @@ class Supervisor:
         self._formation.forget(index)
         self._tracking.forget(index)
         self._far_since[index] = np.inf
+        self.watch.forget(index)
 
     def decide(self, breaches: Sequence[Breach]) -> str | None:
         """The action for the escalating breaches of one tick (one incident): ``action`` for
