@@ -70,12 +70,12 @@ def flight(tmp: Path, *, autopilot: str, mutate: Callable[[dict[str, Any]], None
 
 def fly(tmp: Path, path: Path, fleet: dict[str, Any], *args: str,
         on_line: Callable[[str, EmulatorProcess], None] | None = None,
-        timeout_s: float = 240.0) -> tuple[dict[str, Any], str]:
+        timeout_s: float = 240.0, truth: Path | None = None) -> tuple[dict[str, Any], str]:
     """Fly ``path`` against the fleet; ``on_line(line, emu)`` sees each stderr line as it
-    comes. Returns the report and the whole stderr."""
+    comes; ``truth``: the emulator's truth file. Returns the report and the whole stderr."""
     report = tmp / "report.json"
     lines: list[str] = []
-    with EmulatorProcess(fleet, workdir=tmp) as emu:
+    with EmulatorProcess(fleet, workdir=tmp, truth=truth) as emu:
         p = gcs("fly", str(path), "--speedup", str(SPEEDUP), "--start-alt", "2", "--no-table",
                 "--report", str(report), "--hold-on-loss", "1", *args)
         try:

@@ -127,6 +127,9 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
                            out=out, live_table=live_table) as st:
             outcome["station"] = st
+            if config.safety.operator_timeout_s is not None:
+                st.note("safety.operator_timeout_s is not watched by fly (no operator: only "
+                        "`run` serves the control socket that carries the heartbeat)")
             try:
                 summary = await fly_mission(st, opts)
                 outcome["summary"] = summary

@@ -1,4 +1,6 @@
-"""Operator commands: ``status | arm | takeoff [--alt M] | start | stop | land | rtl | abort``.
+"""Operator commands: ``status | arm | takeoff [--alt M] | start | stop | land | rtl | abort``,
+and ``heartbeat [--every S] [--count N]`` (the operator's sign of life for
+``safety.operator_timeout_s``: one request every S seconds until Ctrl-C).
 
 Each talks to a running ``gcs-formation run FILE`` station over its control socket and prints
 one line per vehicle (``NAME: ok: detail`` or ``NAME: refused: reason``); ``status`` prints
@@ -24,6 +26,8 @@ HELP = {
     "land": "land the vehicles where they are",
     "rtl": "return to launch",
     "abort": "land everything now and stop streaming (safely: the land mode is set first)",
+    "heartbeat": "tell the station the operator is there, every --every S seconds until "
+                 "Ctrl-C (safety.operator_timeout_s)",
 }
 
 
@@ -35,6 +39,13 @@ def register(subparsers: Any) -> None:
                             "or $GCS_FORMATION_SOCKET)")
         p.add_argument("--timeout", metavar="S", type=float, default=120.0,
                        help="seconds to wait for the station's answer (default 120)")
+        if name == "heartbeat":
+            p.add_argument("--every", metavar="S", type=float, default=1.0,
+                           help="seconds between heartbeats (default 1)")
+            p.add_argument("--count", metavar="N", type=int, default=None,
+                           help="stop after N heartbeats (default: until Ctrl-C)")
+            p.set_defaults(func=_run_heartbeat, op=name)
+            continue
         if name != "status":
             p.add_argument("--vehicle", metavar="NAME", default=None,
                            help="only this vehicle (default: all)")
@@ -44,6 +55,35 @@ def register(subparsers: Any) -> None:
         if name == "status":
             p.add_argument("--json", action="store_true", help="print the raw JSON answer")
         p.set_defaults(func=_run_command, op=name)
+
+
+def _run_heartbeat(args: argparse.Namespace) -> int:
+    """Heartbeats over one connection; exit 0 after ``--count``, 130 on Ctrl-C, 1 when the
+    station refuses one (it says why), 2 when there is no station."""
+    import math
+    import time
+
+    from gcs_formation.errors import GcsError
+
+    if not (math.isfinite(args.every) and args.every > 0):
+        raise GcsError(f"--every: expected a positive number of seconds (got {args.every:g})")
+    if args.count is not None and args.count < 1:
+        raise GcsError(f"--count: expected a positive integer (got {args.count})")
+    sent = 0
+    with ControlClient(args.socket, timeout_s=args.timeout) as client:
+        try:
+            while args.count is None or sent < args.count:
+                response = client.request("heartbeat")
+                sent += 1
+                if not response.get("ok"):
+                    print(f"station refused heartbeat: {response.get('error')}",
+                          file=sys.stderr)
+                    return 1
+                if args.count is None or sent < args.count:
+                    time.sleep(args.every)
+        except KeyboardInterrupt:
+            return 130
+    return 0
 
 
 def _run_command(args: argparse.Namespace) -> int:

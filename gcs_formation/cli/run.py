@@ -60,6 +60,10 @@ class Operator:
         vehicle = req.get("vehicle")
         args = req.get("args") or {}
         st = self.st
+        # Every request is a sign of life of the operator (safety.operator_timeout_s).
+        st.operator.heard(st.clock.now_s())
+        if cmd == "heartbeat":
+            return {"ok": True, "state": st.state}
         if cmd == "status":
             return {"ok": True, "status": st.status()}
         if cmd == "abort":
@@ -101,6 +105,7 @@ async def serve(config: FlightConfig, path: Path, *, start_alt_m: float, speedup
     try:
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
                            out=out, live_table=live_table) as st:
+            st.watch_operator()
             try:
                 async with ControlServer(path, Operator(st)):
                     st.note(f"station ready: {len(st.members)} vehicles; control socket {path}")

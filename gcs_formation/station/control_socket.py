@@ -38,7 +38,7 @@ from gcs_formation.errors import GcsError, LinkError
 MAX_LINE = 64 * 1024
 
 #: Commands the station understands, in the order ``--help`` shows them.
-COMMANDS = ("status", "arm", "takeoff", "start", "stop", "land", "rtl", "abort")
+COMMANDS = ("status", "arm", "takeoff", "start", "stop", "land", "rtl", "abort", "heartbeat")
 
 Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 

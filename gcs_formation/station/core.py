@@ -32,6 +32,7 @@ from gcs_formation.station.clock import StationClock
 from gcs_formation.station.fleet import Member
 from gcs_formation.station.flightlog import FlightLog
 from gcs_formation.station.loop import FormationLoop
+from gcs_formation.station.policy import OperatorWatch
 from gcs_formation.station.status import LiveTable
 
 
@@ -96,6 +97,8 @@ class Station:
         #: for leaving its setpoint mode / not following): ``fly`` then holds and lands.
         self.safety_event = asyncio.Event()
         self.supervisor: Any = None
+        #: The operator's heartbeat (control socket), for ``safety.operator_timeout_s``.
+        self.operator = OperatorWatch()
         self.safety_land_task: asyncio.Task[Any] | None = None
         self._stack: contextlib.AsyncExitStack | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -145,6 +148,9 @@ class Station:
         await self._wait_connected(st.connect_timeout_s)
         self._place_in_frame()
         await self._read_guidance_limits()
+        from gcs_formation.station.policy import set_lost_link_failsafes
+
+        await set_lost_link_failsafes(self)
         self._build_controller()
         self.state = "connected"
 
@@ -316,6 +322,12 @@ class Station:
             self._land_all()
         else:
             self.note(f"safety: {breach.kind}: {breach.text}; no action (safety.action none)")
+
+    def watch_operator(self) -> None:
+        """Watch the operator's heartbeat (``run``: the control socket carries it) when
+        ``safety.operator_timeout_s`` is set."""
+        if self.config.safety.operator_timeout_s is not None and self.loop is not None:
+            self.loop.operator_age = lambda: self.operator.age_s(self.clock.now_s())
 
     def _command_hold(self, m: Member) -> None:
         if self._tg is not None:

@@ -111,7 +111,8 @@ class FlightLog:
                             active=np.stack(self.active), loop_closure=tr.loop_closure,
                             setpoint_pos_m=np.stack(self.pos_sp) - self.shift_m,
                             setpoint_vel_mps=np.stack(self.vel_sp),
-                            vehicle_time_s=self.vehicle_times_s())
+                            vehicle_time_s=self.vehicle_times_s(),
+                            t0_s=np.nan if self.t0 is None else self.t0)
 
 
 def write_json(path: str | Path, obj: Any) -> None:

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from gcs_formation.errors import GcsError, SafetyError
+from gcs_formation.station import policy
 from gcs_formation.station.core import Result, Station, results_ok
 from gcs_formation.station.fleet import Member
 
@@ -176,9 +177,12 @@ async def start(st: Station, vehicle: str | None = None, *,
         await m.vehicle.start_offboard(prime=False)
         m.state = "offboard"
         return "OFFBOARD, streaming"
-    results = await st.each([m for m in st.members if loop.active[m.index]], switch)
+    flying = [m for m in st.members if loop.active[m.index]]
+    await policy.watch_modes(st, flying)
+    results = await st.each(flying, switch)
     # From here on the vehicles fly on our setpoints: the safety supervisor watches them.
     loop.supervising = True
+    st.operator.arm(st.clock.now_s())
     if not results_ok(results):
         # Do not fly a partial formation: hold everything that did switch.
         loop.hold_formation("not every vehicle accepted OFFBOARD/GUIDED")
@@ -286,7 +290,7 @@ def _land_or_hold(st: Station) -> Any:
 async def wait_landed(st: Station, *, timeout_s: float = 120.0) -> list[Result]:
     """Wait until every vehicle reports on the ground and disarmed (disarm if it lingers)."""
     async def one(m: Member) -> str:
-        if m.state == "lost":
+        if m.state == "lost" and not await _link_back(st, m):
             # Its link is gone: nothing to wait for; its own failsafe (PX4 offboard loss,
             # ArduPilot GCS failsafe) brings it down.
             raise GcsError("lost (no telemetry): left to its own failsafe")
@@ -303,6 +307,36 @@ async def wait_landed(st: Station, *, timeout_s: float = 120.0) -> list[Result]:
     if results_ok(results):
         st.state = "landed"
     return results
+
+
+LOST_WAIT_S = 15.0
+"""How long (station s) the landing waits for a lost vehicle's link to come back."""
+
+
+async def _link_back(st: Station, m: Member) -> bool:
+    """Wait up to ``LOST_WAIT_S`` for a lost vehicle's telemetry; if it comes back, land it
+    (it does not rejoin the formation: the formation is landing) and return True."""
+    stale = st.config.station.stale_after_s
+
+    def fresh() -> bool:
+        age = st.age_s(m)
+        return age is not None and age < stale
+
+    try:
+        await st.wait_for("link back", fresh, LOST_WAIT_S, [m])
+    except GcsError:
+        return False
+    st.note(f"{m.name}: link back; landing it (a lost vehicle does not rejoin the formation)")
+    if _on_ground(m):
+        return True
+    st.expect_mode_change(m)
+    try:
+        await m.vehicle.land()
+    except GcsError as exc:
+        st.note(f"{m.name}: land failed: {exc}")
+        return False
+    m.state = "landing"
+    return True
 
 
 def _on_ground(m: Member) -> bool:

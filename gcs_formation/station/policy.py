@@ -1,0 +1,95 @@
+"""The safety policy's steps that talk to the vehicles or the operator (docs/safety.md).
+
+The checks themselves are pure (``supervisor.py``, ``watch.py``); this module holds what the
+station does around them:
+
+* :func:`set_lost_link_failsafes`: before take-off, each autopilot's own GCS-loss failsafe is
+  set to ``safety.lost_link_failsafe`` (PX4 ``NAV_DLL_ACT``, ArduPilot ``FS_GCS_ENABLE`` and
+  ``MAV_GCS_SYSID``), because a vehicle whose link is gone can only be saved by itself;
+* :func:`watch_modes`: HEARTBEAT asked at ``MODE_WATCH_HZ`` while the formation flies, so that
+  a vehicle that leaves OFFBOARD/GUIDED is seen within a tenth of a second, not the 1 s of the
+  default HEARTBEAT rate (both autopilots accept SET_MESSAGE_INTERVAL for HEARTBEAT);
+* :class:`OperatorWatch`: the operator's heartbeat over the control socket
+  (``safety.operator_timeout_s``).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from gcs_formation.errors import GcsError
+
+if TYPE_CHECKING:
+    from gcs_formation.station.core import Station
+
+#: HEARTBEAT rate asked while the formation flies (Hz).
+MODE_WATCH_HZ = 10.0
+HEARTBEAT_MSG_ID = 0
+#: ``safety.lost_link_failsafe`` → each autopilot's parameter value.
+PX4_DLL_ACT = {"land": 4, "rtl": 3}          # NAV_DLL_ACT: 3 Return, 4 Land
+APM_FS_GCS = {"land": 5, "rtl": 1}           # FS_GCS_ENABLE: 1 RTL, 5 Land
+
+
+async def set_lost_link_failsafes(st: Station) -> None:
+    """Set every vehicle's GCS-loss failsafe as ``safety.lost_link_failsafe`` says (``keep``:
+    leave it). A vehicle that refuses the setting refuses the flight (``GcsError``): flying
+    with a failsafe the operator believes is set is worse than not flying."""
+    want = st.config.safety.lost_link_failsafe
+    if want == "keep":
+        return
+
+    async def one(m: Any) -> str:
+        v = m.vehicle
+        if m.autopilot == "px4":
+            value = await v.set_param("NAV_DLL_ACT", PX4_DLL_ACT[want])
+            timeout = await v.get_param("COM_DL_LOSS_T")
+            return f"NAV_DLL_ACT {value} after COM_DL_LOSS_T {timeout:g} s"
+        # ArduPilot counts only the heartbeats of its own GCS sysid.
+        await v.set_param("MAV_GCS_SYSID", int(st.config.station.sysid))
+        value = await v.set_param("FS_GCS_ENABLE", APM_FS_GCS[want])
+        timeout = await v.get_param("FS_GCS_TIMEOUT")
+        return f"FS_GCS_ENABLE {value} after FS_GCS_TIMEOUT {timeout:g} s"
+
+    results = await st.each(st.members, one)
+    bad = [r for r in results if not r.ok]
+    if bad:
+        raise GcsError("safety.lost_link_failsafe: " + "; ".join(
+            f"{r.vehicle}: could not set its GCS-loss failsafe ({r.detail})" for r in bad))
+    st.note(f"lost-link failsafe set to {want}: " + "; ".join(
+        f"{r.vehicle} {r.detail}" for r in results))
+
+
+async def watch_modes(st: Station, members: Any) -> None:
+    """Ask ``members`` for HEARTBEAT at :data:`MODE_WATCH_HZ`; a refusal is reported (the
+    mode check then sees a change within 1 s, the default rate), not fatal."""
+    async def one(m: Any) -> str:
+        await m.vehicle.set_message_interval(HEARTBEAT_MSG_ID, MODE_WATCH_HZ)
+        return "ok"
+
+    for r in await st.each(list(members), one):
+        if not r.ok:
+            st.note(f"{r.vehicle}: HEARTBEAT at {MODE_WATCH_HZ:g} Hz refused ({r.detail}); a "
+                    "mode change shows within 1 s")
+
+
+class OperatorWatch:
+    """When the operator was last heard (station seconds). Until the first heartbeat the
+    watch counts from ``armed_at`` (the moment the formation came under supervision), so an
+    operator who never started a heartbeat is "lost" after the timeout too."""
+
+    def __init__(self) -> None:
+        self.last_s: float | None = None
+        self.armed_at_s: float | None = None
+
+    def heard(self, now_s: float) -> None:
+        self.last_s = now_s
+
+    def arm(self, now_s: float) -> None:
+        if self.armed_at_s is None:
+            self.armed_at_s = now_s
+
+    def age_s(self, now_s: float) -> float | None:
+        ref = max(x for x in (self.last_s, self.armed_at_s, -float("inf")) if x is not None)
+        if ref == -float("inf"):
+            return None
+        return now_s - ref
