@@ -158,14 +158,15 @@ def truth_arrays(path: Path, st: Any) -> dict[str, Any]:
         ned = np.stack([data["n_m"][rows], data["e_m"][rows], data["d_m"][rows]], axis=1)
         vel = np.stack([data["vn_mps"][rows], data["ve_mps"][rows], data["vd_mps"][rows]], 1)
         place = st.frame.place(homes[v.sysid])
-        tracks.append((data["t_s"][rows], place.to_common(ned) - st.shift_m,
+        tracks.append((data["t_s"][rows], place.to_common(ned) - st.shift_m, -ned[:, 2],
                        np.linalg.norm(vel, axis=1), data["armed"][rows].astype(np.int64),
                        data["custom_mode"][rows].astype(np.int64)))
     m = min(len(tr[0]) for tr in tracks)
     return {"t": tracks[0][0][:m], "pos": np.stack([tr[1][:m] for tr in tracks], axis=1),
-            "speed": np.stack([tr[2][:m] for tr in tracks], axis=1),
-            "armed": np.stack([tr[3][:m] for tr in tracks], axis=1),
-            "mode": np.stack([tr[4][:m] for tr in tracks], axis=1)}
+            "height": np.stack([tr[2][:m] for tr in tracks], axis=1),
+            "speed": np.stack([tr[3][:m] for tr in tracks], axis=1),
+            "armed": np.stack([tr[4][:m] for tr in tracks], axis=1),
+            "mode": np.stack([tr[5][:m] for tr in tracks], axis=1)}
 
 
 def whole_flight(tr: dict[str, Any], cfg: Any) -> dict[str, Any]:
@@ -174,7 +175,7 @@ def whole_flight(tr: dict[str, Any], cfg: Any) -> dict[str, Any]:
     n = pos.shape[1]
     i, j = np.triu_indices(n, 1)
     d = np.linalg.norm(pos[:, i] - pos[:, j], axis=2)      # (T, pairs)
-    airborne = pos[:, :, 2] > 0.05
+    airborne = tr["height"] > 0.05      # above its own home (the ground)
     both = airborne[:, i] | airborne[:, j]
     d_air = np.where(both, d, np.inf)
     coll = int(np.sum((d_air < cfg.limits.collision_distance_m).any(axis=0)))
@@ -184,9 +185,37 @@ def whole_flight(tr: dict[str, Any], cfg: Any) -> dict[str, Any]:
     if len(centers):
         dc = np.linalg.norm(pos[:, :, None, :] - centers[None, None], axis=3) - radii
         clear = float(np.where(airborne[:, :, None], dc, np.inf).min())
-    landed = int(np.sum((tr["armed"][-1] == 0) & (pos[-1, :, 2] < 0.2)))
+    landed = int(np.sum((tr["armed"][-1] == 0) & (tr["height"][-1] < 0.2)))
     return {"collisions": coll, "min_separation_m": float(d_air.min()),
             "min_obstacle_clearance_m": clear, "landed": landed}
+
+
+def instant_error(st: Any, tr: dict[str, Any]) -> dict[str, Any]:
+    """The report's metrics from the true states at each tick's own instant: station time
+    mapped onto the emulator's clock through every sample (tick time − the loop's age of the
+    sample, which includes the link latency it measured − the sample's time), so a slow link
+    does not count as a formation error (``truth_report`` reads the truth at the samples'
+    times: that includes the telemetry's delay)."""
+    from gcs_formation.report import Trajectory, compute_metrics
+
+    if not len(st.log):
+        return {}
+    t = np.asarray(st.log.t, dtype=float)
+    c = float(np.nanmedian(t[:, None] - st.log.ages_s() - st.log.vehicle_times_s()))
+    traj = st.log.trajectory()
+    at = t - c
+    pos = np.stack([np.stack([np.interp(at, tr["t"], tr["pos"][:, i, k]) for k in range(3)], 1)
+                    for i in range(tr["pos"].shape[1])], axis=1)
+    true = Trajectory(times_s=traj.times_s, positions_m=pos, leader_pos_m=traj.leader_pos_m,
+                      velocities_mps=traj.velocities_mps, accels_mps2=traj.accels_mps2,
+                      loop_closure=traj.loop_closure)
+    cfg = st.config
+    out = compute_metrics(
+        true, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
+        obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
+        influence_m=cfg.gains.d_o, collision_distance_m=cfg.limits.collision_distance_m)
+    out["clock_offset_s"] = c
+    return out
 
 
 def own_failsafe(tr: dict[str, Any], k: int, t_fault: float, autopilot: str) -> str:
@@ -221,7 +250,8 @@ def summarise(autopilot: str, cell: str, st: Any, report: dict[str, Any], truth_
     cfg = st.config
     tr = truth_arrays(truth_path, st)
     whole = whole_flight(tr, cfg)
-    formation = truth_report(truth_path, st) or {}
+    formation = instant_error(st, tr)
+    at_samples = truth_report(truth_path, st) or {}
     offset = station_minus_sim_s(st) if len(st.log) else math.nan
     t_fault = plan.get("t_fault_sim_s") if cell in TIMED else None
     k = plan.get("vehicle_index", 0)
@@ -239,6 +269,8 @@ def summarise(autopilot: str, cell: str, st: Any, report: dict[str, Any], truth_
         "min_obstacle_clearance_m": whole["min_obstacle_clearance_m"],
         "post_avoidance_error_mean_m": formation.get("post_avoidance_error_mean_m"),
         "telemetry_post_avoidance_error_mean_m": report.get("post_avoidance_error_mean_m"),
+        "truth_at_samples_post_avoidance_error_mean_m": at_samples.get(
+            "post_avoidance_error_mean_m"),
         "landed": whole["landed"], "vehicles": len(cfg.vehicles),
         "safety_actions": actions,
         "fault_vehicle": cfg.names[k] if t_fault is not None else None,

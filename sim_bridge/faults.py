@@ -36,8 +36,9 @@ class FaultSpec:
     GUIDED) at or after this time it leaves it for its hold mode (PX4 AUTO.LOITER, ArduPilot
     LOITER), as when a pilot flips the mode switch: from then on it ignores setpoints.
     wind_north_mps / wind_east_mps, gust_std_mps: steady wind (the air's velocity, NED) and
-    gusts (rms per horizontal axis, physics ``Environment``), from the start; they act through
-    the model's drag (nothing on the ``ideal`` model, which has none).
+    gusts (rms per horizontal axis, physics ``Environment``), from the start, one gust field
+    for the whole fleet (seeded by the fleet's seed); they act through the model's drag
+    (nothing on the ``ideal`` model, which has none).
     battery_at_s / battery_pct: the battery's remaining charge drops to battery_pct at
     battery_at_s (a failing cell); before, it drains while armed (``vehicle.BATTERY_DRAIN``).
     """

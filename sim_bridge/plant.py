@@ -38,14 +38,17 @@ class Plant:
     ardupilot_sitl, the SITL reference's estimator error). Properties
     are true values as fresh arrays: ``pos_ned_m``, ``vel_ned_mps``, ``acc_ned_mps2`` (3,);
     ``on_ground``, ``yaw_rad``. ``wind_ned_mps`` / ``gust_std_mps``: the air's steady
-    velocity and its gusts' rms per horizontal axis (physics ``Environment``).
+    velocity and its gusts' rms per horizontal axis (physics ``Environment``); ``gust_seed``
+    draws the gusts: the fleet passes one seed to every vehicle, because a gust is larger than
+    a formation a few metres wide (independent gusts 0.3 m apart would be a wind field no
+    atmosphere makes).
     """
 
     backend = "physics"
 
     def __init__(self, personality: str, model: str = "calibrated", seed: int = 0,
                  noise: str = "none", wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 gust_std_mps: float = 0.0,
+                 gust_std_mps: float = 0.0, gust_seed: int = 0,
                  jump_ned_m: Callable[[float], tuple[float, float] | None] | None = None
                  ) -> None:
         self.personality = personality
@@ -67,7 +70,7 @@ class Plant:
         if any(wind_ned_mps) or gust_std_mps > 0:
             # The wind fault (sim_bridge.faults): the air moves; it acts through the drag.
             self.env = physics.Environment(wind_ned_mps=tuple(map(float, wind_ned_mps)),
-                                           gust_std_mps=float(gust_std_mps), seed=seed,
+                                           gust_std_mps=float(gust_std_mps), seed=gust_seed,
                                            estimator_error=self.env.estimator_error)
         self._jump = jump_ned_m
         if jump_ned_m is not None:

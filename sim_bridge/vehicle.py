@@ -73,7 +73,7 @@ class Vehicle:
         self.faults = FaultInjector(spec.faults, seed=spec.seed + 7919)
         self.plant = Plant(spec.autopilot, spec.model, seed=spec.seed, noise=spec.noise,
                            wind_ned_mps=(f.wind_north_mps, f.wind_east_mps, 0.0),
-                           gust_std_mps=f.gust_std_mps,
+                           gust_std_mps=f.gust_std_mps, gust_seed=spec.seed // 1000,
                            jump_ned_m=self.faults.jump_ned_m if f.jump_at_s is not None else None)
         self.battery_pct = 100.0
         self.mav = make_sender(spec.sysid, 1)

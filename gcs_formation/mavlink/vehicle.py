@@ -135,6 +135,7 @@ class Vehicle:
         self._tasks = TaskSet(f"vehicle {self.name}")
         self.warnings: list[str] = []
         self._param_waiters: dict[str, list[asyncio.Future[tuple[float, int]]]] = {}
+        self._timesync: dict[int, asyncio.Future[float]] = {}   # ts1 (ns) -> answer time
         self.commands = CommandChannel(
             self._send, vehicle=self.name, target_system=sysid, target_component=compid,
             station_sysid=link.sysid, station_compid=link.compid,
@@ -173,6 +174,11 @@ class Vehicle:
             return
         elif msg_id == mav.MAVLINK_MSG_ID_PARAM_VALUE:
             self._on_param(msg)
+            return
+        elif msg_id == mav.MAVLINK_MSG_ID_TIMESYNC:
+            fut = self._timesync.pop(msg.ts1, None) if msg.tc1 != 0 else None
+            if fut is not None and not fut.done():
+                fut.set_result(received_s)
             return
         else:
             entry = HANDLERS.get(msg_id)
@@ -441,6 +447,28 @@ class Vehicle:
         """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0, 0 = default, < 0 = stop."""
         interval_us = 1e6 / rate_hz if rate_hz > 0 else (0 if rate_hz == 0 else -1)
         return await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
+
+    async def round_trip_s(self, *, count: int = 5, timeout_s: float = 0.5) -> float | None:
+        """The link's round trip (monotonic s): the fastest of ``count`` TIMESYNC exchanges
+        (PX4 and ArduPilot answer a TIMESYNC whose ``tc1`` is 0, echoing ``ts1``); None when
+        none was answered. Half of it is the one-way latency the setpoints travel with."""
+        best: float | None = None
+        loop = asyncio.get_running_loop()
+        for _ in range(count):
+            ts1 = time.monotonic_ns()
+            fut: asyncio.Future[float] = loop.create_future()
+            self._timesync[ts1] = fut   # before sending
+            sent = time.monotonic()
+            self._send(mav.MAVLink_timesync_message(0, ts1))
+            try:
+                got = await asyncio.wait_for(fut, timeout_s)
+            except TimeoutError:
+                continue
+            finally:
+                self._timesync.pop(ts1, None)
+            rtt = got - sent
+            best = rtt if best is None else min(best, rtt)
+        return best
 
     async def request_message(self, msg_id: int) -> CommandAck:
         """MAV_CMD_REQUEST_MESSAGE: ask for one message now."""

@@ -151,6 +151,7 @@ class Station:
         from gcs_formation.station.policy import set_lost_link_failsafes
 
         await set_lost_link_failsafes(self)
+        await self._measure_latencies()
         self._build_controller()
         self.state = "connected"
 
@@ -234,11 +235,31 @@ class Station:
 
         await asyncio.gather(*(one(m) for m in self.members))
 
+    async def _measure_latencies(self) -> None:
+        """The links' one-way latency (TIMESYNC): a late setpoint is followed late, and a late
+        sample is older than its receive time says (docs/station.md, "Latency")."""
+        from gcs_formation.station.fleet import measure_latencies
+
+        lat = await measure_latencies(self.members, self.clock.speedup)
+        known = [x for x in lat if x is not None]
+        missing = [m.name for m, x in zip(self.members, lat, strict=True) if x is None]
+        if known:
+            self.note("link latency (half the TIMESYNC round trip): " + ", ".join(
+                f"{m.name} {1000 * x:.0f} ms" for m, x in zip(self.members, lat, strict=True)
+                if x is not None) + (f"; {', '.join(missing)} did not answer" if missing
+                                     else ""))
+
     def _build_controller(self) -> None:
         from gcs_formation.control.controller import FormationController
 
         cfg = self.config
         self.settings = station_settings(cfg, [m.guidance_accel_mps2 for m in self.members])
+        lead = float(np.median([m.latency_s for m in self.members]))
+        if lead > 0:
+            # The setpoint for t arrives at t + latency: send the model's state that far on.
+            self.settings = self.settings.replace(
+                setpoint_lead_s=self.settings.setpoint_lead_s + lead)
+            self.note(f"setpoints lead by {1000 * lead:.0f} ms (the links' latency)")
         for m in self.members:
             m.setpoint_form = self.settings.setpoint_form
         law = shifted_law(cfg, self.shift_m, self.settings)

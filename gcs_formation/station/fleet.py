@@ -40,6 +40,9 @@ class Member:
         #: The autopilot's guidance acceleration limit as read from it (ArduPilot WPNAV_ACCEL,
         #: m/s^2); None: not read (the profile's default applies).
         self.guidance_accel_mps2: float | None = None
+        #: One-way link latency (station s): half the TIMESYNC round trip measured at connect.
+        #: The loop adds it to every telemetry age; the controller leads its setpoints by it.
+        self.latency_s = 0.0
 
     # -- telemetry -------------------------------------------------------------------------
 
@@ -92,3 +95,24 @@ class Member:
             # A full socket buffer or a closed link must not stop the loop for the others;
             # staleness takes the vehicle out if its link is really gone.
             self.send_failures += 1
+
+
+LEAD_MIN_S = 0.01
+"""A measured latency below this (station s) is not compensated (a local link's round trip
+is a millisecond or two, mostly the station's own scheduling)."""
+
+
+async def measure_latencies(members: list[Member], speedup: float) -> list[float | None]:
+    """Each member's one-way latency (station s), from the fastest of five TIMESYNC round
+    trips; sets ``Member.latency_s`` (0 where below ``LEAD_MIN_S`` or not answered)."""
+    import asyncio
+
+    async def one(m: Member) -> float | None:
+        rtt = await m.vehicle.round_trip_s(count=5, timeout_s=0.5)
+        if rtt is None:
+            return None
+        lat = 0.5 * rtt * speedup
+        m.latency_s = lat if lat >= LEAD_MIN_S else 0.0
+        return lat
+
+    return list(await asyncio.gather(*(one(m) for m in members)))

@@ -42,6 +42,7 @@ class FlightLog:
         self.active: list[np.ndarray] = []
         self.loop_closure: list[bool] = []
         self.sample_s: list[np.ndarray] = []
+        self.age_s: list[np.ndarray] = []
         self.t0: float | None = None
         self.recording = False
 
@@ -54,9 +55,11 @@ class FlightLog:
         self.recording = False
 
     def __call__(self, now_s: float, pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
-                 sp: Any, sample_s: np.ndarray | None = None) -> None:
+                 sp: Any, sample_s: np.ndarray | None = None,
+                 age_s: np.ndarray | None = None) -> None:
         """The loop's recorder hook (see ``FormationLoop``). ``sample_s`` (n,): each recorded
-        state's time on its vehicle's own clock (NaN or None where unknown)."""
+        state's time on its vehicle's own clock (NaN or None where unknown); ``age_s`` (n,):
+        how old the loop took each state to be (receive age + the link's latency)."""
         if not self.recording or sp is None:
             return
         self._count += 1
@@ -76,6 +79,8 @@ class FlightLog:
         self.loop_closure.append(bool(sp.loop_closure_active))
         self.sample_s.append(np.full(len(self.names), np.nan) if sample_s is None
                              else np.array(sample_s, dtype=float))
+        self.age_s.append(np.full(len(self.names), np.nan) if age_s is None
+                          else np.array(age_s, dtype=float))
 
     def __len__(self) -> int:
         return len(self.t)
@@ -102,6 +107,12 @@ class FlightLog:
             return np.full((0, len(self.names)), np.nan)
         return np.stack(self.sample_s)
 
+    def ages_s(self) -> np.ndarray:
+        """(T, n) each recorded state's age at its tick (station s; NaN where unknown)."""
+        if not self.age_s:
+            return np.full((0, len(self.names)), np.nan)
+        return np.stack(self.age_s)
+
     def save_npz(self, path: str | Path) -> None:
         """Raw arrays (scenario frame) for later analysis."""
         tr = self.trajectory()
@@ -111,7 +122,7 @@ class FlightLog:
                             active=np.stack(self.active), loop_closure=tr.loop_closure,
                             setpoint_pos_m=np.stack(self.pos_sp) - self.shift_m,
                             setpoint_vel_mps=np.stack(self.vel_sp),
-                            vehicle_time_s=self.vehicle_times_s(),
+                            vehicle_time_s=self.vehicle_times_s(), age_s=self.ages_s(),
                             t0_s=np.nan if self.t0 is None else self.t0)
 
 

@@ -189,8 +189,10 @@ class FormationLoop:
             if np.isfinite(p).all() and np.isfinite(v).all():
                 self.last_pos[i] = p
                 self.last_vel[i] = v
-                # A packet read after ``now_s`` was taken is "fresh", not from the future.
-                self.last_age[i] = max(0.0, now_s - self.clock.from_monotonic(st.stamp_mono))
+                # A packet read after ``now_s`` was taken is "fresh", not from the future; the
+                # link's one-way latency (measured at connect) is part of the sample's age.
+                self.last_age[i] = (max(0.0, now_s - self.clock.from_monotonic(st.stamp_mono))
+                                    + getattr(m, "latency_s", 0.0))
                 self.last_sample_s[i] = (np.nan if st.sample_time_s is None
                                          else float(st.sample_time_s))
                 self._seen[i] = True
@@ -343,7 +345,7 @@ class FormationLoop:
         self.last_sent_s = now_s
         if self.recorder is not None:
             self.recorder(now_s, pos, vel, self.active.copy(), sp,
-                          sample_s=self.last_sample_s.copy())
+                          sample_s=self.last_sample_s.copy(), age_s=age.copy())
         self.last_age = age
         self.ticks += 1
         return sp
@@ -382,7 +384,8 @@ class FormationLoop:
             if not self.active[i]:
                 continue
             st = m.latest_state()
-            if st is None or now_s - self.clock.from_monotonic(st.stamp_mono) > self.stale_after_s:
+            if st is None or (now_s - self.clock.from_monotonic(st.stamp_mono)
+                              + getattr(m, "latency_s", 0.0)) > self.stale_after_s:
                 return True
         return False
 

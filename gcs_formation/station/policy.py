@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 #: HEARTBEAT rate asked while the formation flies (Hz).
 MODE_WATCH_HZ = 10.0
 HEARTBEAT_MSG_ID = 0
+PARAM_RETRIES = 10
 #: ``safety.lost_link_failsafe`` → each autopilot's parameter value.
 PX4_DLL_ACT = {"land": 4, "rtl": 3}          # NAV_DLL_ACT: 3 Return, 4 Land
 APM_FS_GCS = {"land": 5, "rtl": 1}           # FS_GCS_ENABLE: 1 RTL, 5 Land
@@ -38,16 +39,19 @@ async def set_lost_link_failsafes(st: Station) -> None:
     if want == "keep":
         return
 
+    # Generous retries: a lossy link (20 % each way) loses a third of the exchanges.
+    kw = {"timeout_s": 1.0, "retries": PARAM_RETRIES}
+
     async def one(m: Any) -> str:
         v = m.vehicle
         if m.autopilot == "px4":
-            value = await v.set_param("NAV_DLL_ACT", PX4_DLL_ACT[want])
-            timeout = await v.get_param("COM_DL_LOSS_T")
+            value = await v.set_param("NAV_DLL_ACT", PX4_DLL_ACT[want], **kw)
+            timeout = await v.get_param("COM_DL_LOSS_T", **kw)
             return f"NAV_DLL_ACT {value} after COM_DL_LOSS_T {timeout:g} s"
         # ArduPilot counts only the heartbeats of its own GCS sysid.
-        await v.set_param("MAV_GCS_SYSID", int(st.config.station.sysid))
-        value = await v.set_param("FS_GCS_ENABLE", APM_FS_GCS[want])
-        timeout = await v.get_param("FS_GCS_TIMEOUT")
+        await v.set_param("MAV_GCS_SYSID", int(st.config.station.sysid), **kw)
+        value = await v.set_param("FS_GCS_ENABLE", APM_FS_GCS[want], **kw)
+        timeout = await v.get_param("FS_GCS_TIMEOUT", **kw)
         return f"FS_GCS_ENABLE {value} after FS_GCS_TIMEOUT {timeout:g} s"
 
     results = await st.each(st.members, one)
