@@ -242,6 +242,19 @@ class FaultyEndpoint:
         self.stats = stats
         self.sink: Sink = lambda msg, peer: None
         inner.sink = self._incoming
+        # Delivery times on the event loop's clock, per direction: a delayed frame is never
+        # delivered before the one delayed before it. The injector keeps the order in sim
+        # time, but the sim clock runs in bursts when the physics loop catches up after a
+        # stall, and a burst would let a later frame's wall delay undercut an earlier one's
+        # (the station's codec then sees its sequence numbers go back).
+        self._last_wall = {"in": 0.0, "out": 0.0}
+
+    def _wall_delay(self, direction: str, d: float) -> float:
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        due = max(now + self.clock.to_wall(d), self._last_wall[direction])
+        self._last_wall[direction] = due
+        return due - now
 
     async def start(self) -> None:
         await self.inner.start()
@@ -263,7 +276,8 @@ class FaultyEndpoint:
         elif d <= 0.0:
             self.sink(msg, peer)
         else:
-            asyncio.get_running_loop().call_later(self.clock.to_wall(d), self._deliver, msg, peer)
+            asyncio.get_running_loop().call_later(self._wall_delay("in", d), self._deliver, msg,
+                                                  peer)
 
     def _deliver(self, msg: Any, peer: Any) -> None:
         self.sink(msg, peer)
@@ -282,8 +296,8 @@ class FaultyEndpoint:
             self.inner.send(buf)
         else:
             # Delivered later on its own (outside any batch), so the delay is the delay.
-            asyncio.get_running_loop().call_later(self.clock.to_wall(d), self.inner.send_unbatched,
-                                                  buf)
+            asyncio.get_running_loop().call_later(self._wall_delay("out", d),
+                                                  self.inner.send_unbatched, buf)
 
     def close(self) -> None:
         self.inner.close()

@@ -61,7 +61,7 @@ def truth_track(path: Path, sysid: int) -> dict[str, np.ndarray]:
 def test_geofence_breach_holds_the_vehicle_outside_then_all_land(tmp_path: Path) -> None:
     def fence(raw: dict[str, Any]) -> None:
         # Common frame, not shifted: b's slot (x = 1.5) is beyond max x.
-        raw["geofence"] = {"kind": "box", "min_m": [-3.0, -3.0, 0.5], "max_m": [1.2, 5.0, 8.0]}
+        raw["geofence"] = {"kind": "box", "min_m": [-3.0, -3.0, 0.5], "max_m": [0.9, 5.0, 8.0]}
 
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=fence)
     rep, err = fly(tmp_path, path, fleet, "--duration", "5")
@@ -77,8 +77,8 @@ def test_geofence_breach_holds_the_vehicle_outside_then_all_land(tmp_path: Path)
 @pytest.mark.slow
 def test_leader_stall_holds_the_formation(tmp_path: Path) -> None:
     def unreachable_target(raw: dict[str, Any]) -> None:
-        # The reference is clipped so every slot stays in the fence: it stops at x = 1.0,
-        # 2 m short of the target.
+        # The reference is clipped so every slot stays 1 m inside the fence
+        # (LoopSettings.fence_margin_m): b's slot holds it at x = 0, 3 m short of the target.
         raw["geofence"] = {"kind": "box", "min_m": [-3.0, -3.0, 0.5], "max_m": [2.5, 5.0, 8.0]}
         raw["safety"] = {"leader_stall_s": 3.0}
 
@@ -138,20 +138,23 @@ def test_lost_vehicle_is_out_within_half_a_second_and_lands_by_its_failsafe(
         raw["station"]["stale_after_s"] = 0.4
         raw["safety"] = {"lost_link_failsafe": "land"}
 
+    # Real time: a 0.4 s staleness is 0.2 s of wall time at speedup 2, too tight on a loaded
+    # machine. The cut is mid-formation (sim time).
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=fast_stale,
-                            faults={1: {"cut_at_s": 11.0}})
-    rep, err = fly(tmp_path, path, fleet, "--duration", "8", "--log", str(log), truth=truth)
+                            faults={1: {"cut_at_s": 9.0}}, speedup=1.0)
+    rep, err = fly(tmp_path, path, fleet, "--duration", "6", "--log", str(log), truth=truth,
+                   speedup=1.0)
     text = "\n".join(rep["run"]["events"])
     assert "lost-link failsafe set to land: a FS_GCS_ENABLE 5 after FS_GCS_TIMEOUT 5 s" in text
     stale = rep["link"]["stale_events"]
     assert [e["vehicle"] for e in stale] == ["b"], err[-3000:]
-    delay = fault_to_event_s(log, 11.0, stale[0]["t_s"])
+    delay = fault_to_event_s(log, 9.0, stale[0]["t_s"])
     assert 0.3 < delay <= 0.5, delay
     # Its own GCS-loss failsafe (FS_GCS_ENABLE 5: LAND) brought it down, disarmed.
     b = truth_track(truth, 2)
     landing = b["custom_mode"] == 9
     assert landing.any(), "b never switched to LAND"
-    assert 15.5 < b["t_s"][np.argmax(landing)] < 17.0       # cut + FS_GCS_TIMEOUT 5 s
+    assert 13.5 < b["t_s"][np.argmax(landing)] < 15.0       # cut + FS_GCS_TIMEOUT 5 s
     assert b["armed"][-1] == 0 and b["d_m"][-1] > -0.1
 
 

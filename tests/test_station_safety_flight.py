@@ -47,7 +47,7 @@ SPEEDUP = 2.0
 
 
 def flight(tmp: Path, *, autopilot: str, mutate: Callable[[dict[str, Any]], None],
-           faults: dict[int, dict[str, Any]] | None = None
+           faults: dict[int, dict[str, Any]] | None = None, speedup: float = SPEEDUP
            ) -> tuple[Path, dict[str, Any], list[str]]:
     """station-three changed by ``mutate`` (free ports), and the emulator fleet for it."""
     raw = yaml.safe_load(DATA.read_text())
@@ -62,7 +62,7 @@ def flight(tmp: Path, *, autopilot: str, mutate: Callable[[dict[str, Any]], None
     path.write_text(yaml.safe_dump(raw))
     fleet = fleet_for([v["name"] for v in raw["vehicles"]], [v["start_m"] for v in raw["vehicles"]],
                       autopilot=autopilot, home=HOME, tcp_base=base, udp_ports=ports,
-                      speedup=SPEEDUP, model="calibrated" if autopilot == "px4" else "ideal",
+                      speedup=speedup, model="calibrated" if autopilot == "px4" else "ideal",
                       extra={"ready_after_s": 1.0},
                       vehicle_extra={i: {"faults": f} for i, f in (faults or {}).items()})
     return path, fleet, urls
@@ -70,13 +70,14 @@ def flight(tmp: Path, *, autopilot: str, mutate: Callable[[dict[str, Any]], None
 
 def fly(tmp: Path, path: Path, fleet: dict[str, Any], *args: str,
         on_line: Callable[[str, EmulatorProcess], None] | None = None,
-        timeout_s: float = 240.0, truth: Path | None = None) -> tuple[dict[str, Any], str]:
+        timeout_s: float = 240.0, truth: Path | None = None,
+        speedup: float = SPEEDUP) -> tuple[dict[str, Any], str]:
     """Fly ``path`` against the fleet; ``on_line(line, emu)`` sees each stderr line as it
     comes; ``truth``: the emulator's truth file. Returns the report and the whole stderr."""
     report = tmp / "report.json"
     lines: list[str] = []
     with EmulatorProcess(fleet, workdir=tmp, truth=truth) as emu:
-        p = gcs("fly", str(path), "--speedup", str(SPEEDUP), "--start-alt", "2", "--no-table",
+        p = gcs("fly", str(path), "--speedup", str(speedup), "--start-alt", "2", "--no-table",
                 "--report", str(report), "--hold-on-loss", "1", *args)
         try:
             assert p.stderr is not None

@@ -110,3 +110,21 @@ def test_the_supervisor_runs_the_watch_and_escalates_a_geofence_breach() -> None
     assert [b.kind for b in out] == ["geofence"] and out[0].escalates
     assert sup.decide(out) == "hold"
     assert out[0].response == "escalate"
+
+
+def test_frozen_estimate_fires_when_its_velocity_should_have_moved_it() -> None:
+    w = watch()
+    out = []
+    vel = np.array([[0.0, 0, 0], [0.9, 0, 0]])
+    for k in range(30):
+        t = 0.033 * k
+        pos = np.array([[0.0, 0, 5], [0.5, 0, 5]])   # a at rest (never frozen), b frozen
+        out += w.check(t, pos, vel, FLOWN, sample_s=np.array([t, t]))
+    assert [(b.kind, b.vehicles) for b in out] == [("frozen", ("b",))]
+    # 0.9 m/s carries it 0.1 m in 0.11 s: the fourth repeat (0.132 s) fires.
+    assert 0.1 < out[0].value < 0.2
+    assert "b's estimate is frozen: the same position and velocity (0.90 m/s)" in out[0].text
+    # A moving estimate never fires.
+    w2 = watch()
+    assert not any(w2.check(0.033 * k, np.array([[0.0, 0, 5], [0.03 * k, 0, 5]]), vel, FLOWN,
+                            sample_s=np.array([0.033 * k] * 2)) for k in range(30))

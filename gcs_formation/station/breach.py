@@ -17,7 +17,8 @@ BREACH_KINDS = ("separation", "obstacle", "speed", "formation_error", "geofence"
 #: (the formation holds; it is commanded to hover, except after ``mode``: its new mode is in
 #: charge); ``land_vehicle`` takes it out and lands it; ``hold_formation`` holds the whole
 #: formation; ``land`` lands every vehicle.
-RESPONSES = {"tracking": "out", "mode": "out", "jump": "out", "battery_low": "land_vehicle",
+RESPONSES = {"tracking": "out", "mode": "out", "jump": "out", "frozen": "out",
+             "battery_low": "land_vehicle",
              "leader_stall": "hold_formation", "operator_lost": "land"}
 #: Kinds that take one vehicle out of the formation (like staleness), without escalating.
 OUT_KINDS = tuple(k for k, r in RESPONSES.items() if r in ("out", "land_vehicle"))

@@ -52,6 +52,9 @@ def results_ok(results: Sequence[Result]) -> bool:
     return all(r.ok for r in results)
 
 
+#: Retries of every command the station sends (0.5 s each; see ``_open``).
+COMMAND_RETRIES = 8
+
 DEFAULT_START_ALT_M = 5.0
 """Start altitude: how far above the ground the scenario is flown (see ``scenario_shift``)."""
 
@@ -144,6 +147,9 @@ class Station:
             vehicle = await self._stack.enter_async_context(
                 Vehicle(self.links[v.url], v.sysid, name=v.name, compid=v.compid,
                         autopilot=autopilot, telemetry_rate_hz=st.rate_hz))
+            # A lossy link (20 % each way) loses a third of the command/ack exchanges: 9
+            # attempts fail 1e-4 of the time where the layer's 4 fail 2 %.
+            vehicle.commands.retries = max(vehicle.commands.retries, COMMAND_RETRIES)
             self.members.append(Member(i, v.name, vehicle, autopilot, forms[autopilot]))
         await self._wait_connected(st.connect_timeout_s)
         self._place_in_frame()

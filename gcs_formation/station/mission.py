@@ -233,7 +233,12 @@ async def _leave(st: Station, vehicle: str | None, what: str) -> list[Result]:
 
     async def one(m: Member) -> str:
         st.expect_mode_change(m)
-        await (m.vehicle.land() if what == "land" else m.vehicle.rtl())
+        try:
+            await (m.vehicle.land() if what == "land" else m.vehicle.rtl())
+        except GcsError:
+            if loop is not None and loop.supervisor is not None:
+                loop.supervisor.mode_change_done(m.index)   # still ours: watch it again
+            raise
         # Only once the vehicle is out of OFFBOARD/GUIDED may its stream stop.
         if loop is not None:
             loop.streaming[m.index] = False

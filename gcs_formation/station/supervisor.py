@@ -118,6 +118,7 @@ class Supervisor:
         self._far_since = np.full(n, np.inf)
         self._track_hist: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
         self._mode_armed = np.zeros(n, dtype=bool)
+        self._mode_expected = np.zeros(n, dtype=bool)
         self.incidents = 0
         self.history: list[Breach] = []
         #: The policy's flight-wide checks (geofence, jumps, battery, leader stall, operator).
@@ -289,7 +290,7 @@ class Supervisor:
 
     def _check_mode(self, now_s: float, mode_ok: np.ndarray, act: np.ndarray,
                     modes: Sequence[str | None] | None) -> list[Breach]:
-        self._mode_armed |= act & mode_ok
+        self._mode_armed |= act & mode_ok & ~self._mode_expected
         left = act & self._mode_armed & ~mode_ok
         out = []
         for v in np.flatnonzero(left):
@@ -306,12 +307,20 @@ class Supervisor:
 
     def expect_mode_change(self, index: int) -> None:
         """The station is about to change vehicle ``index``'s mode itself (land, RTL, hold):
-        not a breach. The watch re-arms once the setpoint mode is seen again."""
+        not a breach. The watch stays off for it until it leaves the formation (:meth:`forget`)
+        or :meth:`mode_change_done`: the command may take a while on a slow link, and the
+        vehicle must not be re-armed by the heartbeats that still show OFFBOARD/GUIDED."""
         self._mode_armed[index] = False
+        self._mode_expected[index] = True
+
+    def mode_change_done(self, index: int) -> None:
+        """The station's mode change is over (or failed): watch vehicle ``index`` again."""
+        self._mode_expected[index] = False
 
     def forget(self, index: int) -> None:
         """Vehicle ``index`` left the formation: drop its pending timers."""
         self._mode_armed[index] = False
+        self._mode_expected[index] = False
         self._speed.forget(index)
         self._formation.forget(index)
         self._tracking.forget(index)

@@ -14,6 +14,11 @@ Pure (numpy; no I/O, no clock): :meth:`FlightWatch.check` is called by
     vehicle's own clock): a GPS glitch or an estimator reset. Fires on that sample (a jump is
     one discrete event); the vehicle leaves the formation and is commanded to hover, because
     the law would otherwise pull it — and its real airframe — toward where its estimate went.
+``frozen``
+    a flown vehicle's new samples repeat its position and velocity bit for bit while that
+    velocity would have moved it more than ``FROZEN_MIN_M``: a real estimate never repeats
+    exactly while it moves, a stuck estimator (or a stuck telemetry path) does. Out of the
+    formation, commanded to hover (on ``jump_max_m``'s switch: both are estimate faults).
 ``battery_low``
     a flown vehicle reports less than ``battery_low_pct`` % (debounced): it leaves the
     formation and lands.
@@ -44,6 +49,8 @@ STALL_PROGRESS_M = 0.1
 #: ``jump``: samples farther apart than this on the vehicle's clock are not compared (after a
 #: gap the velocity no longer tells where the vehicle should be).
 JUMP_MAX_GAP_S = 1.0
+#: ``frozen``: how far (m) the repeated velocity must have carried the vehicle.
+FROZEN_MIN_M = 0.1
 
 
 class FlightWatch:
@@ -61,6 +68,8 @@ class FlightWatch:
         self._prev_t = np.full(n, np.nan)
         self._prev_pos = np.zeros((n, 3))
         self._prev_vel = np.zeros((n, 3))
+        self._same_since = np.full(n, np.nan)     # sample time of the first repeat
+        self._frozen_reported = np.zeros(n, dtype=bool)
         self._leader: deque[tuple[float, float]] = deque()
         self._stall_reported = False
         self._operator_reported = False
@@ -69,6 +78,8 @@ class FlightWatch:
         self._fence.forget(index)
         self._battery.forget(index)
         self._prev_t[index] = np.nan
+        self._same_since[index] = np.nan
+        self._frozen_reported[index] = False
 
     def check(self, now_s: float, pos: np.ndarray, vel: np.ndarray, flown: np.ndarray, *,
               sample_s: np.ndarray | None = None, battery_pct: np.ndarray | None = None,
@@ -127,10 +138,31 @@ class FlightWatch:
                     f"{name}'s position jumped {err[v]:.2f} m in {dt[v]:.3f} s beyond what its "
                     f"velocity explains (> safety.jump_max_m {bound:g} m): GPS glitch or "
                     "estimator reset"))
+        out += self._check_frozen(now_s, pos, vel, flown, sample_s, new)
         self._prev_t = np.where(new, sample_s, self._prev_t)
         self._prev_pos[new] = pos[new]
         self._prev_vel[new] = vel[new]
         return out
+
+    def _check_frozen(self, now_s: float, pos: np.ndarray, vel: np.ndarray,
+                      flown: np.ndarray, sample_s: np.ndarray, new: np.ndarray
+                      ) -> list[Breach]:
+        same = new & np.isfinite(self._prev_t) & (pos == self._prev_pos).all(axis=1) \
+            & (vel == self._prev_vel).all(axis=1)
+        moved = new & ~same
+        self._same_since[moved] = np.nan
+        self._frozen_reported[moved] = False
+        start = same & np.isnan(self._same_since)
+        self._same_since[start] = self._prev_t[start]
+        span = sample_s - self._same_since
+        carried = norm(vel) * np.where(np.isfinite(span), span, 0.0)
+        fire = same & flown & ~self._frozen_reported & (carried > FROZEN_MIN_M)
+        self._frozen_reported |= fire
+        return [Breach("frozen", (self.names[int(v)],), (int(v),), float(span[v]),
+                       FROZEN_MIN_M, now_s,
+                       f"{self.names[int(v)]}'s estimate is frozen: the same position and "
+                       f"velocity ({norm(vel)[v]:.2f} m/s) for {span[v]:.2f} s")
+                for v in np.flatnonzero(fire)]
 
     def _check_battery(self, now_s: float, pct: np.ndarray, flown: np.ndarray
                        ) -> list[Breach]:
