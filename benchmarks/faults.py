@@ -8,8 +8,10 @@ Cells (``--cells``; default all): ``clean``; ``loss5`` / ``loss20`` (that share 
 dropped each way, every vehicle); ``lat50`` / ``lat100`` (50 / 100 ms one way, ±10 / ±20 ms
 jitter); ``loss20+lat100``; ``cut10`` / ``cut`` (one vehicle's link cut in the middle of the
 avoidance, restored after 10 s / never); ``freeze3`` (its estimate frozen 3 s); ``jump2`` (its
-reported position 2 m off from then on); ``gust`` (every vehicle in a steady 3 m/s wind with
-gusts, ``--gust-std``); ``leave-mode`` (its autopilot leaves OFFBOARD/GUIDED for its hold mode).
+reported position 2 m off from then on); ``gust`` (every vehicle in a steady 3 m/s wind from the
+south gusting to 5 m/s: ``--gust-std`` 0.75 m/s rms per axis, the horizontal wind speed then
+peaks at 5.2 m/s over 200 s, one gust field for the fleet); ``leave-mode`` (its autopilot
+leaves OFFBOARD/GUIDED for its hold mode).
 
 "The middle of the avoidance" and "one vehicle": the clean cell of each autopilot is flown
 first; its closest approach of any vehicle to an obstacle gives the time (on the emulator's
@@ -18,7 +20,8 @@ the emulator's *true* states (its truth file) over the whole flight, take-off to
 only the formation phase: a vehicle that left the formation still has a body. Columns:
 collisions (pairs closer than ``limits.collision_distance_m`` at any time), min separation,
 min clearance (to the obstacle surfaces), post-avoidance error (the report's definition, over
-the formation phase), which safety action fired and when (station time since the fault), the
+the formation phase, from the true positions at each tick's own instant: a late sample is not
+a formation error), which safety action fired and when (station time since the fault), the
 faulty vehicle's own failsafe (from its true mode / speed: PX4 leaving OFFBOARD, ArduPilot
 braking to a hover after GUID_TIMEOUT), and how many landed (disarmed on the ground at the end).
 
@@ -342,8 +345,9 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"comma-separated cells (default all: {','.join(CELLS)})")
     p.add_argument("--speedup", type=float, default=2.0,
                    help="emulator and station speedup (default 2)")
-    p.add_argument("--gust-std", type=float, default=2.0,
-                   help="the gust cell's gust rms per horizontal axis, m/s (default 2)")
+    p.add_argument("--gust-std", type=float, default=0.75,
+                   help="the gust cell's gust rms per horizontal axis, m/s (default 0.75: with "
+                        "the 3 m/s wind, gusts to 5.2 m/s over 200 s)")
     p.add_argument("--at", metavar="T,K", default=None,
                    help="fault time (sim s) and vehicle index instead of the clean flight's "
                         "avoidance (then the clean cell is flown only if listed)")

@@ -123,6 +123,12 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
                               "0.5..120 m (is --start-alt / --alt right?)")
 
     async def one(m: Member) -> str:
+        if not m.telemetry.armed and m.state == "armed":
+            # Its autopilot disarmed it while the others were still arming (ArduPilot's
+            # DISARM_DELAY, PX4's COM_DISARM_PRFLT: 10 s; on a lossy link arming five
+            # vehicles can take that long): arm it again.
+            st.note(f"{m.name}: disarmed itself before the takeoff; arming it again")
+            await m.vehicle.arm()
         await m.vehicle.takeoff(alts[m.name], wait=False)  # we wait on our own clock
         m.state = "taking off"
         goal = ground[m.name] + alts[m.name]
