@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from gcs_formation.errors import GcsError, SafetyError
+from gcs_formation.errors import CommandRejected, GcsError, SafetyError
 from gcs_formation.station import policy
 from gcs_formation.station.core import Result, Station, results_ok
 from gcs_formation.station.fleet import Member
@@ -123,13 +123,26 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
                               "0.5..120 m (is --start-alt / --alt right?)")
 
     async def one(m: Member) -> str:
-        if not m.telemetry.armed and m.state == "armed":
-            # Its autopilot disarmed it while the others were still arming (ArduPilot's
-            # DISARM_DELAY, PX4's COM_DISARM_PRFLT: 10 s; on a lossy link arming five
-            # vehicles can take that long): arm it again.
-            st.note(f"{m.name}: disarmed itself before the takeoff; arming it again")
-            await m.vehicle.arm()
-        await m.vehicle.takeoff(alts[m.name], wait=False)  # we wait on our own clock
+        if m.state == "armed" and not m.telemetry.armed:
+            # Its autopilot may have disarmed it while the others were still arming
+            # (ArduPilot's DISARM_DELAY, PX4's COM_DISARM_PRFLT: 10 s; on a lossy link arming
+            # five vehicles can take that long): arm it again. The HEARTBEAT that shows the
+            # arming may simply not be here yet: give it a second first.
+            try:
+                await st.wait_for("armed", lambda: bool(m.telemetry.armed), 1.0, [m])
+            except GcsError:
+                st.note(f"{m.name}: disarmed itself before the takeoff; arming it again")
+                await m.vehicle.arm()
+        try:
+            await m.vehicle.takeoff(alts[m.name], wait=False)  # we wait on our own clock
+        except CommandRejected as exc:
+            # On a lossy link the first NAV_TAKEOFF may be obeyed and its ack lost: the
+            # retry then finds the vehicle climbing and is refused (ArduPilot: "can't take
+            # off again"). Climbing is what was asked.
+            if not await _climbing(st, m):
+                raise
+            st.note(f"{m.name}: a takeoff retry was refused ({exc}) but it is climbing: the "
+                    "first one's ack was lost")
         m.state = "taking off"
         goal = ground[m.name] + alts[m.name]
         await st.wait_for(f"climb to {alts[m.name]:.2f} m", lambda: _climbed(st, m, goal),
@@ -140,6 +153,21 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
     if results_ok(results) and all(m.state == "airborne" for m in st.members):
         st.state = "airborne"
     return results
+
+
+async def _climbing(st: Station, m: Member) -> bool:
+    """The vehicle left the ground after a takeoff command (its telemetry within 1 s says
+    so: EXTENDED_SYS_STATE takeoff / in air, or a climb rate)."""
+    def up() -> bool:
+        landed = m.telemetry.landed
+        state = m.latest_state()
+        return bool((landed is not None and landed.state in ("takeoff", "in_air"))
+                    or (state is not None and float(state.vel_mps[2]) > 0.2))
+    try:
+        await st.wait_for("climbing", up, 1.0, [m])
+    except GcsError:
+        return False
+    return True
 
 
 def _climbed(st: Station, m: Member, goal_up_m: float) -> bool:

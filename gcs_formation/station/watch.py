@@ -195,7 +195,7 @@ class FlightWatch:
             return []
         self._stall_reported = True
         return [Breach("leader_stall", (), (), d0 - dist, STALL_PROGRESS_M, now_s,
-                       f"the leader reference came {d0 - dist:.2f} m closer to its target in "
+                       f"the leader reference came {d0 - dist:.3f} m closer to its target in "
                        f"{window:g} s (< {STALL_PROGRESS_M:g} m; safety.leader_stall_s), "
                        f"{dist:.2f} m from it: the formation is stuck")]
 
