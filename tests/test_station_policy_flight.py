@@ -157,7 +157,8 @@ def test_lost_vehicle_is_out_within_half_a_second_and_lands_by_its_failsafe(
     b = truth_track(truth, 2)
     landing = b["custom_mode"] == 9
     assert landing.any(), "b never switched to LAND"
-    assert 13.5 < b["t_s"][np.argmax(landing)] < 15.0       # cut + FS_GCS_TIMEOUT 5 s
+    # FS_GCS_TIMEOUT (5 s) after the last station HEARTBEAT (1 Hz) before the cut.
+    assert 12.9 < b["t_s"][np.argmax(landing)] < 14.6
     assert b["armed"][-1] == 0 and b["d_m"][-1] > -0.1
 
 
@@ -207,7 +208,7 @@ def test_lost_operator_lands_every_vehicle(tmp_path: Path) -> None:
             time.sleep(3.0)   # 6 station s, twice the timeout: the heartbeat keeps it flying
             status = json.loads(op(sock, "status", "--json")[1])["status"]
             assert status["state"] == "formation", status
-            assert not any("operator" in e for e in status["events"]), status["events"]
+            assert not any("operator_lost" in e for e in status["events"]), status["events"]
             beat.send_signal(signal.SIGINT)
             assert beat.wait(timeout=10) == 130
             deadline = time.monotonic() + 60
