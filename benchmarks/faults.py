@@ -271,6 +271,7 @@ def summarise(autopilot: str, cell: str, st: Any, report: dict[str, Any], truth_
         "collisions": whole["collisions"], "min_separation_m": whole["min_separation_m"],
         "min_obstacle_clearance_m": whole["min_obstacle_clearance_m"],
         "post_avoidance_error_mean_m": formation.get("post_avoidance_error_mean_m"),
+        "formation_min_separation_m": report.get("min_separation_m"),
         "telemetry_post_avoidance_error_mean_m": report.get("post_avoidance_error_mean_m"),
         "truth_at_samples_post_avoidance_error_mean_m": at_samples.get(
             "post_avoidance_error_mean_m"),
@@ -325,16 +326,36 @@ def action_text(row: dict[str, Any]) -> str:
 
 
 def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
-    print("| autopilot | fault | collisions | min separation (m) | min clearance (m) | "
-          "post-avoidance error (m) | safety action (since the fault) | vehicle's own "
-          "failsafe | landed |", file=out)
+    print("| autopilot | fault | collisions | min separation, whole flight / formation (m) | "
+          "min clearance (m) | post-avoidance error (m) | safety action (since the fault) | "
+          "vehicle's own failsafe | landed |", file=out)
     print("|---|---|---|---|---|---|---|---|---|", file=out)
     for r in rows:
         fv = f" ({r['fault_vehicle']})" if r.get("fault_vehicle") else ""
         print(f"| {r['autopilot']} | {r['fault']}{fv} | {r['collisions']} | "
-              f"{fmt(r['min_separation_m'])} | {fmt(r['min_obstacle_clearance_m'])} | "
+              f"{fmt(r['min_separation_m'])} / {fmt(r.get('formation_min_separation_m'))} | "
+              f"{fmt(r['min_obstacle_clearance_m'])} | "
               f"{fmt(r['post_avoidance_error_mean_m'], '.4f')} | {action_text(r)} | "
               f"{r.get('own_failsafe') or '–'} | {r['landed']}/{r['vehicles']} |", file=out)
+
+
+def merge(files: list[str], out_json: str | None) -> int:
+    """One table from several runs' JSON (``FILE`` or ``FILE:DIR``, DIR the run's --output,
+    whose reports fill in the formation-phase separation an older run did not record)."""
+    rows: list[dict[str, Any]] = []
+    for item in files:
+        path, _, outdir = item.partition(":")
+        for r in json.loads(Path(path).read_text()):
+            if r.get("formation_min_separation_m") is None and outdir:
+                rep = Path(outdir) / r["autopilot"] / r["fault"] / "report.json"
+                if rep.is_file():
+                    r["formation_min_separation_m"] = json.loads(rep.read_text()).get(
+                        "min_separation_m")
+            rows.append(r)
+    print_table(rows)
+    if out_json:
+        Path(out_json).write_text(json.dumps(rows, indent=1, default=float))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -354,7 +375,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", metavar="OUT", help="write the cells as a JSON list")
     p.add_argument("--output", metavar="DIR", default="fault-matrix",
                    help="per-cell outputs (reports, truth, logs; default ./fault-matrix)")
+    p.add_argument("--merge", metavar="JSON", nargs="+", default=None,
+                   help="print one table from earlier --json files (with --output: the "
+                        "directory each was written under, to read the cells' reports)")
     args = p.parse_args(argv)
+    if args.merge:
+        return merge(args.merge, args.json)
     autopilots = [a.strip() for a in args.autopilot.split(",") if a.strip()]
     cells = [c.strip() for c in args.cells.split(",") if c.strip()]
     for a in autopilots:

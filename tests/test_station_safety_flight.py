@@ -293,7 +293,10 @@ def test_vehicle_switched_out_of_its_setpoint_mode_leaves_at_once(tmp_path: Path
 def test_vehicle_whose_position_stops_following_leaves(tmp_path: Path) -> None:
     def long_leg(raw: dict[str, Any]) -> None:
         raw["leader"]["target_m"] = [12.0, 12.0, 1.0]   # the formation moves for ~30 s
-        raw["safety"] = {"tracking_error_max_m": 0.3, "tracking_timeout_s": 1.0}
+        # The frozen-estimate check (docs/safety.md) would see this fault first: this test is
+        # about the tracking check, which catches a vehicle that stops following for any reason.
+        raw["safety"] = {"tracking_error_max_m": 0.3, "tracking_timeout_s": 1.0,
+                         "jump_max_m": None}
 
     # b's reported position freezes at 14 s of sim time (the formation flies from ~5 s to
     # ~19 s of station time; the two clocks differ by the start-up) for 6 s, then comes back.
