@@ -32,7 +32,7 @@ from gcs_formation.station.clock import StationClock
 from gcs_formation.station.fleet import Member
 from gcs_formation.station.flightlog import FlightLog
 from gcs_formation.station.loop import FormationLoop
-from gcs_formation.station.policy import OperatorWatch
+from gcs_formation.station.policy import GCS_HEARTBEAT_HZ, OperatorWatch
 from gcs_formation.station.settings import (  # noqa: F401  (their historical home)
     build_supervisor,
     check_fleet,
@@ -150,7 +150,8 @@ class Station:
             assert v.url is not None
             if v.url not in self.links:
                 self.links[v.url] = await self._stack.enter_async_context(
-                    Link(v.url, sysid=st.sysid, compid=st.compid))
+                    Link(v.url, sysid=st.sysid, compid=st.compid,
+                         heartbeat_hz=GCS_HEARTBEAT_HZ))
         self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         forms = setpoint_forms(self.config)
         for i, v in enumerate(self.config.vehicles):

@@ -6,6 +6,8 @@ station does around them:
 * :func:`set_lost_link_failsafes`: before take-off, each autopilot's own GCS-loss failsafe is
   set to ``safety.lost_link_failsafe`` (PX4 ``NAV_DLL_ACT``, ArduPilot ``FS_GCS_ENABLE`` and
   ``MAV_GCS_SYSID``), because a vehicle whose link is gone can only be saved by itself;
+* :data:`GCS_HEARTBEAT_HZ`: the station's own HEARTBEAT, faster than the usual 1 Hz so that a
+  lossy link does not trip the failsafe just set;
 * :func:`watch_modes`: HEARTBEAT asked at ``MODE_WATCH_HZ`` while the formation flies, so that
   a vehicle that leaves OFFBOARD/GUIDED is seen within a tenth of a second, not the 1 s of the
   default HEARTBEAT rate (both autopilots accept SET_MESSAGE_INTERVAL for HEARTBEAT);
@@ -22,6 +24,11 @@ from gcs_formation.errors import GcsError
 if TYPE_CHECKING:
     from gcs_formation.station.core import Station
 
+#: The station's own HEARTBEAT rate (Hz). A vehicle's GCS-loss failsafe fires after 5 s
+#: (ArduPilot FS_GCS_TIMEOUT) of silence: at 1 Hz a link losing 20 % each way drops five in a
+#: row about once an hour of flight per vehicle (measured: once in ten fault-matrix flights);
+#: at 4 Hz it would take twenty.
+GCS_HEARTBEAT_HZ = 4.0
 #: HEARTBEAT rate asked while the formation flies (Hz).
 MODE_WATCH_HZ = 10.0
 HEARTBEAT_MSG_ID = 0
