@@ -18,7 +18,10 @@ first; its closest approach of any vehicle to an obstacle gives the time (on the
 clock, from the flight log's sample times) and the vehicle. Every figure of the table is from
 the emulator's *true* states (its truth file) over the whole flight, take-off to landing, not
 only the formation phase: a vehicle that left the formation still has a body. Columns:
-collisions (pairs closer than ``limits.collision_distance_m`` at any time), min separation,
+collisions (pairs closer than ``limits.collision_distance_m`` at any time while one of them
+is more than 0.3 m up), min separation (the same pairs; and the report's, formation phase,
+from telemetry), the closest touchdown (pairs both below 0.3 m: a formation landed where it is
+loses its vertical offsets on the ground),
 min clearance (to the obstacle surfaces), post-avoidance error (the report's definition, over
 the formation phase, from the true positions at each tick's own instant: a late sample is not
 a formation error), which safety action fired and when (station time since the fault), the
@@ -70,6 +73,8 @@ PX4_OFFBOARD = 6
 #: After the mission ends, keep the emulator running this long (sim s) when a vehicle was
 #: lost, so its own failsafe can land it.
 LINGER_SIM_S = 30.0
+#: Height (m above its home) above which a vehicle counts as in the air.
+AIR_M = 0.3
 
 
 def fleet_faults(cell: str, t_fault: float | None, gust_std: float) -> tuple[dict[str, Any],
@@ -173,23 +178,34 @@ def truth_arrays(path: Path, st: Any) -> dict[str, Any]:
 
 
 def whole_flight(tr: dict[str, Any], cfg: Any) -> dict[str, Any]:
-    """Separation, collisions and clearance over the whole true record."""
+    """Separation, collisions and clearance over the whole true record, take-off to landing.
+
+    In the air: every pair with at least one vehicle above ``AIR_M``. At touchdown: pairs with
+    both lower (and one not yet standing): the formation's vertical offsets vanish on the
+    ground, so a formation landed where it is touches down closer than it flew (the paper's
+    start slots are 0.25 m apart)."""
     pos = tr["pos"]
     n = pos.shape[1]
     i, j = np.triu_indices(n, 1)
     d = np.linalg.norm(pos[:, i] - pos[:, j], axis=2)      # (T, pairs)
-    airborne = tr["height"] > 0.05      # above its own home (the ground)
-    both = airborne[:, i] | airborne[:, j]
-    d_air = np.where(both, d, np.inf)
-    coll = int(np.sum((d_air < cfg.limits.collision_distance_m).any(axis=0)))
+    h = tr["height"]
+    air = (h[:, i] > AIR_M) | (h[:, j] > AIR_M)
+    low = ~air & ((h[:, i] > 0.05) | (h[:, j] > 0.05))
+    d_air = np.where(air, d, np.inf)
+    d_low = np.where(low, d, np.inf)
+    limit = cfg.limits.collision_distance_m
+    coll = int(np.sum((d_air < limit).any(axis=0)))
     centers = np.asarray(cfg.obstacles.centers_m, dtype=float).reshape(-1, 3)
     radii = np.asarray(cfg.obstacles.radii_m, dtype=float).reshape(-1)
     clear = np.inf
     if len(centers):
         dc = np.linalg.norm(pos[:, :, None, :] - centers[None, None], axis=3) - radii
-        clear = float(np.where(airborne[:, :, None], dc, np.inf).min())
-    landed = int(np.sum((tr["armed"][-1] == 0) & (tr["height"][-1] < 0.2)))
+        clear = float(np.where((h > AIR_M)[:, :, None], dc, np.inf).min())
+    landed = int(np.sum((tr["armed"][-1] == 0) & (h[-1] < 0.2)))
     return {"collisions": coll, "min_separation_m": float(d_air.min()),
+            "touchdown_collisions": int(np.sum((d_low < limit).any(axis=0))),
+            "min_touchdown_separation_m": float(d_low.min()) if np.isfinite(d_low.min())
+            else None,
             "min_obstacle_clearance_m": clear, "landed": landed}
 
 
@@ -269,6 +285,8 @@ def summarise(autopilot: str, cell: str, st: Any, report: dict[str, Any], truth_
     row = {
         "autopilot": autopilot, "fault": cell,
         "collisions": whole["collisions"], "min_separation_m": whole["min_separation_m"],
+        "touchdown_collisions": whole["touchdown_collisions"],
+        "min_touchdown_separation_m": whole["min_touchdown_separation_m"],
         "min_obstacle_clearance_m": whole["min_obstacle_clearance_m"],
         "post_avoidance_error_mean_m": formation.get("post_avoidance_error_mean_m"),
         "formation_min_separation_m": report.get("min_separation_m"),
@@ -326,14 +344,15 @@ def action_text(row: dict[str, Any]) -> str:
 
 
 def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
-    print("| autopilot | fault | collisions | min separation, whole flight / formation (m) | "
-          "min clearance (m) | post-avoidance error (m) | safety action (since the fault) | "
-          "vehicle's own failsafe | landed |", file=out)
-    print("|---|---|---|---|---|---|---|---|---|", file=out)
+    print("| autopilot | fault | collisions | min separation in the air / in formation (m) | "
+          "closest touchdown (m) | min clearance (m) | post-avoidance error (m) | safety "
+          "action (since the fault) | vehicle's own failsafe | landed |", file=out)
+    print("|---|---|---|---|---|---|---|---|---|---|", file=out)
     for r in rows:
         fv = f" ({r['fault_vehicle']})" if r.get("fault_vehicle") else ""
         print(f"| {r['autopilot']} | {r['fault']}{fv} | {r['collisions']} | "
               f"{fmt(r['min_separation_m'])} / {fmt(r.get('formation_min_separation_m'))} | "
+              f"{fmt(r.get('min_touchdown_separation_m'))} | "
               f"{fmt(r['min_obstacle_clearance_m'])} | "
               f"{fmt(r['post_avoidance_error_mean_m'], '.4f')} | {action_text(r)} | "
               f"{r.get('own_failsafe') or '–'} | {r['landed']}/{r['vehicles']} |", file=out)
@@ -341,8 +360,10 @@ def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
 
 def merge(files: list[str], out_json: str | None) -> int:
     """One table from several runs' JSON (``FILE`` or ``FILE:DIR``, DIR the run's --output,
-    whose reports fill in the formation-phase separation an older run did not record)."""
+    whose reports fill in the formation-phase separation an older run did not record); a cell
+    flown again in a later file replaces the earlier one (the table says which were)."""
     rows: list[dict[str, Any]] = []
+    order: dict[tuple[str, str], int] = {}
     for item in files:
         path, _, outdir = item.partition(":")
         for r in json.loads(Path(path).read_text()):
@@ -351,7 +372,12 @@ def merge(files: list[str], out_json: str | None) -> int:
                 if rep.is_file():
                     r["formation_min_separation_m"] = json.loads(rep.read_text()).get(
                         "min_separation_m")
-            rows.append(r)
+            key = (r["autopilot"], r["fault"])
+            if key in order:          # a later file's cell replaces an earlier one's
+                rows[order[key]] = r
+            else:
+                order[key] = len(rows)
+                rows.append(r)
     print_table(rows)
     if out_json:
         Path(out_json).write_text(json.dumps(rows, indent=1, default=float))

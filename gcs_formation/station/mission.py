@@ -38,7 +38,6 @@ from typing import Any
 import numpy as np
 
 from gcs_formation.errors import CommandRejected, GcsError, SafetyError
-from gcs_formation.station import policy
 from gcs_formation.station.core import Result, Station, results_ok
 from gcs_formation.station.fleet import Member
 
@@ -212,7 +211,6 @@ async def start(st: Station, vehicle: str | None = None, *,
         m.state = "offboard"
         return "OFFBOARD, streaming"
     flying = [m for m in st.members if loop.active[m.index]]
-    await policy.watch_modes(st, flying)
     results = await st.each(flying, switch)
     # From here on the vehicles fly on our setpoints: the safety supervisor watches them.
     loop.supervising = True

@@ -8,9 +8,10 @@ station does around them:
   ``MAV_GCS_SYSID``), because a vehicle whose link is gone can only be saved by itself;
 * :data:`GCS_HEARTBEAT_HZ`: the station's own HEARTBEAT, faster than the usual 1 Hz so that a
   lossy link does not trip the failsafe just set;
-* :func:`watch_modes`: HEARTBEAT asked at ``MODE_WATCH_HZ`` while the formation flies, so that
+* :func:`watch_modes`: HEARTBEAT asked at ``MODE_WATCH_HZ`` from the connection on, so that
   a vehicle that leaves OFFBOARD/GUIDED is seen within a tenth of a second, not the 1 s of the
-  default HEARTBEAT rate (both autopilots accept SET_MESSAGE_INTERVAL for HEARTBEAT);
+  default HEARTBEAT rate, and a lossy link never looks dead to the MAVLink layer's 3 s
+  liveness check (both autopilots accept SET_MESSAGE_INTERVAL for HEARTBEAT);
 * :class:`OperatorWatch`: the operator's heartbeat over the control socket
   (``safety.operator_timeout_s``).
 """
@@ -29,7 +30,7 @@ if TYPE_CHECKING:
 #: row about once an hour of flight per vehicle (measured: once in ten fault-matrix flights);
 #: at 4 Hz it would take twenty.
 GCS_HEARTBEAT_HZ = 4.0
-#: HEARTBEAT rate asked while the formation flies (Hz).
+#: HEARTBEAT rate asked from every vehicle from the connection on (Hz).
 MODE_WATCH_HZ = 10.0
 HEARTBEAT_MSG_ID = 0
 PARAM_RETRIES = 10
