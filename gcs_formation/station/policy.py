@@ -11,7 +11,9 @@ station does around them:
 * :func:`watch_modes`: HEARTBEAT asked at ``MODE_WATCH_HZ`` from the connection on, so that
   a vehicle that leaves OFFBOARD/GUIDED is seen within a tenth of a second, not the 1 s of the
   default HEARTBEAT rate, and a lossy link never looks dead to the MAVLink layer's 3 s
-  liveness check (both autopilots accept SET_MESSAGE_INTERVAL for HEARTBEAT);
+  liveness check (the emulator honours SET_MESSAGE_INTERVAL for HEARTBEAT; on real PX4 /
+  ArduPilot SITL it is not checked yet: a refusal is a progress line, and the mode check then
+  sees a change within 1 s);
 * :class:`OperatorWatch`: the operator's heartbeat over the control socket
   (``safety.operator_timeout_s``).
 """
