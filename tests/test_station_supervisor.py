@@ -324,6 +324,16 @@ def test_safety_section_defaults_and_values(tmp_path: Path) -> None:
     assert s == SafetyConfig(action="land", second_action="none", debounce_s=0.2, clear_s=0.5,
                              speed_margin=0.05, formation_error_max_m=1.5,
                              tracking_error_max_m=None, tracking_timeout_s=2.0)
+    # The policy's keys (docs/safety.md): defaults, and every one set.
+    assert (cfg.safety.jump_max_m, cfg.safety.battery_low_pct, cfg.safety.leader_stall_s,
+            cfg.safety.operator_timeout_s, cfg.safety.lost_link_failsafe) == \
+        (1.0, 20.0, 30.0, None, "keep")
+    raw["safety"] = {"jump_max_m": None, "battery_low_pct": 30, "leader_stall_s": 12,
+                     "operator_timeout_s": 4.5, "lost_link_failsafe": "rtl"}
+    p.write_text(yaml.safe_dump(raw))
+    s = load_config(p).safety
+    assert (s.jump_max_m, s.battery_low_pct, s.leader_stall_s, s.operator_timeout_s,
+            s.lost_link_failsafe) == (None, 30.0, 12.0, 4.5, "rtl")
 
 
 BAD_SAFETY = [
@@ -337,6 +347,16 @@ BAD_SAFETY = [
     ("zero-bound", "safety.formation_error_max_m", 0,
      "safety.formation_error_max_m: expected a number > 0 (got 0)"),
     ("not-a-mapping", "safety", ["hold"], "safety: expected a mapping (got a list of 1 items)"),
+    ("battery-over-100", "safety.battery_low_pct", 150,
+     "safety.battery_low_pct: expected a percentage in 0..100 (got 150)"),
+    ("bad-failsafe", "safety.lost_link_failsafe", "brake",
+     "safety.lost_link_failsafe: expected one of keep, land, rtl (got 'brake')"),
+    ("zero-operator-timeout", "safety.operator_timeout_s", 0,
+     "safety.operator_timeout_s: expected a number > 0 (got 0)"),
+    ("stall-not-a-number", "safety.leader_stall_s", "long",
+     "safety.leader_stall_s: expected a number (got 'long')"),
+    ("negative-jump", "safety.jump_max_m", -1,
+     "safety.jump_max_m: expected a number > 0 (got -1)"),
 ]
 
 
