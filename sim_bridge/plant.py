@@ -13,7 +13,9 @@ With ``sitl`` the autopilot flies on its estimate, as real ones do: the environm
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+from collections.abc import Callable
 
 import numpy as np
 
@@ -35,13 +37,20 @@ class Plant:
     response model; ``noise`` 'none' (estimate = truth) or 'sitl' (NoiseModel.px4_sih /
     ardupilot_sitl, the SITL reference's estimator error). Properties
     are true values as fresh arrays: ``pos_ned_m``, ``vel_ned_mps``, ``acc_ned_mps2`` (3,);
-    ``on_ground``, ``yaw_rad``.
+    ``on_ground``, ``yaw_rad``. ``wind_ned_mps`` / ``gust_std_mps``: the air's steady
+    velocity and its gusts' rms per horizontal axis (physics ``Environment``); ``gust_seed``
+    draws the gusts: the fleet passes one seed to every vehicle, because a gust is larger than
+    a formation a few metres wide (independent gusts 0.3 m apart would be a wind field no
+    atmosphere makes).
     """
 
     backend = "physics"
 
     def __init__(self, personality: str, model: str = "calibrated", seed: int = 0,
-                 noise: str = "none") -> None:
+                 noise: str = "none", wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 gust_std_mps: float = 0.0, gust_seed: int = 0,
+                 jump_ned_m: Callable[[float], tuple[float, float] | None] | None = None
+                 ) -> None:
         self.personality = personality
         self.model_name = model
         self._rng = np.random.default_rng(seed)
@@ -58,7 +67,27 @@ class Plant:
             self.noise = (physics.NoiseModel.px4_sih(seed=seed) if personality == "px4"
                           else physics.NoiseModel.ardupilot_sitl(seed=seed))
             self.env = physics.Environment(estimator_error=self.noise.estimator_error)
+        if any(wind_ned_mps) or gust_std_mps > 0:
+            # The wind fault (sim_bridge.faults): the air moves; it acts through the drag.
+            self.env = physics.Environment(wind_ned_mps=tuple(map(float, wind_ned_mps)),
+                                           gust_std_mps=float(gust_std_mps), seed=gust_seed,
+                                           estimator_error=self.env.estimator_error)
+        self._jump = jump_ned_m
+        if jump_ned_m is not None:
+            # The jump fault: the estimator took in a position offset; the loops fly on it.
+            base = self.env.estimator_error
+            self.env = dataclasses.replace(self.env, estimator_error=_with_jump(base, jump_ned_m))
         self.state = physics.initial_state((0.0, 0.0, 0.0), model=self.model)
+
+    def believed_pos_ned_m(self) -> np.ndarray:
+        """Where the autopilot believes it is (the true position plus a position jump in
+        progress): hold, land and OFFBOARD/GUIDED entry capture this, so that a vehicle whose
+        estimate jumped holds where it physically is."""
+        p = self.state.pos_ned_m
+        j = self._jump(self.state.time_s) if self._jump is not None else None
+        if j is not None:
+            p = p + np.array([j[0], j[1], 0.0])
+        return p
 
     def step(self, cmd: Command, dt: float) -> None:
         """Advance the true state by ``dt`` sim seconds under ``cmd``."""
@@ -91,3 +120,16 @@ class Plant:
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """What the autopilot's estimator reports: (pos (3,), vel (3,)) NED."""
         return physics.estimate(self.state, self.noise, self._rng)
+
+
+def _with_jump(base: Callable[[float], tuple] | None,
+               jump: Callable[[float], tuple[float, float] | None]) -> Callable[[float], tuple]:
+    zero = (0.0, 0.0, 0.0)
+
+    def err(t: float) -> tuple:
+        pe, ve, te = base(t) if base is not None else (zero, zero, zero)
+        j = jump(t)
+        if j is not None:
+            pe = (pe[0] + j[0], pe[1] + j[1], pe[2])
+        return pe, ve, te
+    return err

@@ -162,6 +162,8 @@ class FormationLoop:
         self._escape: Any = None
         self._escape_seen = 0
         self.supervising = False
+        #: Seconds since the operator's last heartbeat (None: not watched); set by the station.
+        self.operator_age: Callable[[], float | None] | None = None
         self.last_sent_pos = np.full((n, 3), np.nan)
         self.last_sent_s = np.nan
         self.active = np.ones(n, dtype=bool)
@@ -191,8 +193,10 @@ class FormationLoop:
             if np.isfinite(p).all() and np.isfinite(v).all():
                 self.last_pos[i] = p
                 self.last_vel[i] = v
-                # A packet read after ``now_s`` was taken is "fresh", not from the future.
-                self.last_age[i] = max(0.0, now_s - self.clock.from_monotonic(st.stamp_mono))
+                # A packet read after ``now_s`` was taken is "fresh", not from the future; the
+                # link's one-way latency (measured at connect) is part of the sample's age.
+                self.last_age[i] = (max(0.0, now_s - self.clock.from_monotonic(st.stamp_mono))
+                                    + getattr(m, "latency_s", 0.0))
                 self.last_sample_s[i] = (np.nan if st.sample_time_s is None
                                          else float(st.sample_time_s))
                 self._seen[i] = True
@@ -236,25 +240,46 @@ class FormationLoop:
         mode_ok, modes = self._modes()
         # The setpoints were sent at the previous tick; each measurement is ``age`` old now.
         dt = np.where(np.isfinite(age), self.last_sent_s - now_s + age, 0.0)
+        leader = (None if self.last_setpoints is None
+                  else np.asarray(self.last_setpoints.leader_pos_m, dtype=float))
         breaches = sup.check(now_s, pos, vel, flown, known=known, slots_m=slots,
                              setpoint_pos_m=self.last_sent_pos, setpoint_dt_s=dt,
-                             mode_ok=mode_ok, modes=modes)
+                             mode_ok=mode_ok, modes=modes, sample_s=self.last_sample_s,
+                             battery_pct=self._batteries(), leader_pos_m=leader,
+                             released=not self.held,
+                             operator_age_s=(self.operator_age() if self.operator_age
+                                             is not None else None))
         if not breaches:
             return breaches
         action = sup.decide(breaches)
         for b in breaches:
-            self.events.append(LoopEvent(now_s, ",".join(b.vehicles), b.kind, b.text))
+            self.events.append(LoopEvent(now_s, ",".join(b.vehicles) or "*", b.kind, b.text))
             if self.on_safety is not None:
-                self.on_safety(b, action if b.escalates else "out")
+                self.on_safety(b, action if b.escalates else b.response)
         for b in breaches:
             if not b.escalates:
-                self.take_out(b.indices[0], now_s, b.text, kind=b.kind)
+                if b.response in ("out", "land_vehicle"):
+                    self.take_out(b.indices[0], now_s, b.text, kind=b.kind)
+                else:
+                    self.hold_formation(f"{b.kind}: {b.text}")
             elif action == "hold":
                 for i in b.indices:
                     self.take_out(i, now_s, b.text, kind=b.kind)
             elif action == "land":
                 self.hold_formation(f"{b.kind}: {b.text}; landing")
         return breaches
+
+    def _batteries(self) -> np.ndarray | None:
+        """Each member's reported charge, percent (NaN: not reported; None: no member can)."""
+        out = np.full(len(self.members), np.nan)
+        any_known = False
+        for i, m in enumerate(self.members):
+            fn = getattr(m, "battery_pct", None)
+            pct = fn() if fn is not None else None
+            if pct is not None:
+                out[i] = pct
+                any_known = True
+        return out if any_known else None
 
     def _modes(self) -> tuple[np.ndarray | None, list[str | None] | None]:
         """Which members' last HEARTBEAT shows their setpoint mode (None if none can say)."""
@@ -343,7 +368,7 @@ class FormationLoop:
         self.last_sent_s = now_s
         if self.recorder is not None:
             self.recorder(now_s, pos, vel, self.active.copy(), sp,
-                          sample_s=self.last_sample_s.copy())
+                          sample_s=self.last_sample_s.copy(), age_s=age.copy())
         self.last_age = age
         self.ticks += 1
         return sp
@@ -382,7 +407,8 @@ class FormationLoop:
             if not self.active[i]:
                 continue
             st = m.latest_state()
-            if st is None or now_s - self.clock.from_monotonic(st.stamp_mono) > self.stale_after_s:
+            if st is None or (now_s - self.clock.from_monotonic(st.stamp_mono)
+                              + getattr(m, "latency_s", 0.0)) > self.stale_after_s:
                 return True
         return False
 

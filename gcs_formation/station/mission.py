@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from gcs_formation.errors import GcsError, SafetyError
+from gcs_formation.errors import CommandRejected, GcsError, SafetyError
 from gcs_formation.station.core import Result, Station, results_ok
 from gcs_formation.station.fleet import Member
 
@@ -122,7 +122,26 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
                               "0.5..120 m (is --start-alt / --alt right?)")
 
     async def one(m: Member) -> str:
-        await m.vehicle.takeoff(alts[m.name], wait=False)  # we wait on our own clock
+        if m.state == "armed" and not m.telemetry.armed:
+            # Its autopilot may have disarmed it while the others were still arming
+            # (ArduPilot's DISARM_DELAY, PX4's COM_DISARM_PRFLT: 10 s; on a lossy link arming
+            # five vehicles can take that long): arm it again. The HEARTBEAT that shows the
+            # arming may simply not be here yet: give it a second first.
+            try:
+                await st.wait_for("armed", lambda: bool(m.telemetry.armed), 1.0, [m])
+            except GcsError:
+                st.note(f"{m.name}: disarmed itself before the takeoff; arming it again")
+                await m.vehicle.arm()
+        try:
+            await m.vehicle.takeoff(alts[m.name], wait=False)  # we wait on our own clock
+        except CommandRejected as exc:
+            # On a lossy link the first NAV_TAKEOFF may be obeyed and its ack lost: the
+            # retry then finds the vehicle climbing and is refused (ArduPilot: "can't take
+            # off again"). Climbing is what was asked.
+            if not await _climbing(st, m):
+                raise
+            st.note(f"{m.name}: a takeoff retry was refused ({exc}) but it is climbing: the "
+                    "first one's ack was lost")
         m.state = "taking off"
         goal = ground[m.name] + alts[m.name]
         await st.wait_for(f"climb to {alts[m.name]:.2f} m", lambda: _climbed(st, m, goal),
@@ -133,6 +152,21 @@ async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None =
     if results_ok(results) and all(m.state == "airborne" for m in st.members):
         st.state = "airborne"
     return results
+
+
+async def _climbing(st: Station, m: Member) -> bool:
+    """The vehicle left the ground after a takeoff command (its telemetry within 1 s says
+    so: EXTENDED_SYS_STATE takeoff / in air, or a climb rate)."""
+    def up() -> bool:
+        landed = m.telemetry.landed
+        state = m.latest_state()
+        return bool((landed is not None and landed.state in ("takeoff", "in_air"))
+                    or (state is not None and float(state.vel_mps[2]) > 0.2))
+    try:
+        await st.wait_for("climbing", up, 1.0, [m])
+    except GcsError:
+        return False
+    return True
 
 
 def _climbed(st: Station, m: Member, goal_up_m: float) -> bool:
@@ -176,9 +210,11 @@ async def start(st: Station, vehicle: str | None = None, *,
         await m.vehicle.start_offboard(prime=False)
         m.state = "offboard"
         return "OFFBOARD, streaming"
-    results = await st.each([m for m in st.members if loop.active[m.index]], switch)
+    flying = [m for m in st.members if loop.active[m.index]]
+    results = await st.each(flying, switch)
     # From here on the vehicles fly on our setpoints: the safety supervisor watches them.
     loop.supervising = True
+    st.operator.arm(st.clock.now_s())
     if not results_ok(results):
         # Do not fly a partial formation: hold everything that did switch.
         loop.hold_formation("not every vehicle accepted OFFBOARD/GUIDED")
@@ -229,7 +265,12 @@ async def _leave(st: Station, vehicle: str | None, what: str) -> list[Result]:
 
     async def one(m: Member) -> str:
         st.expect_mode_change(m)
-        await (m.vehicle.land() if what == "land" else m.vehicle.rtl())
+        try:
+            await (m.vehicle.land() if what == "land" else m.vehicle.rtl())
+        except GcsError:
+            if loop is not None and loop.supervisor is not None:
+                loop.supervisor.mode_change_done(m.index)   # still ours: watch it again
+            raise
         # Only once the vehicle is out of OFFBOARD/GUIDED may its stream stop.
         if loop is not None:
             loop.streaming[m.index] = False
@@ -286,7 +327,7 @@ def _land_or_hold(st: Station) -> Any:
 async def wait_landed(st: Station, *, timeout_s: float = 120.0) -> list[Result]:
     """Wait until every vehicle reports on the ground and disarmed (disarm if it lingers)."""
     async def one(m: Member) -> str:
-        if m.state == "lost":
+        if m.state == "lost" and not await _link_back(st, m):
             # Its link is gone: nothing to wait for; its own failsafe (PX4 offboard loss,
             # ArduPilot GCS failsafe) brings it down.
             raise GcsError("lost (no telemetry): left to its own failsafe")
@@ -303,6 +344,36 @@ async def wait_landed(st: Station, *, timeout_s: float = 120.0) -> list[Result]:
     if results_ok(results):
         st.state = "landed"
     return results
+
+
+LOST_WAIT_S = 15.0
+"""How long (station s) the landing waits for a lost vehicle's link to come back."""
+
+
+async def _link_back(st: Station, m: Member) -> bool:
+    """Wait up to ``LOST_WAIT_S`` for a lost vehicle's telemetry; if it comes back, land it
+    (it does not rejoin the formation: the formation is landing) and return True."""
+    stale = st.config.station.stale_after_s
+
+    def fresh() -> bool:
+        age = st.age_s(m)
+        return age is not None and age < stale
+
+    try:
+        await st.wait_for("link back", fresh, LOST_WAIT_S, [m])
+    except GcsError:
+        return False
+    st.note(f"{m.name}: link back; landing it (a lost vehicle does not rejoin the formation)")
+    if _on_ground(m):
+        return True
+    st.expect_mode_change(m)
+    try:
+        await m.vehicle.land()
+    except GcsError as exc:
+        st.note(f"{m.name}: land failed: {exc}")
+        return False
+    m.state = "landing"
+    return True
 
 
 def _on_ground(m: Member) -> bool:

@@ -131,7 +131,7 @@ class PX4(Autopilot):
         self.failsafe = ""
         if main == OFFBOARD:
             self.behaviour = "setpoint"
-            self.hold_pos = self.v.plant.pos_ned_m.copy()
+            self.hold_pos = self.v.plant.believed_pos_ned_m()
         elif main == AUTO and sub == TAKEOFF:
             self.start_takeoff(self.takeoff_height())
         elif main == AUTO and sub == LAND:
@@ -140,6 +140,14 @@ class PX4(Autopilot):
             self.start_rtl()
         else:
             self.start_hold()
+
+    def in_setpoint_mode(self) -> bool:
+        return self.main_mode == OFFBOARD
+
+    def leave_setpoint_mode(self) -> None:
+        self.statustext(mavlink.MAV_SEVERITY_WARNING, "Switched to Hold by the mode switch")
+        self.setpoint = None
+        self.set_nav(AUTO, LOITER)
 
     def offboard_signal(self) -> bool:
         return self.now() - self.last_setpoint_s <= OFFBOARD_SIGNAL_S
