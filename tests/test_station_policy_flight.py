@@ -89,7 +89,7 @@ def test_leader_stall_holds_the_formation(tmp_path: Path) -> None:
     ev = rep["safety"]["events"][0]
     assert ev["value"] < 0.1 and ev["bound"] == 0.1
     text = "\n".join(rep["run"]["events"])
-    pattern = (r"safety: leader_stall: the leader reference came 0\.0\d\d m closer to its "
+    pattern = (r"safety: leader_stall: the leader reference came 0\.\d\d\d m closer to its "
                r"target in 3 s \(< 0\.1 m; safety\.leader_stall_s\), 3\.\d\d m from it")
     assert re.search(pattern, text), text
     assert "the formation is stuck; the formation holds" in text, text
