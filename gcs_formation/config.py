@@ -31,6 +31,8 @@ __all__ = [
     "Geodetic",
     "Geofence",
     "Limits",
+    "MqttConfig",
+    "MqttTls",
     "SafetyConfig",
     "StationConfig",
     "VehicleConfig",
@@ -45,6 +47,7 @@ GAIN_PROFILES = ("config", "flight")
 AUTOPILOTS = ("px4", "ardupilot")
 TOPOLOGY_KINDS = ("ring", "chain", "complete", "none")
 SAFETY_ACTIONS = ("hold", "land", "none")
+BROKER_LOSS_ACTIONS = ("continue", "hold", "land")
 
 # Gains that are divided by somewhere in the law: zero is as wrong as negative.
 _STRICTLY_POSITIVE_GAINS = frozenset({"b", "d_o", "r_goal", "sal_delta"})
@@ -112,6 +115,35 @@ class ControlConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class MqttTls:
+    """TLS to the broker (``station.mqtt.tls``): files are resolved against the flight file."""
+
+    ca_file: Path | None = None
+    cert_file: Path | None = None
+    key_file: Path | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class MqttConfig:
+    """``station.mqtt``: the MQTT bridge (docs/mqtt.md). Files are resolved against the flight
+    file's folder; their contents (password, operator keys) are read when the bridge starts."""
+
+    url: str
+    host: str
+    port: int
+    username: str | None = None
+    password_file: Path | None = None
+    topic_root: str | None = None        # None: gcs-formation/<name>
+    rate_hz: float = 5.0
+    tls: MqttTls | None = None
+    operators: tuple[tuple[str, Path], ...] = ()
+    max_skew_s: float = 5.0
+    nonce_cache: int = 10000
+    on_broker_loss: Literal["continue", "hold", "land"] = "continue"
+    broker_loss_after_s: float = 10.0
+
+
+@dataclass(frozen=True, kw_only=True)
 class StationConfig:
     """The ground station's own MAVLink identity and loop settings."""
 
@@ -121,6 +153,7 @@ class StationConfig:
     stale_after_s: float = 0.5
     connect_timeout_s: float = 30.0
     control_socket: str | None = None
+    mqtt: MqttConfig | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -567,12 +600,121 @@ def _control(ctx: _Ctx, raw: Any) -> ControlConfig:
     )
 
 
+MQTT_KEYS = ("url", "username", "password_file", "topic_root", "rate_hz", "tls", "operators",
+             "max_skew_s", "nonce_cache", "on_broker_loss", "broker_loss_after_s")
+
+
+def parse_mqtt_url(url: str) -> tuple[str, int, str | None, bool]:
+    """``mqtt://[user@]host[:port]`` / ``mqtts://...`` → (host, port, user, tls).
+
+    Raises ``ValueError`` with the reason. A password in the URL is refused: it would end up
+    in shell histories and logs (use ``password_file``).
+    """
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError as exc:
+        raise ValueError(f"{exc}") from None
+    if parts.scheme not in ("mqtt", "mqtts"):
+        raise ValueError(f"expected mqtt://host[:port] or mqtts://host[:port] (got scheme "
+                         f"{parts.scheme or 'none'!r})")
+    if not parts.hostname:
+        raise ValueError("no host")
+    if parts.password is not None:
+        raise ValueError("a password in the URL is refused; use station.mqtt.password_file")
+    if parts.path not in ("", "/") or parts.query or parts.fragment:
+        raise ValueError("expected no path, query or fragment")
+    tls = parts.scheme == "mqtts"
+    return parts.hostname, port or (8883 if tls else 1883), parts.username, tls
+
+
+def _file(ctx: _Ctx, value: Any, path: str) -> Path:
+    p = Path(_string(ctx, value, path)).expanduser()
+    return p if p.is_absolute() else (Path(ctx.file).parent / p)
+
+
+def mqtt_config(url: str, *, source: str = "--mqtt", base: MqttConfig | None = None
+                ) -> MqttConfig:
+    """``--mqtt URL``: the file's ``station.mqtt`` with another broker URL, or defaults."""
+    try:
+        host, port, user, tls = parse_mqtt_url(url)
+    except ValueError as exc:
+        raise ConfigError(f"{source} {url!r}: {exc}") from None
+    if base is None:
+        return MqttConfig(url=url, host=host, port=port, username=user,
+                          tls=MqttTls() if tls else None)
+    return dataclasses.replace(base, url=url, host=host, port=port,
+                               username=user or base.username,
+                               tls=base.tls or (MqttTls() if tls else None))
+
+
+def _mqtt(ctx: _Ctx, raw: Any) -> MqttConfig | None:
+    if raw is None:
+        return None
+    path = "station.mqtt"
+    m = _mapping(ctx, raw, path, MQTT_KEYS)
+    d = MqttConfig(url="", host="", port=0)
+    if "url" not in m:
+        raise ctx.fail_text(_join(path, "url"), "required (e.g. mqtt://127.0.0.1:1883)")
+    url = _string(ctx, m["url"], _join(path, "url"))
+    try:
+        host, port, user, tls_scheme = parse_mqtt_url(url)
+    except ValueError as exc:
+        raise ctx.fail_text(_join(path, "url"), str(exc)) from None
+    username = m.get("username")
+    if username is not None:
+        username = _string(ctx, username, _join(path, "username"))
+    tls_raw = m.get("tls", tls_scheme)
+    tls: MqttTls | None
+    if isinstance(tls_raw, bool):
+        tls = MqttTls() if tls_raw else None
+    else:
+        t = _mapping(ctx, tls_raw, _join(path, "tls"), ("ca_file", "cert_file", "key_file"))
+        tls = MqttTls(**{k: _file(ctx, v, _join(path, f"tls.{k}")) for k, v in t.items()})
+        if (tls.cert_file is None) != (tls.key_file is None):
+            raise ctx.fail_text(_join(path, "tls"), "cert_file and key_file go together")
+    ops_raw = m.get("operators") or {}
+    ops = _mapping(ctx, ops_raw, _join(path, "operators"), list(ops_raw) if isinstance(
+        ops_raw, Mapping) else [])
+    operators = []
+    for op_id, key_file in ops.items():
+        if not str(op_id).replace("-", "").replace("_", "").isalnum():
+            raise ctx.fail(_join(path, f"operators.{op_id}"),
+                           "an operator id of letters, digits, - and _", op_id)
+        operators.append((str(op_id), _file(ctx, key_file, _join(path, f"operators.{op_id}"))))
+    root = m.get("topic_root")
+    if root is not None:
+        root = _string(ctx, root, _join(path, "topic_root")).strip("/")
+        if any(c in root for c in "+#") or not root:
+            raise ctx.fail(_join(path, "topic_root"), "a topic without wildcards", root)
+    cache = m.get("nonce_cache", d.nonce_cache)
+    return MqttConfig(
+        url=url, host=host, port=port, username=username or user,
+        password_file=None if m.get("password_file") is None else _file(
+            ctx, m["password_file"], _join(path, "password_file")),
+        topic_root=root,
+        rate_hz=_number(ctx, m.get("rate_hz", d.rate_hz), _join(path, "rate_hz"), minimum=0.0,
+                        strict=True),
+        tls=tls, operators=tuple(operators),
+        max_skew_s=_number(ctx, m.get("max_skew_s", d.max_skew_s), _join(path, "max_skew_s"),
+                           minimum=0.0, strict=True),
+        nonce_cache=_integer(ctx, cache, _join(path, "nonce_cache"), 16, 10_000_000),
+        on_broker_loss=_choice(ctx, m.get("on_broker_loss", d.on_broker_loss),  # type: ignore[arg-type]
+                               _join(path, "on_broker_loss"), BROKER_LOSS_ACTIONS),
+        broker_loss_after_s=_number(ctx, m.get("broker_loss_after_s", d.broker_loss_after_s),
+                                    _join(path, "broker_loss_after_s"), minimum=0.0),
+    )
+
+
 def _station(ctx: _Ctx, raw: Any) -> StationConfig:
     keys = [f.name for f in dataclasses.fields(StationConfig)]
     m = _mapping(ctx, {} if raw is None else raw, "station", keys)
     d = StationConfig()
     sock = m.get("control_socket")
     return StationConfig(
+        mqtt=_mqtt(ctx, m.get("mqtt")),
         sysid=_integer(ctx, m.get("sysid", d.sysid), "station.sysid", 1, 255),
         compid=_integer(ctx, m.get("compid", d.compid), "station.compid", 1, 255),
         rate_hz=_number(ctx, m.get("rate_hz", d.rate_hz), "station.rate_hz",

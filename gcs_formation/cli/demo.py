@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -25,8 +27,10 @@ import yaml
 import gcs_formation
 from gcs_formation.cli.fly import (
     add_flight_arguments,
+    add_mqtt_argument,
     check_numbers,
     fly,
+    with_mqtt,
     write_outputs,
 )
 from gcs_formation.config import load_config
@@ -83,6 +87,7 @@ def register(subparsers: Any) -> None:
                    help="another scenario YAML instead of vehicles/paper-five.yaml (flown with "
                         "its own limits and, for a gain_profile: flight file, its own loop)")
     add_flight_arguments(p)
+    add_mqtt_argument(p, optional_url=True)
     p.set_defaults(func=run_demo, speedup=1.0)
 
 
@@ -179,6 +184,44 @@ def run_demo(args: argparse.Namespace) -> int:
     for line in notes:
         print(f"gcs-formation: demo: {line}", file=sys.stderr, flush=True)
     config = load_config(flight_path)
+    stack = contextlib.ExitStack()
+    with stack:
+        if args.mqtt is not None:
+            config = demo_mqtt(config, args.mqtt, out, stack)
+        return _fly_demo(args, config, out, n, udp_ports, tcp_base)
+
+
+def demo_mqtt(config: Any, url: str, out: Path, stack: contextlib.ExitStack) -> Any:
+    """``--mqtt URL``: that broker; ``--mqtt`` alone: a local mosquitto (stopped by ``stack``)
+    with a station, an ``operator`` (its key in ``out/mqtt/keys``) and a read-only
+    ``dashboard``; prints the lines that watch and command the flight."""
+    if url:
+        return with_mqtt(config, url)
+    from gcs_formation.config import MqttConfig
+    from gcs_formation.station.broker import LocalBroker
+    from gcs_formation.station.mqtt_auth import write_key_file
+
+    broker = stack.enter_context(LocalBroker(out / "mqtt", operators=["operator"],
+                                             dashboards=["dashboard"], verbose=False))
+    key = out / "mqtt" / "keys" / "operator.key"
+    write_key_file(key)
+    root = f"gcs-formation/{config.name}"
+    mq = MqttConfig(url=broker.url, host="127.0.0.1", port=broker.port, username="station",
+                    password_file=broker.password_file("station"),
+                    operators=(("operator", key),))
+    say = lambda line: print(f"gcs-formation: demo: {line}", file=sys.stderr,  # noqa: E731
+                             flush=True)
+    say(f"local mosquitto on {broker.url} (log {broker.log_path}); watch the flight with:")
+    print(f"  {broker.sub_command(f'{root}/#')}", file=sys.stderr, flush=True)
+    say("command it (signed as 'operator'), e.g.:")
+    print(f"  gcs-formation stop --mqtt mqtt://operator@127.0.0.1:{broker.port} --operator "
+          f"operator --key-file {key} --password-file {broker.password_file('operator')} "
+          f"--topic-root {root}", file=sys.stderr, flush=True)
+    return dataclasses.replace(config, station=dataclasses.replace(config.station, mqtt=mq))
+
+
+def _fly_demo(args: argparse.Namespace, config: Any, out: Path, n: int, udp_ports: list[int],
+              tcp_base: int) -> int:
     origin = config.origin
     home = ((origin.lat_deg, origin.lon_deg, origin.alt_m) if origin is not None
             else (47.397742, 8.545594, 488.0))

@@ -43,6 +43,45 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    help="no live status table while connecting")
 
 
+def add_mqtt_argument(p: argparse.ArgumentParser, *, optional_url: bool = False) -> None:
+    """``--mqtt URL`` (fly, run) or ``--mqtt [URL]`` (demo: no URL starts a local broker)."""
+    if optional_url:
+        p.add_argument("--mqtt", metavar="URL", nargs="?", const="", default=None,
+                       help="bridge the flight to an MQTT broker (docs/mqtt.md); without a "
+                            "URL a local mosquitto is started and the mosquitto_sub line that "
+                            "watches it is printed")
+    else:
+        p.add_argument("--mqtt", metavar="URL", default=None,
+                       help="bridge the station to this MQTT broker, mqtt://[user@]host[:port]"
+                            " (overrides station.mqtt.url; docs/mqtt.md)")
+
+
+def with_mqtt(config: FlightConfig, url: str | None) -> FlightConfig:
+    """``config`` with ``--mqtt URL`` applied to ``station.mqtt`` (None: unchanged)."""
+    if not url:
+        return config
+    import dataclasses
+
+    from gcs_formation.config import mqtt_config
+
+    mq = mqtt_config(url, base=config.station.mqtt)
+    return dataclasses.replace(config, station=dataclasses.replace(config.station, mqtt=mq))
+
+
+def mqtt_bridge(st: Station, operator: Any) -> contextlib.AbstractAsyncContextManager[Any]:
+    """The MQTT bridge for ``st`` when its config has ``station.mqtt``, else a no-op.
+    ``operator``: the command handler (``station.commands.Operator``; ``run`` shares its own
+    with the control socket, so that one step runs at a time whichever way it came)."""
+    mq = st.config.station.mqtt
+    if mq is None:
+        return contextlib.nullcontext()
+    from gcs_formation.station.mqtt import MqttBridge
+
+    bridge = MqttBridge(st, mq, operator)
+    st.mqtt = bridge  # type: ignore[attr-defined]
+    return bridge
+
+
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("fly", help="fly a formation mission (connect, arm, take off, "
                               "fly to the target, land) and write a report",
@@ -63,6 +102,7 @@ def register(subparsers: Any) -> None:
                         "(default 5)")
     p.add_argument("--max-duration", metavar="S", type=float, default=400.0,
                    help="land anyway after S seconds of formation flight (default 400)")
+    add_mqtt_argument(p)
     p.set_defaults(func=run_fly)
 
 
@@ -91,7 +131,7 @@ def preflight(config: FlightConfig, *, force: bool, out: TextIO) -> Any:
 
 def run_fly(args: argparse.Namespace) -> int:
     check_numbers(args)
-    config = load_config(args.file)
+    config = with_mqtt(load_config(args.file), args.mqtt)
     opts = FlyOptions(duration_s=args.duration, hold_s=args.hold,
                       max_duration_s=args.max_duration, hold_on_loss_s=args.hold_on_loss)
     try:
@@ -127,23 +167,27 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
                            out=out, live_table=live_table) as st:
             outcome["station"] = st
-            try:
-                summary = await fly_mission(st, opts)
-                outcome["summary"] = summary
-            except (asyncio.CancelledError, GcsError) as exc:
-                interrupted = isinstance(exc, asyncio.CancelledError)
-                if interrupted:
-                    if me.uncancel() > 0 and not signals.count:
-                        raise  # cancelled by someone else: not ours to handle
-                    outcome["interrupted"] = True
-                    st.note("interrupted: every vehicle holds, then lands")
-                else:
-                    st.note(f"mission failed: {exc}; holding, then landing")
-                await _cleanup(st, signals)
-                if not interrupted:
-                    raise
-            finally:
-                st.log.stop()
+            # Outside the mission's try: the cleanup's landing is published too.
+            from gcs_formation.station.commands import DURING_MISSION, Operator
+
+            async with mqtt_bridge(st, Operator(st, allowed=DURING_MISSION)):
+                try:
+                    summary = await fly_mission(st, opts)
+                    outcome["summary"] = summary
+                except (asyncio.CancelledError, GcsError) as exc:
+                    interrupted = isinstance(exc, asyncio.CancelledError)
+                    if interrupted:
+                        if me.uncancel() > 0 and not signals.count:
+                            raise  # cancelled by someone else: not ours to handle
+                        outcome["interrupted"] = True
+                        st.note("interrupted: every vehicle holds, then lands")
+                    else:
+                        st.note(f"mission failed: {exc}; holding, then landing")
+                    await _cleanup(st, signals)
+                    if not interrupted:
+                        raise
+                finally:
+                    st.log.stop()
             outcome["report"] = build_report(st, outcome.get("summary", {}))
     finally:
         signals.remove()
@@ -228,6 +272,10 @@ def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
         "events": st.events,
     }
     report["safety"] = st.safety_summary()
+    bridge = getattr(st, "mqtt", None)
+    if bridge is not None:
+        report["mqtt"] = {"url": bridge.cfg.url, "topic_root": bridge.root,
+                          "rate_hz": bridge.cfg.rate_hz, **bridge.stats}
     link: dict[str, Any] = {}
     if loop is not None:
         link.update(loop.stats())

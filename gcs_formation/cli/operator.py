@@ -1,14 +1,18 @@
-"""Operator commands: ``status | arm | takeoff [--alt M] | start | stop | land | rtl | abort``.
+"""Operator commands: ``status | arm | takeoff [--alt M] | start | stop | land | rtl | abort |
+retarget X Y Z | reshape FILE``.
 
-Each talks to a running ``gcs-formation run FILE`` station over its control socket and prints
-one line per vehicle (``NAME: ok: detail`` or ``NAME: refused: reason``); ``status`` prints
-the status table. Exit status: 0 when every vehicle did it, 1 when any vehicle refused or the
-station refused the request (the reason is printed), 2 for a usage error or no station.
+Each talks to a running station — ``gcs-formation run FILE`` over its control socket, or any
+station with ``station.mqtt`` over MQTT (``--mqtt URL --operator ID --key-file FILE``: the
+command is signed with the operator's key, docs/mqtt.md) — and prints one line per vehicle
+(``NAME: ok: detail`` or ``NAME: refused: reason``); ``status`` prints the status table.
+Exit status: 0 when every vehicle did it, 1 when any vehicle refused or the station refused
+the request (the reason is printed), 2 for a usage error or no station.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from typing import Any
 
@@ -24,6 +28,9 @@ HELP = {
     "land": "land the vehicles where they are",
     "rtl": "return to launch",
     "abort": "land everything now and stop streaming (safely: the land mode is set first)",
+    "retarget": "send the formation to a new target X Y Z (ENU m, the flight file's frame)",
+    "reshape": "move to new formation offsets from FILE (YAML: offsets_m: {NAME: [e, n, u]}), "
+               "checked for separation first, blended in smoothly",
 }
 
 
@@ -35,9 +42,18 @@ def register(subparsers: Any) -> None:
                             "or $GCS_FORMATION_SOCKET)")
         p.add_argument("--timeout", metavar="S", type=float, default=120.0,
                        help="seconds to wait for the station's answer (default 120)")
-        if name != "status":
+        if name not in ("status", "retarget", "reshape"):
             p.add_argument("--vehicle", metavar="NAME", default=None,
                            help="only this vehicle (default: all)")
+        if name == "retarget":
+            for axis in ("x", "y", "z"):
+                p.add_argument(axis, metavar=axis.upper(), type=float,
+                               help=f"target {'east north up'.split()['xyz'.index(axis)]}, m")
+        if name == "reshape":
+            p.add_argument("offsets_file", metavar="FILE",
+                           help="YAML or JSON: offsets_m: {NAME: [e, n, u], ...} (vehicles "
+                                "not named keep their offset)")
+        add_mqtt_arguments(p)
         if name == "takeoff":
             p.add_argument("--alt", metavar="M", type=float, default=None,
                            help="climb to M metres above home instead of the start slots")
@@ -46,13 +62,97 @@ def register(subparsers: Any) -> None:
         p.set_defaults(func=_run_command, op=name)
 
 
-def _run_command(args: argparse.Namespace) -> int:
+def add_mqtt_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("over MQTT instead of the control socket (docs/mqtt.md)")
+    g.add_argument("--mqtt", metavar="URL", default=None,
+                   help="the broker, mqtt://[user@]host[:port] (user: default the operator id)")
+    g.add_argument("--operator", metavar="ID", default=None, help="your operator id")
+    g.add_argument("--key-file", metavar="FILE", default=None,
+                   help="your HMAC key (hex, mode 0600)")
+    g.add_argument("--password-file", metavar="FILE", default=None,
+                   help="your broker password (mode 0600)")
+    g.add_argument("--topic-root", metavar="ROOT", default=None,
+                   help="the station's topic root (default gcs-formation/<flight name>; "
+                        "required unless --flight is given)")
+    g.add_argument("--flight", metavar="NAME", default=None,
+                   help="the flight name (the root is then gcs-formation/NAME)")
+
+
+def command_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The request's ``args`` for ``args.op``."""
+    from gcs_formation.errors import GcsError
+
     extra: dict[str, Any] = {}
     if args.op == "takeoff" and args.alt is not None:
         extra["alt_m"] = args.alt
-    with ControlClient(args.socket, timeout_s=args.timeout) as client:
-        response = client.request(args.op, vehicle=getattr(args, "vehicle", None), **extra)
+    if args.op == "retarget":
+        target = [args.x, args.y, args.z]
+        if not all(math.isfinite(x) for x in target):
+            raise GcsError(f"retarget: X Y Z: expected finite numbers (got {target})")
+        extra["target_m"] = target
+    if args.op == "reshape":
+        import yaml
+
+        try:
+            with open(args.offsets_file, encoding="utf-8") as f:
+                raw = yaml.safe_load(f)
+        except OSError as exc:
+            raise GcsError(f"{args.offsets_file}: cannot read ({exc.strerror})") from None
+        except yaml.YAMLError as exc:
+            raise GcsError(f"{args.offsets_file}: not YAML/JSON: "
+                           f"{str(exc).splitlines()[0]}") from None
+        offs = raw.get("offsets_m") if isinstance(raw, dict) else None
+        if not isinstance(offs, dict) or not offs:
+            raise GcsError(f"{args.offsets_file}: offsets_m: expected a mapping of vehicle "
+                           "name to [e, n, u] metres")
+        for name, v in offs.items():
+            if (not isinstance(v, list) or len(v) != 3 or not all(
+                    isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                    for x in v)):
+                raise GcsError(f"{args.offsets_file}: offsets_m.{name}: expected [e, n, u] "
+                               f"finite metres (got {v!r})")
+        extra["offsets_m"] = {str(k): [float(x) for x in v] for k, v in offs.items()}
+    return extra
+
+
+def _run_command(args: argparse.Namespace) -> int:
+    extra = command_args(args)
+    vehicle = getattr(args, "vehicle", None)
+    if args.mqtt is not None:
+        response = _over_mqtt(args, extra, vehicle)
+    else:
+        with ControlClient(args.socket, timeout_s=args.timeout) as client:
+            response = client.request(args.op, vehicle=vehicle, **extra)
     return print_response(args.op, response, as_json=getattr(args, "json", False))
+
+
+def _over_mqtt(args: argparse.Namespace, extra: dict[str, Any], vehicle: str | None
+               ) -> dict[str, Any]:
+    import asyncio
+    from pathlib import Path
+
+    from gcs_formation.config import mqtt_config
+    from gcs_formation.errors import GcsError
+    from gcs_formation.station.mqtt import tls_context
+    from gcs_formation.station.mqtt_auth import read_key_file, read_secret_file
+    from gcs_formation.station.mqtt_client import send_command
+
+    if not args.operator or not args.key_file:
+        raise GcsError("--mqtt needs --operator ID and --key-file FILE (commands are signed)")
+    if args.topic_root is None and args.flight is None:
+        raise GcsError("--mqtt needs --topic-root ROOT or --flight NAME")
+    cfg = mqtt_config(args.mqtt)
+    root = (args.topic_root or f"gcs-formation/{args.flight}").strip("/")
+    key = read_key_file(Path(args.key_file), args.operator)
+    password = (None if args.password_file is None
+                else read_secret_file(Path(args.password_file), "--password-file"))
+    ack = asyncio.run(send_command(
+        cfg.host, cfg.port, username=cfg.username or args.operator, password=password,
+        operator=args.operator, key=key, topic_root=root, cmd=args.op, args=extra,
+        vehicle=vehicle, timeout_s=args.timeout, tls=tls_context(cfg)))
+    if not ack.get("accepted", True) and not ack.get("error"):
+        ack["error"] = f"rejected: {ack.get('reason')}"
+    return ack
 
 
 def print_response(op: str, response: dict[str, Any], *, as_json: bool = False,

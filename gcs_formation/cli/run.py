@@ -15,11 +15,20 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from gcs_formation.cli.fly import _Signals, add_flight_arguments, check_numbers, preflight
+from gcs_formation.cli.fly import (
+    _Signals,
+    add_flight_arguments,
+    add_mqtt_argument,
+    check_numbers,
+    mqtt_bridge,
+    preflight,
+    with_mqtt,
+)
 from gcs_formation.config import FlightConfig, load_config
 from gcs_formation.errors import GcsError
 from gcs_formation.station import mission
 from gcs_formation.station.clock import StationClock
+from gcs_formation.station.commands import Operator
 from gcs_formation.station.control_socket import ControlServer, default_socket_path
 from gcs_formation.station.core import Station
 
@@ -33,12 +42,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--socket", metavar="PATH", default=None,
                    help="control socket path (default: station.control_socket, else "
                         f"{default_socket_path()})")
+    add_mqtt_argument(p)
     p.set_defaults(func=run_station)
 
 
 def run_station(args: argparse.Namespace) -> int:
     check_numbers(args)
-    config = load_config(args.file)
+    config = with_mqtt(load_config(args.file), args.mqtt)
     path = Path(args.socket or config.station.control_socket or default_socket_path())
     try:
         asyncio.run(serve(config, path, start_alt_m=args.start_alt, speedup=args.speedup,
@@ -46,49 +56,6 @@ def run_station(args: argparse.Namespace) -> int:
     except asyncio.CancelledError:
         return 130
     return 0
-
-
-class Operator:
-    """Maps control-socket requests to mission steps; one step at a time (status excepted)."""
-
-    def __init__(self, st: Station):
-        self.st = st
-        self.lock = asyncio.Lock()
-
-    async def __call__(self, req: dict[str, Any]) -> dict[str, Any]:
-        cmd = req["cmd"]
-        vehicle = req.get("vehicle")
-        args = req.get("args") or {}
-        st = self.st
-        if cmd == "status":
-            return {"ok": True, "status": st.status()}
-        if cmd == "abort":
-            # Abort never waits behind another step: it is the way out of one.
-            results = await mission.abort(st, vehicle)
-            return self._answer(results)
-        async with self.lock:
-            if cmd == "arm":
-                results = await mission.arm(st, vehicle)
-            elif cmd == "takeoff":
-                alt = args.get("alt_m")
-                if alt is not None and not isinstance(alt, int | float):
-                    raise GcsError(f"takeoff: alt_m must be a number (got {alt!r})")
-                results = await mission.takeoff(st, vehicle, alt)
-            elif cmd == "start":
-                results = await mission.start(st, vehicle)
-            elif cmd == "stop":
-                results = await mission.stop(st, vehicle)
-            elif cmd == "land":
-                results = await mission.land(st, vehicle)
-            elif cmd == "rtl":
-                results = await mission.rtl(st, vehicle)
-            else:  # pragma: no cover - the server checks the command name
-                raise GcsError(f"unknown command {cmd!r}")
-        return self._answer(results)
-
-    def _answer(self, results: list[Any]) -> dict[str, Any]:
-        return {"ok": all(r.ok for r in results), "results": [r.as_dict() for r in results],
-                "state": self.st.state}
 
 
 async def serve(config: FlightConfig, path: Path, *, start_alt_m: float, speedup: float,
@@ -101,22 +68,26 @@ async def serve(config: FlightConfig, path: Path, *, start_alt_m: float, speedup
     try:
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
                            out=out, live_table=live_table) as st:
-            try:
-                async with ControlServer(path, Operator(st)):
-                    st.note(f"station ready: {len(st.members)} vehicles; control socket {path}")
-                    await asyncio.Event().wait()  # until SIGINT/SIGTERM cancels us
-            except asyncio.CancelledError:
-                if me.uncancel() > 0 and not signals.count:
-                    raise
-                st.note("stopping: airborne vehicles hold, then land")
+            # The bridge outlives the control socket: dashboards watch the landing too.
+            operator = Operator(st)
+            async with mqtt_bridge(st, operator):
                 try:
-                    await mission.safe_end(st)
-                    await mission.wait_landed(st, timeout_s=120.0)
+                    async with ControlServer(path, operator):
+                        st.note(f"station ready: {len(st.members)} vehicles; control socket "
+                                f"{path}")
+                        await asyncio.Event().wait()  # until SIGINT/SIGTERM cancels us
                 except asyncio.CancelledError:
-                    me.uncancel()
-                    with contextlib.suppress(GcsError, TimeoutError):
-                        await asyncio.wait_for(mission.abort(st), timeout=10)
-                except GcsError as exc:
-                    st.note(f"while landing: {exc}")
+                    if me.uncancel() > 0 and not signals.count:
+                        raise
+                    st.note("stopping: airborne vehicles hold, then land")
+                    try:
+                        await mission.safe_end(st)
+                        await mission.wait_landed(st, timeout_s=120.0)
+                    except asyncio.CancelledError:
+                        me.uncancel()
+                        with contextlib.suppress(GcsError, TimeoutError):
+                            await asyncio.wait_for(mission.abort(st), timeout=10)
+                    except GcsError as exc:
+                        st.note(f"while landing: {exc}")
     finally:
         signals.remove()

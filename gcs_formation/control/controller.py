@@ -10,7 +10,9 @@ the same numbers (docs/contracts.md "Sampled loop", docs/loop-design.md):
    fine step, so the reference path and the loop-closure generator's draws do not depend on
    the tick rate. The reference at ``now_s`` is the committed fine-grid state extrapolated
    over the remainder (< one fine step). The operator can ``hold`` (the reference brakes at
-   ``hold_decel_mps2`` to rest and stays), ``resume`` and ``retarget``. A geofence clips the
+   ``hold_decel_mps2`` to rest and stays), ``resume``, ``retarget`` and ``reshape`` (new
+   offsets δ_i, blended in over a given time with a smoothstep so that no slot jumps: the
+   caller checks the new shape, this module only moves to it). A geofence clips the
    reference so that every slot x_d + δ_i stays inside it.
 2. **Age compensation** (``predict``): each measurement is moved forward by its age with the
    last commanded acceleration: x̂ = x + v·age + ½·u_prev·age², v̂ = v + u_prev·age.
@@ -241,6 +243,9 @@ class FormationController:
         self._hold_pos = np.zeros((self.n, 3))
         self._last_seen = np.full((self.n, 3), np.nan)   # last finite predicted position
         self._last_now: float | None = None
+        #: An operator's reshape in progress: (old offsets, new offsets, start s, duration s);
+        #: the start is the first tick after the request.
+        self._reshape: tuple[np.ndarray, np.ndarray, float | None, float] | None = None
         self.ticks = 0
 
     # -- the operator's reference -------------------------------------------------------------
@@ -271,6 +276,46 @@ class FormationController:
         safety.refuse_non_finite("target_m", target)
         self.law = self.law.with_target(target)
         self._ad = self._reference_accel()
+
+    @property
+    def offsets_m(self) -> np.ndarray:
+        """(n, 3) the offsets δ_i in use now (mid-way through a reshape: the blend)."""
+        return np.array(self.law.offsets_m)
+
+    @property
+    def reshaping(self) -> bool:
+        """True while a reshape is being blended in."""
+        return self._reshape is not None
+
+    def reshape(self, offsets_m: np.ndarray, duration_s: float) -> None:
+        """Move the formation's offsets to ``offsets_m`` (n, 3) ENU m over ``duration_s`` s.
+
+        Each slot follows δ(s) = δ_old + (δ_new − δ_old)·(3s² − 2s³), s = elapsed/duration,
+        from the next tick: it starts and ends at rest, its peak speed is 1.5·|Δδ|/duration
+        and its peak acceleration 6·|Δδ|/duration². A reshape during a reshape starts from
+        the offsets in use at that moment. Separation along the way is the caller's check.
+        """
+        new = np.array(offsets_m, dtype=np.float64)
+        if new.shape != (self.n, 3):
+            raise SafetyError(f"reshape: expected offsets of shape ({self.n}, 3), got "
+                              f"{new.shape}")
+        safety.refuse_non_finite("reshape offsets_m", new)
+        if isinstance(duration_s, bool) or not (math.isfinite(duration_s) and duration_s > 0):
+            raise SafetyError(f"reshape: duration_s: expected a number > 0 (got {duration_s!r})")
+        self._reshape = (self.offsets_m, new, None, float(duration_s))
+
+    def _blend_offsets(self, now_s: float) -> None:
+        if self._reshape is None:
+            return
+        old, new, t0, dur = self._reshape
+        if t0 is None:
+            t0 = now_s
+            self._reshape = (old, new, t0, dur)
+        s = min(1.0, max(0.0, (now_s - t0) / dur))
+        offs = new if s >= 1.0 else old + (new - old) * (s * s * (3.0 - 2.0 * s))
+        self.law = dataclasses.replace(self.law, offsets_m=offs)
+        if s >= 1.0:
+            self._reshape = None
 
     def _reference_accel(self) -> np.ndarray:
         if self._held:
@@ -350,6 +395,7 @@ class FormationController:
         x, v, age, act = self._inputs(pos_m, vel_mps, age_s, active)
         xd, vd = self._advance_reference(now_s)
         ad = self._ad.copy()
+        self._blend_offsets(now_s)
         dt = s.period_s if self._last_now is None else max(now_s - self._last_now, 0.0)
 
         slots = xd + self.law.offsets_m

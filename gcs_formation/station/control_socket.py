@@ -37,8 +37,10 @@ from gcs_formation.errors import GcsError, LinkError
 
 MAX_LINE = 64 * 1024
 
-#: Commands the station understands, in the order ``--help`` shows them.
-COMMANDS = ("status", "arm", "takeoff", "start", "stop", "land", "rtl", "abort")
+#: Commands the station understands, in the order ``--help`` shows them (the same list as
+#: ``station.commands.COMMANDS``, kept here so that the client imports nothing of the station).
+COMMANDS = ("status", "arm", "takeoff", "start", "stop", "land", "rtl", "abort", "retarget",
+            "reshape")
 
 Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 

@@ -102,6 +102,9 @@ class Station:
         self._loop_task: asyncio.Task[None] | None = None
         self._loop_stop = asyncio.Event()
         self._frame: Any = None
+        #: Who hears every event as a dict (``station.state.event_dict``): the MQTT bridge,
+        #: a live view. Called synchronously; a sink must not block (queue and return).
+        self.event_sinks: list[Callable[[dict[str, Any]], None]] = []
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -270,7 +273,8 @@ class Station:
         m = self.members[i]
         m.state = "lost"
         self.note(f"{m.name}: out of the formation (telemetry older than "
-                  f"{self.config.station.stale_after_s:g} s); commanding hold")
+                  f"{self.config.station.stale_after_s:g} s); commanding hold",
+                  kind="vehicle_lost", vehicle=m.name)
         self.lost.set()
         if self._tg is not None:
             self._tg.create_task(self._quiet(m, "hold", m.vehicle.hold()), name=f"hold {m.name}")
@@ -279,31 +283,38 @@ class Station:
         """The supervisor's event: log it (names, figures, action) and command the vehicles
         without blocking the loop (the loop itself takes them out and holds the formation)."""
         self.safety_event.set()
+        who = ",".join(breach.vehicles)
+        safety_kw: dict[str, Any] = {"kind": "safety", "vehicle": who, "breach": breach.kind,
+                                     "action": action}
         if action == "out":
             m = self.members[breach.indices[0]]
             m.state = "out"
             if breach.kind == "mode":
                 # Someone (a pilot, another GCS, its own failsafe) put it in another mode:
                 # that mode is in charge now; commanding hold would override it.
-                self.note(f"safety: {breach.text}; out of the formation, no longer streamed")
+                self.note(f"safety: {breach.text}; out of the formation, no longer streamed",
+                          **safety_kw)
             else:
-                self.note(f"safety: {breach.text}; out of the formation, commanding hold")
+                self.note(f"safety: {breach.text}; out of the formation, commanding hold",
+                          **safety_kw)
                 self._command_hold(m)
             return
         if action == "hold":
             who = ", ".join(breach.vehicles)
             self.note(f"safety: {breach.kind}: {breach.text}; the formation holds, {who} out "
-                      "of it, commanding hold")
+                      "of it, commanding hold", **safety_kw)
             for i in breach.indices:
                 m = self.members[i]
                 if self.loop is None or self.loop.active[i]:
                     m.state = "held"
                     self._command_hold(m)
         elif action == "land":
-            self.note(f"safety: {breach.kind}: {breach.text}; landing every vehicle")
+            self.note(f"safety: {breach.kind}: {breach.text}; landing every vehicle",
+                      **safety_kw)
             self._land_all()
         else:
-            self.note(f"safety: {breach.kind}: {breach.text}; no action (safety.action none)")
+            self.note(f"safety: {breach.kind}: {breach.text}; no action (safety.action none)",
+                      **safety_kw)
 
     def _command_hold(self, m: Member) -> None:
         if self._tg is not None:
@@ -343,7 +354,7 @@ class Station:
                 "events": [b.as_dict() for b in sup.history] if sup is not None else []}
 
     def _on_hold(self, reason: str) -> None:
-        self.note(f"formation holding: {reason}")
+        self.note(f"formation holding: {reason}", kind="formation_hold")
         if self.state == "formation":
             self.state = "holding"
 
@@ -351,12 +362,34 @@ class Station:
         try:
             await asyncio.wait_for(aw, timeout=self.clock.to_wall_s(5.0) + 5.0)
         except (GcsError, TimeoutError) as exc:
-            self.note(f"{m.name}: {what} failed: {exc}")
+            self.note(f"{m.name}: {what} failed: {exc}", kind="refused", vehicle=m.name)
 
-    def note(self, text: str) -> None:
-        """A progress line for the operator (and the report's event list)."""
-        self.events.append(f"t={self.clock.now_s():.2f}s {text}")
+    def note(self, text: str, *, kind: str = "note", vehicle: str | None = None,
+             **data: Any) -> None:
+        """A progress line for the operator (and the report's event list), also handed to
+        every event sink with its ``kind`` (``note``, ``mode``, ``armed``, ``vehicle_lost``,
+        ``safety``, ``formation_hold``, ``refused``, ``command``, ``retarget``, ``reshape``,
+        ``broker``: docs/mqtt.md#events)."""
+        now = self.clock.now_s()
+        self.events.append(f"t={now:.2f}s {text}")
         print(f"gcs-formation: {text}", file=self.out, flush=True)
+        if self.event_sinks:
+            import time as _time
+
+            ev: dict[str, Any] = {"t_s": now, "t_unix_s": _time.time(), "kind": kind,
+                                  "vehicle": vehicle, "text": text}
+            if data:
+                ev["data"] = data
+            for sink in list(self.event_sinks):
+                try:
+                    sink(ev)
+                except Exception as exc:  # a consumer's bug must not stop the station
+                    print(f"gcs-formation: event sink failed: {type(exc).__name__}: {exc}",
+                          file=self.out, flush=True)
+
+    def event(self, kind: str, text: str, *, vehicle: str | None = None, **data: Any) -> None:
+        """A note of a given kind (see :meth:`note`)."""
+        self.note(text, kind=kind, vehicle=vehicle, **data)
 
     # ------------------------------------------------------------------ the loop task
 
@@ -408,7 +441,19 @@ class Station:
     def slots_m(self) -> np.ndarray:
         """(n, 3) where every vehicle should be now: leader reference + offsets (flight frame)."""
         xd = self.controller_leader_pos()
-        return xd + self.config.offsets_m
+        return xd + self.offsets_m()
+
+    def offsets_m(self) -> np.ndarray:
+        """(n, 3) the formation offsets in use now (the file's, or an operator's reshape)."""
+        if self.controller is not None:
+            return np.asarray(self.controller.offsets_m, dtype=float)
+        return np.asarray(self.config.offsets_m, dtype=float)
+
+    def target_m(self) -> np.ndarray:
+        """(3,) the leader reference's target now, flight frame (the file's, or a retarget)."""
+        if self.controller is not None:
+            return np.asarray(self.controller.law.target_m, dtype=float)
+        return self.config.leader_target_m + self.shift_m
 
     def controller_leader_pos(self) -> np.ndarray:
         sp = self.loop.last_setpoints if self.loop is not None else None

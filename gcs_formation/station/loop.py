@@ -227,6 +227,10 @@ class FormationLoop:
         flown = self.active & self.streaming
         known = np.isfinite(age) & (age <= self.stale_after_s)
         slots = None
+        offsets = getattr(self.controller, "offsets_m", None)
+        if offsets is not None:
+            # An operator's reshape moves the slots the supervisor measures against.
+            sup.offsets_m = np.asarray(offsets, dtype=float)
         if self.last_setpoints is not None:
             slots = np.asarray(self.last_setpoints.leader_pos_m, dtype=float) + sup.offsets_m
         mode_ok, modes = self._modes()

@@ -340,12 +340,22 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
     st.note("airborne; starting the formation (stream, then OFFBOARD/GUIDED, assembly)")
     _check(await start(st), "start")
     t_start = st.clock.now_s()
-    target = st.config.leader_target_m + st.shift_m
     arrived_at: float | None = None
     ref_at: float | None = None
     next_progress = t_start + PROGRESS_EVERY_S
+    target = st.target_m()
     while True:
         now = st.clock.now_s()
+        if not np.array_equal(st.target_m(), target):
+            # An operator's retarget (MQTT, the control socket) moves the goal of this flight:
+            # arrival starts over.
+            target = st.target_m()
+            arrived_at = ref_at = None
+        if st.state in ("landing", "aborted", "landed"):
+            # An operator landed or aborted the formation (MQTT or the control socket).
+            st.note(f"operator ended the formation ({st.state}); waiting for the landing")
+            summary["operator_ended"] = st.state
+            break
         if now >= next_progress:
             next_progress += PROGRESS_EVERY_S
             _progress(st, now - t_start, target)
@@ -391,7 +401,7 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
     if st.safety_land_task is not None:
         # The supervisor is already landing everything (a second breach, or action land).
         await st.safety_land_task
-    else:
+    elif "operator_ended" not in summary:
         await land(st)
     await wait_landed(st)
     return summary
@@ -432,7 +442,7 @@ def _arrived(st: Station, target: np.ndarray, tol: float) -> bool:
     xd = np.asarray(loop.last_setpoints.leader_pos_m)
     if np.linalg.norm(xd - target) > tol:
         return False
-    err = np.linalg.norm(st.positions_m() - (target + st.config.offsets_m), axis=1)
+    err = np.linalg.norm(st.positions_m() - (target + st.offsets_m()), axis=1)
     return bool(np.all(err[loop.active] < tol))
 
 
