@@ -630,6 +630,13 @@ def parse_mqtt_url(url: str) -> tuple[str, int, str | None, bool]:
     return parts.hostname, port or (8883 if tls else 1883), parts.username, tls
 
 
+def masked_url(url: str) -> str:
+    """``url`` with any password replaced by ``***`` (for messages: never echo a secret)."""
+    import re
+
+    return re.sub(r"(//[^/@:]*):[^/@]*@", r"\1:***@", url)
+
+
 def _file(ctx: _Ctx, value: Any, path: str) -> Path:
     p = Path(_string(ctx, value, path)).expanduser()
     return p if p.is_absolute() else (Path(ctx.file).parent / p)
@@ -641,7 +648,7 @@ def mqtt_config(url: str, *, source: str = "--mqtt", base: MqttConfig | None = N
     try:
         host, port, user, tls = parse_mqtt_url(url)
     except ValueError as exc:
-        raise ConfigError(f"{source} {url!r}: {exc}") from None
+        raise ConfigError(f"{source} {masked_url(url)!r}: {exc}") from None
     if base is None:
         return MqttConfig(url=url, host=host, port=port, username=user,
                           tls=MqttTls() if tls else None)
