@@ -26,11 +26,17 @@ def schema() -> dict[str, Any]:
     return json.loads(SCHEMA_PATH.read_text())
 
 
+@cache
+def _validator(definition: str) -> Any:
+    s = schema()
+    full = {"$ref": f"#/$defs/{definition}", "$defs": s["$defs"]}
+    jsonschema.Draft202012Validator.check_schema(full)
+    return jsonschema.Draft202012Validator(full)
+
+
 def validate(definition: str, payload: dict[str, Any]) -> None:
     """Raise ``jsonschema.ValidationError`` unless ``payload`` fits ``$defs/definition``."""
-    s = schema()
-    jsonschema.validate(payload, {"$ref": f"#/$defs/{definition}", "$defs": s["$defs"]},
-                        format_checker=None)
+    _validator(definition).validate(payload)
 
 
 def definition_for(root: str, topic: str) -> str:
@@ -106,3 +112,28 @@ def command(broker: LocalBroker, root: str, operator: str, key: bytes, cmd: str,
         "127.0.0.1", broker.port, username=user, password=broker.password(user),
         operator=operator, key=key, topic_root=root, cmd=cmd, args=args,
         timeout_s=timeout_s, payload=payload))
+
+
+def publish_as(port: int, user: str, password: str, topic: str, payload: bytes,
+               timeout_s: float = 10.0) -> int:
+    """Publish once at QoS 1 as ``user`` and return the broker's PUBACK reason code
+    (0 accepted, 135 not authorized by the ACL)."""
+    done = threading.Event()
+    codes: list[int] = []
+
+    def on_publish(client: Any, userdata: Any, mid: Any, rc: Any, props: Any) -> None:
+        codes.append(int(rc.value if hasattr(rc, "value") else rc))
+        done.set()
+
+    c = paho.Client(paho.CallbackAPIVersion.VERSION2, protocol=paho.MQTTv5)
+    c.username_pw_set(user, password)
+    c.on_publish = on_publish
+    c.connect("127.0.0.1", port, keepalive=5)
+    c.loop_start()
+    try:
+        c.publish(topic, payload, qos=1)
+        assert done.wait(timeout_s), "no PUBACK"
+    finally:
+        c.loop_stop()
+        c.disconnect()
+    return codes[0]

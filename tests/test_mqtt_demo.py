@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from tests.mqtt_helpers import Dashboard, definition_for, validate
 
@@ -25,8 +26,14 @@ RATE_HZ = 5.0   # station.mqtt.rate_hz's default, station time
 def test_demo_mqtt_streams_every_vehicle_at_the_rate_and_every_payload_fits_the_schema(
         tmp_path: Path) -> None:
     out = tmp_path / "demo-output"
+    # As the station's flight tests: a vehicle is stale after 1 s, not 0.5 s (at --speedup 2
+    # that is 0.25 s of wall time, which a loaded shared machine can stall for).
+    raw = yaml.safe_load(DATA.read_text())
+    raw["station"]["stale_after_s"] = 1.0
+    scenario = tmp_path / "station-three.yaml"
+    scenario.write_text(yaml.safe_dump(raw))
     p = subprocess.Popen(
-        [sys.executable, "-m", "gcs_formation", "demo", "--scenario", str(DATA),
+        [sys.executable, "-m", "gcs_formation", "demo", "--scenario", str(scenario),
          "--autopilot", "ardupilot", "--model", "ideal", "--speedup", "2", "--start-alt", "2",
          "--output", str(out), "--no-table", "--mqtt"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
