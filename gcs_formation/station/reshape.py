@@ -23,8 +23,9 @@ from gcs_formation.errors import GcsError
 #: ``limits.collision_distance_m`` (0.2 m → 0.25 m, the demo's separation bar).
 SEPARATION_FACTOR = 1.25
 #: The slots' speed and acceleration during a reshape (ENU, m/s and m/s^2): slow, because a
-#: slot moving at v leaves a following vehicle ≈ (k_v / k_p)·v behind it (≈ 1.2 s × v with the
-#: flight profile), and that lag must not eat the separation margin.
+#: slot moving at v leaves a following vehicle ≈ (k_v / k_p)·v behind it (0.75 s × v with the
+#: demo's flight profile, k_p = 16 s^-2, k_v = 12 s^-1), and that lag must not eat the
+#: separation margin.
 RESHAPE_SPEED_MPS = 0.25
 RESHAPE_ACCEL_MPS2 = 0.25
 RESHAPE_MIN_S = 1.0

@@ -34,7 +34,7 @@ def _vec(a: Any, nd: int = 4) -> list[float] | None:
     arr = np.asarray(a, dtype=float).reshape(-1)
     if not np.isfinite(arr).all():
         return None
-    return [round(float(x), nd) for x in arr]
+    return [round(float(x), nd) + 0.0 for x in arr]   # + 0.0: no "-0.0" in the JSON
 
 
 def _num(x: Any, nd: int = 4) -> float | None:
