@@ -48,7 +48,7 @@ def flight_file(tmp_path: Path, broker: LocalBroker) -> tuple[Path, dict, dict[s
         "url": broker.url, "username": "station",
         "password_file": str(broker.password_file("station")), "rate_hz": 5,
         "operators": {"alice": "alice.key", "bob": "bob.key"}, "max_skew_s": 30,
-        "broker_loss_after_s": 2}
+        "on_broker_loss": "hold", "broker_loss_after_s": 2}
     path.write_text(yaml.safe_dump(raw))
     return path, fleet, keys
 
@@ -170,8 +170,11 @@ def test_a_station_flown_over_mqtt(tmp_path: Path, broker: LocalBroker) -> None:
             seen = len(dash.on("state/a"))
             broker.stop()
             time.sleep(3.0)   # beyond broker_loss_after_s (2 station s = 1 wall s)
+            # The policy (on_broker_loss hold): the formation holds where it is, every vehicle
+            # in it and airborne, streaming on.
             rc, out, _ = op(sock, "status")
-            assert rc == 0 and "station: formation" in out, out   # flies on (policy continue)
+            assert rc == 0 and "station: holding" in out, out
+            assert out.count("  yes  ") >= 3 and "out" not in out.split("STATE", 1)[1], out
             broker.start()
             dash.wait_for("states again", lambda: len(dash.on("state/a")) > seen + 10, 60)
             dash.wait_for("online again", lambda: dash.on("online")[-1]["online"])
@@ -179,7 +182,10 @@ def test_a_station_flown_over_mqtt(tmp_path: Path, broker: LocalBroker) -> None:
             # still within max_skew_s: the nonce cache, not the clock, refuses it).
             assert alice("", payload=hold)["reason"] == "replay"
             ack = alice("status")
-            assert ack["ok"] and ack["status"]["state"] == "formation"
+            assert ack["ok"] and ack["status"]["state"] == "holding"
+            assert all(v["in_formation"] for v in ack["status"]["vehicles"])
+            ack = alice("start")   # resume, now that the operator can reach the station
+            assert ack["ok"] and ack["state"] == "formation", ack
 
             # -- abort over MQTT lands everything ------------------------------------------
             ack = alice("abort")
@@ -208,6 +214,7 @@ def test_a_station_flown_over_mqtt(tmp_path: Path, broker: LocalBroker) -> None:
     # Every command that ran is one "command" event; the refused ones are not among them.
     executed = [d["data"]["command"] for d in dash.on("events") if d["kind"] == "command"]
     assert executed.count("land") == 0 and executed.count("retarget") == 2
+    assert "formation holding: MQTT broker lost (on_broker_loss hold)" in err
     assert executed[:3] == ["arm", "takeoff", "start"] and executed[-1] == "abort"
     for t, d, _, _ in dash.all():
         validate(definition_for(ROOT, t), d)
