@@ -49,9 +49,13 @@ def test_demo_mqtt_streams_every_vehicle_at_the_rate_and_every_payload_fits_the_
     assert sub_line is not None, "".join(err_lines)[-2000:]
     port = int(re.search(r"-p (\d+)", sub_line).group(1))  # type: ignore[union-attr]
     pw_file = Path(re.search(r'cat (\S+)\)', sub_line).group(1))  # type: ignore[union-attr]
+    # One reader per pipe, each in its own thread, until the demo exits.
     rest: list[str] = []
-    pump = threading.Thread(target=lambda: rest.extend(p.stderr), daemon=True)  # type: ignore[arg-type]
-    pump.start()
+    out_lines: list[str] = []
+    pumps = [threading.Thread(target=lambda: rest.extend(p.stderr), daemon=True),  # type: ignore[arg-type]
+             threading.Thread(target=lambda: out_lines.extend(p.stdout), daemon=True)]  # type: ignore[arg-type]
+    for t in pumps:
+        t.start()
     # The printed line, run as the operator would (5 messages, then it exits).
     watch = subprocess.run(["bash", "-c", sub_line + " -C 5 -W 60"], capture_output=True,
                            text=True, timeout=90)
@@ -61,13 +65,15 @@ def test_demo_mqtt_streams_every_vehicle_at_the_rate_and_every_payload_fits_the_
 
     dash = Dashboard(port, pw_file.read_text().strip(), ROOT)
     try:
-        stdout, _ = p.communicate(timeout=240)
+        p.wait(timeout=240)
     finally:
         if p.poll() is None:
             p.kill()
         dash.close()
-    pump.join(5)
+    for t in pumps:
+        t.join(5)
     err = "".join(err_lines + rest)
+    stdout = "".join(out_lines)
     assert p.returncode == 0, err[-3000:]
     assert "landed and disarmed: 3/3" in stdout
 
@@ -86,7 +92,7 @@ def test_demo_mqtt_streams_every_vehicle_at_the_rate_and_every_payload_fits_the_
     form = dash.on("formation")
     assert {f["phase"] for f in form} >= {"formation", "landing"}
     events = [e["kind"] for e in dash.on("events")]
-    assert "mode" in events and "armed" in events
+    assert "mode" in events and "armed" in events and "vehicle_text" in events
     online = dash.on("online")
     assert online[-1]["online"] is False and online[-1]["reason"] == "station stopped"
     # Landed at the end, as the state stream says.

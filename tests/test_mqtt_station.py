@@ -89,7 +89,7 @@ def test_a_station_flown_over_mqtt(tmp_path: Path, broker: LocalBroker) -> None:
         station = subprocess.Popen(
             [sys.executable, "-m", "gcs_formation", "run", str(path), "--socket", str(sock),
              "--speedup", "2", "--start-alt", "2", "--no-table"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
             env=dict(os.environ, PYTHONUNBUFFERED="1"))
         err_lines: list[str] = []
         pump = threading.Thread(target=lambda: err_lines.extend(station.stderr), daemon=True)  # type: ignore[arg-type]

@@ -367,7 +367,8 @@ class Station:
     def note(self, text: str, *, kind: str = "note", vehicle: str | None = None,
              **data: Any) -> None:
         """A progress line for the operator (and the report's event list), also handed to
-        every event sink with its ``kind`` (``note``, ``mode``, ``armed``, ``vehicle_lost``,
+        every event sink with its ``kind`` (``note``, ``mode``, ``armed``, ``vehicle_text``,
+        ``vehicle_lost``,
         ``safety``, ``formation_hold``, ``refused``, ``command``, ``retarget``, ``reshape``,
         ``broker``: docs/mqtt.md#events)."""
         now = self.clock.now_s()

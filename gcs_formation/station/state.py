@@ -24,6 +24,8 @@ import numpy as np
 from gcs_formation.station.core import Station
 
 SCHEMA_PREFIX = "gcs-formation"
+SEVERITIES = {0: "emergency", 1: "alert", 2: "critical", 3: "error", 4: "warning", 5: "notice",
+              6: "info", 7: "debug"}
 WATCH_PERIOD_S = 0.1
 """How often (station s) modes and armed flags are compared for change events."""
 
@@ -91,6 +93,7 @@ class StateStream:
         self.flight = st.config.name
         self._queues: list[EventQueue] = []
         self._last: dict[str, tuple[Any, Any]] = {}
+        self._last_text: dict[str, float] = {}
         st.event_sinks.append(self._fan_out)
 
     @classmethod
@@ -125,6 +128,8 @@ class StateStream:
             before = self._last.get(m.name)
             self._last[m.name] = now
             if before is None or tel.status is None:
+                if tel.status_text is not None:
+                    self._last_text[m.name] = tel.status_text.received_s  # old news
                 continue
             if before[0] != now[0]:
                 self.st.event("mode", f"{m.name}: mode {before[0]} -> {now[0]}",
@@ -132,6 +137,15 @@ class StateStream:
             if before[1] != now[1]:
                 self.st.event("armed", f"{m.name}: {'armed' if now[1] else 'disarmed'}",
                               vehicle=m.name, armed=bool(now[1]))
+            text = tel.status_text
+            if text is not None and self._last_text.get(m.name) != text.received_s:
+                # The autopilot's own words: its failsafes and refusals arrive as STATUSTEXT.
+                # Only the latest is kept per vehicle, so a burst within one watch period
+                # shows its last line.
+                self._last_text[m.name] = text.received_s
+                self.st.event("vehicle_text", f"{m.name} says: {text.text}", vehicle=m.name,
+                              severity=int(text.severity),
+                              severity_name=SEVERITIES.get(int(text.severity), "?"))
 
     # -- state -----------------------------------------------------------------------------
 
