@@ -144,6 +144,8 @@ class LocalBroker:
             f"password_file {pw_db}",
             f"acl_file {acl}",
             "persistence false",
+            # Small messages (a command, its ack) must not wait for Nagle's delayed ACK.
+            "set_tcp_nodelay true",
             f"log_dest file {self.log_path}",
             # As root mosquitto would drop to user 'mosquitto', who cannot read these 0600
             # files; run it as whoever we are.

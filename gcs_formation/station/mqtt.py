@@ -53,6 +53,20 @@ from gcs_formation.station.state import (
 RECONNECT_FIRST_S = 0.5
 RECONNECT_MAX_S = 5.0
 KEEPALIVE_S = 5
+#: Acks and commands are small: without TCP_NODELAY each may wait ~40 ms for a delayed ACK.
+NODELAY = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
+
+
+def _still_running() -> None:
+    """Raise ``CancelledError`` if this task was cancelled but the cancellation got lost.
+
+    Python 3.11's ``asyncio.wait_for`` (which aiomqtt awaits in ``publish`` and on exit)
+    drops a cancellation that arrives as its inner future completes; a loop that goes on
+    after that would keep the bridge (and the station's exit) waiting forever.
+    """
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
 
 
 def topic_root(cfg: MqttConfig, flight_name: str) -> str:
@@ -106,7 +120,8 @@ class MqttBridge:
         self._lost_at: float | None = None
         self._policy_applied = False
         self._commands: set[asyncio.Task[None]] = set()
-        self._acks = EventQueue(1000)
+        self._wake = asyncio.Event()   # an ack or an event is queued
+        self._acks = EventQueue(1000, wake=self._wake)
         self._events: EventQueue | None = None
         self._stream: StateStream | None = None
         self._verifier: Verifier | None = None
@@ -124,7 +139,7 @@ class MqttBridge:
         self._verifier = Verifier(keys, max_skew_s=cfg.max_skew_s, cache_size=cfg.nonce_cache)
         self._tls = tls_context(cfg)
         self._stream = StateStream.of(self.st)
-        self._events = self._stream.subscribe(1000)
+        self._events = self._stream.subscribe(1000, wake=self._wake)
         self._stack = contextlib.AsyncExitStack()
         self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         self._tg.create_task(self._connection(), name="mqtt: connection")
@@ -141,8 +156,15 @@ class MqttBridge:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._flush_and_close(client), timeout=3.0)
         assert self._tg is not None and self._stack is not None
-        for t in list(self._tg._tasks):  # type: ignore[attr-defined]
-            t.cancel()
+        tasks = list(self._tg._tasks)  # type: ignore[attr-defined]
+        for _ in range(10):
+            for t in tasks:
+                t.cancel()
+            # A cancellation lost inside aiomqtt (see _still_running) is simply repeated.
+            _, pending = await asyncio.wait(tasks, timeout=0.5)
+            if not pending:
+                break
+            tasks = list(pending)
         await self._stack.aclose()
         if self._stream is not None and self._events is not None:
             self._stream.unsubscribe(self._events)
@@ -175,7 +197,7 @@ class MqttBridge:
             cfg.host, cfg.port, username=cfg.username, password=self._password,
             identifier=f"gcs-formation-{self.st.config.name}-{os.getpid()}",
             protocol=aiomqtt.ProtocolVersion.V5, will=will, tls_context=self._tls,
-            keepalive=KEEPALIVE_S, timeout=10.0)
+            keepalive=KEEPALIVE_S, timeout=10.0, socket_options=NODELAY)
 
     async def _session(self) -> None:
         """One connection: announce, subscribe, publish and receive until it fails."""
@@ -204,6 +226,7 @@ class MqttBridge:
                 await self._session()
                 reason = "connection closed"
             except Exception as exc:  # the broker went away (or a bug): never stop flying
+                _still_running()
                 leaves = _leaves(exc)
                 reason = "; ".join(f"{e}" or type(e).__name__ for e in leaves)
                 if not all(isinstance(e, aiomqtt.MqttError | OSError | ssl.SSLError)
@@ -211,6 +234,7 @@ class MqttBridge:
                     reason = "internal error: " + "; ".join(
                         f"{type(e).__name__}: {e}" for e in leaves)
             self._client = None
+            _still_running()
             if self.connected:
                 delay = RECONNECT_FIRST_S
             if self.connected or self._lost_at is None:
@@ -273,9 +297,11 @@ class MqttBridge:
             await clock.sleep(max(0.0, due - clock.now_s()))
             for v in self._stream.vehicles():
                 await client.publish(f"{self.root}/state/{v['vehicle']}", _dumps(v), qos=0)
+                _still_running()
                 self.stats["state_published"] += 1
             await client.publish(f"{self.root}/formation", _dumps(self._stream.formation()),
                                  qos=0)
+            _still_running()
             self.stats["formation_published"] += 1
 
     async def _send_one(self, client: aiomqtt.Client) -> bool:
@@ -306,14 +332,17 @@ class MqttBridge:
 
     async def _publish_queue(self, client: aiomqtt.Client) -> None:
         while True:
+            self._wake.clear()
             if not await self._send_one(client):
-                await asyncio.sleep(0.02)
+                await self._wake.wait()
+            _still_running()
 
     # -- commands --------------------------------------------------------------------------
 
     async def _receive(self, client: aiomqtt.Client) -> None:
         prefix = f"{self.root}/cmd/"
         async for message in client.messages:
+            _still_running()
             topic = str(message.topic)
             if not topic.startswith(prefix):
                 continue

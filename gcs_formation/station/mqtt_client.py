@@ -14,6 +14,7 @@ from typing import Any
 import aiomqtt
 
 from gcs_formation.errors import LinkError
+from gcs_formation.station.mqtt import NODELAY
 from gcs_formation.station.mqtt_auth import sign_command
 
 
@@ -37,7 +38,7 @@ async def send_command(host: str, port: int, *, username: str | None, password: 
     try:
         async with aiomqtt.Client(host, port, username=username, password=password,
                                   protocol=aiomqtt.ProtocolVersion.V5, tls_context=tls,
-                                  timeout=10.0) as client:
+                                  timeout=10.0, socket_options=NODELAY) as client:
             await client.subscribe(f"{topic_root}/ack/{operator}", qos=1)
             await client.publish(topic, data, qos=1)
             async with asyncio.timeout(timeout_s):

@@ -50,9 +50,10 @@ class EventQueue:
     """A bounded queue of event dicts: when full the oldest is dropped and counted
     (``dropped``), so a slow consumer never grows memory nor blocks the station."""
 
-    def __init__(self, maxlen: int = 1000):
+    def __init__(self, maxlen: int = 1000, *, wake: asyncio.Event | None = None):
         self._q: collections.deque[dict[str, Any]] = collections.deque(maxlen=maxlen)
         self._ready = asyncio.Event()
+        self._wake = wake   # also set on every put: one consumer waiting on several queues
         self.dropped = 0
 
     def put(self, ev: dict[str, Any]) -> None:
@@ -60,6 +61,8 @@ class EventQueue:
             self.dropped += 1
         self._q.append(ev)
         self._ready.set()
+        if self._wake is not None:
+            self._wake.set()
 
     def put_front(self, ev: dict[str, Any]) -> None:
         """Give an event back (a publish that failed) so it goes out first next time."""
@@ -107,8 +110,9 @@ class StateStream:
 
     # -- events ----------------------------------------------------------------------------
 
-    def subscribe(self, maxlen: int = 1000) -> EventQueue:
-        q = EventQueue(maxlen)
+    def subscribe(self, maxlen: int = 1000, *, wake: asyncio.Event | None = None
+                  ) -> EventQueue:
+        q = EventQueue(maxlen, wake=wake)
         self._queues.append(q)
         return q
 
