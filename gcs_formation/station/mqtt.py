@@ -115,6 +115,7 @@ class MqttBridge:
                                       "commands_accepted": 0, "commands_rejected": 0,
                                       "connections": 0, "state_skipped": 0}
         self._stack: contextlib.AsyncExitStack | None = None
+        self._closing = False
         self._tg: asyncio.TaskGroup | None = None
         self._client: aiomqtt.Client | None = None
         self._lost_at: float | None = None
@@ -151,6 +152,7 @@ class MqttBridge:
         return self
 
     async def __aexit__(self, *exc: object) -> None:
+        self._closing = True
         client = self._client
         if client is not None and self.connected:
             with contextlib.suppress(Exception):
@@ -213,38 +215,54 @@ class MqttBridge:
             again = ("" if outage is None
                      else f" again after {self.st.clock.now_s() - outage:.1f} s")
             self.st.note(f"mqtt: connected to {self.cfg.url}{again}", kind="broker")
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(self._publish_state(client), name="mqtt: state")
-                tg.create_task(self._publish_queue(client), name="mqtt: events, acks")
-                tg.create_task(self._receive(client), name="mqtt: commands")
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    tg.create_task(self._publish_state(client), name="mqtt: state")
+                    tg.create_task(self._publish_queue(client), name="mqtt: events, acks")
+                    tg.create_task(self._receive(client), name="mqtt: commands")
+            except Exception as exc:
+                # Lost now, not once aiomqtt's exit has given up on its DISCONNECT (up to its
+                # timeout): the broker-loss policy counts from here.
+                self._mark_lost(_reason(exc))
+                raise
+
+    def _mark_lost(self, reason: str) -> None:
+        """Note the outage once (the first failure after a connection, or the first failed
+        attempt) and start its clock."""
+        if not self.connected and self._lost_at is not None:
+            return
+        what = "lost" if self.connected else "not reachable"
+        self.connected = False
+        self._client = None
+        self._lost_at = self.st.clock.now_s()
+        self.st.note(f"mqtt: broker {self.cfg.url} {what} ({reason}); the flight goes on "
+                     f"(on_broker_loss {self.cfg.on_broker_loss} after "
+                     f"{self.cfg.broker_loss_after_s:g} s); reconnecting", kind="broker")
 
     async def _connection(self) -> None:
         delay = RECONNECT_FIRST_S
+        me = asyncio.current_task()
         while True:
-            was_connected = self.connected
+            # A failed session can leave this task's cancel count raised (its TaskGroup and
+            # aiomqtt cancel it as the connection dies); a stale count would change how the
+            # next session's TaskGroup treats a failing child. A real cancellation still
+            # arrives (it is pending, not counted) and _closing says when it is ours.
+            while me is not None and me.cancelling():
+                me.uncancel()
+            before = self.stats["connections"]
             try:
                 await self._session()
                 reason = "connection closed"
             except Exception as exc:  # the broker went away (or a bug): never stop flying
-                _still_running()
-                leaves = _leaves(exc)
-                reason = "; ".join(f"{e}" or type(e).__name__ for e in leaves)
-                if not all(isinstance(e, aiomqtt.MqttError | OSError | ssl.SSLError)
-                           for e in leaves):
-                    reason = "internal error: " + "; ".join(
-                        f"{type(e).__name__}: {e}" for e in leaves)
-            self._client = None
-            _still_running()
-            if self.connected:
-                delay = RECONNECT_FIRST_S
-            if self.connected or self._lost_at is None:
-                self._lost_at = self.st.clock.now_s()
-                what = "lost" if (self.connected or was_connected) else "not reachable"
-                self.st.note(f"mqtt: broker {self.cfg.url} {what} ({reason}); the flight goes "
-                             f"on (on_broker_loss {self.cfg.on_broker_loss} after "
-                             f"{self.cfg.broker_loss_after_s:g} s); reconnecting",
-                             kind="broker")
-            self.connected = False
+                reason = _reason(exc)
+            if self._closing:
+                # Our exit's cancellation was lost inside aiomqtt (see _still_running; the
+                # task's own cancelling() count is no guide here: the session's TaskGroup
+                # cancels and uncancels this task when a child fails).
+                raise asyncio.CancelledError
+            if self.stats["connections"] > before:
+                delay = RECONNECT_FIRST_S   # it had connected: retry soon
+            self._mark_lost(reason)
             await asyncio.sleep(delay)
             delay = min(RECONNECT_MAX_S, 2 * delay)
 
@@ -402,6 +420,13 @@ class MqttBridge:
         if "status" in body:
             ack["status"] = json.loads(json.dumps(body["status"], default=_plain))
         self._queue_ack(topic_op, ack)
+
+
+def _reason(exc: BaseException) -> str:
+    leaves = _leaves(exc)
+    if all(isinstance(e, aiomqtt.MqttError | OSError | ssl.SSLError) for e in leaves):
+        return "; ".join(f"{e}" or type(e).__name__ for e in leaves)
+    return "internal error: " + "; ".join(f"{type(e).__name__}: {e}" for e in leaves)
 
 
 def _leaves(exc: BaseException) -> list[BaseException]:
