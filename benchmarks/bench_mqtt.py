@@ -111,6 +111,7 @@ async def measure(cfg, seconds: float, broker: LocalBroker | None, key: bytes | 
                     return time.perf_counter() - t0
                 while time.monotonic() < t_end:
                     rtts.append(await asyncio.to_thread(one))
+                    await asyncio.sleep(0.1)   # an operator at 10 commands/s at most
             await asyncio.sleep(max(0.0, t_end - time.monotonic()))
             out.update(loop.stats())
             if counter is not None:

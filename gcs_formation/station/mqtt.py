@@ -195,11 +195,14 @@ class MqttBridge:
         will = aiomqtt.Will(f"{self.root}/online",
                             self._online(False, "connection lost (last will)"), qos=1,
                             retain=True)
-        return aiomqtt.Client(
+        client = aiomqtt.Client(
             cfg.host, cfg.port, username=cfg.username, password=self._password,
             identifier=f"gcs-formation-{self.st.config.name}-{os.getpid()}",
             protocol=aiomqtt.ProtocolVersion.V5, will=will, tls_context=self._tls,
             keepalive=KEEPALIVE_S, timeout=10.0, socket_options=NODELAY)
+        # One state sample is a publish per vehicle at once: not a "concerning" backlog.
+        client.pending_calls_threshold = 2 * (len(self.st.members) + 1) + 20
+        return client
 
     async def _session(self) -> None:
         """One connection: announce, subscribe, publish and receive until it fails."""
@@ -313,13 +316,17 @@ class MqttBridge:
                 k += missed
                 due = t0 + k * period
             await clock.sleep(max(0.0, due - clock.now_s()))
-            for v in self._stream.vehicles():
-                await client.publish(f"{self.root}/state/{v['vehicle']}", _dumps(v), qos=0)
-                _still_running()
-                self.stats["state_published"] += 1
-            await client.publish(f"{self.root}/formation", _dumps(self._stream.formation()),
-                                 qos=0)
+            states = self._stream.vehicles()
+            # All at once: each publish waits for its turn on the event loop (a formation
+            # tick, the MAVLink readers), so one after another they took ~10 ms each and 25
+            # vehicles could not be sampled at 5 Hz (benchmarks/bench_mqtt.py).
+            await asyncio.gather(
+                *(client.publish(f"{self.root}/state/{v['vehicle']}", _dumps(v), qos=0)
+                  for v in states),
+                client.publish(f"{self.root}/formation", _dumps(self._stream.formation()),
+                               qos=0))
             _still_running()
+            self.stats["state_published"] += len(states)
             self.stats["formation_published"] += 1
 
     async def _send_one(self, client: aiomqtt.Client) -> bool:
