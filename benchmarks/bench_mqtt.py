@@ -4,8 +4,8 @@ For each fleet size, the station's real formation loop (as ``bench_station.py``:
 ideal model, PX4 style, the reference held, every vehicle streamed at 50 Hz) runs for
 ``--seconds`` three times: without the bridge, and with it publishing the state stream at
 5 Hz and at 20 Hz to a local mosquitto (``station/broker.py``), a dashboard (paho) subscribed
-to everything and an operator sending signed ``status`` commands one after another from
-another thread. Printed per run:
+to everything and an operator sending signed ``status`` commands from another thread (one
+at a time, 0.1 s apart). Printed per run:
 
 - ``tick mean`` / ``tick p99`` / ``rate`` / ``overruns``: the formation loop (wall);
 - ``state/vehicle``: state messages per vehicle per second received by the dashboard, and
