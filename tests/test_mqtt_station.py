@@ -136,6 +136,18 @@ def test_a_station_flown_over_mqtt(tmp_path: Path, broker: LocalBroker) -> None:
             rc, out, err = op(sock, "reshape", str(shape))
             assert rc == 0 and "b: ok: slot moves 0.70 m" in out, out + err
             dash.wait_for("in the file's shape", lambda: reshaped(dash, [3, 3, 1], offsets))
+            # ... and the operator CLI over MQTT, signed with the operator's key file.
+            mq = ["--mqtt", f"mqtt://alice@127.0.0.1:{broker.port}", "--operator", "alice",
+                  "--password-file", str(broker.password_file("alice")), "--topic-root", ROOT]
+            r = subprocess.run([sys.executable, "-m", "gcs_formation", "status", *mq,
+                                "--key-file", str(tmp_path / "alice.key")],
+                               capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0 and "station: formation" in r.stdout, r.stdout + r.stderr
+            r = subprocess.run([sys.executable, "-m", "gcs_formation", "land", *mq,
+                                "--key-file", str(tmp_path / "bob.key")],
+                               capture_output=True, text=True, timeout=60)
+            assert r.returncode == 1 and "station refused land: rejected (bad_signature): bad " \
+                "signature for operator alice" in r.stderr, r.stdout + r.stderr
             bad = tmp_path / "bad.yaml"
             bad.write_text(yaml.safe_dump({"offsets_m": {"b": [0.1, 0, 0]}}))
             rc, _, err = op(sock, "reshape", str(bad))

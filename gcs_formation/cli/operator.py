@@ -150,8 +150,9 @@ def _over_mqtt(args: argparse.Namespace, extra: dict[str, Any], vehicle: str | N
         cfg.host, cfg.port, username=cfg.username or args.operator, password=password,
         operator=args.operator, key=key, topic_root=root, cmd=args.op, args=extra,
         vehicle=vehicle, timeout_s=args.timeout, tls=tls_context(cfg)))
-    if not ack.get("accepted", True) and not ack.get("error"):
-        ack["error"] = f"rejected: {ack.get('reason')}"
+    if not ack.get("accepted", True):
+        # Authentication refused it: nothing ran. Say why in the station's words.
+        ack["error"] = f"rejected ({ack.get('reason')}): {ack.get('error') or 'not executed'}"
     return ack
 
 

@@ -107,6 +107,12 @@ class Operator:
             raise GcsError(f"{cmd} is refused while `fly` runs its own mission (it arms, takes "
                            "off and starts by itself; use `gcs-formation run` to command "
                            "every step)")
+        if (cmd in ("start", "stop") and self.allowed == DURING_MISSION
+                and st.state not in ("formation", "holding")):
+            # The mission starts the formation itself; a start or stop before that would race
+            # its own (and a stop during assembly would be undone by the mission's release).
+            raise GcsError(f"{cmd} while `fly` runs its own mission only stops or resumes a "
+                           f"formation in flight (the station is {st.state})")
         if cmd == "status":
             return {"ok": True, "status": st.status()}
         if cmd == "abort":
