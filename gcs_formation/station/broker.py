@@ -80,13 +80,14 @@ class LocalBroker:
     take it down and bring it back on the same port (a broker lost mid-flight).
 
     ``verbose``: mosquitto logs everything (denied publishes included) to ``b.log_path``.
+    ``tls``: (CA, server certificate, server key) PEM files: the listener speaks TLS only.
     """
 
     def __init__(self, workdir: str | Path, *, prefix: str = "gcs-formation",
                  station: str = "station", operators: tuple[str, ...] | list[str] = ("operator",),
                  dashboards: tuple[str, ...] | list[str] = ("dashboard",),
                  agents: tuple[str, ...] | list[str] = (), port: int | None = None,
-                 verbose: bool = True):
+                 verbose: bool = True, tls: tuple[Path, Path, Path] | None = None):
         exe = shutil.which("mosquitto") or (
             "/usr/sbin/mosquitto" if Path("/usr/sbin/mosquitto").is_file() else None)
         if exe is None:
@@ -101,6 +102,8 @@ class LocalBroker:
         self.agents = list(agents)
         self.port = port or _free_tcp_port()
         self.verbose = verbose
+        #: (CA certificate, server certificate, server key): the listener speaks TLS only.
+        self.tls = tls
         self.log_path = self.dir / "mosquitto.log"
         self.conf_path = self.dir / "mosquitto.conf"
         self._proc: subprocess.Popen[bytes] | None = None
@@ -108,7 +111,7 @@ class LocalBroker:
 
     @property
     def url(self) -> str:
-        return f"mqtt://127.0.0.1:{self.port}"
+        return f"{'mqtts' if self.tls else 'mqtt'}://127.0.0.1:{self.port}"
 
     @property
     def users(self) -> list[str]:
@@ -140,6 +143,8 @@ class LocalBroker:
                                      agents=self.agents))
         conf = [
             f"listener {self.port} 127.0.0.1",
+            *([] if self.tls is None else [f"cafile {self.tls[0]}", f"certfile {self.tls[1]}",
+                                           f"keyfile {self.tls[2]}"]),
             "allow_anonymous false",
             f"password_file {pw_db}",
             f"acl_file {acl}",
