@@ -20,8 +20,10 @@ from gcs_formation.cli.fly import (
     add_flight_arguments,
     add_mqtt_argument,
     check_numbers,
+    default_tlog,
     mqtt_bridge,
     preflight,
+    tlog_path,
     with_mqtt,
 )
 from gcs_formation.config import FlightConfig, load_config
@@ -52,14 +54,16 @@ def run_station(args: argparse.Namespace) -> int:
     path = Path(args.socket or config.station.control_socket or default_socket_path())
     try:
         asyncio.run(serve(config, path, start_alt_m=args.start_alt, speedup=args.speedup,
-                          force=args.force, live_table=not args.no_table))
+                          force=args.force, live_table=not args.no_table,
+                          tlog=tlog_path(args, default_tlog(config))))
     except asyncio.CancelledError:
         return 130
     return 0
 
 
 async def serve(config: FlightConfig, path: Path, *, start_alt_m: float, speedup: float,
-                force: bool = False, live_table: bool = True) -> None:
+                force: bool = False, live_table: bool = True,
+                tlog: Path | None = None) -> None:
     out = sys.stderr
     preflight(config, force=force, out=out)
     me = asyncio.current_task()
@@ -67,7 +71,7 @@ async def serve(config: FlightConfig, path: Path, *, start_alt_m: float, speedup
     signals = _Signals(asyncio.get_running_loop(), me)
     try:
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
-                           out=out, live_table=live_table) as st:
+                           out=out, live_table=live_table, tlog=tlog) as st:
             # The bridge outlives the control socket: dashboards watch the landing too.
             operator = Operator(st)
             async with mqtt_bridge(st, operator):

@@ -186,6 +186,24 @@ class Setpoints:
     held: bool = False
 
 
+def _fence_bounds(fence: Any, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The box the leader reference may fly in so every slot stays in a box geofence."""
+    lo = getattr(fence, "min_m", None)
+    hi = getattr(fence, "max_m", None)
+    if getattr(fence, "kind", None) == "cylinder" and fence.radius_m is not None:
+        # The box inscribed in the cylinder's disc: conservative, and a box is what the
+        # planner's grid is.
+        r = float(fence.radius_m) / math.sqrt(2.0)
+        z_lo = -1e3 if fence.min_alt_m is None else float(fence.min_alt_m)
+        z_hi = 1e3 if fence.max_alt_m is None else float(fence.max_alt_m)
+        lo, hi = (-r, -r, z_lo), (r, r, z_hi)
+    if lo is None or hi is None:
+        return None
+    off = np.asarray(offsets, dtype=float)
+    return (np.asarray(lo, dtype=float) - off.min(axis=0),
+            np.asarray(hi, dtype=float) - off.max(axis=0))
+
+
 def _clip_norm(d: np.ndarray, radius: float) -> np.ndarray:
     """Rows of d scaled down to at most ``radius`` in norm."""
     if radius <= 0:
@@ -225,6 +243,12 @@ class FormationController:
                                      (self.n, 1))
         self._caps = (None if s.vehicle_accel_limit_mps2 is None
                       else np.asarray(s.vehicle_accel_limit_mps2, dtype=float))
+        # The cap each vehicle's command is held to (None: uncapped), for the law's priority
+        # of repulsion over formation-keeping under saturation.
+        each = np.full(self.n, np.inf if s.accel_limit_mps2 is None else s.accel_limit_mps2)
+        if self._caps is not None:
+            each = np.minimum(each, self._caps)
+        self._cap_each = each if np.isfinite(each).all() else None
         x0 = np.array(leader_start_m, dtype=np.float64).reshape(3)
         safety.refuse_non_finite("leader_start_m", x0)
         self._xd = x0
@@ -247,6 +271,11 @@ class FormationController:
         #: the start is the first tick after the request.
         self._reshape: tuple[np.ndarray, np.ndarray, float | None, float] | None = None
         self.ticks = 0
+        fence = self.settings.geofence
+        bounds = None if fence is None else _fence_bounds(fence, law.offsets_m)
+        self._bounds = bounds
+        #: The leader reference's escape of local minima (None: off or no obstacles).
+        self.escape = law.escape(x0, bounds_m=bounds)
 
     # -- the operator's reference -------------------------------------------------------------
 
@@ -275,6 +304,8 @@ class FormationController:
         target = np.array(target_m, dtype=np.float64).reshape(3)
         safety.refuse_non_finite("target_m", target)
         self.law = self.law.with_target(target)
+        t = self._t0 + self._steps * self.h if self._t_ref is not None else 0.0
+        self.escape = self.law.escape(self._xd, t_s=t, bounds_m=self._bounds)
         self._ad = self._reference_accel()
 
     @property
@@ -326,7 +357,10 @@ class FormationController:
             mag = min(self.settings.hold_decel_mps2, speed / self.h)
             self._lc = False
             return -mag * self._vd / speed
-        out = self.law.leader(self._xd, self._vd, self.rng)
+        goal = None
+        if self.escape is not None:
+            goal = self.escape.goal(self._steps * self.h, self._xd)
+        out = self.law.leader(self._xd, self._vd, self.rng, goal_m=goal)
         self._lc = bool(out.loop_closure_active)
         return np.array(out.accel_mps2, dtype=np.float64)
 
@@ -414,7 +448,7 @@ class FormationController:
             mx, mv = self._model_state(x, v, act, dt)
         lx, lv = (mx, mv) if s.law_input == "model" else (x, v)
         assert lx is not None and lv is not None
-        u = self.law.vehicles(lx, lv, xd, vd, ad, active=act)
+        u = self.law.vehicles(lx, lv, xd, vd, ad, active=act, accel_limit_mps2=self._cap_each)
         if s.integral_gain_s3 > 0:
             u = u - self._integral(lx - slots, act, dt)
         u[~act] = 0.0

@@ -8,6 +8,7 @@ signing; this module is the only place in gcs_formation that imports pymavlink's
 
 from __future__ import annotations
 
+import math
 import os
 
 os.environ["MAVLINK20"] = "1"
@@ -41,6 +42,17 @@ def result_name(result: int) -> str:
     return enum_name("MAV_RESULT", result)
 
 
+#: Telemetry whose numbers the station uses: a frame with a NaN/inf there is not a sample
+#: (PX4 and ArduPilot never send one), so it is dropped and counted as invalid before anything
+#: (telemetry, the sender's sequence) sees it. Other messages may carry NaN by convention
+#: ("unused" command parameters, HOME_POSITION's approach vector): left alone.
+FINITE_FIELDS: dict[int, tuple[str, ...]] = {
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("x", "y", "z", "vx", "vy", "vz"),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: ("roll", "pitch", "yaw", "rollspeed", "pitchspeed",
+                                      "yawspeed"),
+}
+
+
 @dataclass
 class CodecStats:
     """Counters of one peer's codec (mutable, owned by the link)."""
@@ -48,6 +60,8 @@ class CodecStats:
     packets_received: int = 0
     bytes_received: int = 0
     corrupt_frames: int = 0
+    invalid_frames: int = 0
+    unknown_frames: int = 0
     packets_sent: int = 0
     bytes_sent: int = 0
     packets_lost: int = 0
@@ -56,10 +70,12 @@ class CodecStats:
 class PeerCodec:
     """Encoder + decoder for one peer.
 
-    Two pymavlink objects: the decoder never has a signing key (we do not require signed input,
-    and pymavlink's check records a stream's timestamp before verifying the HMAC, so a forged
-    packet could block a stream); the encoder signs outgoing packets when a key is given.
-    Corrupt frames become ``MAVLink_bad_data`` (robust parsing) and are counted, never raised.
+    Two pymavlink objects: the decoder never has a signing key (pymavlink's check records a
+    stream's timestamp before verifying the HMAC, so a forged packet could block a stream; the
+    link checks signatures itself, ``gcs_formation.mavlink.signing``); the encoder signs
+    outgoing packets when a key is given (per call: one peer may carry vehicles with different
+    keys). Corrupt frames become ``MAVLink_bad_data`` (robust parsing) and are counted, never
+    raised.
     """
 
     def __init__(self, src_system: int, src_component: int, signing_key: bytes | None = None,
@@ -67,13 +83,11 @@ class PeerCodec:
         self._rx = mavlink.MAVLink(None, src_system, src_component)
         self._rx.robust_parsing = True
         self._tx = mavlink.MAVLink(None, src_system, src_component)
-        if signing_key is not None:
-            if len(signing_key) != 32:
-                raise ValueError("a MAVLink 2 signing key is 32 bytes")
-            self._tx.signing.secret_key = signing_key
-            self._tx.signing.sign_outgoing = True
-            self._tx.signing.link_id = link_id & 0xFF
-            self._tx.signing.timestamp = int((time.time() - _SIGNING_EPOCH_S) * 100_000)
+        self._tx.signing.link_id = link_id & 0xFF
+        self._tx.signing.timestamp = int((time.time() - _SIGNING_EPOCH_S) * 100_000)
+        self.signing_key = signing_key
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("a MAVLink 2 signing key is 32 bytes")
         self.stats = CodecStats()
         self._last_seq: dict[tuple[int, int], int] = {}
         # Per (sysid, compid): [packets, backward sequence jumps] in the current window.
@@ -86,52 +100,112 @@ class PeerCodec:
         """The pymavlink object whose ``*_encode`` methods build messages for this peer."""
         return self._tx
 
-    def decode(self, data: bytes) -> list[Any]:
-        """Feed received bytes; return the complete, valid messages they finish (maybe none)."""
-        self.stats.bytes_received += len(data)
+    def _reset_parser(self) -> None:
+        self._rx.buf = bytearray()
+        self._rx.buf_index = 0
+        self._rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+    def _parse(self, data: bytes) -> list[Any]:
         try:
-            msgs = self._rx.parse_buffer(data) or []
+            return self._rx.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some malformed headers even when robust
             self.stats.corrupt_frames += 1
-            self._rx.buf = bytearray()
-            self._rx.buf_index = 0
+            self._reset_parser()
             return []
+
+    def decode(self, data: bytes, *, datagram: bool = False) -> list[Any]:
+        """Feed received bytes; return the complete, valid messages they finish (maybe none).
+
+        ``datagram``: ``data`` is one whole UDP datagram. Senders put whole frames in a
+        datagram (PX4, ArduPilot, MAVSDK); a partial frame left over from the previous one is
+        either the head of a frame split by some bridge, or junk (a corrupt length byte) that
+        would swallow this datagram's real frames. So when the left-over head does not make
+        a valid frame with this datagram, it is dropped and the datagram parsed alone (a
+        frame split over three or more datagrams is lost).
+        """
+        self.stats.bytes_received += len(data)
+        rx = self._rx
+        if datagram and len(rx.buf) - rx.buf_index > 0:
+            head = bytes(rx.buf[rx.buf_index:])
+            self._reset_parser()
+            msgs = self._parse(head + data)
+            # pymavlink returns an unknown message id unchecked (no CRC extra to check it
+            # with): no evidence that the head was real either.
+            if not msgs or isinstance(msgs[0], mavlink.MAVLink_bad_data | mavlink.MAVLink_unknown):
+                self.stats.corrupt_frames += 1
+                self._reset_parser()
+                msgs = self._parse(data)
+        else:
+            msgs = self._parse(data)
         good = []
         for m in msgs:
-            if m.get_type() in ("BAD_DATA", "UNKNOWN"):
-                if m.get_type() == "BAD_DATA":
-                    self.stats.corrupt_frames += 1
+            if isinstance(m, mavlink.MAVLink_bad_data):
+                self.stats.corrupt_frames += 1
                 continue
-            self.stats.packets_received += 1
-            key = (m.get_srcSystem(), m.get_srcComponent())
-            seq = m.get_seq()
-            last = self._last_seq.get(key)
-            if last is not None:
-                gap = (seq - last - 1) % 256
-                if gap < 128:  # a larger "gap" is a reordering or a restart, not loss
-                    self.stats.packets_lost += gap
-                else:
-                    self._backward(key)
-            self._last_seq[key] = seq
-            window = self._seq_window.setdefault(key, [0, 0])
-            window[0] += 1
-            if window[0] >= 64:
-                # One sender's sequence only goes back on a reboot (and on UDP reordering,
-                # rare); two senders with one sysid on one peer (a radio carrying two
-                # vehicles) go back on about every other packet.
-                if window[1] >= 16:
-                    self.interleaved.add(key)
-                window[0] = window[1] = 0
+            if isinstance(m, mavlink.MAVLink_unknown):
+                # A message id this dialect lacks: its CRC cannot be checked, so its content
+                # cannot be trusted (and a garbled frame looks just like it).
+                self.stats.unknown_frames += 1
+                continue
+            names = FINITE_FIELDS.get(m.get_msgId())
+            if names is not None and not all(math.isfinite(getattr(m, f)) for f in names):
+                self.stats.invalid_frames += 1
+                continue
             good.append(m)
         return good
+
+    def account(self, m: Any) -> None:
+        """Count one accepted message and follow its sender's sequence (loss, interleaving).
+
+        Separate from :meth:`decode` because the link calls it only for what it keeps: a
+        replayed or forged frame dropped by the signing check must not look like a second
+        sender's sequence, nor hide a loss.
+        """
+        self.stats.packets_received += 1
+        key = (m.get_srcSystem(), m.get_srcComponent())
+        seq = m.get_seq()
+        last = self._last_seq.get(key)
+        if last is not None:
+            gap = (seq - last - 1) % 256
+            if gap < 128:  # a larger "gap" is a reordering or a restart, not loss
+                self.stats.packets_lost += gap
+            else:
+                self._backward(key)
+        self._last_seq[key] = seq
+        window = self._seq_window.setdefault(key, [0, 0])
+        window[0] += 1
+        if window[0] >= 64:
+            # One sender's sequence only goes back on a reboot (and on UDP reordering,
+            # rare); two senders with one sysid on one peer (a radio carrying two
+            # vehicles) go back on about every other packet.
+            if window[1] >= 16:
+                self.interleaved.add(key)
+            window[0] = window[1] = 0
 
     def _backward(self, key: tuple[int, int]) -> None:
         self._seq_window.setdefault(key, [0, 0])[1] += 1
 
-    def encode(self, msg: Any) -> bytes:
-        """Serialise one message built with :attr:`encoder`; advances the sequence number."""
-        buf = msg.pack(self._tx)
-        self._tx.seq = (self._tx.seq + 1) % 256
+    def encode(self, msg: Any, key: bytes | bool | None = True) -> bytes:
+        """Serialise one message built with :attr:`encoder`; advances the sequence number.
+
+        ``key``: the 32-byte signing key for this packet, ``None`` for unsigned, ``True``
+        (default) for the codec's own ``signing_key``.
+        """
+        tx = self._tx
+        if key is True:
+            key = self.signing_key
+        if key is None or key is False:
+            tx.signing.sign_outgoing = False
+        else:
+            tx.signing.secret_key = key
+            tx.signing.sign_outgoing = True
+            # Never behind the wall clock (pymavlink only adds 1 per packet): a station that
+            # restarts must not reuse the timestamps of its previous run.
+            now = int((time.time() - _SIGNING_EPOCH_S) * 100_000)
+            if tx.signing.timestamp < now:
+                tx.signing.timestamp = now
+        buf = msg.pack(tx)
+        tx.seq = (tx.seq + 1) % 256
         self.stats.packets_sent += 1
         self.stats.bytes_sent += len(buf)
         return bytes(buf)

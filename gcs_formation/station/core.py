@@ -22,6 +22,7 @@ import dataclasses
 import sys
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
@@ -32,6 +33,7 @@ from gcs_formation.station.clock import StationClock
 from gcs_formation.station.fleet import Member
 from gcs_formation.station.flightlog import FlightLog
 from gcs_formation.station.loop import FormationLoop
+from gcs_formation.station.signing import signing_keys
 from gcs_formation.station.status import LiveTable
 
 
@@ -70,12 +72,13 @@ class Station:
 
     ``config``: the validated flight file. ``clock``: the station clock (speedup for the
     emulator). ``start_alt_m``: the start altitude. ``out``: where the live table and the
-    progress lines go (stderr by default).
+    progress lines go (stderr by default). ``tlog``: write every MAVLink frame in and out, the
+    events and the formation's reference to this ``.tlog`` (``gcs_formation.station.tlog``).
     """
 
     def __init__(self, config: FlightConfig, *, clock: StationClock | None = None,
                  start_alt_m: float = DEFAULT_START_ALT_M, out: TextIO | None = None,
-                 live_table: bool = True):
+                 live_table: bool = True, tlog: str | Path | None = None):
         self.config = config
         self.clock = clock or StationClock()
         self.start_alt_m = float(start_alt_m)
@@ -102,6 +105,11 @@ class Station:
         self._loop_task: asyncio.Task[None] | None = None
         self._loop_stop = asyncio.Event()
         self._frame: Any = None
+        self.tlog_path = Path(tlog) if tlog is not None else None
+        self.tlog: Any = None
+        self.keys: list[Any] = []
+        self._recorder: Any = None
+        self._signing_task: asyncio.Task[None] | None = None
         #: Who hears every event as a dict (``station.state.event_dict``): the MQTT bridge,
         #: a live view. Called synchronously; a sink must not block (queue and return).
         self.event_sinks: list[Callable[[dict[str, Any]], None]] = []
@@ -112,6 +120,7 @@ class Station:
         if self._stack is not None:
             raise RuntimeError("Station is not re-entrant")
         check_fleet(self.config)
+        self.keys = signing_keys(self.config)
         self._stack = contextlib.AsyncExitStack()
         try:
             await self._open()
@@ -122,6 +131,8 @@ class Station:
 
     async def __aexit__(self, *exc_info: object) -> None:
         await self.stop_loop()
+        if self._signing_task is not None:
+            self._signing_task.cancel()  # the TaskGroup would wait for it for ever
         if self._stack is not None:
             await self._stack.aclose()
 
@@ -131,12 +142,29 @@ class Station:
         assert self._stack is not None
         st = self.config.station
         self.state = "connecting"
+        tap = None
+        if self.tlog_path is not None:
+            from gcs_formation.station.tlog import FlightRecorder
+
+            self._recorder = FlightRecorder(self, self.tlog_path)
+            self.tlog = await self._stack.enter_async_context(self._recorder.writer)
+            self._recorder.write_header()
+            print(f"gcs-formation: flight log: {self.tlog_path}", file=self.out, flush=True)
+            tap = self.tlog.record
         for v in self.config.vehicles:
             assert v.url is not None
             if v.url not in self.links:
                 self.links[v.url] = await self._stack.enter_async_context(
-                    Link(v.url, sysid=st.sysid, compid=st.compid))
+                    Link(v.url, sysid=st.sysid, compid=st.compid, tap=tap))
+        require = st.signing.mode == "require"
+        for v, key in zip(self.config.vehicles, self.keys, strict=True):
+            if key is not None:
+                assert v.url is not None and v.sysid is not None
+                self.links[v.url].set_signing(v.sysid, key, require=require)
         self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
+        if st.signing.mode == "require":
+            self._signing_task = self._tg.create_task(self._watch_signing(),
+                                                      name="signing watch")
         forms = setpoint_forms(self.config)
         for i, v in enumerate(self.config.vehicles):
             assert v.url is not None and v.sysid is not None
@@ -245,11 +273,13 @@ class Station:
         self.controller.hold()  # the reference waits at the start until `start`
         self.supervisor = build_supervisor(cfg, law)
         period = 1.0 / cfg.station.rate_hz
+        recorder = self.log if self._recorder is None else self._recorder.tick
         self.loop = FormationLoop(
             self.members, self.controller, clock=self.clock, period_s=period,
             stale_after_s=cfg.station.stale_after_s, safety_fn=self._safety,
-            recorder=self.log, on_stale=self._on_stale, on_hold=self._on_hold,
-            supervisor=self.supervisor, on_safety=self._on_safety)
+            recorder=recorder, on_stale=self._on_stale, on_hold=self._on_hold,
+            supervisor=self.supervisor, on_safety=self._on_safety,
+            on_escape=self._on_escape)
 
     # ------------------------------------------------------------------ safety hooks
 
@@ -353,6 +383,9 @@ class Station:
                 "incidents": sup.incidents if sup is not None else 0,
                 "events": [b.as_dict() for b in sup.history] if sup is not None else []}
 
+    def _on_escape(self, kind: str, detail: str) -> None:
+        self.note(f"leader reference: {detail}")
+
     def _on_hold(self, reason: str) -> None:
         self.note(f"formation holding: {reason}", kind="formation_hold")
         if self.state == "formation":
@@ -373,6 +406,8 @@ class Station:
         ``broker``: docs/mqtt.md#events)."""
         now = self.clock.now_s()
         self.events.append(f"t={now:.2f}s {text}")
+        if self.tlog is not None:
+            self.tlog.event(text)
         print(f"gcs-formation: {text}", file=self.out, flush=True)
         if self.event_sinks:
             import time as _time
@@ -391,6 +426,19 @@ class Station:
     def event(self, kind: str, text: str, *, vehicle: str | None = None, **data: Any) -> None:
         """A note of a given kind (see :meth:`note`)."""
         self.note(text, kind=kind, vehicle=vehicle, **data)
+
+    # ------------------------------------------------------------------ signing
+
+    def signing_rejected(self) -> dict[str, dict[str, int]]:
+        """Per vehicle: telemetry dropped by the signing check, per reason (require mode)."""
+        from gcs_formation.station.signing import rejected
+
+        return rejected(self)
+
+    async def _watch_signing(self) -> None:
+        from gcs_formation.station.signing import watch
+
+        await watch(self)
 
     # ------------------------------------------------------------------ the loop task
 
@@ -505,10 +553,16 @@ class Station:
             ekf = "origin" if tel.origin is not None else ("no-origin" if tel.status else None)
             batt = tel.battery.remaining_pct if tel.battery is not None else None
             active = bool(self.loop.active[i]) if self.loop is not None else None
-            rows.append({"vehicle": m.name, "link": link, "mode": tel.mode, "armed": tel.armed,
-                         "gps": gps, "ekf": ekf, "battery": batt, "age_s": age,
-                         "in_formation": active, "state": m.state,
-                         "landed": tel.landed.state if tel.landed is not None else None})
+            row = {"vehicle": m.name, "link": link, "mode": tel.mode, "armed": tel.armed,
+                   "gps": gps, "ekf": ekf, "battery": batt, "age_s": age,
+                   "in_formation": active, "state": m.state,
+                   "landed": tel.landed.state if tel.landed is not None else None}
+            if self.config.station.signing.mode == "require":
+                v = self.config.vehicles[m.index]
+                lk = self.links.get(v.url)
+                row["signing_rejected"] = (sum(lk.signing_rejected(v.sysid).values())
+                                           if lk is not None else 0)
+            rows.append(row)
         return rows
 
     def status(self) -> dict[str, Any]:
@@ -646,4 +700,4 @@ def shifted_law(config: FlightConfig, shift_m: np.ndarray, settings: Any = None)
 
 
 __all__ = ["DEFAULT_START_ALT_M", "Result", "SafetyError", "Station", "VehicleError",
-           "check_fleet", "results_ok", "scenario_shift"]
+           "check_fleet", "results_ok", "scenario_shift", "signing_keys"]
