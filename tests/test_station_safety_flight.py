@@ -47,7 +47,7 @@ SPEEDUP = 2.0
 
 
 def flight(tmp: Path, *, autopilot: str, mutate: Callable[[dict[str, Any]], None],
-           faults: dict[int, dict[str, Any]] | None = None
+           faults: dict[int, dict[str, Any]] | None = None, speedup: float = SPEEDUP
            ) -> tuple[Path, dict[str, Any], list[str]]:
     """station-three changed by ``mutate`` (free ports), and the emulator fleet for it."""
     raw = yaml.safe_load(DATA.read_text())
@@ -62,7 +62,7 @@ def flight(tmp: Path, *, autopilot: str, mutate: Callable[[dict[str, Any]], None
     path.write_text(yaml.safe_dump(raw))
     fleet = fleet_for([v["name"] for v in raw["vehicles"]], [v["start_m"] for v in raw["vehicles"]],
                       autopilot=autopilot, home=HOME, tcp_base=base, udp_ports=ports,
-                      speedup=SPEEDUP, model="calibrated" if autopilot == "px4" else "ideal",
+                      speedup=speedup, model="calibrated" if autopilot == "px4" else "ideal",
                       extra={"ready_after_s": 1.0},
                       vehicle_extra={i: {"faults": f} for i, f in (faults or {}).items()})
     return path, fleet, urls
@@ -70,13 +70,14 @@ def flight(tmp: Path, *, autopilot: str, mutate: Callable[[dict[str, Any]], None
 
 def fly(tmp: Path, path: Path, fleet: dict[str, Any], *args: str,
         on_line: Callable[[str, EmulatorProcess], None] | None = None,
-        timeout_s: float = 240.0) -> tuple[dict[str, Any], str]:
+        timeout_s: float = 240.0, truth: Path | None = None,
+        speedup: float = SPEEDUP) -> tuple[dict[str, Any], str]:
     """Fly ``path`` against the fleet; ``on_line(line, emu)`` sees each stderr line as it
-    comes. Returns the report and the whole stderr."""
+    comes; ``truth``: the emulator's truth file. Returns the report and the whole stderr."""
     report = tmp / "report.json"
     lines: list[str] = []
-    with EmulatorProcess(fleet, workdir=tmp) as emu:
-        p = gcs("fly", str(path), "--speedup", str(SPEEDUP), "--start-alt", "2", "--no-table",
+    with EmulatorProcess(fleet, workdir=tmp, truth=truth) as emu:
+        p = gcs("fly", str(path), "--speedup", str(speedup), "--start-alt", "2", "--no-table",
                 "--report", str(report), "--hold-on-loss", "1", *args)
         try:
             assert p.stderr is not None
@@ -292,7 +293,10 @@ def test_vehicle_switched_out_of_its_setpoint_mode_leaves_at_once(tmp_path: Path
 def test_vehicle_whose_position_stops_following_leaves(tmp_path: Path) -> None:
     def long_leg(raw: dict[str, Any]) -> None:
         raw["leader"]["target_m"] = [12.0, 12.0, 1.0]   # the formation moves for ~30 s
-        raw["safety"] = {"tracking_error_max_m": 0.3, "tracking_timeout_s": 1.0}
+        # The frozen-estimate check (docs/safety.md) would see this fault first: this test is
+        # about the tracking check, which catches a vehicle that stops following for any reason.
+        raw["safety"] = {"tracking_error_max_m": 0.3, "tracking_timeout_s": 1.0,
+                         "jump_max_m": None}
 
     # b's reported position freezes at 14 s of sim time (the formation flies from ~5 s to
     # ~19 s of station time; the two clocks differ by the start-up) for 6 s, then comes back.

@@ -194,6 +194,9 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
                            out=out, live_table=live_table, tlog=tlog) as st:
             outcome["station"] = st
+            if config.safety.operator_timeout_s is not None:
+                st.note("safety.operator_timeout_s is not watched by fly (no operator: only "
+                        "`run` serves the control socket that carries the heartbeat)")
             # Outside the mission's try: the cleanup's landing is published too.
             from gcs_formation.station.commands import DURING_MISSION, Operator
 

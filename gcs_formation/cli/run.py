@@ -72,6 +72,7 @@ async def serve(config: FlightConfig, path: Path, *, start_alt_m: float, speedup
     try:
         async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
                            out=out, live_table=live_table, tlog=tlog) as st:
+            st.watch_operator()
             # The bridge outlives the control socket: dashboards watch the landing too.
             operator = Operator(st)
             async with mqtt_bridge(st, operator):

@@ -18,11 +18,12 @@ from gcs_formation.station import mission, reshape
 from gcs_formation.station.core import Result, Station
 
 #: Every command, in the order help texts list them.
-COMMANDS = ("status", "arm", "takeoff", "start", "stop", "land", "rtl", "abort", "retarget",
-            "reshape")
+COMMANDS = ("status", "arm", "takeoff", "start", "stop", "land", "rtl", "abort", "heartbeat",
+            "retarget", "reshape")
 #: What ``fly`` / ``demo`` accept while their own mission flies (the mission does arm,
 #: take off and start itself; an operator may stop, resume, move, land or abort it).
-DURING_MISSION = ("status", "stop", "start", "land", "rtl", "abort", "retarget", "reshape")
+DURING_MISSION = ("status", "stop", "start", "land", "rtl", "abort", "heartbeat", "retarget",
+                  "reshape")
 #: States in which the formation's target and shape may still change.
 CHANGEABLE = ("connected", "armed", "airborne", "assembling", "formation", "holding")
 
@@ -113,6 +114,13 @@ class Operator:
             # its own (and a stop during assembly would be undone by the mission's release).
             raise GcsError(f"{cmd} while `fly` runs its own mission only stops or resumes a "
                            f"formation in flight (the station is {st.state})")
+        # Every accepted request is a sign of life of the operator (safety.operator_timeout_s),
+        # whichever way it came (the control socket, or a signed command over MQTT).
+        operator = getattr(st, "operator", None)
+        if operator is not None:
+            operator.heard(st.clock.now_s())
+        if cmd == "heartbeat":
+            return {"ok": True, "state": st.state}
         if cmd == "status":
             return {"ok": True, "status": st.status()}
         if cmd == "abort":

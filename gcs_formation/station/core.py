@@ -33,6 +33,19 @@ from gcs_formation.station.clock import StationClock
 from gcs_formation.station.fleet import Member
 from gcs_formation.station.flightlog import FlightLog
 from gcs_formation.station.loop import FormationLoop
+from gcs_formation.station.policy import GCS_HEARTBEAT_HZ, OperatorWatch
+from gcs_formation.station.settings import (  # noqa: F401  (their historical home)
+    build_supervisor,
+    check_fleet,
+    fleet_autopilots,
+    flight_config,
+    loop_profile,
+    loop_settings,
+    richest_form,
+    setpoint_forms,
+    shifted_law,
+    station_settings,
+)
 from gcs_formation.station.signing import signing_keys
 from gcs_formation.station.status import LiveTable
 
@@ -52,6 +65,9 @@ class Result:
 def results_ok(results: Sequence[Result]) -> bool:
     return all(r.ok for r in results)
 
+
+#: Retries of every command the station sends (0.5 s each; see ``_open``).
+COMMAND_RETRIES = 8
 
 DEFAULT_START_ALT_M = 5.0
 """Start altitude: how far above the ground the scenario is flown (see ``scenario_shift``)."""
@@ -99,6 +115,8 @@ class Station:
         #: for leaving its setpoint mode / not following): ``fly`` then holds and lands.
         self.safety_event = asyncio.Event()
         self.supervisor: Any = None
+        #: The operator's heartbeat (control socket), for ``safety.operator_timeout_s``.
+        self.operator = OperatorWatch()
         self.safety_land_task: asyncio.Task[Any] | None = None
         self._stack: contextlib.AsyncExitStack | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -155,7 +173,8 @@ class Station:
             assert v.url is not None
             if v.url not in self.links:
                 self.links[v.url] = await self._stack.enter_async_context(
-                    Link(v.url, sysid=st.sysid, compid=st.compid, tap=tap))
+                    Link(v.url, sysid=st.sysid, compid=st.compid, tap=tap,
+                         heartbeat_hz=GCS_HEARTBEAT_HZ))
         require = st.signing.mode == "require"
         for v, key in zip(self.config.vehicles, self.keys, strict=True):
             if key is not None:
@@ -172,10 +191,22 @@ class Station:
             vehicle = await self._stack.enter_async_context(
                 Vehicle(self.links[v.url], v.sysid, name=v.name, compid=v.compid,
                         autopilot=autopilot, telemetry_rate_hz=st.rate_hz))
+            # A lossy link (20 % each way) loses a third of the command/ack exchanges: 9
+            # attempts fail 1e-4 of the time where the layer's 4 fail 2 %.
+            vehicle.commands.retries = max(vehicle.commands.retries, COMMAND_RETRIES)
             self.members.append(Member(i, v.name, vehicle, autopilot, forms[autopilot]))
         await self._wait_connected(st.connect_timeout_s)
+        from gcs_formation.station.policy import watch_modes
+
+        # From now on: a mode change shows within 0.1 s, and a lossy link never goes 3 s
+        # without a HEARTBEAT (the MAVLink layer's "lost"; 20 % loss at 1 Hz does, often).
+        await watch_modes(self, self.members)
         self._place_in_frame()
         await self._read_guidance_limits()
+        from gcs_formation.station.policy import set_lost_link_failsafes
+
+        await set_lost_link_failsafes(self)
+        await self._measure_latencies()
         self._build_controller()
         self.state = "connected"
 
@@ -259,11 +290,31 @@ class Station:
 
         await asyncio.gather(*(one(m) for m in self.members))
 
+    async def _measure_latencies(self) -> None:
+        """The links' one-way latency (TIMESYNC): a late setpoint is followed late, and a late
+        sample is older than its receive time says (docs/station.md, "Latency")."""
+        from gcs_formation.station.fleet import measure_latencies
+
+        lat = await measure_latencies(self.members, self.clock.speedup)
+        known = [x for x in lat if x is not None]
+        missing = [m.name for m, x in zip(self.members, lat, strict=True) if x is None]
+        if known:
+            self.note("link latency (half the TIMESYNC round trip): " + ", ".join(
+                f"{m.name} {1000 * x:.0f} ms" for m, x in zip(self.members, lat, strict=True)
+                if x is not None) + (f"; {', '.join(missing)} did not answer" if missing
+                                     else ""))
+
     def _build_controller(self) -> None:
         from gcs_formation.control.controller import FormationController
 
         cfg = self.config
         self.settings = station_settings(cfg, [m.guidance_accel_mps2 for m in self.members])
+        lead = float(np.median([m.latency_s for m in self.members]))
+        if lead > 0:
+            # The setpoint for t arrives at t + latency: send the model's state that far on.
+            self.settings = self.settings.replace(
+                setpoint_lead_s=self.settings.setpoint_lead_s + lead)
+            self.note(f"setpoints lead by {1000 * lead:.0f} ms (the links' latency)")
         for m in self.members:
             m.setpoint_form = self.settings.setpoint_form
         law = shifted_law(cfg, self.shift_m, self.settings)
@@ -316,6 +367,19 @@ class Station:
         who = ",".join(breach.vehicles)
         safety_kw: dict[str, Any] = {"kind": "safety", "vehicle": who, "breach": breach.kind,
                                      "action": action}
+        if action == "land_vehicle":
+            m = self.members[breach.indices[0]]
+            m.state = "landing"
+            self.note(f"safety: {breach.kind}: {breach.text}; out of the formation, landing it",
+                      **safety_kw)
+            if self._tg is not None:
+                self.expect_mode_change(m)
+                self._tg.create_task(self._quiet(m, "land", m.vehicle.land()),
+                                     name=f"land {m.name}")
+            return
+        if action == "hold_formation":
+            self.note(f"safety: {breach.kind}: {breach.text}; the formation holds", **safety_kw)
+            return
         if action == "out":
             m = self.members[breach.indices[0]]
             m.state = "out"
@@ -345,6 +409,12 @@ class Station:
         else:
             self.note(f"safety: {breach.kind}: {breach.text}; no action (safety.action none)",
                       **safety_kw)
+
+    def watch_operator(self) -> None:
+        """Watch the operator's heartbeat (``run``: the control socket carries it) when
+        ``safety.operator_timeout_s`` is set."""
+        if self.config.safety.operator_timeout_s is not None and self.loop is not None:
+            self.loop.operator_age = lambda: self.operator.age_s(self.clock.now_s())
 
     def _command_hold(self, m: Member) -> None:
         if self._tg is not None:
@@ -579,124 +649,6 @@ class Station:
             s = link.stats()
             out[url] = dataclasses.asdict(s) if dataclasses.is_dataclass(s) else dict(s)
         return out
-
-
-# ---------------------------------------------------------------------- config → station
-
-
-def check_fleet(config: FlightConfig) -> None:
-    """Refuse, before opening anything, what cannot fly: no acceleration cap, no URL, a
-    malformed URL, or two vehicles with one sysid on one link."""
-    from gcs_formation.errors import UrlError
-    from gcs_formation.mavlink.url import parse_url
-
-    if config.limits.accel_mps2 is None:
-        # `simulate` may run uncapped; real vehicles never get an uncapped acceleration.
-        raise GcsError(f"{config.source}: limits.accel_mps2: required to fly (every setpoint's "
-                       "acceleration is capped at it, e.g. 5.0)")
-    seen: dict[tuple[str, int], str] = {}
-    for i, v in enumerate(config.vehicles):
-        if v.url is None or v.sysid is None:
-            raise GcsError(f"{config.source}: vehicles: {v.name} has no url/sysid "
-                           "(needed to fly; `simulate` does not need them)")
-        try:
-            parse_url(v.url)
-        except UrlError as exc:
-            # Say which file and vehicle hold the bad URL, not only the URL itself.
-            raise UrlError(f"{config.source}: vehicles[{i}].url ({v.name}): {exc}") from None
-        key = (v.url, v.sysid)
-        if key in seen:
-            raise GcsError(f"{config.source}: vehicles: {seen[key]} and {v.name} both use "
-                           f"sysid {v.sysid} on {v.url}; give each vehicle its own sysid")
-        seen[key] = v.name
-
-
-def fleet_autopilots(config: FlightConfig) -> list[str]:
-    """Each vehicle's autopilot (px4 where the file does not say)."""
-    return [v.autopilot or "px4" for v in config.vehicles]
-
-
-def station_settings(config: FlightConfig,
-                     guidance_accel_mps2: Sequence[float | None] | None = None) -> Any:
-    """The controller's ``LoopSettings`` for flight: loop-design's ``tuning.loop_settings`` for
-    each vehicle's autopilot when the file flies the flight profile (setpoint form, law input,
-    drag feed-forward and acceleration cap per vehicle, period 1/rate, limits, geofence),
-    else the file's own form. ``guidance_accel_mps2``: what each vehicle reported as its
-    guidance acceleration limit (ArduPilot's WPNAV_ACCEL, m/s^2; None: the default)."""
-    from gcs_formation.control import tuning
-
-    fc = flight_config(config)
-    autopilots = fleet_autopilots(config) if config.control.gain_profile == "flight" else None
-    return tuning.loop_settings(fc, autopilots, guidance_accel_mps2=guidance_accel_mps2)
-
-
-def loop_profile(config: FlightConfig, autopilot: str) -> dict[str, Any]:
-    """The setpoint form the station will send for ``autopilot`` (``tuning.LOOP_PROFILES``
-    under the flight profile, else ``control.setpoint_form``)."""
-    if config.control.gain_profile != "flight":
-        return {"setpoint_form": config.control.setpoint_form}
-    from gcs_formation.control import tuning
-
-    return dict(tuning.LOOP_PROFILES.get(autopilot,
-                                         {"setpoint_form": config.control.setpoint_form}))
-
-
-def setpoint_forms(config: FlightConfig) -> dict[str, str]:
-    """The setpoint form per autopilot (see :func:`loop_profile`)."""
-    return {ap: loop_profile(config, ap)["setpoint_form"] for ap in ("px4", "ardupilot")}
-
-
-def richest_form(forms: Sequence[str]) -> str:
-    order = ["accel", "vel_accel", "pos_vel_accel"]
-    return max(forms, key=order.index) if forms else "accel"
-
-
-def flight_config(config: FlightConfig) -> FlightConfig:
-    """The config as the station flies it: a sampled loop at ``station.rate_hz`` (the file's
-    ``control.loop_period_s`` when given must match it)."""
-    period = 1.0 / config.station.rate_hz
-    lp = config.control.loop_period_s
-    if lp is not None and abs(lp - period) > 1e-9:
-        raise GcsError(f"{config.source}: control.loop_period_s ({lp:g} s) and station.rate_hz "
-                       f"({config.station.rate_hz:g} Hz) disagree; the station loop runs at "
-                       "station.rate_hz")
-    return dataclasses.replace(
-        config, control=dataclasses.replace(config.control, loop_period_s=period))
-
-
-def loop_settings(config: FlightConfig, form: str | None = None, shift_m: Any = None) -> Any:
-    """``station_settings`` (kept for callers that name the form: it must match)."""
-    settings = station_settings(config)
-    if form is not None and form != settings.setpoint_form:
-        settings = settings.replace(setpoint_form=form)
-    return settings
-
-
-def build_supervisor(config: FlightConfig, law: Any) -> Any:
-    """The safety supervisor for ``config``, with ``law``'s obstacles (the flight frame: moved
-    up by the start altitude, like the positions it checks)."""
-    from gcs_formation.station.supervisor import Supervisor
-
-    return Supervisor(config.names, offsets_m=config.offsets_m,
-                      collision_distance_m=config.limits.collision_distance_m,
-                      speed_limit_mps=config.limits.speed_mps,
-                      obstacle_centers_m=law.obstacles.centers_m,
-                      obstacle_radii_m=law.obstacles.radii_m, config=config.safety)
-
-
-def shifted_law(config: FlightConfig, shift_m: np.ndarray, settings: Any = None) -> Any:
-    """The config's law (the flight profile's gains for ``settings``) with obstacles and
-    target moved up by the start altitude."""
-    from gcs_formation.control import Obstacles
-    from gcs_formation.control.tuning import gains_for_config
-
-    if settings is None:
-        settings = station_settings(config)
-    law = config.law(gains=gains_for_config(flight_config(config), settings))
-    obs = law.obstacles
-    moved = Obstacles(centers_m=np.asarray(obs.centers_m, dtype=float).reshape(-1, 3) + shift_m,
-                      radii_m=np.asarray(obs.radii_m, dtype=float))
-    return dataclasses.replace(law, obstacles=moved, target_m=np.asarray(law.target_m) + shift_m)
 
 
 __all__ = ["DEFAULT_START_ALT_M", "Result", "SafetyError", "Station", "VehicleError",

@@ -288,7 +288,7 @@ class Autopilot:
         self.armed_at_s = self.now()
         self.airborne_since_arm = False
         self.landed_at_s = None
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
         self.statustext(mavlink.MAV_SEVERITY_INFO, self.armed_text())
         self.on_armed()
 
@@ -434,21 +434,21 @@ class Autopilot:
     # ---------------------------------------------------------------- flying
     def start_hold(self) -> None:
         self.behaviour = "hold"
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
 
     def start_land(self) -> None:
         self.behaviour = "land"
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
 
     def start_rtl(self) -> None:
         self.behaviour = "rtl"
         self.rtl_phase = "climb"
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
 
     def start_takeoff(self, height_m: float) -> None:
         self.behaviour = "takeoff"
         self.takeoff_alt_m = height_m
-        self.hold_pos = self.v.plant.pos_ned_m.copy()
+        self.hold_pos = self.v.plant.believed_pos_ned_m()
 
     # speeds (m/s), from parameters in the personality
     def takeoff_speed(self) -> float:
@@ -476,6 +476,8 @@ class Autopilot:
             self.ready_announced = True
             self.on_ready()
         self.pers_update(now)
+        if self.in_setpoint_mode() and self.v.faults.leave_mode_due(now):
+            self.leave_setpoint_mode()
         if not self.armed:
             self.target_for_report = None
             return IDLE
@@ -493,6 +495,13 @@ class Autopilot:
 
     def on_ready(self) -> None:
         pass
+
+    def in_setpoint_mode(self) -> bool:
+        """In the mode where external setpoints are flown (PX4 OFFBOARD, ArduPilot GUIDED)."""
+        return False
+
+    def leave_setpoint_mode(self) -> None:
+        """The ``leave_mode_at_s`` fault: switch to the hold mode, as a pilot's switch does."""
 
     def pers_update(self, now: float) -> None:
         pass
