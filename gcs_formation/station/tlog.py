@@ -74,10 +74,11 @@ class FlightRecorder:
                           + ("" if text is not None else " (file unreadable: not embedded)"))
 
     def tick(self, now_s: float, pos: Any, vel: Any, active: Any, sp: Any,
-             sample_s: Any = None) -> None:
+             sample_s: Any = None, age_s: Any = None) -> None:
         log = self.station.log
         before = len(log)
-        log(now_s, pos, vel, active, sp, sample_s=sample_s)
+        # age_s: the loop passes each state's age since the faults merge; the flight log keeps it.
+        log(now_s, pos, vel, active, sp, sample_s=sample_s, age_s=age_s)
         if len(log) == before:
             return
         w = self.writer
