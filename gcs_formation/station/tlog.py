@@ -77,6 +77,7 @@ class FlightRecorder:
              sample_s: Any = None, age_s: Any = None) -> None:
         log = self.station.log
         before = len(log)
+        # age_s: the loop passes each state's age since the faults merge; the flight log keeps it.
         log(now_s, pos, vel, active, sp, sample_s=sample_s, age_s=age_s)
         if len(log) == before:
             return
