@@ -114,10 +114,12 @@ class Operator:
             # its own (and a stop during assembly would be undone by the mission's release).
             raise GcsError(f"{cmd} while `fly` runs its own mission only stops or resumes a "
                            f"formation in flight (the station is {st.state})")
-        # Every accepted request is a sign of life of the operator (safety.operator_timeout_s),
-        # whichever way it came (the control socket, or a signed command over MQTT).
+        # Every accepted command is a sign of life of the operator (safety.operator_timeout_s),
+        # whichever way it came (the control socket, or a signed command over MQTT); a
+        # `status` read is not: a dashboard polling it must not keep a lost operator's flight
+        # going.
         operator = getattr(st, "operator", None)
-        if operator is not None:
+        if operator is not None and cmd != "status":
             operator.heard(st.clock.now_s())
         if cmd == "heartbeat":
             return {"ok": True, "state": st.state}
