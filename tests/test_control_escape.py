@@ -91,8 +91,20 @@ def test_the_navigation_function_has_no_local_minimum() -> None:
                           footprint_m=1.5, points_m=cfg.leader_start_m[None])
     rng = np.random.default_rng(0)
     finite = np.argwhere(np.isfinite(nav.cost))
+    offs = [np.array(o) for o in np.ndindex(3, 3, 3) if o != (1, 1, 1)]
+    shape = np.array(nav.cost.shape)
     for k in rng.choice(len(finite), 40, replace=False):
-        p = nav.point(tuple(int(i) for i in finite[k]))
+        cell = finite[k]
+        # Steepest descent on the cost itself (not through ``path``, which always ends with
+        # the target): every finite cell has a lower neighbour until the target's cost 0.
+        cur = cell.copy()
+        while nav.cost[tuple(cur)] > 0:
+            nbrs = [cur + o - 1 for o in offs]
+            nbrs = [c for c in nbrs if (c >= 0).all() and (c < shape).all()]
+            best = min(nbrs, key=lambda c: nav.cost[tuple(c)])
+            assert nav.cost[tuple(best)] < nav.cost[tuple(cur)], cur   # a local minimum
+            cur = best
+        p = nav.point(tuple(int(i) for i in cell))
         path = nav.path(p)
         assert path is not None and np.allclose(path[-1], cfg.leader_target_m)
         for a, b in zip([p, *path[:-1]], path, strict=True):

@@ -120,7 +120,6 @@ class NavigationField:
         self.shape = tuple(int(k) for k in np.maximum(np.ceil(extent / self.cell), 1) + 1)
         axes = [lo[i] + self.cell * np.arange(self.shape[i]) for i in range(3)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-        self._centers = grid
         flat = grid.reshape(-1, 3)
         clearance = np.full(flat.shape[0], np.inf)
         for c, r in zip(centers, radii, strict=True):
@@ -129,7 +128,6 @@ class NavigationField:
         # What the reference can push through: its attraction towards a sub-goal farther than
         # r_goal is at least α1·d_tmin (the near-target branch is constant in magnitude, the
         # far branch grows with the distance).
-        self.reach = max(4.0 * self.cell, gains.r_goal * 2.0)
         self.push = gains.alpha1 * gains.d_tmin
         force = np.zeros(flat.shape[0])
         near = clearance < gains.d_o
@@ -146,7 +144,6 @@ class NavigationField:
         blocked &= ~(tgt_zone & (self.clearance > 0))
         weight = np.where(self.clearance < self.footprint + gains.d_o, s.soft_weight, 1.0)
         self.weight = np.where(blocked, np.inf, weight)
-        self.blocked = blocked
         self.cost = self._sweep()
 
     # -- grid helpers -----------------------------------------------------------------------
@@ -250,12 +247,8 @@ class NavigationField:
             cur = best
             cells.append(cur)
         raw = [p] + [self.point(c) for c in cells] + [self.target]
-        tiers = [self._tier(q) for q in raw]
+        tiers = [float(self.weight[self.index(q)]) for q in raw]
         return self._smooth(raw, tiers)
-
-    def _tier(self, q: np.ndarray) -> float:
-        w = self.weight[self.index(q)]
-        return float(w)
 
     def _segment_ok(self, a: np.ndarray, b: np.ndarray, tier: float) -> bool:
         for q in _segment_cells(a, b, 0.5 * self.cell):
@@ -289,22 +282,19 @@ class Escape:
     """
 
     field: NavigationField
-    settings: EscapeSettings | None = None
     mode: str = "free"
     events: list[EscapeEvent] = field(default_factory=list)
     reason: str = ""
 
     def __post_init__(self) -> None:
-        if self.settings is None:
-            self.settings = self.field.settings
+        self.settings = self.field.settings
         self._best = math.inf
         self._best_t: float | None = None
         self._path: list[np.ndarray] = []
         self._hold: np.ndarray | None = None
         self._replans = 0
-        g = self.field.gains
-        self._r_goal = g.r_goal
-        self._switch_r = max(2.0 * self.field.cell, g.r_goal)
+        self._r_goal = self.field.gains.r_goal
+        self._switch_r = max(2.0 * self.field.cell, self._r_goal)
 
     @property
     def target(self) -> np.ndarray:

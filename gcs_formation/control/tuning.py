@@ -660,6 +660,17 @@ def plant_lags(config: object, plant: object = None) -> tuple[float, ...]:
                              lag if own is None else float(own)) if t > 0) or (0.0,)
 
 
+def _mode_radius(gains: Gains, lam: float, *, continuous: bool, step: float, latency: float,
+                 lags: tuple[float, ...], predict: bool) -> float:
+    """Spectral radius of one Laplacian mode's loop: the continuous engine's step at ``step``
+    (= dt), or the sampled loop at period ``step`` with its latency."""
+    kp, kv = follower_loop_gains(gains, laplacian_eig=lam)
+    if continuous:
+        return float(np.max(np.abs(np.linalg.eigvals(
+            continuous_loop_matrix(kp, kv, step, lags)))))
+    return spectral_radius_kpkv(kp, kv, step, latency, lags, predict=predict)
+
+
 def _suggest(config: object, *, step: float, continuous: bool, latency: float,
              lags: tuple[float, ...], predict: bool, cap: float | None, dt_s: float,
              period: float | None, adjacency: Any) -> str:
@@ -674,11 +685,8 @@ def _suggest(config: object, *, step: float, continuous: bool, latency: float,
     worst_mode = 0.0
 
     def rho_of(fg: Gains, lam: float) -> float:
-        kp_, kv_ = follower_loop_gains(fg, laplacian_eig=lam)
-        if continuous:
-            return float(np.max(np.abs(np.linalg.eigvals(
-                continuous_loop_matrix(kp_, kv_, dt_s, lags)))))
-        return spectral_radius_kpkv(kp_, kv_, step, latency, lags, predict=predict)
+        return _mode_radius(fg, lam, continuous=continuous, step=step, latency=latency,
+                            lags=lags, predict=predict)
 
     for _ in range(12):
         try:
@@ -759,15 +767,9 @@ def check_stability(config: object, *, gains: Gains | None = None, force: bool =
     continuous = period is None
     if continuous:
         latency = 0.0
-        rho = 0.0
-        for lam in laplacian_modes(adjacency):
-            kpl, kvl = follower_loop_gains(g, laplacian_eig=lam)
-            m = continuous_loop_matrix(kpl, kvl, dt_s, lags)
-            rho = max(rho, float(np.max(np.abs(np.linalg.eigvals(m)))))
-        step = float(dt_s)
-    else:
-        rho = spectral_radius(g, period, latency, lags, predict=predict, adjacency=adjacency)
-        step = float(period)
+    step = float(dt_s if period is None else period)
+    rho = max(_mode_radius(g, lam, continuous=continuous, step=step, latency=latency,
+                           lags=lags, predict=predict) for lam in laplacian_modes(adjacency))
     ratio = kp / kv**2 if kv > 0 else 0.0
     zeta = 1.0 / math.sqrt(4 * ratio) if ratio > 0 else DAMPING_RATIO
     kv_max = max_stable_kv(step, latency, lags, predict=predict, damping_ratio=zeta)
