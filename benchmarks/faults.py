@@ -18,10 +18,11 @@ first; its closest approach of any vehicle to an obstacle gives the time (on the
 clock, from the flight log's sample times) and the vehicle. Every figure of the table is from
 the emulator's *true* states (its truth file) over the whole flight, take-off to landing, not
 only the formation phase: a vehicle that left the formation still has a body. Columns:
-collisions (pairs closer than ``limits.collision_distance_m`` at any time while one of them
-is more than 0.3 m up), min separation (the same pairs; and the report's, formation phase,
-from telemetry), the closest touchdown (pairs both below 0.3 m: a formation landed where it is
-loses its vertical offsets on the ground),
+collisions (pairs closer than ``limits.collision_distance_m`` at any time in the air or at
+touchdown, i.e. while one of them is off the ground), min separation in the air (pairs with
+one of them more than 0.3 m up; and the report's, formation phase, from telemetry), the
+closest touchdown (pairs both below 0.3 m: a formation loses its vertical offsets on the
+ground, which is why the station spreads its footprint before a planned landing),
 min clearance (to the obstacle surfaces), post-avoidance error (the report's definition, over
 the formation phase, from the true positions at each tick's own instant: a late sample is not
 a formation error), which safety action fired and when (station time since the fault), the
@@ -194,7 +195,8 @@ def whole_flight(tr: dict[str, Any], cfg: Any) -> dict[str, Any]:
     d_air = np.where(air, d, np.inf)
     d_low = np.where(low, d, np.inf)
     limit = cfg.limits.collision_distance_m
-    coll = int(np.sum((d_air < limit).any(axis=0)))
+    # A touchdown closer than the limit is a collision like one in the air: rotors touch.
+    coll = int(np.sum(((d_air < limit) | (d_low < limit)).any(axis=0)))
     centers = np.asarray(cfg.obstacles.centers_m, dtype=float).reshape(-1, 3)
     radii = np.asarray(cfg.obstacles.radii_m, dtype=float).reshape(-1)
     clear = np.inf

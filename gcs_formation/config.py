@@ -201,7 +201,9 @@ class SafetyConfig:
     (control socket) for this long while flying: every vehicle lands (None: off).
     ``lost_link_failsafe``: what the station sets each autopilot's own GCS-loss failsafe to
     before take-off (PX4 NAV_DLL_ACT, ArduPilot FS_GCS_ENABLE): ``keep`` (do not touch it),
-    ``land`` or ``rtl``.
+    ``land`` or ``rtl``. ``landing_spacing_m``: before a planned landing the footprint is
+    spread so that every two vehicles are this far apart in plan view (None: 3 ×
+    ``limits.collision_distance_m``; 0: land where they are).
     """
 
     action: Literal["hold", "land", "none"] = "hold"
@@ -217,6 +219,7 @@ class SafetyConfig:
     leader_stall_s: float | None = 30.0
     operator_timeout_s: float | None = None
     lost_link_failsafe: Literal["keep", "land", "rtl"] = "keep"
+    landing_spacing_m: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -877,6 +880,8 @@ def _safety(ctx: _Ctx, raw: Any) -> SafetyConfig:
         lost_link_failsafe=_choice(ctx, m.get("lost_link_failsafe",  # type: ignore[arg-type]
                                               d.lost_link_failsafe),
                                    "safety.lost_link_failsafe", LOST_LINK_FAILSAFES),
+        landing_spacing_m=_opt_number(ctx, m.get("landing_spacing_m"),
+                                      "safety.landing_spacing_m", minimum=0.0),
     )
 
 

@@ -124,3 +124,54 @@ def test_reshape_refuses_bad_offsets_or_duration() -> None:
     with pytest.raises(SafetyError, match="duration_s: expected a number > 0"):
         ctl.reshape(OFFSETS, 0.0)
     assert not ctl.reshaping
+
+
+def _plan_pairs(off: np.ndarray) -> np.ndarray:
+    i, j = np.triu_indices(len(off), 1)
+    return np.linalg.norm(off[i, :2] - off[j, :2], axis=1)
+
+
+def test_the_landing_spread_puts_the_papers_footprint_apart_keeping_altitudes() -> None:
+    paper = np.array([[0, 0, 0], [0.25, 0, 0.5], [0.5, 0.5, 0], [0.75, 0, 1], [1, 1, 0]],
+                     dtype=float)
+    candidates = reshape.landing_spreads(paper, 0.6)
+    assert len(candidates) == 2            # the scaled footprint and the ring
+    moves = [np.linalg.norm(c - paper, axis=1).max() for c in candidates]
+    assert moves == sorted(moves)
+    scaled = [c for c in candidates
+              if np.allclose(_plan_pairs(c) / _plan_pairs(paper), 0.6 / 0.25)]
+    assert len(scaled) == 1                # the scale keeps the shape
+    for new in candidates:
+        assert _plan_pairs(new).min() >= 0.6 - 1e-9
+        np.testing.assert_array_equal(new[:, 2], paper[:, 2])
+    # The scaled one moves every pair apart all along the blend: the reshape's check passes.
+    plan = reshape.plan_reshape([f"v{k}" for k in range(5)], paper, scaled[0],
+                                collision_distance_m=0.2, leader_pos_m=np.array([0, 0, 5.0]),
+                                target_m=np.array([0, 0, 5.0]),
+                                obstacle_centers_m=np.zeros((0, 3)),
+                                obstacle_radii_m=np.zeros(0))
+    assert plan.min_separation_m >= 0.25
+
+
+def test_a_footprint_already_wide_enough_is_left_alone() -> None:
+    chevron = np.array([[-9, -6, 0], [-4.5, -3, 0], [0, 0, 0], [4.5, -3, 0], [9, -6, 0]],
+                       dtype=float)
+    assert reshape.landing_spreads(chevron, 3.0) == []
+    assert reshape.landing_spreads(chevron, 0.0) == []
+
+
+def test_stacked_slots_go_on_a_ring_and_non_members_keep_their_offsets() -> None:
+    stack = np.array([[0, 0, 0], [0, 0, 1], [0, 0, 2], [5, 5, 0]], dtype=float)
+    members = np.array([True, True, True, False])
+    candidates = reshape.landing_spreads(stack, 1.0, members)
+    assert len(candidates) == 1            # no scale separates stacked slots
+    new = candidates[0]
+    assert _plan_pairs(new[:3]).min() >= 1.0 - 1e-9
+    np.testing.assert_array_equal(new[3], stack[3])
+    np.testing.assert_array_equal(new[:, 2], stack[:, 2])
+
+
+def test_the_landing_spacing_defaults_to_three_collision_distances() -> None:
+    assert reshape.landing_spacing_m(0.2, None) == pytest.approx(0.6)
+    assert reshape.landing_spacing_m(0.2, 1.5) == 1.5
+    assert reshape.landing_spacing_m(0.2, 0.0) == 0.0

@@ -473,7 +473,7 @@ class Station:
         every event sink with its ``kind`` (``note``, ``mode``, ``armed``, ``vehicle_text``,
         ``vehicle_lost``,
         ``safety``, ``formation_hold``, ``refused``, ``command``, ``retarget``, ``reshape``,
-        ``broker``: docs/mqtt.md#events)."""
+        ``landing``, ``broker``: docs/mqtt.md#events)."""
         now = self.clock.now_s()
         self.events.append(f"t={now:.2f}s {text}")
         if self.tlog is not None:

@@ -40,6 +40,7 @@ import numpy as np
 from gcs_formation.errors import CommandRejected, GcsError, SafetyError
 from gcs_formation.station.core import Result, Station, results_ok
 from gcs_formation.station.fleet import Member
+from gcs_formation.station.landing import spread_for_landing
 
 CLIMB_TOL_M = 0.3
 """A takeoff is done when the vehicle is this close to its takeoff altitude..."""
@@ -469,6 +470,9 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
     st.log.stop()
     if st.loop is not None:
         st.loop.hold_formation("mission: landing")
+    if "operator_ended" not in summary and st.safety_land_task is None \
+            and not st.safety_event.is_set():
+        summary["landing_spread"] = await spread_for_landing(st, tol_m=opts.arrive_tol_m)
     if st.safety_land_task is not None:
         # The supervisor is already landing everything (a second breach, or action land).
         await st.safety_land_task

@@ -159,3 +159,61 @@ def check_target(names: list[str], offsets_m: np.ndarray, target_m: np.ndarray, 
     check_slots(names, np.asarray(offsets_m, dtype=float), [("at the new target", t)],
                 obstacle_centers_m, obstacle_radii_m, fence, what="retarget")
     return t
+
+
+#: Default horizontal spacing of the landing footprint, as a multiple of
+#: ``limits.collision_distance_m``: room for each of two neighbours to drift one collision
+#: distance toward the other while it descends (wind, its estimate) and still touch down apart.
+LANDING_SPACING_FACTOR = 3.0
+
+
+def landing_spacing_m(collision_distance_m: float, configured_m: float | None) -> float:
+    """``safety.landing_spacing_m`` if set (0: no spread), else the factor's default."""
+    if configured_m is not None:
+        return float(configured_m)
+    return LANDING_SPACING_FACTOR * float(collision_distance_m)
+
+
+def landing_spreads(offsets_m: np.ndarray, spacing_m: float,
+                    members: np.ndarray | None = None) -> list[np.ndarray]:
+    """Candidate offsets whose horizontal footprint keeps every pair of ``members`` at least
+    ``spacing_m`` apart, the one with the smallest largest move first; none when the
+    current footprint already does. The caller flies the first its checks accept.
+
+    Every vehicle lands straight down from its slot, so two slots stacked or close in plan
+    view touch down close whatever their altitudes. The footprint is scaled about its
+    centroid (the shape is kept, every pair moves apart, none comes closer on the way), or
+    the members go on a ring around the centroid in the order of their bearings (the only
+    way when two slots are stacked, and often a smaller move). Altitude offsets are kept.
+    Members default to all; the others keep their offsets.
+    """
+    off = np.asarray(offsets_m, dtype=float)
+    idx = np.arange(len(off)) if members is None else np.flatnonzero(members)
+    if spacing_m <= 0 or len(idx) < 2:
+        return []
+    h = off[idx, :2]
+    i, j = np.triu_indices(len(idx), 1)
+    dmin = float(np.linalg.norm(h[i] - h[j], axis=1).min())
+    if dmin >= spacing_m:
+        return []
+    c = h.mean(axis=0)
+    rel = h - c
+    candidates = []
+    if dmin > 1e-6 * spacing_m:
+        candidates.append(c + rel * (spacing_m / dmin))
+    k = len(idx)
+    radius = spacing_m / (2.0 * math.sin(math.pi / k)) if k > 2 else spacing_m / 2.0
+    order = np.lexsort((idx, np.arctan2(rel[:, 1], rel[:, 0])))
+    angles = np.empty(k)
+    angles[order] = np.arange(k) * (2.0 * math.pi / k)
+    # Start the ring at the first member's own bearing so that it moves least.
+    first = order[0]
+    angles = angles + math.atan2(rel[first, 1], rel[first, 0])
+    candidates.append(c + radius * np.column_stack([np.cos(angles), np.sin(angles)]))
+    candidates.sort(key=lambda new: float(np.linalg.norm(new - h, axis=1).max()))
+    out = []
+    for plan_view in candidates:
+        full = off.copy()
+        full[idx, :2] = plan_view
+        out.append(full)
+    return out
