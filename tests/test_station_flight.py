@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
@@ -225,3 +226,42 @@ def test_an_unreachable_target_is_said_and_the_formation_holds(tmp_path: Path) -
     assert kinds == ["escape_unreachable"], rep["link"]["escape_events"]
     assert rep["arrival_time_s"] is None and rep["collisions"] == 0
     assert all(v["landed"] == "on_ground" and not v["armed"] for v in rep["run"]["vehicles"])
+
+
+def _touchdown_en(truth: Path) -> dict[int, np.ndarray]:
+    """Every vehicle's last true plan-view position, east/north metres from vehicle 1's home
+    (flat earth: the homes are metres apart)."""
+    data = np.load(truth)
+    lat0, lon0 = float(data["home_lat_deg"][0]), float(data["home_lon_deg"][0])
+    out = {}
+    for sysid, lat, lon in zip(data["home_sysid"], data["home_lat_deg"], data["home_lon_deg"],
+                               strict=True):
+        rows = data["sysid"] == sysid
+        home = np.array([np.radians(lon - lon0) * np.cos(np.radians(lat0)),
+                         np.radians(lat - lat0)]) * 6_378_137.0
+        out[int(sysid)] = home + np.array([data["e_m"][rows][-1], data["n_m"][rows][-1]])
+    return out
+
+
+@pytest.mark.slow
+def test_a_planned_landing_spreads_slots_stacked_in_altitude_apart(tmp_path: Path) -> None:
+    # b's slot is 0.3 m from a's in plan view, 0.8 m above it: landed in place they would
+    # touch down 0.3 m apart; the landing spacing (3 × 0.2 m) spreads them first.
+    path, fleet, _ = scenario(tmp_path)
+    raw = yaml.safe_load(path.read_text())
+    raw["vehicles"][1]["offset_m"] = [0.3, 0.0, 0.8]
+    path.write_text(yaml.safe_dump(raw))
+    report, truth = tmp_path / "report.json", tmp_path / "truth.npz"
+    with EmulatorProcess(fleet, workdir=tmp_path, truth=truth):
+        rc, _, err = finish(gcs("fly", str(path), "--speedup", "2", "--start-alt", "2",
+                                  "--no-table", "--report", str(report), "--hold", "1"), 240)
+    assert rc == 0, err[-3000:]
+    rep = json.loads(report.read_text())
+    assert rep["run"]["completed"], rep["run"]["events"]
+    assert any("spreading the footprint to 0.6 m" in e for e in rep["run"]["events"]), \
+        rep["run"]["events"]
+    assert all(v["landed"] == "on_ground" and not v["armed"] for v in rep["run"]["vehicles"])
+    down = _touchdown_en(truth)
+    pairs = [float(np.linalg.norm(down[i] - down[j])) for i, j in ((1, 2), (1, 3), (2, 3))]
+    # The ideal model lands straight down: each touchdown within a few cm of its spread slot.
+    assert min(pairs) > 0.55, pairs
