@@ -9,7 +9,11 @@ import argparse
 import asyncio
 import logging
 import math
+import os
+import signal
 import sys
+import threading
+import time
 from typing import NoReturn
 
 from sim_bridge.errors import SimBridgeError
@@ -82,6 +86,10 @@ def make_parser() -> argparse.ArgumentParser:
                    "(default: all)")
     for key, (flag, text) in FAULT_FLAGS.items():
         p.add_argument(flag, type=float, dest=key, help=text)
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop (as on SIGTERM) when the process that started it dies, even "
+                        "by SIGKILL, so that a killed test run or station leaves no emulator "
+                        "behind")
     p.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
     return p
 
@@ -125,6 +133,19 @@ def config_from_args(args: argparse.Namespace) -> tuple[dict, str | None]:
     return cfg, file
 
 
+def watch_parent(period_s: float = 0.5) -> None:
+    """Send ourselves SIGTERM once our parent is gone (we were re-parented): the server's
+    SIGTERM handler then stops cleanly and writes its truth file."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -137,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
         if not (math.isfinite(args.truth_hz) and args.truth_hz > 0):
             raise SimBridgeError(f"--truth-hz: expected a positive number (got {args.truth_hz})")
         from sim_bridge.server import serve
+        if args.exit_with_parent:
+            watch_parent()
         return asyncio.run(serve(fleet, truth_path=args.truth, truth_hz=args.truth_hz,
                                  duration_s=args.duration))
     except SimBridgeError as exc:

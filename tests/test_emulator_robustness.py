@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 
@@ -179,3 +182,39 @@ def test_udp_datagrams_pack_several_frames_within_the_mtu():
     assert max(sizes) <= 1400
     assert max(counts) >= 2, "one tick's frames should share a datagram"
     assert sum(counts) >= 100
+
+
+def test_exit_with_parent_stops_the_emulator_when_its_parent_is_sigkilled():
+    # A parent that starts sim-bridge, prints its pid and waits; SIGKILL leaves no cleanup.
+    code = ("import subprocess, sys, time\n"
+            "p = subprocess.Popen([sys.executable, '-m', 'sim_bridge', '--udp-base', '47999',"
+            " '--exit-with-parent'])\n"
+            "print(p.pid, flush=True)\n"
+            "time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    try:
+        time.sleep(1.0)
+        assert _alive(child), "sim-bridge did not start"
+        parent.kill()
+        parent.wait()
+        deadline = time.monotonic() + 10.0
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(child), "sim-bridge outlived its SIGKILLed parent by 10 s"
+    finally:
+        if _alive(child):
+            os.kill(child, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie (exited, not yet reaped by init) counts as gone.
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

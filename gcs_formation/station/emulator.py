@@ -135,7 +135,8 @@ class EmulatorProcess:
         os.fchmod(fd, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(yaml.safe_dump(self.fleet, sort_keys=False))
-        cmd = [sys.executable, "-m", "sim_bridge", "--fleet", str(fleet_path), *self.args]
+        cmd = [sys.executable, "-m", "sim_bridge", "--fleet", str(fleet_path),
+               "--exit-with-parent", *self.args]
         if self.truth is not None:
             cmd += ["--truth", str(self.truth)]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
