@@ -279,3 +279,29 @@ def test_the_model_moves_on_by_the_real_interval_between_ticks():
         x, v = sp.pos_m + sp.vel_mps * dt + 0.5 * sp.accel_mps2 * dt**2, \
             sp.vel_mps + sp.accel_mps2 * dt
         t += dt
+
+
+def test_the_escape_for_a_retarget_is_built_on_copies_while_the_loop_ticks():
+    # The station builds it in a worker thread (seconds over a large field) while the loop
+    # goes on ticking the controller: building must not touch the controller, and retarget
+    # must take exactly what was built.
+    import threading
+
+    ctl = FormationController(make_law(), leader_start_m=np.zeros(3),
+                              settings=LoopSettings(period_s=0.02))
+    build = ctl.escape_builder(np.array([-5.0, 19.0, 19.0]))
+    built: list = []
+    worker = threading.Thread(target=lambda: built.append(build()))
+    worker.start()
+    t = 0.0
+    while worker.is_alive() or t < 0.2:
+        x, v = at_slots(ctl)
+        ctl.tick(t, x, v, np.zeros(5), ALL)
+        t += 0.02
+    worker.join()
+    np.testing.assert_array_equal(ctl.law.target_m, [19.0, 19.0, 19.0])   # untouched
+    assert built[0] is not None and built[0] is not ctl.escape
+    np.testing.assert_array_equal(built[0].target, [-5.0, 19.0, 19.0])
+    ctl.retarget(np.array([-5.0, 19.0, 19.0]), escape=built[0])
+    assert ctl.escape is built[0]
+    np.testing.assert_array_equal(ctl.law.target_m, [-5.0, 19.0, 19.0])

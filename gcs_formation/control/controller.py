@@ -67,9 +67,11 @@ Arrays: ENU, (n, 3), m / m/s / m/s², relative to the formation origin.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -77,6 +79,9 @@ from gcs_formation import safety
 from gcs_formation.errors import SafetyError
 
 from .law import FormationLaw
+
+if TYPE_CHECKING:
+    from .escape import Escape
 
 __all__ = [
     "DEFAULT_INTERNAL_STEP_S",
@@ -299,13 +304,29 @@ class FormationController:
         self._held = False
         self._ad = self._reference_accel()
 
-    def retarget(self, target_m: np.ndarray) -> None:
-        """Send the reference to a new target (3,) ENU m; keeps a hold in force."""
+    def escape_builder(self, target_m: np.ndarray) -> Callable[[], Escape | None]:
+        """A call that builds the escape toward ``target_m`` from where the reference is now,
+        on copies of what it needs. The navigation field takes seconds over a large obstacle
+        field (1.7 s for the paper's six points, 6.5 s for a cup of 72, this machine), longer
+        than an autopilot tolerates a silent stream: the station runs it in a worker thread
+        while the loop goes on, then hands the result to :meth:`retarget`."""
         target = np.array(target_m, dtype=np.float64).reshape(3)
         safety.refuse_non_finite("target_m", target)
-        self.law = self.law.with_target(target)
+        law = self.law.with_target(target)
         t = self._t0 + self._steps * self.h if self._t_ref is not None else 0.0
-        self.escape = self.law.escape(self._xd, t_s=t, bounds_m=self._bounds)
+        return functools.partial(law.escape, self._xd.copy(), t_s=t, bounds_m=self._bounds)
+
+    def retarget(self, target_m: np.ndarray, *,
+                 escape: Escape | Literal["build"] | None = "build") -> None:
+        """Send the reference to a new target (3,) ENU m; keeps a hold in force. ``escape``:
+        the one :meth:`escape_builder` built for this target, or ``"build"`` to build it
+        here (offline, where nothing waits)."""
+        target = np.array(target_m, dtype=np.float64).reshape(3)
+        safety.refuse_non_finite("target_m", target)
+        if isinstance(escape, str):
+            escape = self.escape_builder(target)()
+        self.law = self.law.with_target(target)
+        self.escape = escape
         self._ad = self._reference_accel()
 
     @property

@@ -49,7 +49,12 @@ async def retarget(st: Station, target_m: Any) -> list[Result]:
     reshape.check_target(list(st.names), st.offsets_m(), t,
                          obstacle_centers_m=law.obstacles.centers_m,
                          obstacle_radii_m=law.obstacles.radii_m, fence=cfg.geofence)
-    st.controller.retarget(t)
+    # The navigation field takes seconds over a large field: build it off the event loop so
+    # that the setpoint stream never pauses (PX4 leaves OFFBOARD after 1 s without one).
+    escape = await asyncio.to_thread(st.controller.escape_builder(t))
+    if st.controller is None or st.state not in CHANGEABLE:
+        raise GcsError(f"retarget abandoned: the formation is {st.state} now")
+    st.controller.retarget(t, escape=escape)
     shown = np.round(t - st.shift_m, 3).tolist()
     st.event("retarget", f"retarget: leader reference now goes to {shown} m", target_m=shown)
     active = st.loop.active if st.loop is not None else np.ones(len(st.members), bool)
