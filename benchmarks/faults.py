@@ -191,7 +191,9 @@ def whole_flight(tr: dict[str, Any], cfg: Any) -> dict[str, Any]:
     d = np.linalg.norm(pos[:, i] - pos[:, j], axis=2)      # (T, pairs)
     h = tr["height"]
     air = (h[:, i] > AIR_M) | (h[:, j] > AIR_M)
-    low = ~air & ((h[:, i] > 0.05) | (h[:, j] > 0.05))
+    # Touchdown: both low after both have flown (the start slots on the ground are not one).
+    flown = np.maximum.accumulate(h > AIR_M, axis=0)
+    low = ~air & ((h[:, i] > 0.05) | (h[:, j] > 0.05)) & flown[:, i] & flown[:, j]
     d_air = np.where(air, d, np.inf)
     d_low = np.where(low, d, np.inf)
     limit = cfg.limits.collision_distance_m
@@ -289,6 +291,7 @@ def summarise(autopilot: str, cell: str, st: Any, report: dict[str, Any], truth_
         "collisions": whole["collisions"], "min_separation_m": whole["min_separation_m"],
         "touchdown_collisions": whole["touchdown_collisions"],
         "min_touchdown_separation_m": whole["min_touchdown_separation_m"],
+        "landed_apart_m": landed_apart_m(truth_path),
         "min_obstacle_clearance_m": whole["min_obstacle_clearance_m"],
         "post_avoidance_error_mean_m": formation.get("post_avoidance_error_mean_m"),
         "formation_min_separation_m": report.get("min_separation_m"),
@@ -347,17 +350,36 @@ def action_text(row: dict[str, Any]) -> str:
 
 def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
     print("| autopilot | fault | collisions | min separation in the air / in formation (m) | "
-          "closest touchdown (m) | min clearance (m) | post-avoidance error (m) | safety "
-          "action (since the fault) | vehicle's own failsafe | landed |", file=out)
+          "closest touchdown / landed apart (m) | min clearance (m) | post-avoidance error (m) "
+          "| safety action (since the fault) | vehicle's own failsafe | landed |", file=out)
     print("|---|---|---|---|---|---|---|---|---|---|", file=out)
     for r in rows:
         fv = f" ({r['fault_vehicle']})" if r.get("fault_vehicle") else ""
         print(f"| {r['autopilot']} | {r['fault']}{fv} | {r['collisions']} | "
               f"{fmt(r['min_separation_m'])} / {fmt(r.get('formation_min_separation_m'))} | "
-              f"{fmt(r.get('min_touchdown_separation_m'))} | "
-              f"{fmt(r['min_obstacle_clearance_m'])} | "
+              f"{fmt(r.get('min_touchdown_separation_m'))} / "
+              f"{fmt(r.get('landed_apart_m'))} | {fmt(r['min_obstacle_clearance_m'])} | "
               f"{fmt(r['post_avoidance_error_mean_m'], '.4f')} | {action_text(r)} | "
               f"{r.get('own_failsafe') or '–'} | {r['landed']}/{r['vehicles']} |", file=out)
+
+
+def landed_apart_m(truth_path: Path) -> float | None:
+    """The closest two vehicles stand in plan view at the end of the truth record (east/north
+    from each home, flat earth: the homes are metres apart); None without a record."""
+    if not truth_path.is_file():
+        return None
+    data = np.load(truth_path)
+    lat0, lon0 = float(data["home_lat_deg"][0]), float(data["home_lon_deg"][0])
+    ends = []
+    for sysid, lat, lon in zip(data["home_sysid"], data["home_lat_deg"], data["home_lon_deg"],
+                               strict=True):
+        rows = data["sysid"] == sysid
+        home = np.array([np.radians(lon - lon0) * np.cos(np.radians(lat0)),
+                         np.radians(lat - lat0)]) * 6_378_137.0
+        ends.append(home + np.array([data["e_m"][rows][-1], data["n_m"][rows][-1]]))
+    p = np.array(ends)
+    i, j = np.triu_indices(len(p), 1)
+    return float(np.linalg.norm(p[i] - p[j], axis=1).min()) if len(i) else None
 
 
 def merge(files: list[str], out_json: str | None) -> int:
@@ -374,6 +396,12 @@ def merge(files: list[str], out_json: str | None) -> int:
                 if rep.is_file():
                     r["formation_min_separation_m"] = json.loads(rep.read_text()).get(
                         "min_separation_m")
+            if outdir:
+                # Older runs counted the start slots on the ground as a "touchdown": the
+                # record's end says where the vehicles actually landed.
+                apart = landed_apart_m(Path(outdir) / r["autopilot"] / r["fault"] / "truth.npz")
+                if apart is not None:
+                    r["landed_apart_m"] = apart
             key = (r["autopilot"], r["fault"])
             if key in order:          # a later file's cell replaces an earlier one's
                 rows[order[key]] = r
