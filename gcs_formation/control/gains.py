@@ -170,8 +170,8 @@ class Switches:
     ``escape``: stall detection and a navigation function over the known obstacles take the
     leader reference out of real local minima (cups, walls, U-corridors) where the loop
     closure cannot, and a target that cannot be reached is reported and held (escape.py).
-    ``saturation_priority``: under the acceleration cap the obstacle and inter-vehicle
-    repulsion get the cap first and formation-keeping what is left (law.py).
+    ``saturation_priority``: under the acceleration cap the obstacle repulsion gets the cap
+    first and the rest of the law (inter-vehicle repulsion included) what is left (law.py).
     """
 
     target_near_scaled: bool

@@ -132,10 +132,10 @@ class FormationLaw:
         inactive vehicles are removed from the graph and from the repulsion (as sources and as
         receivers) and get u = 0; None means all active. ``accel_limit_mps2`` (a number, or
         (n,) per vehicle): the cap the command will be held to. With the switch
-        ``saturation_priority`` the obstacle and inter-vehicle repulsion get the cap first and
-        formation-keeping (tracking, consensus, F_b, damping, a_d) the largest share of it that
-        still fits along its own direction; without it (or without a cap) u is the plain sum,
-        which the caller's norm cap may then scale as a whole.
+        ``saturation_priority`` the obstacle repulsion gets the cap first and the rest
+        (tracking, consensus, F_b, damping, a_d and the inter-vehicle repulsion) the largest
+        share of it that still fits along its own direction; without it (or without a cap) u
+        is the plain sum, which the caller's norm cap may then scale as a whole.
         """
         n = self.n
         x = check_rows("x", x, n=n)
@@ -158,10 +158,15 @@ class FormationLaw:
         u -= consensus_term(x, v, self.offsets_m, self._graph, gamma=g.gamma, active=mask)
         u += g.k1 * formation_attraction(x, slots, alpha2=g.alpha2, d_bmin=g.d_bmin)
         u += g.k4 * damping(v, alpha5=g.alpha5, v_ref=v_d if s.relative_damping else None)
-        rep = np.zeros_like(u)
         if g.k2 != 0:
-            rep += g.k2 * vehicle_repulsion(x, alpha3=g.alpha3, d_safe=self.d_safe_m,
-                                            corrected=s.repulsion_corrected, active=mask)
+            # In the sum that the cap scales, not served first: neighbours at their nominal
+            # spacing repel each other steadily (balanced by the slots' pull), and serving that
+            # bias first under a saturated command starves the pull back to the slots (the
+            # paper formation's assembly over a 100 ms ArduPilot link never settled, two
+            # vehicles came 0.14 m apart: the fault matrix's lat100 cell).
+            u += g.k2 * vehicle_repulsion(x, alpha3=g.alpha3, d_safe=self.d_safe_m,
+                                          corrected=s.repulsion_corrected, active=mask)
+        rep = np.zeros_like(u)
         if g.k3 != 0 and len(self.obstacles):
             rep += g.k3 * obstacle_repulsion(x, self.obstacles, alpha4=g.alpha4, d_o=g.d_o,
                                              gradient=s.obstacle_gradient)
