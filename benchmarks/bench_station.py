@@ -42,17 +42,15 @@ from gcs_formation.station.core import Station  # noqa: E402
 from gcs_formation.station.emulator import (  # noqa: E402
     EmulatorProcess,
     fleet_for,
-    free_udp_ports,
-    station_urls,
+    served_urls,
 )
 
 HOME = (47.397742, 8.545594, 488.0)
 
 
-def fleet_yaml(n: int, ports: list[int]) -> dict:
+def fleet_yaml(n: int, urls: list[str]) -> dict:
     base = yaml.safe_load((ROOT / "tests" / "data" / "station-three.yaml").read_text())
     side = int(np.ceil(np.sqrt(n)))
-    urls = station_urls(n, autopilot="px4", udp_ports=ports)
     vehicles = []
     for i in range(n):
         off = [3.0 * (i % side), 3.0 * (i // side), 0.0]
@@ -84,10 +82,11 @@ async def measure(cfg, seconds: float, tlog: Path | None = None) -> dict:
 def run(n: int, seconds: float, tlog: bool = False, signing: str = "off") -> dict:
     import os
 
-    ports = free_udp_ports(n)
     with tempfile.TemporaryDirectory(prefix="bench-station-") as tmp:
-        raw = fleet_yaml(n, ports)
-        extra = {"ready_after_s": 0.5}
+        # The emulator binds its own ports (udp_mode serve) and reports them; the station
+        # connects to them (udpout): nothing is picked by one process and bound by another.
+        raw = fleet_yaml(n, ["udpout://127.0.0.1:0"] * n)
+        extra: dict = {"ready_after_s": 0.5, "udp_mode": "serve"}
         if signing != "off":
             key = os.urandom(32)
             keyfile = Path(tmp) / "bench.key"
@@ -95,12 +94,20 @@ def run(n: int, seconds: float, tlog: bool = False, signing: str = "off") -> dic
             keyfile.chmod(0o600)
             raw["station"]["signing"] = {"mode": signing, "key_file": str(keyfile)}
             extra["signing_key"] = key.hex()
-        path = Path(tmp) / "fleet.yaml"
-        path.write_text(yaml.safe_dump(raw))
-        cfg = load_config(path)
-        fleet = fleet_for(list(cfg.names), cfg.starts_m, autopilot="px4", home=HOME,
-                          udp_ports=ports, model="ideal", extra=extra)
-        with EmulatorProcess(fleet, workdir=Path(tmp), ready_timeout_s=120):
+        starts = np.array([v["start_m"] for v in raw["vehicles"]], float)
+        fleet = fleet_for([v["name"] for v in raw["vehicles"]], starts, autopilot="px4",
+                          home=HOME, model="ideal", extra=extra)
+        for v in fleet["vehicles"]:
+            v.pop("port")
+        emu_dir = Path(tmp) / "emu"
+        emu_dir.mkdir()
+        with EmulatorProcess(fleet, workdir=emu_dir, ready_timeout_s=120) as emu:
+            for v, url in zip(raw["vehicles"], served_urls(emu.ports, list(range(1, n + 1))),
+                              strict=True):
+                v["url"] = url
+            path = Path(tmp) / "fleet.yaml"
+            path.write_text(yaml.safe_dump(raw))
+            cfg = load_config(path)
             t0 = time.monotonic()
             stats = asyncio.run(measure(cfg, seconds, Path(tmp) / "bench.tlog" if tlog
                                         else None))

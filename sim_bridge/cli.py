@@ -63,6 +63,11 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", choices=("none", "sitl"),
                    help="estimator noise: none (default, estimate = truth) or sitl")
     p.add_argument("--udp-base", type=int, help="PX4 style: vehicle i sends to udp_base+i")
+    p.add_argument("--udp-mode", choices=("send", "serve"),
+                   help="UDP: send to udp_base+i (default) or serve: bind a port (0 = free) "
+                   "and answer whoever writes to it")
+    p.add_argument("--ports-file", help="write every vehicle's bound port to FILE (JSON) "
+                   "before the ready line")
     p.add_argument("--tcp-base", type=int, help="ArduPilot style: vehicle i listens on "
                    "tcp_base+10*i")
     p.add_argument("--host", help="bind address (default 127.0.0.1)")
@@ -97,7 +102,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[dict, str | None]:
               "udp_base": "udp_base", "tcp_base": "tcp_base", "host": "host",
               "target_host": "target_host", "ready_after_s": "ready_after_s",
               "physics_hz": "physics_hz", "max_stream_hz": "max_stream_hz",
-              "signing_key": "signing_key", "seed": "seed", "noise": "noise"}
+              "signing_key": "signing_key", "seed": "seed", "noise": "noise",
+              "udp_mode": "udp_mode"}
     for attr, key in simple.items():
         val = getattr(args, attr)
         if val is not None:
@@ -138,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SimBridgeError(f"--truth-hz: expected a positive number (got {args.truth_hz})")
         from sim_bridge.server import serve
         return asyncio.run(serve(fleet, truth_path=args.truth, truth_hz=args.truth_hz,
-                                 duration_s=args.duration))
+                                 duration_s=args.duration, ports_file=args.ports_file))
     except SimBridgeError as exc:
         print(f"sim-bridge: error: {exc}", file=sys.stderr)
         return 2

@@ -10,6 +10,8 @@ Fleet YAML (every key optional; flags given on the command line override the top
     noise: none               # none (estimate = truth) | sitl (SITL-like estimator error)
     link: udp                 # udp | tcp; default: udp for px4, tcp for ardupilot
     udp_base: 14540           # PX4 style: vehicle i sends to 127.0.0.1:udp_base+i
+    udp_mode: send            # send: as above; serve: vehicle i binds `port` (0 = a free one,
+                              # reported by --ports-file) and answers whoever writes to it
     tcp_base: 5760            # ArduPilot style: vehicle i listens on tcp_base+10*i
     host: 127.0.0.1           # bind address (TCP server / UDP local socket)
     target_host: 127.0.0.1    # UDP destination host
@@ -50,7 +52,7 @@ DEFAULT_HOME = {
 }
 TOP_KEYS = {"autopilot", "count", "home", "offset_step_m", "model", "link", "udp_base",
             "tcp_base", "host", "target_host", "ready_after_s", "seed", "faults", "vehicles",
-            "speedup", "signing_key", "physics_hz", "max_stream_hz", "noise"}
+            "speedup", "signing_key", "physics_hz", "max_stream_hz", "noise", "udp_mode"}
 VEHICLE_KEYS = {"name", "autopilot", "sysid", "link", "port", "home", "offset_m", "model",
                 "ready_after_s", "faults", "seed", "noise"}
 
@@ -207,6 +209,7 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
     if max_stream_hz is not None:
         max_stream_hz = _num(max_stream_hz, "max_stream_hz", file, lo=0.01)
     faults = parse_faults(cfg.get("faults"), "faults", file)
+    udp_mode = _choice(cfg.get("udp_mode", "send"), "udp_mode", file, ("send", "serve"))
     link_default = cfg.get("link")
     if link_default is not None:
         _choice(link_default, "link", file, ("udp", "tcp"))
@@ -254,11 +257,16 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
                         round(home.alt_m * 1000) / 1000)
         if "port" in e:
             port = int(_num(e["port"], f"{kp}.port", file, lo=0, integer=True))
+        elif link == "udp" and udp_mode == "serve":
+            port = 0
         else:
             port = udp_base + i if link == "udp" else tcp_base + 10 * i
         if port > 65535:
             raise FleetError(f"port out of range (got {port})", file=file, key_path=f"{kp}.port")
-        if link == "udp":
+        if link == "udp" and udp_mode == "serve":
+            # Bound here, by the emulator itself (0: the OS picks): nothing to race for.
+            bind_port, target = port, None
+        elif link == "udp":
             bind_port, target = 0, (target_host, port)
         else:
             bind_port, target = port, None
@@ -274,7 +282,8 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
     ids = [s.sysid for s in specs]
     if len(set(ids)) != len(ids):
         raise FleetError(f"duplicate sysids {sorted(ids)}", file=file, key_path="vehicles")
-    ports = [(s.link, s.bind_port if s.link == "tcp" else s.target[1]) for s in specs]  # type: ignore[index]
+    ports = [(s.link, s.bind_port if s.target is None else s.target[1]) for s in specs]
+    ports = [p for p in ports if p[1] != 0]   # 0: each gets its own free port
     if len(set(ports)) != len(ports):
         raise FleetError("two vehicles share a port", file=file, key_path="vehicles")
     key = cfg.get("signing_key")

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -51,8 +53,11 @@ def build_vehicles(fleet: Fleet, clock: SimClock) -> list[Vehicle]:
 
 async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float = 50.0,
                 out: TextIO = sys.stdout, stop: asyncio.Event | None = None,
-                duration_s: float | None = None) -> int:
-    """Run until SIGINT/SIGTERM (or ``stop`` is set, or ``duration_s`` sim seconds); print stats."""
+                duration_s: float | None = None, ports_file: str | None = None) -> int:
+    """Run until SIGINT/SIGTERM (or ``stop`` is set, or ``duration_s`` sim seconds); print stats.
+
+    ``ports_file``: where to write every vehicle's bound port (JSON, see :func:`write_ports`)
+    once all are bound, before the ready line."""
     clock = SimClock(fleet.speedup)
     vehicles = build_vehicles(fleet, clock)
     stop = stop or asyncio.Event()
@@ -69,6 +74,8 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
             log.info("%s", v.describe())
         for v in vehicles:
             print(f"sim-bridge: {v.describe()}", file=out)
+        if ports_file is not None:
+            write_ports(ports_file, vehicles)
         print("sim-bridge: ready", file=out, flush=True)
         await _physics_loop(vehicles, clock, fleet.physics_hz, stop, truth, duration_s)
     finally:
@@ -79,6 +86,18 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
         rows = [(v.sysid, v.name, v.stats) for v in vehicles]
         print(format_table(rows), file=out, flush=True)
     return 0
+
+
+def write_ports(path: str, vehicles: list[Vehicle]) -> None:
+    """``{"vehicles": [{"sysid", "name", "link", "host", "port"}]}``: the ports as bound (a
+    vehicle given port 0 reports the one the OS picked). Written to a temporary name and
+    renamed, so a reader never sees half a file."""
+    rows = [{"sysid": v.sysid, "name": v.name, "link": v.spec.link, "host": v.spec.bind_host,
+             "port": int(v.endpoint.local_port)} for v in vehicles]
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump({"vehicles": rows}, f)
+    os.replace(tmp, path)
 
 
 async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: float,
