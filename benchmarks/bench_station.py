@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
+import os
 import sys
 import tempfile
 import time
@@ -64,15 +65,24 @@ def fleet_yaml(n: int, urls: list[str]) -> dict:
 
 
 async def measure(cfg, seconds: float, tlog: Path | None = None) -> dict:
-    quiet = io.StringIO()  # the station's progress lines are not part of the table
+    quiet = sys.stderr if os.environ.get("BENCH_VERBOSE") else io.StringIO()
     kw = {"tlog": tlog} if tlog is not None else {}
     async with Station(cfg, clock=StationClock(), live_table=False, out=quiet, **kw) as st:
         loop = st.loop
         assert loop is not None
         loop.streaming[:] = True
         st.start_loop()
+        prof = None
+        if os.environ.get("BENCH_PROFILE"):  # the measured window only, not the connect
+            import cProfile
+
+            prof = cProfile.Profile()
+            prof.enable()
         c0 = time.process_time()
         await asyncio.sleep(seconds)
+        if prof is not None:
+            prof.disable()
+            prof.dump_stats(os.environ["BENCH_PROFILE"])
         stats = loop.stats()
         stats["cpu_share"] = (time.process_time() - c0) / seconds
         await st.stop_loop()

@@ -13,6 +13,7 @@ import os
 
 os.environ["MAVLINK20"] = "1"
 
+import struct
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -51,6 +52,121 @@ FINITE_FIELDS: dict[int, tuple[str, ...]] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: ("roll", "pitch", "yaw", "rollspeed", "pitchspeed",
                                       "yawspeed"),
 }
+
+
+# -- the fast path ---------------------------------------------------------------------------
+# A many-vehicle station receives ~100 frames per vehicle per second, half of them
+# LOCAL_POSITION_NED; pymavlink's byte-by-byte parser costs ~10 us a frame. Senders put whole
+# frames in a datagram, so a datagram is split by its headers here, each frame's CRC checked
+# (fastcrc, pymavlink's own dependency), the position decoded with one struct call and the
+# frames the station never reads kept raw (the .tlog still gets their bytes). Anything else —
+# or any datagram that does not split cleanly — goes through pymavlink as before.
+
+try:  # pymavlink depends on fastcrc; its absence only makes the fast path slower
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover
+    def _mcrf4xx(data: bytes, initial: int | None = None) -> int:
+        c = mavlink.x25crc()
+        if initial is not None:
+            c.crc = initial
+        c.accumulate(bytes(data))
+        return c.crc
+
+_MSG_CLASSES: dict[int, Any] = dict(mavlink.mavlink_map)
+_CRC_EXTRA: dict[int, bytes] = {i: bytes((c.crc_extra,)) for i, c in _MSG_CLASSES.items()}
+_LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_LPN_STRUCT = struct.Struct("<I6f")
+
+#: Frames the station never reads a field of (it records them, counts them, follows their
+#: sequence): kept raw on the fast path. Everything not here and not decoded below goes
+#: through pymavlink.
+RAW_IDS: frozenset[int] = frozenset({
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, mavlink.MAVLINK_MSG_ID_VFR_HUD,
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+    mavlink.MAVLINK_MSG_ID_ALTITUDE, mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
+    mavlink.MAVLINK_MSG_ID_VIBRATION, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+    mavlink.MAVLINK_MSG_ID_RC_CHANNELS, mavlink.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT, mavlink.MAVLINK_MSG_ID_ODOMETRY,
+    mavlink.MAVLINK_MSG_ID_UTM_GLOBAL_POSITION, mavlink.MAVLINK_MSG_ID_PING,
+})
+
+
+class RawFrame:
+    """A checked frame the station only records: pymavlink's getters over its bytes."""
+
+    __slots__ = ("_buf", "_compid", "_msgid", "_seq", "_sysid")
+
+    def __init__(self, buf: bytes, msgid: int) -> None:
+        self._buf = buf
+        self._msgid = msgid
+        self._seq = buf[4]
+        self._sysid = buf[5]
+        self._compid = buf[6]
+
+    def get_srcSystem(self) -> int:
+        return self._sysid
+
+    def get_srcComponent(self) -> int:
+        return self._compid
+
+    def get_msgId(self) -> int:
+        return self._msgid
+
+    def get_seq(self) -> int:
+        return self._seq
+
+    def get_msgbuf(self) -> bytes:
+        return self._buf
+
+    def get_type(self) -> str:
+        cls = _MSG_CLASSES.get(self._msgid)
+        return cls.msgname if cls is not None else f"MSG{self._msgid}"
+
+
+class FieldFrame(RawFrame):
+    """A frame of scalar fields decoded with its struct (pymavlink's field names and
+    values; see :data:`FIELD_IDS`)."""
+
+    __slots__ = ("__dict__",)
+
+    def __init__(self, buf: bytes, msgid: int, payload: bytes) -> None:
+        super().__init__(buf, msgid)
+        names, unpacker = _FIELDS[msgid]
+        size = unpacker.size
+        if len(payload) < size:
+            payload += bytes(size - len(payload))
+        self.__dict__.update(zip(names, unpacker.unpack(payload[:size]), strict=True))
+
+
+def _scalar_only(cls: Any) -> bool:
+    return (all(n == 0 for n in cls.array_lengths)
+            and not any(t == "char" for t in cls.fieldtypes))
+
+
+#: What the station reads fields of, often: decoded by one struct call on the fast path.
+#: Only messages with scalar fields (no strings, no arrays), where the struct's values are
+#: exactly pymavlink's; PARAM_VALUE, STATUSTEXT, HOME_POSITION... stay with pymavlink.
+FIELD_IDS: frozenset[int] = frozenset(i for i in (
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
+    mavlink.MAVLINK_MSG_ID_TIMESYNC, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+    if _scalar_only(_MSG_CLASSES[i]))
+_FIELDS: dict[int, tuple[list[str], struct.Struct]] = {
+    i: (list(_MSG_CLASSES[i].ordered_fieldnames), _MSG_CLASSES[i].unpacker) for i in FIELD_IDS}
+
+
+class LocalPositionFrame(RawFrame):
+    """LOCAL_POSITION_NED decoded with one struct call (the fields pymavlink would give)."""
+
+    __slots__ = ("time_boot_ms", "vx", "vy", "vz", "x", "y", "z")
+
+    def __init__(self, buf: bytes, msgid: int, payload: bytes) -> None:
+        super().__init__(buf, msgid)
+        (self.time_boot_ms, self.x, self.y, self.z, self.vx, self.vy,
+         self.vz) = _LPN_STRUCT.unpack(payload)
 
 
 @dataclass
@@ -125,6 +241,14 @@ class PeerCodec:
         """
         self.stats.bytes_received += len(data)
         rx = self._rx
+        if datagram and len(rx.buf) == rx.buf_index:
+            fast = self._split(data)
+            if fast is not None:
+                return fast
+        return self._decode_slow(data, datagram)
+
+    def _decode_slow(self, data: bytes, datagram: bool) -> list[Any]:
+        rx = self._rx
         if datagram and len(rx.buf) - rx.buf_index > 0:
             head = bytes(rx.buf[rx.buf_index:])
             self._reset_parser()
@@ -153,6 +277,55 @@ class PeerCodec:
                 continue
             good.append(m)
         return good
+
+    def _split(self, data: bytes) -> list[Any] | None:
+        """The fast path (see ``RAW_IDS``): the datagram's frames, or None when it does not
+        split into whole MAVLink 2 frames with good CRCs (then pymavlink parses it, and
+        counts what is wrong with it, as before)."""
+        n = len(data)
+        o = 0
+        spans = []
+        while o < n:
+            if n - o < 12 or data[o] != 0xFD or data[o + 2] & 0xFE:
+                return None
+            plen = data[o + 1]
+            end = o + 12 + plen + (13 if data[o + 2] & 1 else 0)
+            msgid = data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16
+            extra = _CRC_EXTRA.get(msgid)
+            if end > n or extra is None:
+                return None
+            crc_at = o + 10 + plen
+            crc = _mcrf4xx(extra, _mcrf4xx(data[o + 1:crc_at]))
+            if crc != data[crc_at] | data[crc_at + 1] << 8:
+                return None
+            spans.append((o, end, msgid, plen))
+            o = end
+        out: list[Any] = []
+        for o, end, msgid, plen in spans:
+            frame = data[o:end] if (o or end != n) else data
+            if msgid == _LPN:
+                payload = frame[10:10 + plen]
+                if plen < 28:
+                    payload += bytes(28 - plen)  # MAVLink 2 strips trailing zero bytes
+                m = LocalPositionFrame(frame, msgid, payload)
+                if not (math.isfinite(m.x) and math.isfinite(m.y) and math.isfinite(m.z)
+                        and math.isfinite(m.vx) and math.isfinite(m.vy)
+                        and math.isfinite(m.vz)):
+                    self.stats.invalid_frames += 1
+                    continue
+                out.append(m)
+            elif msgid in RAW_IDS:
+                out.append(RawFrame(frame, msgid))
+            elif msgid in FIELD_IDS:
+                f = FieldFrame(frame, msgid, frame[10:10 + plen])
+                names = FINITE_FIELDS.get(msgid)
+                if names is not None and not all(math.isfinite(getattr(f, k)) for k in names):
+                    self.stats.invalid_frames += 1
+                    continue
+                out.append(f)
+            else:
+                out.extend(self._decode_slow(frame, False))
+        return out
 
     def account(self, m: Any) -> None:
         """Count one accepted message and follow its sender's sequence (loss, interleaving).
@@ -184,6 +357,16 @@ class PeerCodec:
 
     def _backward(self, key: tuple[int, int]) -> None:
         self._seq_window.setdefault(key, [0, 0])[1] += 1
+
+    def next_seq(self, nbytes: int) -> int:
+        """The sequence number for one frame built outside pymavlink (``batch``), counted as
+        sent like :meth:`encode`'s: one sequence per peer, whoever builds the frame."""
+        tx = self._tx
+        seq = tx.seq
+        tx.seq = (seq + 1) % 256
+        self.stats.packets_sent += 1
+        self.stats.bytes_sent += nbytes
+        return seq
 
     def encode(self, msg: Any, key: bytes | bool | None = True) -> bytes:
         """Serialise one message built with :attr:`encoder`; advances the sequence number.

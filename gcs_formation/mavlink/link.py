@@ -214,14 +214,15 @@ class Link:
         spec = self.spec
         loop = asyncio.get_running_loop()
         if spec.kind == "udpin":
+            sock = await _udp_socket(spec.host, spec.port, bind=True)
             transport, _ = await loop.create_datagram_endpoint(
-                lambda: _UdpProtocol(self), local_addr=(spec.host, spec.port),
-                reuse_port=False)
+                lambda: _UdpProtocol(self, sock), sock=sock)
             self._transport = transport
             self._local_address = transport.get_extra_info("sockname")[:2]
         elif spec.kind == "udpout":
+            sock = await _udp_socket(spec.host, spec.port, bind=False)
             transport, _ = await loop.create_datagram_endpoint(
-                lambda: _UdpProtocol(self), remote_addr=(spec.host, spec.port))
+                lambda: _UdpProtocol(self, sock), sock=sock)
             self._transport = transport
             self._local_address = transport.get_extra_info("sockname")[:2]
             peer = self._new_peer(("udp", spec.host, spec.port), f"udp {spec.host}:{spec.port}",
@@ -655,13 +656,24 @@ class Link:
                 for key in self._heartbeat_keys(peer):
                     ok = self._write(peer, msg, key) or ok
             return ok
-        peer = self._routes.get(sysid)
-        if peer is None and self.spec.kind in ("udpout", "tcp", "serial") and self._peers:
-            peer = next(iter(self._peers.values()))
+        peer = self.route(sysid)
         if peer is None or not self._write(peer, msg, self._key_for(sysid)):
             self._send_dropped += 1
             return False
         return True
+
+    def route(self, sysid: int) -> _Peer | None:
+        """The peer a message for ``sysid`` goes to now (None: nowhere yet, or closed)."""
+        if self.closed:
+            return None
+        peer = self._routes.get(sysid)
+        if peer is None and self.spec.kind in ("udpout", "tcp", "serial") and self._peers:
+            peer = next(iter(self._peers.values()))
+        return peer
+
+    def count_dropped(self) -> None:
+        """One message the caller could not write (counted in ``send_dropped``)."""
+        self._send_dropped += 1
 
     def stats(self) -> LinkStats:
         """Counters so far (received, corrupt, lost by sequence gaps, sent, dropped)."""
@@ -711,9 +723,36 @@ class Link:
             await asyncio.sleep(max(0.0, start + n * period - time.monotonic()))
 
 
+#: Datagrams read in one go after the one asyncio hands over (see ``_UdpProtocol``).
+DRAIN_MAX = 256
+
+
+async def _udp_socket(host: str, port: int, *, bind: bool) -> socket.socket:
+    """A non-blocking UDP socket bound to (udpin) or connected to (udpout) ``host:port``; ours,
+    not asyncio's, so that the protocol can drain it."""
+    infos = await asyncio.get_running_loop().getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    family, _, _, _, addr = infos[0]
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        sock.setblocking(False)
+        if bind:
+            sock.bind(addr)
+        else:
+            sock.connect(addr)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
 class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, link: Link):
+    """Hands each datagram to the link, then drains what else is waiting in the socket in the
+    same callback: asyncio reads one datagram per wake-up, and a link carrying many vehicles
+    (or a station behind after a stall) would otherwise take one loop iteration per datagram."""
+
+    def __init__(self, link: Link, sock: socket.socket):
         self._link = link
+        self._sock = sock
         self.closed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
 
     def connection_lost(self, exc: Exception | None) -> None:
@@ -721,7 +760,20 @@ class _UdpProtocol(asyncio.DatagramProtocol):
             self.closed.set_result(None)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self._link._udp_datagram(data, addr)
+        link = self._link
+        link._udp_datagram(data, addr)
+        recv = self._sock.recvfrom
+        for _ in range(DRAIN_MAX):
+            if link._transport is None:
+                return
+            try:
+                data, addr = recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # ICMP port unreachable reported on a connected socket
+                self.error_received(exc)
+                return
+            link._udp_datagram(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable on udpout before the vehicle is up: not fatal.

@@ -41,11 +41,19 @@ from gcs_formation.mavlink.codec import mav
 from gcs_formation.mavlink.commands import CommandAck, CommandChannel
 from gcs_formation.mavlink.link import Link
 from gcs_formation.mavlink.tasks import TaskSet
-from gcs_formation.mavlink.telemetry import HANDLERS, PARTS, Status, Telemetry, Vec3
+from gcs_formation.mavlink.telemetry import (
+    HANDLERS,
+    PARTS,
+    LocalPosition,
+    Status,
+    Telemetry,
+    Vec3,
+)
 
 log = logging.getLogger(__name__)
 
 _T0 = time.monotonic()
+_LPN = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 
 @dataclass(frozen=True)
@@ -136,6 +144,9 @@ class Vehicle:
         self.warnings: list[str] = []
         self._param_waiters: dict[str, list[asyncio.Future[tuple[float, int]]]] = {}
         self._timesync: dict[int, asyncio.Future[float]] = {}   # ts1 (ns) -> answer time
+        self._table: Any = None      # batch.PositionTable, when the station uses one
+        self._row = -1
+        self._lp_lazy = False         # the table holds a newer LOCAL_POSITION_NED
         self.commands = CommandChannel(
             self._send, vehicle=self.name, target_system=sysid, target_component=compid,
             station_sysid=link.sysid, station_compid=link.compid,
@@ -180,6 +191,15 @@ class Vehicle:
             if fut is not None and not fut.done():
                 fut.set_result(received_s)
             return
+        elif msg_id == _LPN and self._table is not None:
+            # The loop reads the table; the LocalPosition object is built only when someone
+            # reads this vehicle's snapshot (or subscribes).
+            self._table.write(self._row, msg, received_s)
+            self._lp_lazy = True
+            self._snapshot = None
+            if self._subs or self._update_waiters:
+                self._publish(("local_position",))
+            return
         else:
             entry = HANDLERS.get(msg_id)
             if entry is None:
@@ -188,6 +208,30 @@ class Vehicle:
             update(self._parts, msg, received_s)
         self._snapshot = None  # rebuilt on the next read
         self._publish(parts)
+
+    def use_table(self, table: Any, row: int) -> None:
+        """Write every LOCAL_POSITION_NED into ``table`` (a ``batch.PositionTable``) at
+        ``row`` as well: the many-vehicle loop reads positions from there."""
+        self._materialise()
+        self._table, self._row = table, row
+        lp = self._parts.get("local_position")
+        if lp is not None:
+            table.data[row] = (*lp.pos_ned_m, *lp.vel_ned_mps, lp.time_boot_ms, lp.received_s)
+
+    def _materialise(self) -> None:
+        if self._lp_lazy:
+            d = self._table.data[self._row]
+            self._parts["local_position"] = LocalPosition(
+                (float(d[0]), float(d[1]), float(d[2])), (float(d[3]), float(d[4]), float(d[5])),
+                int(d[6]), float(d[7]))
+            self._lp_lazy = False
+
+    def part(self, name: str) -> Any:
+        """The latest of one telemetry part (a :data:`PARTS` name), without building the
+        whole snapshot (the per-tick reads of a many-vehicle loop)."""
+        if name == "local_position":
+            self._materialise()
+        return self._parts[name]
 
     def _on_heartbeat(self, msg: Any, now: float) -> None:
         if self._last_heartbeat_s is None and self._configured is None:
@@ -206,6 +250,7 @@ class Vehicle:
     def _publish(self, parts: tuple[str, ...]) -> None:
         if not self._subs and not self._update_waiters:
             return
+        self._materialise()
         for part in parts:
             for q in self._subs.get(part, ()):
                 q.push(self._parts[part])
@@ -257,6 +302,7 @@ class Vehicle:
         """The latest snapshot (frozen; a new one after every message, built when read)."""
         snap = self._snapshot
         if snap is None:
+            self._materialise()
             snap = self._snapshot = Telemetry(self.sysid, self.compid, **self._parts)
         return snap
 
@@ -563,6 +609,19 @@ class Vehicle:
         pos, vel, acc = groups
         self.autopilot.check_setpoint(pos is not None, vel is not None, acc is not None,
                                       self.name)
+        self.check_limits(vel, acc)
+        mask = autopilots.type_mask(pos is not None, vel is not None, acc is not None)
+        z = (0.0, 0.0, 0.0)
+        msg = mav.MAVLink_set_position_target_local_ned_message(
+            int((time.monotonic() - _T0) * 1000) & 0xFFFFFFFF, self.sysid, self.compid,
+            mav.MAV_FRAME_LOCAL_NED, mask, *(pos or z), *(vel or z), *(acc or z), 0.0, 0.0)
+        ok = self.link.send(self.sysid, msg)
+        self.count_setpoint(ok)
+        return ok
+
+    def check_limits(self, vel: Any, acc: Any) -> None:
+        """``SafetyError`` when a setpoint's speed or acceleration passes this vehicle's hard
+        limits (``max_speed_mps`` / ``max_accel_mps2``)."""
         if vel is not None and self.max_speed_mps is not None:
             speed = math.hypot(*vel)
             if speed > self.max_speed_mps * (1 + 1e-9):
@@ -573,14 +632,11 @@ class Vehicle:
             if norm > self.max_accel_mps2 * (1 + 1e-9):
                 raise SafetyError(f"{self.name}: refusing setpoint acceleration {norm:.3f} "
                                   f"m/s² > limit {self.max_accel_mps2:g} m/s²")
-        mask = autopilots.type_mask(pos is not None, vel is not None, acc is not None)
-        z = (0.0, 0.0, 0.0)
-        msg = mav.MAVLink_set_position_target_local_ned_message(
-            int((time.monotonic() - _T0) * 1000) & 0xFFFFFFFF, self.sysid, self.compid,
-            mav.MAV_FRAME_LOCAL_NED, mask, *(pos or z), *(vel or z), *(acc or z), 0.0, 0.0)
-        if self.link.send(self.sysid, msg):
+
+    def count_setpoint(self, sent: bool) -> None:
+        """Count one setpoint sent (or dropped by the link), whoever built its frame."""
+        if sent:
             self._setpoints_sent += 1
-            return True
-        self._setpoints_dropped += 1
-        return False
+        else:
+            self._setpoints_dropped += 1
 

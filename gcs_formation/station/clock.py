@@ -124,6 +124,7 @@ class TickStats:
             "jitter_p99_s": pct(late, 99),
             "jitter_max_s": float(late.max()) if late.size else 0.0,
             "tick_time_mean_s": float(busy.mean()) if busy.size else 0.0,
+            "tick_time_p50_s": pct(busy, 50),
             "tick_time_p99_s": pct(busy, 99),
             "tick_time_max_s": float(busy.max()) if busy.size else 0.0,
         }

@@ -94,8 +94,14 @@ class Station:
 
     def __init__(self, config: FlightConfig, *, clock: StationClock | None = None,
                  start_alt_m: float = DEFAULT_START_ALT_M, out: TextIO | None = None,
-                 live_table: bool = True, tlog: str | Path | None = None):
+                 live_table: bool = True, tlog: str | Path | None = None,
+                 fast_path: bool = True):
         self.config = config
+        #: The loop reads and sends for every vehicle at once (``fleet.FleetBatch``); False:
+        #: one vehicle at a time through ``Member`` (the reference the batch is tested
+        #: against). The setpoints are the same either way.
+        self.fast_path = bool(fast_path)
+        self.batch: Any = None
         self.clock = clock or StationClock()
         self.start_alt_m = float(start_alt_m)
         self.shift_m = scenario_shift(start_alt_m)
@@ -325,12 +331,17 @@ class Station:
         self.supervisor = build_supervisor(cfg, law)
         period = 1.0 / cfg.station.rate_hz
         recorder = self.log if self._recorder is None else self._recorder.tick
+        if self.fast_path:
+            from gcs_formation.station.fleet import FleetBatch
+
+            self.batch = FleetBatch(self.members)
         self.loop = FormationLoop(
             self.members, self.controller, clock=self.clock, period_s=period,
             stale_after_s=cfg.station.stale_after_s, safety_fn=self._safety,
             recorder=recorder, on_stale=self._on_stale, on_hold=self._on_hold,
             supervisor=self.supervisor, on_safety=self._on_safety,
-            on_escape=self._on_escape)
+            on_escape=self._on_escape, batch=self.batch,
+            safety_batch=self._safety_batch if self.batch is not None else None)
 
     # ------------------------------------------------------------------ safety hooks
 
@@ -349,6 +360,30 @@ class Station:
         if p is not None and cfg.geofence is not None:
             p = safety.clip_to_fence(np.asarray(p)[None, :], cfg.geofence)[0]
         return p, v, a
+
+    def _safety_batch(self, p: Any, v: Any, a: np.ndarray
+                      ) -> tuple[Any, Any, np.ndarray, np.ndarray]:
+        """:meth:`_safety` on (k, 3) arrays: clamped copies and the rows refused (non-finite;
+        those rows are left as they came and must not be sent)."""
+        from gcs_formation import safety
+
+        cfg = self.config
+        refused = ~np.isfinite(a).all(axis=1)
+        for arr in (v, p):
+            if arr is not None:
+                refused |= ~np.isfinite(arr).all(axis=1)
+        ok = ~refused
+        a = np.array(a, dtype=float)
+        a[ok] = safety.clamp_accel_norm(a[ok], cfg.limits.accel_mps2)
+        if v is not None and cfg.limits.speed_mps is not None:
+            v = np.array(v, dtype=float)
+            sp = np.linalg.norm(v, axis=1)
+            over = ok & (sp > cfg.limits.speed_mps)
+            v[over] *= (cfg.limits.speed_mps / sp[over])[:, None]
+        if p is not None and cfg.geofence is not None:
+            p = np.array(p, dtype=float)
+            p[ok] = safety.clip_to_fence(p[ok], cfg.geofence)
+        return p, v, a, refused
 
     def _on_stale(self, i: int) -> None:
         m = self.members[i]

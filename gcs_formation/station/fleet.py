@@ -67,15 +67,20 @@ class Member:
     def setpoint_mode(self) -> tuple[bool | None, str | None]:
         """(the last HEARTBEAT shows the mode in which setpoints are obeyed — PX4 OFFBOARD,
         ArduPilot GUIDED —, that mode's name); (None, None) before the first HEARTBEAT."""
-        mode = self.vehicle.telemetry.mode
-        if mode is None:
+        # One part, not the whole snapshot: the loop asks this of every vehicle every tick.
+        status = self._part("status")
+        if status is None:
             return None, None
-        return bool(self.vehicle.autopilot.is_offboard(mode)), mode
+        return bool(self.vehicle.autopilot.is_offboard(status.mode)), status.mode
 
     def battery_pct(self) -> float | None:
         """The charge left as the vehicle reports it (SYS_STATUS), percent; None: unknown."""
-        b = self.vehicle.telemetry.battery
+        b = self._part("battery")
         return None if b is None else b.remaining_pct
+
+    def _part(self, name: str) -> Any:
+        part = getattr(self.vehicle, "part", None)
+        return part(name) if part is not None else getattr(self.vehicle.telemetry, name)
 
     # -- setpoints -------------------------------------------------------------------------
 
@@ -95,6 +100,92 @@ class Member:
             # A full socket buffer or a closed link must not stop the loop for the others;
             # staleness takes the vehicle out if its link is really gone.
             self.send_failures += 1
+
+
+class FleetBatch:
+    """Every member at once, for the many-vehicle loop (``FormationLoop(batch=...)``): the
+    positions from one ``PositionTable`` placed in the common frame with one einsum, the
+    setpoints taken back to each vehicle's NED the same way and sent by one
+    ``SetpointBatch``. Same numbers as :class:`Member`'s one-by-one path
+    (tests/test_scale_fastpath.py), no object per vehicle per tick.
+
+    Build it once every member is placed in the frame and its latency measured.
+    """
+
+    def __init__(self, members: list[Member]):
+        from gcs_formation.mavlink.batch import PositionTable, SetpointBatch
+
+        self.members = list(members)
+        n = len(self.members)
+        self.table = PositionTable(n)
+        for i, m in enumerate(self.members):
+            m.vehicle.use_table(self.table, i)
+        self.sender = SetpointBatch([m.vehicle for m in self.members])
+        self.rotation = np.zeros((n, 3, 3))
+        self.offset_m = np.zeros((n, 3))
+        self.placed = np.zeros(n, dtype=bool)
+        self.latency_s = np.zeros(n)
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Take the members' placements and latencies again (after they change)."""
+        for i, m in enumerate(self.members):
+            pl = m.placement
+            self.placed[i] = pl is not None
+            if pl is not None:
+                self.rotation[i] = pl.rotation
+                self.offset_m[i] = pl.offset_m
+            self.latency_s[i] = m.latency_s
+
+    def states(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(pos (n, 3), vel (n, 3)) common ENU, the receive stamps (n,) on the monotonic clock
+        and the samples' vehicle times (n,) s; NaN rows: no position yet (or not placed)."""
+        d = self.table.data
+        enu_p = d[:, (1, 0, 2)] * _NED_ENU
+        enu_v = d[:, (4, 3, 5)] * _NED_ENU
+        pos = np.einsum("nij,nj->ni", self.rotation, enu_p) + self.offset_m
+        vel = np.einsum("nij,nj->ni", self.rotation, enu_v)
+        stamp = d[:, 7].copy()
+        # time_boot_ms counts whole milliseconds (truncated): half a one later on average.
+        sample = (d[:, 6] + 0.5) / 1000.0
+        stamp[~self.placed] = np.nan
+        return pos, vel, stamp, sample
+
+    def stamps(self) -> np.ndarray:
+        """Each member's last position receive time (monotonic s; NaN: none or not placed)."""
+        stamp = self.table.data[:, 7].copy()
+        stamp[~self.placed] = np.nan
+        return stamp
+
+    def send(self, rows: np.ndarray, *, pos_m: np.ndarray | None, vel_mps: np.ndarray | None,
+             accel_mps2: np.ndarray) -> None:
+        """Setpoints (len(rows), 3) common ENU for the members at ``rows``; counts each
+        member's sent / failed like :meth:`Member.send_setpoint_enu`."""
+        R = self.rotation[rows]
+        pos_ned = None if pos_m is None else _to_ned(
+            np.einsum("nji,nj->ni", R, pos_m - self.offset_m[rows]))
+        vel_ned = None if vel_mps is None else _to_ned(np.einsum("nji,nj->ni", R, vel_mps))
+        acc_ned = _to_ned(np.einsum("nji,nj->ni", R, accel_mps2))
+        try:
+            ok = self.sender.send(rows, pos_ned_m=pos_ned, vel_ned_mps=vel_ned,
+                                  acc_ned_mps2=acc_ned)
+        except Exception:
+            # As one by one: a full buffer or a closed link must not stop the loop for the
+            # others; staleness takes the vehicle out if its link is really gone.
+            ok = np.zeros(len(rows), dtype=bool)
+        for j, i in enumerate(rows):
+            m = self.members[i]
+            if ok[j]:
+                m.sent += 1
+            else:
+                m.send_failures += 1
+
+
+_NED_ENU = np.array([1.0, 1.0, -1.0])
+
+
+def _to_ned(enu: np.ndarray) -> np.ndarray:
+    return enu[:, (1, 0, 2)] * _NED_ENU
 
 
 LEAD_MIN_S = 0.01

@@ -94,16 +94,28 @@ class LoopEvent:
 class AgeStats:
     """Telemetry age at use (station seconds), over active members and ticks."""
 
-    samples: list[float] = field(default_factory=list)
     keep: int = 500_000
+    _chunks: list[np.ndarray] = field(default_factory=list)
+    _count: int = 0
 
     def add(self, ages: np.ndarray) -> None:
-        self.samples.extend(float(a) for a in ages)
-        if len(self.samples) > self.keep:
-            del self.samples[: len(self.samples) - self.keep]
+        # One array per tick, not a float per vehicle (200 vehicles: 10,000 a second).
+        a = np.array(ages, dtype=float)
+        self._chunks.append(a)
+        self._count += a.size
+        while self._chunks and self._count - self._chunks[0].size >= self.keep:
+            self._count -= self._chunks.pop(0).size
+
+    @property
+    def samples(self) -> list[float]:
+        return self._all().tolist()
+
+    def _all(self) -> np.ndarray:
+        a = np.concatenate(self._chunks) if self._chunks else np.zeros(0)
+        return a[-self.keep:]
 
     def summary(self) -> dict[str, float]:
-        a = np.asarray(self.samples, dtype=float)
+        a = self._all()
         if not a.size:
             return {"telemetry_age_mean_s": 0.0, "telemetry_age_p99_s": 0.0,
                     "telemetry_age_max_s": 0.0}
@@ -145,8 +157,15 @@ class FormationLoop:
         supervisor: Any = None,
         on_safety: Callable[[Any, str], None] | None = None,
         on_escape: Callable[[str, str], None] | None = None,
+        batch: Any = None,
+        safety_batch: Callable[..., tuple[Any, Any, Any, np.ndarray]] | None = None,
     ):
         self.members = list(members)
+        #: Every member at once (``fleet.FleetBatch``: ``states()``, ``send(rows, ...)``) and
+        #: its safety check (``safety_batch(pos, vel, acc) -> (pos, vel, acc, refused)`` on
+        #: (k, 3) arrays): the many-vehicle path; None: one member at a time.
+        self.batch = batch
+        self.safety_batch = safety_batch
         n = len(self.members)
         self.controller = controller
         self.clock = clock
@@ -184,6 +203,8 @@ class FormationLoop:
 
     def snapshot(self, now_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Latest positions, velocities (n, 3) and ages (n,) in station seconds."""
+        if self.batch is not None:
+            return self._snapshot_batch(now_s)
         for i, m in enumerate(self.members):
             st = m.latest_state()
             if st is None:
@@ -203,6 +224,18 @@ class FormationLoop:
             # A non-finite report keeps the previous one: it ages and goes stale if it persists.
         age = np.where(self._seen, self.last_age, np.inf)
         return self.last_pos.copy(), self.last_vel.copy(), age
+
+    def _snapshot_batch(self, now_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pos, vel, stamp, sample = self.batch.states()
+        ok = np.isfinite(stamp) & np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+        self.last_pos[ok] = pos[ok]
+        self.last_vel[ok] = vel[ok]
+        age = np.maximum(0.0, now_s - self.clock.from_monotonic(stamp[ok]))
+        self.last_age[ok] = age + self.batch.latency_s[ok]
+        self.last_sample_s[ok] = sample[ok]
+        self._seen |= ok
+        return self.last_pos.copy(), self.last_vel.copy(), np.where(self._seen, self.last_age,
+                                                                     np.inf)
 
     def take_out(self, i: int, now_s: float, why: str, age_s: float | None = None,
                  kind: str = "stale") -> None:
@@ -349,7 +382,10 @@ class FormationLoop:
         self.ages.add(age[self.active])
         self.last_setpoints = sp
         sent_pos = np.full((len(self.members), 3), np.nan)
-        for i, m in enumerate(self.members):
+        if self.batch is not None and self.safety_batch is not None:
+            self._send_batch(now_s, sp, sent_pos)
+        for i, m in enumerate(self.members if self.batch is None or self.safety_batch is None
+                              else ()):
             if not (self.active[i] and self.streaming[i]):
                 continue
             has_pos, has_vel = FORM_FIELDS[m.setpoint_form]
@@ -376,6 +412,34 @@ class FormationLoop:
         self.last_age = age
         self.ticks += 1
         return sp
+
+    def _send_batch(self, now_s: float, sp: Any, sent_pos: np.ndarray) -> None:
+        """Step 5 and 6 for every member at once (the one-by-one loop below, vectorised)."""
+        rows = np.flatnonzero(self.active & self.streaming)
+        if not rows.size:
+            return
+        has_pos, has_vel = FORM_FIELDS[self.members[rows[0]].setpoint_form]
+        p = sp.pos_m[rows] if (has_pos and sp.pos_m is not None) else None
+        v = sp.vel_mps[rows] if (has_vel and sp.vel_mps is not None) else None
+        a = sp.accel_mps2[rows]
+        assert self.safety_batch is not None
+        p, v, a, refused = self.safety_batch(p, v, a)
+        refused = refused | ~np.isfinite(a).all(axis=1)
+        for arr in (p, v):
+            if arr is not None:
+                refused |= ~np.isfinite(arr).all(axis=1)
+        for j in np.flatnonzero(refused):
+            name = self.members[rows[j]].name
+            exc = SafetyError(f"{name}: non-finite setpoint refused")
+            self.events.append(LoopEvent(now_s, name, "refused", str(exc)))
+            self.hold_formation(f"{name}: setpoint refused: {exc}")
+        keep = ~refused
+        rows = rows[keep]
+        p = None if p is None else p[keep]
+        v = None if v is None else v[keep]
+        self.batch.send(rows, pos_m=p, vel_mps=v, accel_mps2=a[keep])
+        if p is not None:
+            sent_pos[rows] = p
 
     # -- the fixed-rate task ---------------------------------------------------------------
 
@@ -407,6 +471,12 @@ class FormationLoop:
             await asyncio.sleep(0)
 
     def _any_newly_stale(self, now_s: float) -> bool:
+        if self.batch is not None:
+            stamp = self.batch.stamps()
+            with np.errstate(invalid="ignore"):
+                late = ~(now_s - self.clock.from_monotonic(stamp) + self.batch.latency_s
+                         <= self.stale_after_s)
+            return bool((self.active & late).any())
         for i, m in enumerate(self.members):
             if not self.active[i]:
                 continue

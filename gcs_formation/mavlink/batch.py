@@ -1,0 +1,169 @@
+"""Many vehicles at once: their positions as arrays, their setpoints packed in one go.
+
+A station flying hundreds of vehicles spends its time in per-vehicle Python, not in the
+codec: reading N snapshots, checking N setpoints one by one, building N pymavlink messages.
+Two helpers take that out of the tick (MAVLink only, nothing of formations):
+
+- :class:`PositionTable`: every attached vehicle writes its LOCAL_POSITION_NED into one row of
+  a shared (n, 8) array as it arrives (``Vehicle.use_table``); a reader takes all n positions,
+  velocities, sample times and receive times as array slices, with no object per vehicle.
+- :class:`SetpointBatch`: SET_POSITION_TARGET_LOCAL_NED for every vehicle of a batch from
+  (n, 3) NED arrays: the frames are built as one numpy structured array (header, payload, and
+  the CRC per frame with pymavlink's own fastcrc), then each goes to its vehicle's peer with
+  the next sequence number of that peer's codec, through the link's tap (the .tlog). The bytes
+  are exactly pymavlink's (tests/test_scale_fastpath.py compares them on real sockets).
+  A vehicle whose link signs its packets gets its frame from pymavlink (``Vehicle.
+  send_setpoint``): signing is per key and per timestamp, and stays on the one path that
+  implements it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from gcs_formation.errors import SafetyError
+from gcs_formation.mavlink import autopilots
+from gcs_formation.mavlink import vehicle as _vehicle
+from gcs_formation.mavlink.codec import _CRC_EXTRA, _mcrf4xx, mav
+
+_SPT = mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+_SPT_LEN = 53
+
+#: One SET_POSITION_TARGET_LOCAL_NED frame, MAVLink 2, unsigned (fields in wire order; the
+#: payload ends with coordinate_frame = 1, never a zero byte, so it is never truncated).
+FRAME = np.dtype([
+    ("stx", "u1"), ("len", "u1"), ("incompat", "u1"), ("compat", "u1"), ("seq", "u1"),
+    ("sysid", "u1"), ("compid", "u1"), ("msgid", "u1", (3,)),
+    ("time_boot_ms", "<u4"), ("f", "<f4", (11,)), ("type_mask", "<u2"),
+    ("target_system", "u1"), ("target_component", "u1"), ("coordinate_frame", "u1"),
+    ("crc", "<u2"),
+])
+assert FRAME.itemsize == 10 + _SPT_LEN + 2
+
+
+class PositionTable:
+    """LOCAL_POSITION_NED of ``n`` vehicles, one row each (see the module docstring).
+
+    Columns of :attr:`data`: north, east, down (m), vn, ve, vd (m/s), ``time_boot_ms``, and the
+    receive time (``time.monotonic()`` s). A row is NaN until its first message.
+    """
+
+    COLS = 8
+
+    def __init__(self, n: int):
+        self.data = np.full((n, self.COLS), np.nan)
+        self.count = np.zeros(n, dtype=np.int64)
+
+    def write(self, row: int, m: Any, received_s: float) -> None:
+        self.data[row] = (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.time_boot_ms, received_s)
+        self.count[row] += 1
+
+    @property
+    def pos_ned_m(self) -> np.ndarray:
+        return self.data[:, 0:3]
+
+    @property
+    def vel_ned_mps(self) -> np.ndarray:
+        return self.data[:, 3:6]
+
+    @property
+    def time_boot_ms(self) -> np.ndarray:
+        return self.data[:, 6]
+
+    @property
+    def received_s(self) -> np.ndarray:
+        return self.data[:, 7]
+
+
+class SetpointBatch:
+    """Sends one SET_POSITION_TARGET_LOCAL_NED to each of ``vehicles`` per :meth:`send`."""
+
+    def __init__(self, vehicles: Sequence[Any]):
+        self.vehicles = list(vehicles)
+        n = len(self.vehicles)
+        self._frames = np.zeros(n, dtype=FRAME)
+        f = self._frames
+        f["stx"] = 0xFD
+        f["len"] = _SPT_LEN
+        f["msgid"] = (_SPT & 0xFF, (_SPT >> 8) & 0xFF, _SPT >> 16)
+        f["target_system"] = [v.sysid for v in self.vehicles]
+        f["target_component"] = [v.compid for v in self.vehicles]
+        f["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
+        f["sysid"] = [v.link.sysid for v in self.vehicles]
+        f["compid"] = [v.link.compid for v in self.vehicles]
+        self._extra = _CRC_EXTRA[_SPT]
+        #: Frames built by pymavlink instead (a signing link), counted.
+        self.slow_sent = 0
+
+    def send(self, rows: np.ndarray, *, pos_ned_m: np.ndarray | None,
+             vel_ned_mps: np.ndarray | None, acc_ned_mps2: np.ndarray) -> np.ndarray:
+        """Send to the vehicles at ``rows`` (int indices); the arrays are (len(rows), 3) NED.
+
+        Raises ``SafetyError`` (nothing sent) on a non-finite value or a form the autopilot
+        mishandles, as ``Vehicle.send_setpoint`` does. Returns a bool per row: False where the
+        link dropped it (no route yet, closed).
+        """
+        rows = np.asarray(rows, dtype=np.intp)
+        k = len(rows)
+        ok = np.zeros(k, dtype=bool)
+        if k == 0:
+            return ok
+        parts = (pos_ned_m, vel_ned_mps, acc_ned_mps2)
+        for label, arr in zip(("position", "velocity", "acceleration"), parts, strict=True):
+            if arr is not None and not np.isfinite(arr).all():
+                bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+                raise SafetyError(f"{self.vehicles[rows[bad]].name}: refusing setpoint with "
+                                  f"{label} {tuple(arr[bad])} (not 3 finite numbers)")
+        has = (pos_ned_m is not None, vel_ned_mps is not None, True)
+        mask = autopilots.type_mask(*has)
+        fr = self._frames[rows]
+        fr["time_boot_ms"] = int((time.monotonic() - _vehicle._T0) * 1000) & 0xFFFFFFFF
+        fl = fr["f"]
+        fl[:] = 0.0
+        if pos_ned_m is not None:
+            fl[:, 0:3] = pos_ned_m
+        if vel_ned_mps is not None:
+            fl[:, 3:6] = vel_ned_mps
+        fl[:, 6:9] = acc_ned_mps2
+        fr["type_mask"] = mask
+        vehicles = self.vehicles
+        for j in range(k):
+            v = vehicles[rows[j]]
+            v.autopilot.check_setpoint(*has, v.name)
+            if v.max_speed_mps is not None or v.max_accel_mps2 is not None:
+                v.check_limits(None if vel_ned_mps is None else vel_ned_mps[j],
+                               acc_ned_mps2[j])
+        buf = bytearray(fr.tobytes())
+        size = FRAME.itemsize
+        extra = self._extra
+        for j in range(k):
+            v = vehicles[rows[j]]
+            link = v.link
+            peer = link.route(v.sysid)
+            if peer is None or link._key_for(v.sysid) is not None:
+                # No route yet (the link decides what to do), or a signed link: pymavlink.
+                self.slow_sent += 1
+                ok[j] = v.send_setpoint(
+                    pos_ned_m=None if pos_ned_m is None else pos_ned_m[j],
+                    vel_ned_mps=None if vel_ned_mps is None else vel_ned_mps[j],
+                    acc_ned_mps2=acc_ned_mps2[j])
+                continue
+            o = j * size
+            buf[o + 4] = peer.codec.next_seq(size)
+            crc = _mcrf4xx(extra, _mcrf4xx(memoryview(buf)[o + 1:o + size - 2]))
+            buf[o + size - 2] = crc & 0xFF
+            buf[o + size - 1] = crc >> 8
+            data = bytes(buf[o:o + size])
+            if peer.write(data):
+                if link.tap is not None:
+                    link.tap(data, True)
+                v.count_setpoint(True)
+                ok[j] = True
+            else:
+                link.count_dropped()
+                v.count_setpoint(False)
+        return ok
