@@ -98,6 +98,8 @@ class SetpointBatch:
         self._extra = _CRC_EXTRA[_SPT]
         #: Frames built by pymavlink instead (a signing link), counted.
         self.slow_sent = 0
+        self._limited = any(v.max_speed_mps is not None or v.max_accel_mps2 is not None
+                            for v in self.vehicles)
 
     def send(self, rows: np.ndarray, *, pos_ned_m: np.ndarray | None,
              vel_ned_mps: np.ndarray | None, acc_ned_mps2: np.ndarray) -> np.ndarray:
@@ -131,20 +133,27 @@ class SetpointBatch:
         fl[:, 6:9] = acc_ned_mps2
         fr["type_mask"] = mask
         vehicles = self.vehicles
-        for j in range(k):
-            v = vehicles[rows[j]]
-            v.autopilot.check_setpoint(*has, v.name)
-            if v.max_speed_mps is not None or v.max_accel_mps2 is not None:
-                v.check_limits(None if vel_ned_mps is None else vel_ned_mps[j],
-                               acc_ned_mps2[j])
+        checked = set()
+        for i in rows.tolist():
+            v = vehicles[i]
+            if v.autopilot.name not in checked:  # one verdict per autopilot and form
+                v.autopilot.check_setpoint(*has, v.name)
+                checked.add(v.autopilot.name)
+        if self._limited:
+            for j, i in enumerate(rows.tolist()):
+                vehicles[i].check_limits(None if vel_ned_mps is None else vel_ned_mps[j],
+                                         acc_ned_mps2[j])
         buf = bytearray(fr.tobytes())
+        view = memoryview(buf)
         size = FRAME.itemsize
         extra = self._extra
-        for j in range(k):
-            v = vehicles[rows[j]]
+        crc16 = _mcrf4xx
+        for j, i in enumerate(rows.tolist()):
+            v = vehicles[i]
             link = v.link
-            peer = link.route(v.sysid)
-            if peer is None or link._key_for(v.sysid) is not None:
+            sysid = v.sysid
+            peer = link.route(sysid)
+            if peer is None or link._key_for(sysid) is not None:
                 # No route yet (the link decides what to do), or a signed link: pymavlink.
                 self.slow_sent += 1
                 ok[j] = v.send_setpoint(
@@ -154,10 +163,10 @@ class SetpointBatch:
                 continue
             o = j * size
             buf[o + 4] = peer.codec.next_seq(size)
-            crc = _mcrf4xx(extra, _mcrf4xx(memoryview(buf)[o + 1:o + size - 2]))
+            crc = crc16(extra, crc16(view[o + 1:o + size - 2]))
             buf[o + size - 2] = crc & 0xFF
             buf[o + size - 1] = crc >> 8
-            data = bytes(buf[o:o + size])
+            data = bytes(view[o:o + size])
             if peer.write(data):
                 if link.tap is not None:
                     link.tap(data, True)
