@@ -112,7 +112,7 @@ def run(n: int, seconds: float, tlog: bool = False, signing: str = "off") -> dic
         emu_dir = Path(tmp) / "emu"
         emu_dir.mkdir()
         with EmulatorProcess(fleet, workdir=emu_dir, ready_timeout_s=120) as emu:
-            for v, url in zip(raw["vehicles"], served_urls(emu.ports, list(range(1, n + 1))),
+            for v, url in zip(raw["vehicles"], served_urls(emu.ports),
                               strict=True):
                 v["url"] = url
             path = Path(tmp) / "fleet.yaml"

@@ -66,6 +66,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--udp-mode", choices=("send", "serve"),
                    help="UDP: send to udp_base+i (default) or serve: bind a port (0 = free) "
                    "and answer whoever writes to it")
+    p.add_argument("--udp-share", type=int, help="serve mode: N vehicles per shared UDP port "
+                   "(demultiplexed by sysid; default 0: one port each)")
     p.add_argument("--ports-file", help="write every vehicle's bound port to FILE (JSON) "
                    "before the ready line")
     p.add_argument("--tcp-base", type=int, help="ArduPilot style: vehicle i listens on "
@@ -103,7 +105,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[dict, str | None]:
               "target_host": "target_host", "ready_after_s": "ready_after_s",
               "physics_hz": "physics_hz", "max_stream_hz": "max_stream_hz",
               "signing_key": "signing_key", "seed": "seed", "noise": "noise",
-              "udp_mode": "udp_mode"}
+              "udp_mode": "udp_mode", "udp_share": "udp_share"}
     for attr, key in simple.items():
         val = getattr(args, attr)
         if val is not None:

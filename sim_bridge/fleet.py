@@ -12,6 +12,9 @@ Fleet YAML (every key optional; flags given on the command line override the top
     udp_base: 14540           # PX4 style: vehicle i sends to 127.0.0.1:udp_base+i
     udp_mode: send            # send: as above; serve: vehicle i binds `port` (0 = a free one,
                               # reported by --ports-file) and answers whoever writes to it
+    udp_share: 0              # serve mode: N > 0 puts every N consecutive vehicles on one
+                              # shared port (a router: frames of one step packed together,
+                              # demultiplexed by sysid; sysids unique within a port)
     tcp_base: 5760            # ArduPilot style: vehicle i listens on tcp_base+10*i
     host: 127.0.0.1           # bind address (TCP server / UDP local socket)
     target_host: 127.0.0.1    # UDP destination host
@@ -52,7 +55,8 @@ DEFAULT_HOME = {
 }
 TOP_KEYS = {"autopilot", "count", "home", "offset_step_m", "model", "link", "udp_base",
             "tcp_base", "host", "target_host", "ready_after_s", "seed", "faults", "vehicles",
-            "speedup", "signing_key", "physics_hz", "max_stream_hz", "noise", "udp_mode"}
+            "speedup", "signing_key", "physics_hz", "max_stream_hz", "noise", "udp_mode",
+            "udp_share"}
 VEHICLE_KEYS = {"name", "autopilot", "sysid", "link", "port", "home", "offset_m", "model",
                 "ready_after_s", "faults", "seed", "noise"}
 
@@ -210,6 +214,9 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
         max_stream_hz = _num(max_stream_hz, "max_stream_hz", file, lo=0.01)
     faults = parse_faults(cfg.get("faults"), "faults", file)
     udp_mode = _choice(cfg.get("udp_mode", "send"), "udp_mode", file, ("send", "serve"))
+    udp_share = int(_num(cfg.get("udp_share", 0), "udp_share", file, lo=0, integer=True))
+    if udp_share and udp_mode != "serve":
+        raise FleetError("udp_share needs udp_mode: serve", file=file, key_path="udp_share")
     link_default = cfg.get("link")
     if link_default is not None:
         _choice(link_default, "link", file, ("udp", "tcp"))
@@ -263,9 +270,11 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
             port = udp_base + i if link == "udp" else tcp_base + 10 * i
         if port > 65535:
             raise FleetError(f"port out of range (got {port})", file=file, key_path=f"{kp}.port")
+        group = None
         if link == "udp" and udp_mode == "serve":
             # Bound here, by the emulator itself (0: the OS picks): nothing to race for.
             bind_port, target = port, None
+            group = i // udp_share if udp_share else None
         elif link == "udp":
             bind_port, target = 0, (target_host, port)
         else:
@@ -277,12 +286,21 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
             ready_after_s=_num(e.get("ready_after_s", ready), f"{kp}.ready_after_s", file, lo=0),
             faults=parse_faults(e.get("faults"), f"{kp}.faults", file, faults),
             seed=int(_num(e.get("seed", seed * 1000 + i), f"{kp}.seed", file, integer=True)),
-            max_stream_hz=max_stream_hz,
+            max_stream_hz=max_stream_hz, share_group=group,
             noise=_choice(e.get("noise", noise), f"{kp}.noise", file, ("none", "sitl"))))
+    # A sysid names a vehicle on its link; in serve mode every vehicle is its own link (its own
+    # port, its own peers), so a fleet past 254 vehicles repeats them, as separate radios do.
     ids = [s.sysid for s in specs]
-    if len(set(ids)) != len(ids):
+    for g in {s.share_group for s in specs} - {None}:
+        in_group = [s.sysid for s in specs if s.share_group == g]
+        if len(set(in_group)) != len(in_group):
+            raise FleetError(f"duplicate sysids on shared port {g} (vehicles "
+                             f"{g * udp_share}..{g * udp_share + len(in_group) - 1}): one port "
+                             "is one link", file=file, key_path="vehicles")
+    if udp_mode != "serve" and len(set(ids)) != len(ids):
         raise FleetError(f"duplicate sysids {sorted(ids)}", file=file, key_path="vehicles")
-    ports = [(s.link, s.bind_port if s.target is None else s.target[1]) for s in specs]
+    ports = [(s.link, s.bind_port if s.target is None else s.target[1]) for s in specs
+             if s.share_group is None]
     ports = [p for p in ports if p[1] != 0]   # 0: each gets its own free port
     if len(set(ports)) != len(ports):
         raise FleetError("two vehicles share a port", file=file, key_path="vehicles")

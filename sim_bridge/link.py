@@ -143,6 +143,141 @@ class UdpEndpoint(asyncio.DatagramProtocol):
             self._transport.close()
 
 
+class SharedUdp(asyncio.DatagramProtocol):
+    """One UDP port serving many vehicles, as a MAVLink router or a radio does: every
+    vehicle's frames of one physics step go out together, packed into as few datagrams as
+    fit (``flush``, called by the physics loop once every vehicle has ticked); what comes in
+    goes to the vehicle its ``target_system`` names (to all when it names none: HEARTBEAT,
+    garbage). Each vehicle sees a :class:`SharedUdpPort`, an endpoint like the others."""
+
+    def __init__(self, bind: tuple[str, int]) -> None:
+        self.bind = bind
+        self._transport: asyncio.DatagramTransport | None = None
+        self._parsers: OrderedDict[Any, Any] = OrderedDict()
+        self._reply: OrderedDict[Any, None] = OrderedDict()
+        self.ports: list[SharedUdpPort] = []
+        self._by_sysid: dict[int, list[SharedUdpPort]] = {}
+        self._pending: list[bytes] = []
+        self._pending_len = 0
+        self._starting: asyncio.Future[None] | None = None
+
+    def port_for(self, sysid: int) -> SharedUdpPort:
+        port = SharedUdpPort(self)
+        self.ports.append(port)
+        self._by_sysid.setdefault(sysid, []).append(port)
+        return port
+
+    async def start(self) -> None:
+        if self._starting is None:
+            self._starting = asyncio.get_running_loop().create_future()
+            try:
+                self._transport, _ = await asyncio.get_running_loop().create_datagram_endpoint(
+                    lambda: self, local_addr=self.bind)
+            except OSError as exc:
+                self._starting.set_exception(EndpointError(
+                    f"cannot bind UDP {self.bind[0]}:{self.bind[1]}: {exc}"))
+            else:
+                self._starting.set_result(None)
+        await asyncio.shield(self._starting)
+
+    @property
+    def local_port(self) -> int:
+        assert self._transport is not None
+        return self._transport.get_extra_info("sockname")[1]
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        parser = self._parsers.get(addr)
+        if parser is None:
+            parser = make_parser()
+            self._parsers[addr] = parser
+            if len(self._parsers) > MAX_UDP_PEERS:
+                self._parsers.popitem(last=False)
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception:
+            log.exception("parser failed on a datagram from %s", addr)
+            msgs = []
+        if parser.buf_len() > 0:
+            msgs.append(BadData(parser.buf[parser.buf_index:], "frame truncated by datagram end"))
+        _reset_parser(parser)
+        for m in msgs:
+            target = getattr(m, "target_system", 0)
+            ports = self._by_sysid.get(target) if target else None
+            for port in (ports if ports is not None else self.ports):
+                port.sink(m, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        log.debug("udp error %s", exc)
+
+    def confirm_peer(self, peer: Any) -> None:
+        if peer not in self._reply:
+            self._reply[peer] = None
+            while len(self._reply) > MAX_UDP_PEERS:
+                self._reply.popitem(last=False)
+
+    def queue(self, buf: bytes) -> None:
+        if self._pending_len + len(buf) > MAX_DATAGRAM:
+            self.flush()
+        self._pending.append(buf)
+        self._pending_len += len(buf)
+
+    def flush(self) -> None:
+        """Send what the vehicles queued since the last flush."""
+        if self._pending:
+            data = b"".join(self._pending)
+            self._pending.clear()
+            self._pending_len = 0
+            self.send_now(data)
+
+    def send_now(self, buf: bytes) -> None:
+        if self._transport is None or self._transport.is_closing():
+            return
+        for addr in self._reply:
+            self._transport.sendto(buf, addr)
+
+    def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+
+class SharedUdpPort:
+    """One vehicle's view of a :class:`SharedUdp` (the endpoint interface)."""
+
+    def __init__(self, shared: SharedUdp) -> None:
+        self.shared = shared
+        self.sink: Sink = lambda msg, peer: None
+
+    async def start(self) -> None:
+        await self.shared.start()
+
+    @property
+    def local_port(self) -> int:
+        return self.shared.local_port
+
+    def describe(self) -> str:
+        return f"udp {self.shared.bind[0]}:{self.local_port} (shared by " \
+               f"{len(self.shared.ports)} vehicles)"
+
+    def confirm_peer(self, peer: Any) -> None:
+        self.shared.confirm_peer(peer)
+
+    def begin_batch(self) -> None:
+        pass  # the shared port batches every vehicle's step until its flush
+
+    def end_batch(self) -> None:
+        pass
+
+    def send(self, buf: bytes) -> None:
+        self.shared.queue(buf)
+
+    def send_unbatched(self, buf: bytes) -> None:
+        self.shared.send_now(buf)
+
+    def close(self) -> None:
+        self.shared.close()
+
+
 class _TcpConn(asyncio.Protocol):
     def __init__(self, owner: TcpEndpoint) -> None:
         self.owner = owner

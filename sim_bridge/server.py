@@ -15,11 +15,11 @@ import os
 import signal
 import sys
 import time
-from typing import TextIO
+from typing import Any, TextIO
 
 from sim_bridge.clock import SimClock
 from sim_bridge.fleet import Fleet
-from sim_bridge.link import FaultyEndpoint, TcpEndpoint, UdpEndpoint
+from sim_bridge.link import FaultyEndpoint, SharedUdp, TcpEndpoint, UdpEndpoint
 from sim_bridge.signing import parse_key
 from sim_bridge.stats import format_table
 from sim_bridge.truth import TruthRecorder
@@ -30,17 +30,24 @@ MAX_CATCHUP_STEPS = 25
 MIN_SLEEP_WALL_S = 0.002
 
 
-def _endpoint(spec: VehicleSpec) -> UdpEndpoint | TcpEndpoint:
+def _endpoint(spec: VehicleSpec, shared: dict[int, SharedUdp]) -> Any:
+    if spec.link == "udp" and spec.share_group is not None:
+        group = shared.get(spec.share_group)
+        if group is None:
+            group = shared[spec.share_group] = SharedUdp((spec.bind_host, spec.bind_port))
+        return group.port_for(spec.sysid)
     if spec.link == "udp":
         return UdpEndpoint((spec.bind_host, spec.bind_port), spec.target)
     return TcpEndpoint((spec.bind_host, spec.bind_port))
 
 
-def build_vehicles(fleet: Fleet, clock: SimClock) -> list[Vehicle]:
+def build_vehicles(fleet: Fleet, clock: SimClock,
+                   shared: dict[int, SharedUdp] | None = None) -> list[Vehicle]:
     key = parse_key(fleet.signing_key) if fleet.signing_key else None
     vehicles = []
+    shared = {} if shared is None else shared
     for spec in fleet.vehicles:
-        ep = _endpoint(spec)
+        ep = _endpoint(spec, shared)
         v = Vehicle(spec, clock, signing_key=key, endpoint=ep)
         if spec.faults.active:
             # The wrapper needs the vehicle's stats; swap it in front of the raw endpoint.
@@ -59,7 +66,8 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
     ``ports_file``: where to write every vehicle's bound port (JSON, see :func:`write_ports`)
     once all are bound, before the ready line."""
     clock = SimClock(fleet.speedup)
-    vehicles = build_vehicles(fleet, clock)
+    shared: dict[int, SharedUdp] = {}
+    vehicles = build_vehicles(fleet, clock, shared)
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -77,7 +85,8 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
         if ports_file is not None:
             write_ports(ports_file, vehicles)
         print("sim-bridge: ready", file=out, flush=True)
-        await _physics_loop(vehicles, clock, fleet.physics_hz, stop, truth, duration_s)
+        await _physics_loop(vehicles, clock, fleet.physics_hz, stop, truth, duration_s,
+                            list(shared.values()))
     finally:
         for v in started:
             v.close()
@@ -102,7 +111,8 @@ def write_ports(path: str, vehicles: list[Vehicle]) -> None:
 
 async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: float,
                         stop: asyncio.Event, truth: TruthRecorder | None,
-                        duration_s: float | None) -> None:
+                        duration_s: float | None, shared: list[SharedUdp] | None = None
+                        ) -> None:
     dt = 1.0 / physics_hz
     max_lag_s = MAX_CATCHUP_STEPS * dt
     while not stop.is_set():
@@ -119,6 +129,8 @@ async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: fl
                 except Exception:
                     v.log_error("tick failed")
                     v.stats.reject("handler_error")
+            for group in shared or ():
+                group.flush()   # every vehicle's frames of this step, packed together
             if truth is not None:
                 truth.sample(clock.sim_s, vehicles)
             if duration_s is not None and clock.sim_s >= duration_s:

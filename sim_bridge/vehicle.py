@@ -56,6 +56,7 @@ class VehicleSpec:
     seed: int = 0
     max_stream_hz: float | None = None
     noise: str = "none"               # 'none' (estimate = truth) | 'sitl'
+    share_group: int | None = None    # UDP serve mode: the shared port's group (udp_share)
 
 
 class Vehicle:

@@ -74,7 +74,7 @@ class Autopilot:
     modes: ClassVar[dict[str, tuple[int, int]]] = {}   # name -> (main/number, sub)
     aliases: ClassVar[dict[str, str]] = {}
     #: (message id, rate Hz) asked for with SET_MESSAGE_INTERVAL on connect; ``None`` rate
-    #: means "the loop rate".
+    #: means "the loop rate", a negative one "stop it".
     intervals: ClassVar[tuple[tuple[int, float | None], ...]] = ()
     #: Message ids asked for once with REQUEST_MESSAGE on connect.
     one_shot: ClassVar[tuple[int, ...]] = (mav.MAVLINK_MSG_ID_HOME_POSITION,
@@ -153,11 +153,15 @@ class PX4(Autopilot):
         "POSITION": "POSCTL", "ALTITUDE": "ALTCTL",
     }
     # PX4's onboard link streams ATTITUDE at 100 Hz and GLOBAL_POSITION_INT at 50 Hz by
-    # default (mavlink_main.cpp): the station needs only the local position at the loop rate,
-    # so those two are lowered to keep 100 vehicles within one core.
+    # default (mavlink_main.cpp): the station needs only the local position at the loop rate
+    # and reads neither, so both are lowered to 2 Hz (the .tlog keeps a trace of them), and
+    # GPS_RAW_INT and POSITION_TARGET_LOCAL_NED (10 Hz each, read by nothing) are stopped:
+    # at 200 vehicles every message a second costs the station 1 % of a core.
     intervals = ((mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, None),
-                 (mav.MAVLINK_MSG_ID_ATTITUDE, 10.0),
-                 (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0))
+                 (mav.MAVLINK_MSG_ID_ATTITUDE, 2.0),
+                 (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 2.0),
+                 (mav.MAVLINK_MSG_ID_GPS_RAW_INT, -1.0),
+                 (mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, -1.0))
     _names: ClassVar[dict[tuple[int, int], str]] = {v: k for k, v in modes.items()}
 
     def mode_name(self, base_mode: int, custom_mode: int) -> str:
@@ -231,8 +235,9 @@ class ArduPilot(Autopilot):
                                          "POSCTL": "LOITER"}
     intervals = (
         (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, None),
-        (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0),
-        (mav.MAVLINK_MSG_ID_ATTITUDE, 10.0),
+        # Read by nothing in the station (see PX4's): a trace for the .tlog.
+        (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 2.0),
+        (mav.MAVLINK_MSG_ID_ATTITUDE, 2.0),
         (mav.MAVLINK_MSG_ID_SYS_STATUS, 2.0),
         (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
         (mav.MAVLINK_MSG_ID_HOME_POSITION, 0.5),

@@ -205,9 +205,9 @@ class PeerCodec:
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError("a MAVLink 2 signing key is 32 bytes")
         self.stats = CodecStats()
-        self._last_seq: dict[tuple[int, int], int] = {}
+        self._last_seq: dict[int, int] = {}       # sysid << 8 | compid -> last sequence
         # Per (sysid, compid): [packets, backward sequence jumps] in the current window.
-        self._seq_window: dict[tuple[int, int], list[int]] = {}
+        self._seq_window: dict[int, list[int]] = {}
         #: (sysid, compid) whose packets look like two interleaved senders (see decode).
         self.interleaved: set[tuple[int, int]] = set()
 
@@ -284,7 +284,8 @@ class PeerCodec:
         counts what is wrong with it, as before)."""
         n = len(data)
         o = 0
-        spans = []
+        out: list[Any] = []
+        invalid = 0
         while o < n:
             if n - o < 12 or data[o] != 0xFD or data[o + 2] & 0xFE:
                 return None
@@ -292,39 +293,43 @@ class PeerCodec:
             end = o + 12 + plen + (13 if data[o + 2] & 1 else 0)
             msgid = data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16
             extra = _CRC_EXTRA.get(msgid)
-            if end > n or extra is None:
-                return None
             crc_at = o + 10 + plen
-            crc = _mcrf4xx(extra, _mcrf4xx(data[o + 1:crc_at]))
-            if crc != data[crc_at] | data[crc_at + 1] << 8:
+            if end > n or extra is None or (_mcrf4xx(extra, _mcrf4xx(data[o + 1:crc_at]))
+                                            != data[crc_at] | data[crc_at + 1] << 8):
                 return None
-            spans.append((o, end, msgid, plen))
-            o = end
-        out: list[Any] = []
-        for o, end, msgid, plen in spans:
             frame = data[o:end] if (o or end != n) else data
             if msgid == _LPN:
                 payload = frame[10:10 + plen]
                 if plen < 28:
                     payload += bytes(28 - plen)  # MAVLink 2 strips trailing zero bytes
-                m = LocalPositionFrame(frame, msgid, payload)
+                m: Any = LocalPositionFrame(frame, msgid, payload)
                 if not (math.isfinite(m.x) and math.isfinite(m.y) and math.isfinite(m.z)
                         and math.isfinite(m.vx) and math.isfinite(m.vy)
                         and math.isfinite(m.vz)):
-                    self.stats.invalid_frames += 1
-                    continue
-                out.append(m)
+                    invalid += 1
+                    m = None
             elif msgid in RAW_IDS:
-                out.append(RawFrame(frame, msgid))
+                m = RawFrame(frame, msgid)
             elif msgid in FIELD_IDS:
-                f = FieldFrame(frame, msgid, frame[10:10 + plen])
+                m = FieldFrame(frame, msgid, frame[10:10 + plen])
                 names = FINITE_FIELDS.get(msgid)
-                if names is not None and not all(math.isfinite(getattr(f, k)) for k in names):
-                    self.stats.invalid_frames += 1
-                    continue
-                out.append(f)
+                if names is not None and not all(math.isfinite(getattr(m, k)) for k in names):
+                    invalid += 1
+                    m = None
             else:
-                out.extend(self._decode_slow(frame, False))
+                m = frame   # pymavlink's, once the whole datagram is known to be sound
+            if m is not None:
+                out.append(m)
+            o = end
+        self.stats.invalid_frames += invalid
+        if any(type(m) is bytes for m in out):
+            done: list[Any] = []
+            for m in out:
+                if type(m) is bytes:
+                    done.extend(self._decode_slow(m, False))
+                else:
+                    done.append(m)
+            return done
         return out
 
     def account(self, m: Any) -> None:
@@ -335,7 +340,7 @@ class PeerCodec:
         sender's sequence, nor hide a loss.
         """
         self.stats.packets_received += 1
-        key = (m.get_srcSystem(), m.get_srcComponent())
+        key = m.get_srcSystem() << 8 | m.get_srcComponent()
         seq = m.get_seq()
         last = self._last_seq.get(key)
         if last is not None:
@@ -352,10 +357,10 @@ class PeerCodec:
             # rare); two senders with one sysid on one peer (a radio carrying two
             # vehicles) go back on about every other packet.
             if window[1] >= 16:
-                self.interleaved.add(key)
+                self.interleaved.add((key >> 8, key & 0xFF))
             window[0] = window[1] = 0
 
-    def _backward(self, key: tuple[int, int]) -> None:
+    def _backward(self, key: int) -> None:
         self._seq_window.setdefault(key, [0, 0])[1] += 1
 
     def next_seq(self, nbytes: int) -> int:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from gcs_formation.errors import LinkError, VehicleError
-from gcs_formation.mavlink.codec import PeerCodec, mav
+from gcs_formation.mavlink.codec import PeerCodec, RawFrame, mav
 from gcs_formation.mavlink.signing import REJECT_REASONS, SigningKey, Verifier
 from gcs_formation.mavlink.tasks import TaskSet
 from gcs_formation.mavlink.url import LinkSpec, parse_url
@@ -492,6 +492,8 @@ class Link:
                 self._heartbeat_seen(peer, msg, now)
             elif sysid not in self._routes:
                 self._routes[sysid] = peer
+            if type(msg) is RawFrame:
+                continue  # recorded and counted; no listener reads a field of it
             entry = self._listeners.get(sysid)
             if entry is None:
                 continue
@@ -748,7 +750,8 @@ async def _udp_socket(host: str, port: int, *, bind: bool) -> socket.socket:
 class _UdpProtocol(asyncio.DatagramProtocol):
     """Hands each datagram to the link, then drains what else is waiting in the socket in the
     same callback: asyncio reads one datagram per wake-up, and a link carrying many vehicles
-    (or a station behind after a stall) would otherwise take one loop iteration per datagram."""
+    (or a station behind after a stall) would otherwise take one loop iteration per datagram
+    (at 200 vehicles, one udpout socket each, a third of the datagrams come this way)."""
 
     def __init__(self, link: Link, sock: socket.socket):
         self._link = link

@@ -177,6 +177,15 @@ class Vehicle:
             return
         self._messages += 1
         msg_id = msg.get_msgId()
+        if msg_id == _LPN and self._table is not None:
+            # The loop reads the table; the LocalPosition object is built only when someone
+            # reads this vehicle's snapshot (or subscribes).
+            self._table.write(self._row, msg, received_s)
+            self._lp_lazy = True
+            self._snapshot = None
+            if self._subs or self._update_waiters:
+                self._publish(("local_position",))
+            return
         if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             self._on_heartbeat(msg, received_s)
             parts: tuple[str, ...] = ("status",)
@@ -190,15 +199,6 @@ class Vehicle:
             fut = self._timesync.pop(msg.ts1, None) if msg.tc1 != 0 else None
             if fut is not None and not fut.done():
                 fut.set_result(received_s)
-            return
-        elif msg_id == _LPN and self._table is not None:
-            # The loop reads the table; the LocalPosition object is built only when someone
-            # reads this vehicle's snapshot (or subscribes).
-            self._table.write(self._row, msg, received_s)
-            self._lp_lazy = True
-            self._snapshot = None
-            if self._subs or self._update_waiters:
-                self._publish(("local_position",))
             return
         else:
             entry = HANDLERS.get(msg_id)

@@ -106,18 +106,17 @@ def station_urls(n: int, *, autopilot: str, udp_ports: list[int] | None = None,
     return [f"tcp://127.0.0.1:{int(tcp_base or 5760) + 10 * i}" for i in range(n)]
 
 
-def served_urls(ports: dict[int, int], sysids: list[int], host: str = "127.0.0.1"
-                ) -> list[str]:
-    """The station's URL for each vehicle of a ``udp_mode: serve`` fleet: it writes first
-    (its HEARTBEAT), the vehicle answers and streams to it."""
-    return [f"udpout://{host}:{ports[s]}" for s in sysids]
+def served_urls(ports: list[int], host: str = "127.0.0.1") -> list[str]:
+    """The station's URL for each vehicle of a ``udp_mode: serve`` fleet (``ports`` in fleet
+    order): it writes first (its HEARTBEAT), the vehicle answers and streams to it."""
+    return [f"udpout://{host}:{p}" for p in ports]
 
 
 class EmulatorProcess:
     """``with EmulatorProcess(fleet_dict, args=[...]) as emu: ...`` — see the module docstring.
 
     ``ready_timeout_s`` bounds the wait for ``sim-bridge: ready`` (real seconds). After
-    entering, :attr:`ports` maps each vehicle's sysid to the port it bound (the emulator's
+    entering, :attr:`ports` lists the port each vehicle bound, in fleet order (the emulator's
     ``--ports-file``): with ``udp_mode: serve`` in the fleet the emulator picks free ports
     itself and the station connects with ``udpout://`` (:func:`served_urls`), so no port is
     chosen by one process and bound by another (no race with parallel runs).
@@ -137,7 +136,7 @@ class EmulatorProcess:
         self.stats_text = ""
         self._ready = threading.Event()
         self._threads: list[threading.Thread] = []
-        self.ports: dict[int, int] = {}
+        self.ports: list[int] = []
 
     def __enter__(self) -> EmulatorProcess:
         fleet_path = self.workdir / "fleet.yaml"
@@ -169,8 +168,7 @@ class EmulatorProcess:
                 raise GcsError(f"the emulator did not become ready ({tail})")
         import json
 
-        self.ports = {int(r["sysid"]): int(r["port"])
-                      for r in json.loads(ports_path.read_text())["vehicles"]}
+        self.ports = [int(r["port"]) for r in json.loads(ports_path.read_text())["vehicles"]]
         return self
 
     def _read(self) -> None:

@@ -195,15 +195,27 @@ is a millisecond or two, mostly the station's own scheduling)."""
 
 async def measure_latencies(members: list[Member], speedup: float) -> list[float | None]:
     """Each member's one-way latency (station s), from the fastest of five TIMESYNC round
-    trips; sets ``Member.latency_s`` (0 where below ``LEAD_MIN_S`` or not answered)."""
+    trips; sets ``Member.latency_s`` (0 where below ``LEAD_MIN_S`` or not answered).
+
+    Vehicles sharing one link (a router, a radio) share its latency: it is measured once, by
+    the first of them. TIMESYNC names no target, so every vehicle behind the link answers
+    each request; 200 vehicles measuring at once would measure their own flood."""
     import asyncio
+
+    first: dict[int, Member] = {}
+    for m in members:
+        first.setdefault(id(m.vehicle.link), m)
 
     async def one(m: Member) -> float | None:
         rtt = await m.vehicle.round_trip_s(count=5, timeout_s=0.5)
-        if rtt is None:
-            return None
-        lat = 0.5 * rtt * speedup
-        m.latency_s = lat if lat >= LEAD_MIN_S else 0.0
-        return lat
+        return None if rtt is None else 0.5 * rtt * speedup
 
-    return list(await asyncio.gather(*(one(m) for m in members)))
+    measured = dict(zip(first, await asyncio.gather(*(one(m) for m in first.values())),
+                        strict=True))
+    out: list[float | None] = []
+    for m in members:
+        lat = measured[id(m.vehicle.link)]
+        if lat is not None:
+            m.latency_s = lat if lat >= LEAD_MIN_S else 0.0
+        out.append(lat)
+    return out
