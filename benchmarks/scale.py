@@ -1,15 +1,19 @@
 """Scale: the station's formation loop for many vehicles, side by side with a MAVSDK loop.
 
-Per fleet size, three processes: ``sim-bridge`` (ideal model, PX4 style, ``udp_mode: serve``:
-each vehicle binds a free port itself and reports it, so nothing races), the station (this
-script as ``--worker station``: the real ``Station`` — links, vehicles, common frame, the
-``FormationLoop`` at 50 Hz with the flight gain profile, a grid 3 m apart, ring topology,
-streaming to every vehicle, the reference held, vehicles on the ground), then, against the same
-emulator process, a loop written on MAVSDK 4.x (``--worker mavsdk``: one ``Mavsdk``
-instance, one ``System`` per vehicle over ``udpout://``, positions from
-``subscribe_position_velocity_ned`` at 50 Hz, a PD law to each slot, one
-``offboard.set_acceleration_ned`` per vehicle per tick at 50 Hz, all vehicles' calls awaited
-together). Neither arms the vehicles: both measure the cost of the loop, not the flight.
+Per fleet size, three processes: ``sim-bridge`` (ideal model, PX4 style, ``udp_mode: serve``
+with ``udp_share`` 250: the emulator binds its ports itself and reports them, so nothing
+races, and up to 250 vehicles answer on one port, as behind a router, demultiplexed by sysid),
+the station (this script as ``--worker station``: the real ``Station`` — links, vehicles,
+common frame, the ``FormationLoop`` at 50 Hz with the flight gain profile, a grid 3 m apart,
+ring topology, streaming to every vehicle, the reference held, vehicles on the ground), then a
+loop written on MAVSDK 4.x (``--worker mavsdk``) against an emulator process of the same
+configuration holding only the vehicles it flies (a client must not pay for the telemetry of
+vehicles it does not fly): one ``Mavsdk`` instance, one ``System`` per vehicle over
+``udpout://``, positions from ``subscribe_position_velocity_ned`` at 50 Hz (ATTITUDE and
+GLOBAL_POSITION_INT lowered to 2 Hz and GPS_RAW_INT to 1 Hz through its telemetry API, as the
+station lowers or stops them), a PD law to each slot, one ``offboard.set_acceleration_ned``
+per vehicle per tick at 50 Hz, all vehicles' calls awaited together. Neither arms the
+vehicles: both measure the cost of the loop, not the flight.
 
 Printed per size: achieved loop rate, tick p50 / p99 (wall time of one tick), telemetry age at
 use (p50 / p99), CPU seconds of each process over the measured window (station, emulator,
@@ -159,6 +163,15 @@ async def _mavsdk(urls: list[str], seconds: float) -> dict[str, Any]:
         s = index[sysid(i)]
         tel = TelemetryAsync(s)
         await tel.set_rate_position_velocity_ned(RATE_HZ)
+        # What the station lowers, lowered here too where MAVSDK's API can (like for like):
+        # ATTITUDE and GLOBAL_POSITION_INT to 2 Hz, GPS_RAW_INT to 1 Hz.
+        for set_rate, hz in ((tel.set_rate_attitude_euler, 2.0), (tel.set_rate_position, 2.0),
+                             (tel.set_rate_raw_gps, 1.0)):
+            try:
+                await set_rate(hz)
+            except Exception as exc:  # a refused rate is reported, not fatal
+                print(f"MAVSDK: {getattr(set_rate, '__name__', set_rate)}: {exc}",
+                      file=sys.stderr)
         offboards.append(OffboardAsync(s))
         tasks.append(asyncio.ensure_future(follow(i, tel)))
     period = 1.0 / RATE_HZ
