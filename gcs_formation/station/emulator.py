@@ -148,7 +148,7 @@ class EmulatorProcess:
             f.write(yaml.safe_dump(self.fleet, sort_keys=False))
         ports_path = self.workdir / "ports.json"
         cmd = [sys.executable, "-m", "sim_bridge", "--fleet", str(fleet_path),
-               "--ports-file", str(ports_path), *self.args]
+               "--exit-with-parent", "--ports-file", str(ports_path), *self.args]
         if self.truth is not None:
             cmd += ["--truth", str(self.truth)]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
