@@ -36,6 +36,7 @@ from gcs_formation.cli.fly import (
 )
 from gcs_formation.config import load_config
 from gcs_formation.errors import GcsError
+from gcs_formation.live.attach import live_options
 from gcs_formation.station.emulator import (
     EmulatorProcess,
     fleet_for,
@@ -251,12 +252,13 @@ def _fly_demo(args: argparse.Namespace, config: Any, out: Path, n: int, udp_port
     t0 = time.monotonic()
     truth_path = out / "truth.npz"
     tlog = tlog_path(args, out / "flight.tlog")
+    live = live_options(args)
     with EmulatorProcess(fleet, workdir=out, truth=truth_path) as emu:
         try:
             outcome = asyncio.run(fly(config, FlyOptions(hold_s=5.0),
                                       start_alt_m=args.start_alt, speedup=args.speedup,
                                       force=args.force, live_table=not args.no_table,
-                                      tlog=tlog))
+                                      tlog=tlog, live=live))
         except asyncio.CancelledError:
             print("gcs-formation: interrupted before take-off", file=sys.stderr)
             return 130

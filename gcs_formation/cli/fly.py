@@ -18,6 +18,7 @@ from typing import Any, TextIO
 
 from gcs_formation.config import FlightConfig, load_config
 from gcs_formation.errors import GcsError, SafetyError
+from gcs_formation.live.attach import LiveOptions, add_live_arguments, live_options, live_views
 from gcs_formation.station.clock import StationClock
 from gcs_formation.station.core import (
     DEFAULT_START_ALT_M,
@@ -41,12 +42,14 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true",
                    help="fly even if the pre-flight stability check says the loop is unstable")
     p.add_argument("--no-table", action="store_true",
-                   help="no live status table while connecting")
+                   help="no live status table while connecting, and no terminal view in "
+                        "flight (plain progress lines)")
     p.add_argument("--tlog", metavar="PATH", default=None,
                    help="write the flight log (every MAVLink frame in and out, the events; "
                         ".tlog) here (default: fly/run logs/NAME-UTCTIME.tlog, demo "
                         "OUTPUT/flight.tlog)")
     p.add_argument("--no-tlog", action="store_true", help="write no .tlog")
+    add_live_arguments(p)
 
 
 def tlog_path(args: argparse.Namespace, default: Path) -> Path | None:
@@ -159,10 +162,11 @@ def run_fly(args: argparse.Namespace) -> int:
     opts = FlyOptions(duration_s=args.duration, hold_s=args.hold,
                       max_duration_s=args.max_duration, hold_on_loss_s=args.hold_on_loss)
     tlog = tlog_path(args, default_tlog(config))
+    live = live_options(args)
     try:
         outcome = asyncio.run(fly(config, opts, start_alt_m=args.start_alt,
                                   speedup=args.speedup, force=args.force,
-                                  live_table=not args.no_table, tlog=tlog))
+                                  live_table=not args.no_table, tlog=tlog, live=live))
     except asyncio.CancelledError:  # Ctrl-C before anything flew (while connecting)
         print("gcs-formation: interrupted before take-off", file=sys.stderr)
         return 130
@@ -176,13 +180,18 @@ def run_fly(args: argparse.Namespace) -> int:
 
 async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, speedup: float,
               force: bool = False, live_table: bool = True,
-              out: TextIO | None = None, tlog: Path | None = None) -> dict[str, Any]:
+              out: TextIO | None = None, tlog: Path | None = None,
+              live: LiveOptions | None = None) -> dict[str, Any]:
     """The whole mission; returns ``{"report": ..., "station": Station, "interrupted": bool}``.
 
     SIGINT/SIGTERM cancel the mission; the cleanup holds, then lands every airborne vehicle.
-    ``tlog``: where the flight's .tlog goes (None: none).
+    ``tlog``: where the flight's .tlog goes (None: none). ``live``: the web page and the
+    terminal view (``gcs_formation.live``; None: neither).
     """
-    out = out if out is not None else sys.stderr
+    from gcs_formation.live.attach import term_view
+
+    term = term_view(live)
+    out = term.out if term is not None else (out if out is not None else sys.stderr)
     signing_keys(config)  # a bad key file fails here, before anything is printed or opened
     preflight(config, force=force, out=out)
     me = asyncio.current_task()
@@ -190,17 +199,20 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
     loop = asyncio.get_running_loop()
     signals = _Signals(loop, me)
     outcome: dict[str, Any] = {"interrupted": False}
+    from gcs_formation.station.commands import DURING_MISSION, Operator
+
+    st = Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m, out=out,
+                 live_table=live_table and term is None, tlog=tlog)
+    operator = Operator(st, allowed=DURING_MISSION)
     try:
-        async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
-                           out=out, live_table=live_table, tlog=tlog) as st:
+        # The views outlive the station: they show the connection and the final landing.
+        async with live_views(st, operator, live, term, out), st:
             outcome["station"] = st
             if config.safety.operator_timeout_s is not None:
                 st.note("safety.operator_timeout_s is not watched by fly (no operator: only "
                         "`run` serves the control socket that carries the heartbeat)")
             # Outside the mission's try: the cleanup's landing is published too.
-            from gcs_formation.station.commands import DURING_MISSION, Operator
-
-            async with mqtt_bridge(st, Operator(st, allowed=DURING_MISSION)):
+            async with mqtt_bridge(st, operator):
                 try:
                     summary = await fly_mission(st, opts)
                     outcome["summary"] = summary

@@ -28,6 +28,7 @@ from gcs_formation.cli.fly import (
 )
 from gcs_formation.config import FlightConfig, load_config
 from gcs_formation.errors import GcsError
+from gcs_formation.live.attach import LiveOptions, live_options, live_views, term_view
 from gcs_formation.station import mission
 from gcs_formation.station.clock import StationClock
 from gcs_formation.station.commands import Operator
@@ -55,7 +56,8 @@ def run_station(args: argparse.Namespace) -> int:
     try:
         asyncio.run(serve(config, path, start_alt_m=args.start_alt, speedup=args.speedup,
                           force=args.force, live_table=not args.no_table,
-                          tlog=tlog_path(args, default_tlog(config))))
+                          tlog=tlog_path(args, default_tlog(config)),
+                          live=live_options(args)))
     except asyncio.CancelledError:
         return 130
     return 0
@@ -63,18 +65,21 @@ def run_station(args: argparse.Namespace) -> int:
 
 async def serve(config: FlightConfig, path: Path, *, start_alt_m: float, speedup: float,
                 force: bool = False, live_table: bool = True,
-                tlog: Path | None = None) -> None:
-    out = sys.stderr
+                tlog: Path | None = None, live: LiveOptions | None = None) -> None:
+    term = term_view(live)
+    out = term.out if term is not None else sys.stderr
     preflight(config, force=force, out=out)
     me = asyncio.current_task()
     assert me is not None
     signals = _Signals(asyncio.get_running_loop(), me)
     try:
-        async with Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m,
-                           out=out, live_table=live_table, tlog=tlog) as st:
+        st = Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m, out=out,
+                     live_table=live_table and term is None, tlog=tlog)
+        # One handler for every way in (the socket, MQTT, the page): one step at a time.
+        operator = Operator(st)
+        async with live_views(st, operator, live, term, out), st:
             st.watch_operator()
             # The bridge outlives the control socket: dashboards watch the landing too.
-            operator = Operator(st)
             async with mqtt_bridge(st, operator):
                 try:
                     async with ControlServer(path, operator):

@@ -78,6 +78,12 @@ class EventQueue:
             await self._ready.wait()
         return self._q.popleft()
 
+    def drain(self) -> list[dict[str, Any]]:
+        """Every queued event at once, oldest first (a consumer that polls)."""
+        out = list(self._q)
+        self._q.clear()
+        return out
+
     def __len__(self) -> int:
         return len(self._q)
 
@@ -128,10 +134,13 @@ class StateStream:
     def check_changes(self) -> None:
         for m in self.st.members:
             tel = m.telemetry
+            if tel.status is None:
+                continue   # no HEARTBEAT yet: nothing to compare (a view watching from the
+                           # start would report "mode None -> ..." for every vehicle)
             now = (tel.mode, tel.armed)
             before = self._last.get(m.name)
             self._last[m.name] = now
-            if before is None or tel.status is None:
+            if before is None:
                 if tel.status_text is not None:
                     self._last_text[m.name] = tel.status_text.received_s  # old news
                 continue
