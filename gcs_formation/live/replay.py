@@ -33,7 +33,7 @@ from gcs_formation.live.view import History, _r, make_frame, scene
 MAX_SPEED = 64.0
 HISTORY_STEP_S = 0.1
 _WANTED = frozenset({"HEARTBEAT", "LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN", "HOME_POSITION",
-                     "SYS_STATUS", "STATUSTEXT"})
+                     "SYS_STATUS", "STATUSTEXT", "DEBUG_VECT"})
 
 
 def event_kind(text: str) -> str:
@@ -90,12 +90,13 @@ class ReplaySource:
         self.offsets_m = np.asarray(self.config.offsets_m, dtype=float)
         self._scene = scene(self.config, self.shift_m)
         self._obstacles = self._scene["obstacles"]
+        self._rec_start_s = 0.0   # station time of the formation record's start (rebuild's 0)
         self.tracks, self.events = self._read(rb)
         traj = rb.trajectory
         self.tick_t: list[float] = list(rb.tick_unix_s)
         if traj is not None and len(self.tick_t) == len(traj.times_s):
             self.leader = np.asarray(traj.leader_pos_m) + self.shift_m
-            self.tick_station_s = np.asarray(traj.times_s, dtype=float)
+            self.tick_station_s = np.asarray(traj.times_s, dtype=float) + self._rec_start_s
             self._tick_metrics(np.asarray(traj.positions_m) + self.shift_m)
         else:
             self.tick_t = []
@@ -138,7 +139,10 @@ class ReplaySource:
         for m in read_tlog(self.path, wanted=_WANTED):
             f = m.fields
             if (m.sysid, m.compid) == station_id:
-                if m.type == "STATUSTEXT":
+                if (m.type == "DEBUG_VECT" and not self._rec_start_s
+                        and _join_text({}, {"text": f["name"]}) == "rec_start"):
+                    self._rec_start_s = f["time_usec"] / 1e6
+                elif m.type == "STATUSTEXT":
                     text = _join_text(chunks, f)
                     if text is not None:
                         events.append({"t_unix_s": m.t_s, "kind": event_kind(text),
