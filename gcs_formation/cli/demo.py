@@ -172,6 +172,7 @@ def demo_flight_yaml(src: Path, *, autopilot: str, urls: list[str],
 
 def run_demo(args: argparse.Namespace) -> int:
     check_numbers(args)
+    live = live_options(args)   # a bad --web fails here, before anything starts
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     src = Path(args.scenario) if args.scenario else scenario_file()
@@ -205,7 +206,7 @@ def run_demo(args: argparse.Namespace) -> int:
     with stack:
         if args.mqtt is not None:
             config = demo_mqtt(config, args.mqtt, out, stack)
-        return _fly_demo(args, config, out, n, udp_ports, tcp_base, key_hex)
+        return _fly_demo(args, config, out, n, udp_ports, tcp_base, key_hex, live)
 
 
 def demo_mqtt(config: Any, url: str, out: Path, stack: contextlib.ExitStack) -> Any:
@@ -238,7 +239,7 @@ def demo_mqtt(config: Any, url: str, out: Path, stack: contextlib.ExitStack) -> 
 
 
 def _fly_demo(args: argparse.Namespace, config: Any, out: Path, n: int, udp_ports: list[int],
-              tcp_base: int, key_hex: str | None) -> int:
+              tcp_base: int, key_hex: str | None, live: Any = None) -> int:
     origin = config.origin
     home = ((origin.lat_deg, origin.lon_deg, origin.alt_m) if origin is not None
             else (47.397742, 8.545594, 488.0))
@@ -252,7 +253,6 @@ def _fly_demo(args: argparse.Namespace, config: Any, out: Path, n: int, udp_port
     t0 = time.monotonic()
     truth_path = out / "truth.npz"
     tlog = tlog_path(args, out / "flight.tlog")
-    live = live_options(args)
     with EmulatorProcess(fleet, workdir=out, truth=truth_path) as emu:
         try:
             outcome = asyncio.run(fly(config, FlyOptions(hold_s=5.0),
