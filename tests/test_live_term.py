@@ -18,8 +18,7 @@ import pytest
 import yaml
 
 DATA = Path(__file__).parent / "data" / "station-three.yaml"
-HEADER = re.compile(r"VEHICLE\s+STATE\s+MODE\s+ARMED\s+LINK\s+BATT\s+ERROR\s+NEAREST\s+VEHICLE"
-                    r"\s+OBSTACLE")
+HEADER = re.compile(r"VEHICLE\s+STATE\s+MODE\s+ARMED\s+LINK\s+BATT\s+ERROR\s+NEAREST\s+OBSTACLE")
 SUMMARY = re.compile(r"^formation\s+t (\d+\.\d) s\s+(\d)/3 in formation\s+error max",
                      re.MULTILINE)
 

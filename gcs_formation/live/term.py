@@ -37,7 +37,7 @@ def render(frame: dict[str, Any] | None, alert: str | None = None) -> Any:
     table = Table(expand=False, pad_edge=False, header_style="bold", box=None)
     for head, justify in (("VEHICLE", "left"), ("STATE", "left"), ("MODE", "left"),
                           ("ARMED", "left"), ("LINK", "right"), ("BATT", "right"),
-                          ("ERROR", "right"), ("NEAREST VEHICLE", "left"),
+                          ("ERROR", "right"), ("NEAREST", "left"),
                           ("OBSTACLE", "right")):
         table.add_column(head, justify=justify)  # type: ignore[arg-type]
     if frame is None:

@@ -34,6 +34,9 @@ from gcs_formation.errors import GcsError
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_RATE_HZ = 20.0
+#: With no viewer connected, frames are built this often only (they feed the history a late
+#: viewer is sent): the station's event loop is not spent on a page nobody looks at.
+IDLE_PERIOD_S = 0.5
 READ_ONLY = ("commands are off: this page is read-only (start the station with --web-token "
              "TOKEN to enable them)")
 
@@ -222,12 +225,16 @@ class WebView:
     async def _push_frames(self) -> None:
         loop = asyncio.get_running_loop()
         due = loop.time()
+        built = -math.inf
         while True:
             due += self.period_s
             now = loop.time()
             if now - due > self.period_s:
                 due = now   # fell behind (a stall): no burst of stale frames
             await asyncio.sleep(max(0.0, due - now))
+            if not self.clients and loop.time() - built < IDLE_PERIOD_S:
+                continue    # nobody watches: a frame now and then, for a late viewer's history
+            built = loop.time()
             try:
                 frame = self.source.frame()
                 text = _dumps(frame)
