@@ -71,6 +71,11 @@ def test_terminal_view_renders_updates_and_ctrl_c_lands_everything(tmp_path: Pat
                           and SUMMARY.search(s))
         for name in ("a", "b", "c"):
             assert re.search(rf"^{name}\s+\S+\s+OFFBOARD\s+yes\s", shown, re.MULTILINE), shown
+        (tmp_path / "screen.txt").write_text(shown)   # the artifact: the view as drawn
+        dest = os.environ.get("GCS_FORMATION_SCREENSHOTS")
+        if dest:
+            Path(dest).mkdir(parents=True, exist_ok=True)
+            (Path(dest) / "live-view-terminal.txt").write_text(shown)
         t0 = float(SUMMARY.findall(shown)[-1][0])
         tmux.wait("the summary's time moving on",
                   lambda s: (m := SUMMARY.findall(s)) and float(m[-1][0]) > t0)

@@ -202,7 +202,7 @@ def test_live_page_in_chromium_during_a_demo_flight_then_its_replay(tmp_path: Pa
         tel = _telemetry(out / "flight.tlog", (o["lat_deg"], o["lon_deg"], o["alt_m"]))
         _check_against_telemetry(first, tel)
         _check_against_telemetry(moved, tel)
-        _copy_screenshot(shot, "live-view.png")
+        _copy_screenshot(shot, "live-view-safety.png")
 
         # The same page replaying the flight: paused at the start, then played fast.
         rp = _Proc(["replay", str(out / "flight.tlog"), "--web", "0", "--paused"],
@@ -231,7 +231,7 @@ def test_live_page_in_chromium_during_a_demo_flight_then_its_replay(tmp_path: Pa
             assert driver.save_screenshot(str(shot2))
         finally:
             rp.stop()
-        _copy_screenshot(shot2, "replay.png")
+        _copy_screenshot(shot2, "live-view-replay.png")
 
 
 def _copy_screenshot(path: Path, name: str) -> None:

@@ -273,20 +273,72 @@ function drawMap(f) {
     g.lineTo(X(ld[0]), Y(ld[1]) + 7); g.lineTo(X(ld[0]) - 7, Y(ld[1])); g.fill();
     g.fillText("leader ref", X(ld[0]) + 9, Y(ld[1]) + 14);
   }
+  const crowded = drawVehicles(g, f, X, Y, 6, 16);
+  if (crowded) drawInset(g, f, W);
+}
+
+// Vehicles as dots (a red ring when in trouble), named unless another is within ``room`` px;
+// returns whether some could not be named (the inset then shows the formation up close).
+function drawVehicles(g, f, X, Y, r, room) {
+  const pts = f.vehicles.map((v) => v.pos_enu_m ? [X(v.pos_enu_m[0]), Y(v.pos_enu_m[1])] : null);
+  let crowded = false;
   f.vehicles.forEach((v, i) => {
-    if (!v.pos_enu_m) return;
-    const x = X(v.pos_enu_m[0]), y = Y(v.pos_enu_m[1]);
+    const p = pts[i];
+    if (!p) return;
     const alert = state.alerts[v.vehicle] || ["lost", "out", "held"].includes(v.state);
-    if (alert) { g.strokeStyle = "#ff4d4f"; g.lineWidth = 3; g.beginPath(); g.arc(x, y, 11, 0, 2 * Math.PI); g.stroke(); }
-    g.fillStyle = color(i); g.beginPath(); g.arc(x, y, 6, 0, 2 * Math.PI); g.fill();
-    g.fillStyle = "#dde3ea"; g.font = "bold 12px system-ui"; g.fillText(v.vehicle, x + 9, y - 8);
-    g.font = "11px system-ui";
+    if (alert) { g.strokeStyle = "#ff4d4f"; g.lineWidth = 3; g.beginPath(); g.arc(p[0], p[1], r + 5, 0, 2 * Math.PI); g.stroke(); }
+    g.fillStyle = color(i); g.beginPath(); g.arc(p[0], p[1], r, 0, 2 * Math.PI); g.fill();
+    const near = pts.some((q, j) => j !== i && q && Math.hypot(q[0] - p[0], q[1] - p[1]) < room);
+    if (near) { crowded = true; return; }
+    g.fillStyle = "#dde3ea"; g.font = "bold 12px system-ui"; g.fillText(v.vehicle, p[0] + r + 3, p[1] - r - 2);
   });
+  g.font = "11px system-ui";
+  return crowded;
+}
+
+// The formation up close (top left of the map): slots, vehicles, the leader reference.
+function drawInset(g, f, W) {
+  const S = 230, x0 = 10, y0 = 10;
+  const pts = [];
+  for (const v of f.vehicles) { if (v.pos_enu_m) pts.push(v.pos_enu_m); if (v.slot_enu_m) pts.push(v.slot_enu_m); }
+  if (!pts.length) return;
+  let a = [Infinity, Infinity], b = [-Infinity, -Infinity];
+  for (const p of pts) { a = [Math.min(a[0], p[0]), Math.min(a[1], p[1])]; b = [Math.max(b[0], p[0]), Math.max(b[1], p[1])]; }
+  const span = Math.max(b[0] - a[0], b[1] - a[1], 1) + 1.0;
+  const sc = (S - 100) / span, cx = (a[0] + b[0]) / 2 + 25 / ((S - 100) / span), cy = (a[1] + b[1]) / 2;
+  const X = (x) => x0 + S / 2 + (x - cx) * sc, Y = (y) => y0 + S / 2 - (y - cy) * sc;
+  g.save();
+  g.fillStyle = "rgba(15, 20, 25, 0.92)"; g.lineWidth = 1;
+  g.fillRect(x0, y0, S, S); g.strokeStyle = "#3a4754"; g.strokeRect(x0, y0, S, S);
+  g.beginPath(); g.rect(x0, y0, S, S); g.clip();
+  const s = state.scene;
+  for (const o of s.obstacles) {
+    const r = (o.radius_m || 0) + (s.influence_m || 0);
+    g.beginPath(); g.arc(X(o.center_enu_m[0]), Y(o.center_enu_m[1]), r * sc, 0, 2 * Math.PI);
+    g.fillStyle = "rgba(255, 77, 79, 0.07)"; g.fill();
+    g.beginPath(); g.arc(X(o.center_enu_m[0]), Y(o.center_enu_m[1]), Math.max((o.radius_m || 0) * sc, 3), 0, 2 * Math.PI);
+    g.fillStyle = "rgba(255, 77, 79, 0.55)"; g.fill();
+  }
+  f.vehicles.forEach((v, i) => {
+    if (!v.slot_enu_m) return;
+    g.strokeStyle = color(i); g.lineWidth = 1.5; g.beginPath();
+    g.arc(X(v.slot_enu_m[0]), Y(v.slot_enu_m[1]), 8, 0, 2 * Math.PI); g.stroke();
+  });
+  const ld = f.formation.leader_pos_enu_m;
+  if (ld) {
+    g.fillStyle = "#e5c07b"; g.beginPath();
+    g.moveTo(X(ld[0]), Y(ld[1]) - 5); g.lineTo(X(ld[0]) + 5, Y(ld[1]));
+    g.lineTo(X(ld[0]), Y(ld[1]) + 5); g.lineTo(X(ld[0]) - 5, Y(ld[1])); g.fill();
+  }
+  drawVehicles(g, f, X, Y, 5, 0);
+  g.fillStyle = "#8a96a3"; g.font = "10px system-ui";
+  g.fillText(`formation, ${span.toFixed(1)} m across`, x0 + 6, y0 + S - 6);
+  g.restore();
 }
 
 function drawAltitude(f) {
   const cv = $("alt"), g = cv.getContext("2d");
-  const W = cv.width, H = cv.height, top = 24, bottom = 24;
+  const W = cv.width, H = cv.height, top = 24, bottom = 64;
   g.clearRect(0, 0, W, H);
   let zmax = 1;
   for (const v of f.vehicles) {
@@ -305,7 +357,8 @@ function drawAltitude(f) {
     const x = 40 + span * (i + 0.5);
     if (v.slot_enu_m) { g.strokeStyle = color(i); g.lineWidth = 1.5; g.beginPath(); g.arc(x, Z(v.slot_enu_m[2]), 6, 0, 2 * Math.PI); g.stroke(); }
     if (v.pos_enu_m) { g.fillStyle = color(i); g.beginPath(); g.arc(x, Z(v.pos_enu_m[2]), 5, 0, 2 * Math.PI); g.fill(); }
-    g.fillStyle = "#dde3ea"; g.fillText(v.vehicle, x - 4, H - 8);
+    g.save(); g.translate(x + 4, H - 4); g.rotate(-Math.PI / 2);
+    g.fillStyle = "#dde3ea"; g.fillText(v.vehicle, 0, 0); g.restore();
   });
 }
 
