@@ -33,8 +33,9 @@ def add_live_arguments(p: argparse.ArgumentParser) -> None:
                         "PORT, bound to 127.0.0.1 unless HOST is given; 0 picks a free port "
                         "(docs/live-view.md)")
     p.add_argument("--web-token", metavar="TOKEN", default=None,
-                   help="let the page send commands (stop, start, land, rtl, abort) carrying "
-                        f"this token (also ${TOKEN_ENV}); without one the page is read-only")
+                   help="let the page send commands (arm, takeoff, stop, start, land, rtl, "
+                        f"abort: those the station takes) carrying this token (also "
+                        f"${TOKEN_ENV}); without one the page is read-only")
 
 
 def live_options(args: argparse.Namespace) -> LiveOptions:
@@ -70,6 +71,8 @@ class _GuardedOperator:
     def __init__(self, st: Any, operator: Any):
         self.st = st
         self.operator = operator
+        #: The commands this station takes (``fly`` / ``demo``: the mission's own subset).
+        self.allowed = tuple(getattr(operator, "allowed", ()))
 
     async def __call__(self, req: dict[str, Any]) -> dict[str, Any]:
         if self.st.state in NOT_READY:

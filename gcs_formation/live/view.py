@@ -167,6 +167,7 @@ class LiveSource:
 
     def hello(self) -> dict[str, Any]:
         return {"mode": self.mode, "scene": scene(self.st.config, self.st.shift_m),
+                "allowed": list(getattr(self.operator, "allowed", ())),
                 "history": {"samples": list(self.history.samples),
                             "events": list(self.history.events)}}
 

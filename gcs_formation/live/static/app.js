@@ -69,6 +69,11 @@ function onHello(m) {
   for (const n of m.scene.vehicles) {
     const o = document.createElement("option"); o.value = n; o.textContent = n; sel.appendChild(o);
   }
+  // Only the commands this station takes (fly and demo: the mission's own subset).
+  const allowed = m.allowed && m.allowed.length ? new Set(m.allowed) : null;
+  for (const b of document.querySelectorAll("button[data-cmd]")) {
+    b.hidden = allowed !== null && !allowed.has(b.dataset.cmd);
+  }
   buildTable(m.scene.vehicles);
   if (m.replay) showReplay(m.replay);
 }
