@@ -37,6 +37,9 @@ DEFAULT_RATE_HZ = 20.0
 #: With no viewer connected, frames are built this often only (they feed the history a late
 #: viewer is sent): the station's event loop is not spent on a page nobody looks at.
 IDLE_PERIOD_S = 0.5
+#: A viewer whose socket holds more than this unsent (a stalled browser, a slow link) misses
+#: frames until it drains: the server's memory stays bounded (frames are counted as dropped).
+MAX_BUFFERED_BYTES = 1 << 20
 READ_ONLY = ("commands are off: this page is read-only (start the station with --web-token "
              "TOKEN to enable them)")
 
@@ -95,7 +98,8 @@ class WebView:
         self.period_s = 1.0 / rate_hz
         self.say = say or (lambda line: None)
         self.clients: set[ServerConnection] = set()
-        self.stats = {"frames": 0, "events": 0, "viewers": 0, "commands": 0, "refused": 0}
+        self.stats = {"frames": 0, "events": 0, "viewers": 0, "commands": 0, "refused": 0,
+                      "dropped": 0}
         self._files = _static_files()
         self._server: Server | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -243,12 +247,25 @@ class WebView:
                 await asyncio.sleep(1.0)
                 continue
             self.stats["frames"] += 1
-            if self.clients:
-                broadcast(self.clients, text)
+            self._send_all(text)
 
     async def _push_events(self) -> None:
         while True:
             ev = await self.source.next_event()
             self.stats["events"] += 1
             if self.clients:
-                broadcast(self.clients, _dumps({"type": "event", **ev}))
+                self._send_all(_dumps({"type": "event", **ev}))
+
+    def _send_all(self, text: str) -> None:
+        """To every viewer at once, without waiting for any (``broadcast``), but not to one
+        whose socket is already full (see ``MAX_BUFFERED_BYTES``)."""
+        ready = []
+        for ws in self.clients:
+            transport = ws.transport
+            if transport is not None and (transport.get_write_buffer_size()
+                                          > MAX_BUFFERED_BYTES):
+                self.stats["dropped"] += 1
+            else:
+                ready.append(ws)
+        if ready:
+            broadcast(ready, text)
