@@ -10,9 +10,11 @@ test's folder (and, with ``GCS_FORMATION_SCREENSHOTS=DIR``, a copy to DIR: docs/
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -66,9 +68,11 @@ class _Proc:
     view's address once it is printed."""
 
     def __init__(self, args: list[str], cwd: Path):
+        # Its own process group: if it must be killed, its emulator goes with it.
         self.p = subprocess.Popen([sys.executable, "-m", "gcs_formation", *args],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                  cwd=cwd, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                                  cwd=cwd, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                                  start_new_session=True)
         self.err: list[str] = []
         self.out: list[str] = []
         self._url = threading.Event()
@@ -101,9 +105,16 @@ class _Proc:
             self.stop()
 
     def stop(self) -> None:
+        """SIGTERM (a demo lands and stops its emulator), then SIGKILL to the whole group."""
         if self.p.poll() is None:
-            self.p.kill()
-            self.p.wait(10)
+            self.p.send_signal(signal.SIGTERM)
+            try:
+                self.p.wait(60)
+            except subprocess.TimeoutExpired:
+                pass
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.p.pid, signal.SIGKILL)   # whatever it left behind
+        self.p.wait(10)
         for t in self._threads:
             t.join(5)
 
