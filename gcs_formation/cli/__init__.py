@@ -18,7 +18,7 @@ from gcs_formation import __version__
 from gcs_formation.errors import GcsError
 
 # Order is the order shown in --help.
-SUBCOMMANDS = ["simulate", "fly", "run", "operator", "demo", "report"]
+SUBCOMMANDS = ["simulate", "fly", "run", "agent", "operator", "demo", "report"]
 
 
 class _OneLineParser(argparse.ArgumentParser):

@@ -92,6 +92,15 @@ def register(subparsers: Any) -> None:
     p.add_argument("--scenario", metavar="FILE", default=None,
                    help="another scenario YAML instead of vehicles/paper-five.yaml (flown with "
                         "its own limits and, for a gain_profile: flight file, its own loop)")
+    p.add_argument("--distributed", action="store_true",
+                   help="one `gcs-formation agent` process per vehicle through a local "
+                        "mosquitto instead of the central station (docs/distributed.md)")
+    p.add_argument("--broker-latency-ms", metavar="MS", type=float, default=0.0,
+                   help="with --distributed: the agents reach the broker through a relay "
+                        "that delays every byte MS ms each way (default 0)")
+    p.add_argument("--bridged", action="store_true",
+                   help="with --distributed: a second mosquitto bridged to the first carries "
+                        "every other agent (the multi-machine case on one machine)")
     add_flight_arguments(p)
     add_mqtt_argument(p, optional_url=True)
     p.set_defaults(func=run_demo, speedup=1.0)
@@ -196,9 +205,21 @@ def run_demo(args: argparse.Namespace) -> int:
         raw["station"] = station
         notes.append(f"signing: {args.signing}, a new key in {out / 'signing.key'} "
                      "(the emulator signs and requires it too)")
-    flight_path.write_text(yaml.safe_dump(raw, sort_keys=False))
     for line in notes:
         print(f"gcs-formation: demo: {line}", file=sys.stderr, flush=True)
+    if args.distributed or args.bridged or args.broker_latency_ms:
+        if not args.distributed:
+            raise GcsError("--bridged and --broker-latency-ms go with --distributed")
+        if args.signing != "off" or args.mqtt is not None or args.compare:
+            raise GcsError("--distributed: --signing, --mqtt and --compare are not supported "
+                           "(the demo starts its own broker; compare with a plain demo run)")
+        if not (args.broker_latency_ms >= 0 and args.broker_latency_ms < 10_000):
+            raise GcsError(f"--broker-latency-ms: expected 0 to 10000 (got "
+                           f"{args.broker_latency_ms:g})")
+        from gcs_formation.cli.demo_distributed import run_distributed
+
+        return run_distributed(args, raw, out, n, udp_ports, tcp_base)
+    flight_path.write_text(yaml.safe_dump(raw, sort_keys=False))
     config = load_config(flight_path)
     stack = contextlib.ExitStack()
     with stack:

@@ -8,8 +8,12 @@ Roles (docs/mqtt.md#broker-and-acl), under ``ROOT`` = ``<prefix>/+`` (every flig
 - an operator (``operators``): writes only ``ROOT/cmd/<its name>``, reads ``ROOT/ack/<its
   name>`` and the state topics;
 - a dashboard (``dashboards``): reads the state topics, writes nothing;
-- an agent (``agents``, the distributed mode): writes only ``ROOT/agent/<its name>/#``, reads
-  ``ROOT/agent/#`` and the state topics.
+- an agent (``agents``, the distributed mode, docs/distributed.md): writes only
+  ``ROOT/agent/<its name>/#``, reads ``ROOT/agent/#``, the commands ``ROOT/cmd/#`` and the
+  state topics; operators and dashboards also read the agents' ``nav``, ``online`` and
+  ``events``, an operator its acks ``ROOT/agent/+/ack/<its name>``;
+- a bridge (``bridges``: another broker's ``connection`` logging in here): reads and writes
+  everything under the prefix.
 
 Passwords are random, written to ``<workdir>/passwords/<user>`` (mode 0600) for the clients;
 mosquitto's own password file holds their hashes (``mosquitto_passwd``).
@@ -30,6 +34,8 @@ from pathlib import Path
 from gcs_formation.errors import GcsError
 
 STATE_TOPICS = ("online", "state/#", "formation", "events")
+#: What operators and dashboards may read of the agents (the distributed mode).
+AGENT_TOPICS = ("agent/+/nav", "agent/+/online", "agent/+/events")
 
 
 def _free_tcp_port() -> int:
@@ -56,7 +62,7 @@ def _write_private(path: Path, text: str) -> None:
 
 
 def acl_text(prefix: str, *, station: str, operators: list[str], dashboards: list[str],
-             agents: list[str]) -> str:
+             agents: list[str], bridges: list[str] | None = None) -> str:
     root = f"{prefix}/+"
     lines = ["# written by gcs_formation.station.broker: one block per user", ""]
     lines += [f"user {station}"]
@@ -64,13 +70,18 @@ def acl_text(prefix: str, *, station: str, operators: list[str], dashboards: lis
                                                   "ack/#")]
     lines += [f"topic read {root}/cmd/#", ""]
     for op in operators:
-        lines += [f"user {op}", f"topic write {root}/cmd/{op}", f"topic read {root}/ack/{op}"]
-        lines += [f"topic read {root}/{t}" for t in STATE_TOPICS] + [""]
+        lines += [f"user {op}", f"topic write {root}/cmd/{op}", f"topic read {root}/ack/{op}",
+                  f"topic read {root}/agent/+/ack/{op}"]
+        lines += [f"topic read {root}/{t}" for t in STATE_TOPICS + AGENT_TOPICS] + [""]
     for d in dashboards:
-        lines += [f"user {d}"] + [f"topic read {root}/{t}" for t in STATE_TOPICS] + [""]
+        lines += [f"user {d}"] + [f"topic read {root}/{t}" for t in STATE_TOPICS + AGENT_TOPICS]
+        lines += [""]
     for a in agents:
-        lines += [f"user {a}", f"topic write {root}/agent/{a}/#", f"topic read {root}/agent/#"]
+        lines += [f"user {a}", f"topic write {root}/agent/{a}/#", f"topic read {root}/agent/#",
+                  f"topic read {root}/cmd/#"]
         lines += [f"topic read {root}/{t}" for t in STATE_TOPICS] + [""]
+    for b in bridges or []:
+        lines += [f"user {b}", f"topic readwrite {prefix}/#", ""]
     return "\n".join(lines) + "\n"
 
 
@@ -87,7 +98,8 @@ class LocalBroker:
                  station: str = "station", operators: tuple[str, ...] | list[str] = ("operator",),
                  dashboards: tuple[str, ...] | list[str] = ("dashboard",),
                  agents: tuple[str, ...] | list[str] = (), port: int | None = None,
-                 verbose: bool = True, tls: tuple[Path, Path, Path] | None = None):
+                 verbose: bool = True, tls: tuple[Path, Path, Path] | None = None,
+                 bridges: tuple[str, ...] | list[str] = (), extra_conf: list[str] | None = None):
         exe = shutil.which("mosquitto") or (
             "/usr/sbin/mosquitto" if Path("/usr/sbin/mosquitto").is_file() else None)
         if exe is None:
@@ -100,6 +112,10 @@ class LocalBroker:
         self.operators = list(operators)
         self.dashboards = list(dashboards)
         self.agents = list(agents)
+        #: Users another broker's ``connection`` bridge logs in as (read/write everything).
+        self.bridges = list(bridges)
+        #: Lines appended to mosquitto.conf (a ``connection`` bridge to another broker).
+        self.extra_conf = list(extra_conf or [])
         self.port = port or _free_tcp_port()
         self.verbose = verbose
         #: (CA certificate, server certificate, server key): the listener speaks TLS only.
@@ -115,7 +131,7 @@ class LocalBroker:
 
     @property
     def users(self) -> list[str]:
-        return [self.station, *self.operators, *self.dashboards, *self.agents]
+        return [self.station, *self.operators, *self.dashboards, *self.agents, *self.bridges]
 
     def password_file(self, user: str) -> Path:
         return self.dir / "passwords" / user
@@ -140,7 +156,7 @@ class LocalBroker:
         acl = self.dir / "mosquitto.acl"
         _write_private(acl, acl_text(self.prefix, station=self.station,
                                      operators=self.operators, dashboards=self.dashboards,
-                                     agents=self.agents))
+                                     agents=self.agents, bridges=self.bridges))
         conf = [
             f"listener {self.port} 127.0.0.1",
             *([] if self.tls is None else [f"cafile {self.tls[0]}", f"certfile {self.tls[1]}",
@@ -158,6 +174,7 @@ class LocalBroker:
         ]
         conf += ["log_type all"] if self.verbose else ["log_type error", "log_type warning",
                                                       "log_type notice"]
+        conf += self.extra_conf
         _write_private(self.conf_path, "\n".join(conf) + "\n")
 
     def start(self, timeout_s: float = 15.0) -> None:

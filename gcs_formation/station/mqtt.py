@@ -109,6 +109,10 @@ class MqttBridge:
         self.cfg = cfg
         self.operator = operator
         self.root = topic_root(cfg, st.config.name)
+        #: Where commands come from (``<cmd_root>/cmd/<operator>``): the flight's root; an
+        #: agent (station/agent_mqtt.py) publishes under its own root but takes the flight's
+        #: commands.
+        self.cmd_root = self.root
         self.connected = False
         self.stats: dict[str, int] = {"state_published": 0, "formation_published": 0,
                                       "events_published": 0, "acks_published": 0,
@@ -209,7 +213,7 @@ class MqttBridge:
         async with self._client_for() as client:
             self._client = client
             await client.publish(f"{self.root}/online", self._online(True), qos=1, retain=True)
-            await client.subscribe(f"{self.root}/cmd/+", qos=1)
+            await self._subscribe(client)
             self.connected = True
             self.stats["connections"] += 1
             outage = self._lost_at
@@ -364,15 +368,22 @@ class MqttBridge:
 
     # -- commands --------------------------------------------------------------------------
 
+    async def _subscribe(self, client: aiomqtt.Client) -> None:
+        await client.subscribe(f"{self.cmd_root}/cmd/+", qos=1)
+
+    def _other_message(self, topic: str, data: bytes) -> None:
+        """A message on a topic other than the commands' (an agent's neighbours)."""
+
     async def _receive(self, client: aiomqtt.Client) -> None:
-        prefix = f"{self.root}/cmd/"
+        prefix = f"{self.cmd_root}/cmd/"
         async for message in client.messages:
             _still_running()
             topic = str(message.topic)
-            if not topic.startswith(prefix):
-                continue
             payload = message.payload
             data = payload if isinstance(payload, bytes | bytearray) else str(payload).encode()
+            if not topic.startswith(prefix):
+                self._other_message(topic, bytes(data))
+                continue
             assert self._tg is not None
             # Each command in its own task: a takeoff waits for the climb, and an abort must
             # not wait behind it. The bridge's TaskGroup owns it: a reconnect does not cancel
