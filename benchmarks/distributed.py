@@ -1,0 +1,135 @@
+"""Centralised vs distributed: the demo flown by the station, then by one agent per vehicle.
+
+    python3 benchmarks/distributed.py [--scenario FILE] [--rows central,dist,lat50,bridged]
+                                      [--speedup K] [--output DIR] [--json PATH]
+
+Each row is one real flight against the emulator (``gcs-formation demo``, PX4 personality,
+calibrated model; the paper's five vehicles unless ``--scenario``):
+
+``central``  ``demo``: the station flies every vehicle;
+``dist``     ``demo --distributed``: one ``gcs-formation agent`` process per vehicle, a local
+             mosquitto between them;
+``lat50``    the same with every agent behind a relay adding 50 ms each way to the broker
+             (a neighbour's state is then at least 100 ms old);
+``bridged``  the same with two mosquitto brokers bridged to each other, the agents split
+             between them (the multi-machine case on one machine).
+
+Columns: arrival, post-avoidance formation error, minimum separation and obstacle clearance,
+collisions, landed; per-tick latency: the loop's compute time per tick (p99; the worst agent)
+and the age of the states the law used (mean and p99: the station's telemetry; an agent's
+neighbours' states from the broker). Run it under the machine's lock:
+``flock /work/notes/heavy.lock python3 benchmarks/distributed.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROWS = {
+    "central": ("centralised (station)", []),
+    "dist": ("distributed (agents)", ["--distributed"]),
+    "lat50": ("distributed, +50 ms broker", ["--distributed", "--broker-latency-ms", "50"]),
+    "bridged": ("distributed, 2 bridged brokers", ["--distributed", "--bridged"]),
+}
+
+
+def fly(row: str, out: Path, args: argparse.Namespace) -> dict[str, Any]:
+    label, flags = ROWS[row]
+    cmd = [sys.executable, "-m", "gcs_formation", "demo", "--output", str(out), "--no-table",
+           "--speedup", f"{args.speedup:g}", *flags]
+    if args.scenario:
+        cmd += ["--scenario", args.scenario]
+    t0 = time.monotonic()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=1800,
+                       env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    (out / "stderr.txt").write_text(r.stderr)
+    (out / "stdout.txt").write_text(r.stdout)
+    rep_path = out / "report.json"
+    rep = json.loads(rep_path.read_text()) if rep_path.is_file() else {}
+    res: dict[str, Any] = {"row": row, "label": label, "rc": r.returncode,
+                           "wall_s": time.monotonic() - t0}
+    for k in ("arrival_time_s", "post_avoidance_error_mean_m", "min_separation_m",
+              "min_obstacle_clearance_m", "collisions"):
+        res[k] = rep.get(k)
+    landed = [ln for ln in r.stdout.splitlines() if ln.startswith("landed and disarmed:")]
+    res["landed"] = landed[-1].split(":")[1].split(";")[0].strip() if landed else "?"
+    if "distributed" in rep:
+        d = rep["distributed"]
+        res["tick_p99_s"] = d.get("tick_time_p99_s")
+        res["age_mean_s"] = d.get("neighbour_state_age_mean_s")
+        res["age_p99_s"] = d.get("neighbour_state_age_p99_s")
+        res["holds"] = sum(sum(1 for e in ev if "formation holding" in e)
+                           for ev in rep.get("run", {}).get("events", {}).values())
+    else:
+        link = rep.get("link", {})
+        res["tick_p99_s"] = link.get("tick_time_p99_s")
+        res["age_mean_s"] = link.get("telemetry_age_mean_s")
+        res["age_p99_s"] = link.get("telemetry_age_p99_s")
+        res["holds"] = sum(1 for e in rep.get("run", {}).get("events", [])
+                           if "formation holding" in e)
+    return res
+
+
+def fmt(x: Any, unit: str = "", scale: float = 1.0, nd: int = 3) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, int | float):
+        return f"{x * scale:.{nd}f}{unit}"
+    return str(x)
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    head = ("| run | arrival | post-avoidance error | min separation | min clearance | "
+            "collisions | landed | tick p99 | state age mean / p99 |")
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        lines.append(
+            f"| {r['label']} | {fmt(r['arrival_time_s'], ' s', nd=1)} | "
+            f"{fmt(r['post_avoidance_error_mean_m'], ' m', nd=4)} | "
+            f"{fmt(r['min_separation_m'], ' m')} | {fmt(r['min_obstacle_clearance_m'], ' m')} | "
+            f"{fmt(r['collisions'], nd=0)} | {r['landed']} | "
+            f"{fmt(r['tick_p99_s'], ' ms', 1000, 1)} | "
+            f"{fmt(r['age_mean_s'], '', 1000, 0)} / {fmt(r['age_p99_s'], ' ms', 1000, 0)} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--scenario", default=None, help="another demo scenario (default the paper's)")
+    p.add_argument("--rows", default="central,dist,lat50,bridged",
+                   help="comma-separated subset of: " + ", ".join(ROWS))
+    p.add_argument("--speedup", type=float, default=1.0)
+    p.add_argument("--output", default="distributed-bench", help="one folder per row here")
+    p.add_argument("--json", default=None, help="also write the rows as JSON here")
+    args = p.parse_args()
+    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    bad = [r for r in rows if r not in ROWS]
+    if bad:
+        print(f"distributed.py: unknown row(s) {', '.join(bad)} (expected {', '.join(ROWS)})",
+              file=sys.stderr)
+        return 2
+    out = Path(args.output)
+    results = []
+    for row in rows:
+        d = out / row
+        d.mkdir(parents=True, exist_ok=True)
+        print(f"distributed.py: flying {row} ({ROWS[row][0]})...", file=sys.stderr, flush=True)
+        res = fly(row, d, args)
+        results.append(res)
+        print(f"distributed.py: {row}: rc {res['rc']}, {res['wall_s']:.0f} s wall, "
+              f"formation holds {res['holds']}", file=sys.stderr, flush=True)
+    print(table(results))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    return 0 if all(r["rc"] == 0 for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
