@@ -1,0 +1,121 @@
+"""The distributed mode's parts without a flight: a neighbour's nav message (parsed whole or
+refused whole), the ACL an agent flies under (a real mosquitto), the delay relay (real TCP)."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs_formation.station.agent import RemoteMember
+from gcs_formation.station.broker import LocalBroker
+from tests.mqtt_helpers import publish_as
+
+ROOT = "gcs-formation/f"
+
+
+def nav(**over: object) -> dict:
+    msg = {"vehicle": "b", "t_unix_s": 1000.0, "hold_seq": 2, "in_formation": True,
+           "state": "formation",
+           "meas": {"t_unix_s": 999.9, "pos_enu_m": [1, 2, 3], "vel_enu_mps": [0, 0, 0.5],
+                    "latency_s": 0.002},
+           "law": {"t_unix_s": 999.95, "pos_enu_m": [1, 2, 3.1], "vel_enu_mps": [0, 0, 0.5],
+                   "accel_enu_mps2": [0, 0, 0]},
+           "ref": None}
+    msg.update(over)
+    return msg
+
+
+def test_a_nav_message_moves_to_the_receivers_clock():
+    r = RemoteMember(1, "b")
+    # The receiver's monotonic clock reads 50.0 when its wall clock reads 1000.0.
+    r.update(nav(), now_mono=50.0, now_unix=1000.0)
+    st = r.latest_state()
+    assert st is not None
+    np.testing.assert_allclose(st.pos_m, [1, 2, 3])
+    assert st.stamp_mono == pytest.approx(49.9)
+    assert r.latency_s == pytest.approx(0.002)
+    assert r.law is not None and r.law[3] == pytest.approx(49.95)
+    assert r.in_formation and r.pending_hold_seq == 2
+
+
+@pytest.mark.parametrize("bad", [
+    {"meas": {"t_unix_s": 999.9, "pos_enu_m": [1, 2], "vel_enu_mps": [0, 0, 0]}},
+    {"meas": {"t_unix_s": 999.9, "pos_enu_m": [1, 2, float("nan")], "vel_enu_mps": [0, 0, 0]}},
+    {"meas": {"pos_enu_m": [1, 2, 3], "vel_enu_mps": [0, 0, 0]}},
+    {"law": {"t_unix_s": 1.0, "pos_enu_m": [1, 2, 3], "vel_enu_mps": [0, 0, 0]}},
+    {"ref": {"t_unix_s": "soon", "pos_enu_m": [0, 0, 0], "vel_enu_mps": [0, 0, 0],
+             "accel_enu_mps2": [0, 0, 0]}},
+])
+def test_a_bad_nav_message_is_refused_whole(bad: dict):
+    r = RemoteMember(1, "b")
+    r.update(nav(), now_mono=50.0, now_unix=1000.0)
+    before = r.latest_state()
+    with pytest.raises((ValueError, KeyError, TypeError)):
+        r.update(nav(in_formation=False, **bad), now_mono=51.0, now_unix=1001.0)
+    # Nothing of it was kept: the old state ages (and goes stale), the flags are the old ones.
+    assert r.latest_state() is before and r.in_formation and r.received == 1
+
+
+def test_an_agent_writes_only_its_own_topics_and_reads_the_commands(tmp_path: Path):
+    with LocalBroker(tmp_path / "b", operators=["op"], dashboards=[], agents=["a", "b"]) as b:
+        pw = b.password("a")
+        # PUBACK 0 (delivered) or 16 (accepted, no subscriber yet); 135: not authorized.
+        assert publish_as(b.port, "a", pw, f"{ROOT}/agent/a/nav", b"{}") in (0, 16)
+        assert publish_as(b.port, "a", pw, f"{ROOT}/agent/b/nav", b"{}") == 135
+        assert publish_as(b.port, "a", pw, f"{ROOT}/cmd/op", b"{}") == 135
+        assert publish_as(b.port, "a", pw, f"{ROOT}/state/a", b"{}") == 135
+        assert publish_as(b.port, "op", b.password("op"), f"{ROOT}/agent/a/nav", b"{}") == 135
+    acl = (tmp_path / "b" / "mosquitto.acl").read_text()
+    assert "user a\ntopic write gcs-formation/+/agent/a/#" in acl
+    assert "topic read gcs-formation/+/cmd/#" in acl.split("user a\n")[1].split("user b")[0]
+    assert "topic read gcs-formation/+/agent/+/ack/op" in acl
+
+
+def test_the_delay_relay_carries_both_ways_in_order(tmp_path: Path):
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    got: list[bytes] = []
+
+    def echo() -> None:
+        conn, _ = srv.accept()
+        with conn:
+            while data := conn.recv(65536):
+                got.append(data)
+                conn.sendall(data.upper())
+
+    t = threading.Thread(target=echo, daemon=True)
+    t.start()
+    p = subprocess.Popen([sys.executable, "-m", "gcs_formation.station.delay_proxy", "--target",
+                          f"127.0.0.1:{port}", "--delay-ms", "20"], stdout=subprocess.PIPE,
+                         text=True)
+    try:
+        assert p.stdout is not None
+        line = p.stdout.readline()
+        assert line.startswith("delay-proxy: ready"), line
+        via = int(line.split()[-1])
+        with socket.create_connection(("127.0.0.1", via), timeout=10) as c:
+            sent = b"".join(f"chunk {i};".encode() for i in range(200))
+            for i in range(200):
+                c.sendall(f"chunk {i};".encode())
+            back = b""
+            while len(back) < len(sent):
+                back += c.recv(65536)
+        assert back == sent.upper()
+        assert b"".join(got) == sent
+    finally:
+        p.terminate()
+        p.wait(timeout=10)
+        srv.close()
+
+
+def test_the_delay_relay_refuses_a_bad_target():
+    r = subprocess.run([sys.executable, "-m", "gcs_formation.station.delay_proxy", "--target",
+                        "nowhere", "--delay-ms", "5"], capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 2 and "--target HOST:PORT" in r.stderr
