@@ -65,8 +65,10 @@ def flight(tmp: Path, *, broker_loss_after_s: float) -> Iterator[Flight]:
     with LocalBroker(tmp / "mqtt", operators=["operator"], dashboards=[], agents=names) as b:
         key_file = tmp / "operator.key"
         write_key_file(key_file)
+        # A long skew: a copy delivered again after the outage must be refused by the nonce
+        # cache, not by the clock.
         raw["station"]["mqtt"] = {"url": b.url, "operators": {"operator": str(key_file)},
-                                  "on_broker_loss": "land",
+                                  "on_broker_loss": "land", "max_skew_s": 300,
                                   "broker_loss_after_s": broker_loss_after_s}
         path.write_text(yaml.safe_dump(raw))
         with EmulatorProcess(fleet, workdir=tmp):
