@@ -119,3 +119,40 @@ def test_the_delay_relay_refuses_a_bad_target():
                         "nowhere", "--delay-ms", "5"], capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 2 and "--target HOST:PORT" in r.stderr
+
+
+def test_two_bridged_brokers_carry_the_agents_topics_both_ways(tmp_path: Path):
+    import asyncio
+
+    import aiomqtt
+
+    from gcs_formation.cli.demo_distributed import bridge_conf
+
+    async def exchange(p1: int, pw1: str, p2: int, pw2: str) -> tuple[bytes, bytes]:
+        async with aiomqtt.Client("127.0.0.1", p1, username="a", password=pw1) as a, \
+                aiomqtt.Client("127.0.0.1", p2, username="b", password=pw2) as b:
+            await a.subscribe(f"{ROOT}/agent/b/nav")
+            await b.subscribe(f"{ROOT}/agent/a/nav")
+            got: dict[str, bytes] = {}
+
+            async def first(c: aiomqtt.Client, key: str) -> None:
+                async for m in c.messages:
+                    got[key] = bytes(m.payload)  # type: ignore[arg-type]
+                    return
+
+            async with asyncio.timeout(30):
+                ta = asyncio.create_task(first(a, "a"))
+                tb = asyncio.create_task(first(b, "b"))
+                while not (ta.done() and tb.done()):
+                    # The bridge subscribes a moment after it connects: publish until heard.
+                    await a.publish(f"{ROOT}/agent/a/nav", b"from a on broker 1", qos=1)
+                    await b.publish(f"{ROOT}/agent/b/nav", b"from b on broker 2", qos=1)
+                    await asyncio.sleep(0.2)
+            return got["a"], got["b"]
+
+    with LocalBroker(tmp_path / "b1", operators=[], dashboards=[], agents=["a", "b"],
+                     bridges=["bridge"]) as b1, \
+            LocalBroker(tmp_path / "b2", operators=[], dashboards=[], agents=["a", "b"],
+                        extra_conf=bridge_conf("to-b1", b1.port, b1.password("bridge"))) as b2:
+        at_a, at_b = asyncio.run(exchange(b1.port, b1.password("a"), b2.port, b2.password("b")))
+    assert at_a == b"from b on broker 2" and at_b == b"from a on broker 1"
