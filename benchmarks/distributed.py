@@ -17,8 +17,9 @@ calibrated model; the paper's five vehicles unless ``--scenario``):
 Columns: arrival, post-avoidance formation error, minimum separation and obstacle clearance,
 collisions, landed; per-tick latency: the loop's compute time per tick (p99; the worst agent)
 and the age of the states the law used (mean and p99: the station's telemetry; an agent's
-neighbours' states from the broker). Run it under the machine's lock:
-``flock /work/notes/heavy.lock python3 benchmarks/distributed.py``.
+neighbours' states from the broker). Run it under the machine's lock, one row at a time if
+the lock is shared (``--json`` each, then ``--table A.json B.json ...`` prints them together):
+``flock /work/notes/heavy.lock python3 benchmarks/distributed.py --rows dist --json dist.json``.
 """
 
 from __future__ import annotations
@@ -108,7 +109,12 @@ def main() -> int:
     p.add_argument("--speedup", type=float, default=1.0)
     p.add_argument("--output", default="distributed-bench", help="one folder per row here")
     p.add_argument("--json", default=None, help="also write the rows as JSON here")
+    p.add_argument("--table", nargs="+", metavar="JSON", default=None,
+                   help="fly nothing: print the table of rows written earlier with --json")
     args = p.parse_args()
+    if args.table:
+        print(table([r for f in args.table for r in json.loads(Path(f).read_text())]))
+        return 0
     rows = [r.strip() for r in args.rows.split(",") if r.strip()]
     bad = [r for r in rows if r not in ROWS]
     if bad:
