@@ -156,3 +156,48 @@ def test_two_bridged_brokers_carry_the_agents_topics_both_ways(tmp_path: Path):
                         extra_conf=bridge_conf("to-b1", b1.port, b1.password("bridge"))) as b2:
         at_a, at_b = asyncio.run(exchange(b1.port, b1.password("a"), b2.port, b2.password("b")))
     assert at_a == b"from b on broker 2" and at_b == b"from a on broker 1"
+
+
+DATA = Path(__file__).parent / "data" / "station-three.yaml"
+
+
+def _gcs(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "gcs_formation", *args], capture_output=True,
+                          text=True, timeout=60, cwd=cwd)
+
+
+@pytest.mark.parametrize("edit, args, says", [
+    (None, ["--vehicle", "zed", "--mqtt", "mqtt://127.0.0.1:1"], "no vehicle named 'zed'"),
+    (None, ["--vehicle", "a"], "an agent needs a broker: station.mqtt"),
+    ("no-origin", ["--vehicle", "a", "--mqtt", "mqtt://127.0.0.1:1"], "origin: required by"),
+    (None, ["--vehicle", "a", "--mqtt", "mqtt://127.0.0.1:1", "--reference-from", "zed"],
+     "--reference-from 'zed': no such vehicle"),
+    (None, ["--vehicle", "a", "--mqtt", "mqtt://127.0.0.1:1", "--speedup", "0"],
+     "--speedup: expected a finite number > 0"),
+])
+def test_agent_refuses_bad_input_with_one_line(tmp_path: Path, edit: str | None,
+                                               args: list[str], says: str):
+    import yaml
+
+    raw = yaml.safe_load(DATA.read_text())
+    if edit == "no-origin":
+        raw.pop("origin")
+    path = tmp_path / "flight.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    r = _gcs("agent", str(path), *args, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("gcs-formation: error: "), r.stderr
+    assert says in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--bridged"], "--bridged and --broker-latency-ms go with --distributed"),
+    (["--distributed", "--compare"], "--distributed: --signing, --mqtt and --compare"),
+    (["--distributed", "--broker-latency-ms", "-5"], "--broker-latency-ms: expected 0 to"),
+])
+def test_demo_distributed_refuses_what_it_cannot_fly(tmp_path: Path, args: list[str],
+                                                     says: str):
+    r = _gcs("demo", "--scenario", str(DATA), "--output", str(tmp_path / "out"), *args,
+             cwd=tmp_path)
+    assert r.returncode == 2 and says in r.stderr, r.stderr
