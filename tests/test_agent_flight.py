@@ -28,6 +28,7 @@ from gcs_formation.station.broker import LocalBroker
 from gcs_formation.station.emulator import EmulatorProcess
 from gcs_formation.station.fleet_operator import FleetOperator
 from gcs_formation.station.mqtt_auth import read_key_file, write_key_file
+from tests.mqtt_helpers import validate
 from tests.test_station_flight import scenario
 
 SPEEDUP = 2.0
@@ -120,7 +121,16 @@ async def take_off_and_start(op: FleetOperator) -> tuple[str, bytes]:
     acks = await op.acks(cid, timeout_s=60)
     assert sorted(acks) == sorted(op.agents) and all(a["ok"] for a in acks.values()), acks
     await until("the leader reference moves", lambda: ref_speed(op, "a") > 0.1, 30)
+    check_navs(op)
     return cid, payload
+
+
+def check_navs(op: FleetOperator) -> None:
+    """Every agent's latest nav fits the schema; only the reference agent's carries a ref."""
+    for nm, msg in op.nav.items():
+        validate("agent_nav", msg)
+        assert (msg["ref"] is not None) == (nm == "a"), msg
+        assert msg["meas"] is not None and msg["law"] is not None
 
 
 def wait_exit(f: Flight, names: list[str], timeout_s: float) -> None:
@@ -150,6 +160,7 @@ def test_broker_lost_mid_flight_agents_hold_reconnect_resume_and_no_command_runs
                     (op.nav.get(nm) or {}).get("state") == "holding" for nm in f.names), 10)
                 await until("the reference at rest", lambda: ref_speed(op, "a") == 0.0, 10)
                 assert op.nav["a"]["ref"]["held"]
+                check_navs(op)
                 # The start sent before the outage, delivered again: refused by every agent.
                 await op.publish(start)
                 again = await op.acks(cid, timeout_s=30)
