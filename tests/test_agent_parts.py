@@ -201,3 +201,39 @@ def test_demo_distributed_refuses_what_it_cannot_fly(tmp_path: Path, args: list[
     r = _gcs("demo", "--scenario", str(DATA), "--output", str(tmp_path / "out"), *args,
              cwd=tmp_path)
     assert r.returncode == 2 and says in r.stderr, r.stderr
+
+
+def _station(vehicle: str, **kw: object):
+    import io
+
+    from gcs_formation.config import load_config
+    from gcs_formation.station.agent import AgentStation
+
+    five = Path(__file__).resolve().parent.parent / "vehicles" / "paper-five.yaml"
+    return AgentStation(load_config(five), vehicle, out=io.StringIO(), **kw)
+
+
+def test_whom_an_agent_hears_and_who_publishes_the_reference():
+    st = _station("follower2")
+    assert st.names[st.reference_index] == "leader" and not st.is_reference
+    assert [st.names[i] for i in st.sensed] == ["leader", "follower1", "follower3", "follower4"]
+    # The ring: follower2 listens to follower1 and follower3; and the reference agent.
+    ring = _station("follower2", neighbours="topology")
+    assert [ring.names[i] for i in ring.sensed] == ["leader", "follower1", "follower3"]
+    assert _station("leader").is_reference
+    assert _station("leader", reference_from="follower4").names[
+        _station("leader", reference_from="follower4").reference_index] == "follower4"
+
+
+def test_a_malformed_nav_is_counted_and_said_and_a_good_one_kept():
+    import json
+
+    st = _station("follower1")
+    st.on_nav("leader", b"not json")
+    st.on_nav("leader", json.dumps([1, 2]).encode())
+    st.on_nav("nobody", b"{}")          # not a vehicle of the flight: ignored
+    r = st.by_name["leader"]
+    assert r.malformed == 2 and r.latest_state() is None
+    assert sum("nav from leader refused" in e for e in st.events) == 2
+    st.on_nav("leader", json.dumps(nav(vehicle="leader")).encode())
+    assert r.received == 1 and r.latest_state() is not None
