@@ -15,7 +15,9 @@ calibrated model; the paper's five vehicles unless ``--scenario``):
              between them (the multi-machine case on one machine).
 
 Columns: arrival, post-avoidance formation error, minimum separation and obstacle clearance,
-collisions, landed; per-tick latency: the loop's compute time per tick (p99; the worst agent)
+collisions, landed, how often the demo's operator had to resume a formation that held (a
+neighbour's state older than ``stale_after_s``; docs/distributed.md); per-tick latency: the
+loop's compute time per tick (p99; the worst agent)
 and the age of the states the law used (mean and p99: the station's telemetry; an agent's
 neighbours' states from the broker). Run it under the machine's lock, one row at a time if
 the lock is shared (``--json`` each, then ``--table A.json B.json ...`` prints them together):
@@ -61,6 +63,7 @@ def fly(row: str, out: Path, args: argparse.Namespace) -> dict[str, Any]:
         res[k] = rep.get(k)
     landed = [ln for ln in r.stdout.splitlines() if ln.startswith("landed and disarmed:")]
     res["landed"] = landed[-1].split(":")[1].split(";")[0].strip() if landed else "?"
+    res["resumes"] = len(rep.get("run", {}).get("resumes") or [])
     if "distributed" in rep:
         d = rep["distributed"]
         res["tick_p99_s"] = d.get("tick_time_p99_s")
@@ -88,14 +91,14 @@ def fmt(x: Any, unit: str = "", scale: float = 1.0, nd: int = 3) -> str:
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = ("| run | arrival | post-avoidance error | min separation | min clearance | "
-            "collisions | landed | tick p99 | state age mean / p99 |")
-    lines = [head, "|" + "---|" * 9]
+            "collisions | landed | operator resumes | tick p99 | state age mean / p99 |")
+    lines = [head, "|" + "---|" * 10]
     for r in rows:
         lines.append(
             f"| {r['label']} | {fmt(r['arrival_time_s'], ' s', nd=1)} | "
             f"{fmt(r['post_avoidance_error_mean_m'], ' m', nd=4)} | "
             f"{fmt(r['min_separation_m'], ' m')} | {fmt(r['min_obstacle_clearance_m'], ' m')} | "
-            f"{fmt(r['collisions'], nd=0)} | {r['landed']} | "
+            f"{fmt(r['collisions'], nd=0)} | {r['landed']} | {r.get('resumes', 0)} | "
             f"{fmt(r['tick_p99_s'], ' ms', 1000, 1)} | "
             f"{fmt(r['age_mean_s'], '', 1000, 0)} / {fmt(r['age_p99_s'], ' ms', 1000, 0)} |")
     return "\n".join(lines)

@@ -4,7 +4,9 @@ Starts the emulator, a local mosquitto (password file, ACL: each agent writes on
 topics), optionally a second mosquitto bridged to the first (``--bridged``: every other agent
 on it) and a delay relay in front of the broker (``--broker-latency-ms``), then one
 ``gcs-formation agent`` per vehicle; as the operator it sends signed arm, takeoff, start,
-watches the agents' nav for arrival, holds, lands, and merges the agents' logs into the same
+watches the agents' nav for arrival (a formation that holds while every agent is heard again
+is resumed with a new start after 3 s, as an operator watching it would; at most 5 times,
+each one reported), holds, lands, and merges the agents' logs into the same
 report and table as the demo (``report.json``, ``plot.png`` in ``--output``; each agent's own
 log and output in ``OUTPUT/agents/``).
 """
@@ -30,6 +32,10 @@ OPERATOR = "operator"
 ARRIVE_TOL_M = 0.1
 HOLD_S = 5.0
 MAX_FLIGHT_S = 400.0
+#: The demo's operator: a formation holding this long (station s) while every agent is heard
+#: again is resumed with a signed start, at most MAX_RESUMES times (each one is reported).
+RESUME_AFTER_S = 3.0
+MAX_RESUMES = 5
 
 
 def mqtt_section(url: str, key: Path) -> dict[str, Any]:
@@ -133,13 +139,17 @@ def run_distributed(args: argparse.Namespace, raw: dict[str, Any], out: Path, n:
                                              stdout=log, stderr=subprocess.STDOUT)
                 stack.callback(_stop, procs[nm])
             key = read_key_file(key_file, OPERATOR)
-            summary = asyncio.run(operate(config, b1, key, names, procs, args))
-            for nm, p in procs.items():
-                try:
-                    p.wait(timeout=120)
-                except subprocess.TimeoutExpired:
-                    say(f"agent {nm} did not exit after landing: stopping it")
-                    _stop(p)
+            try:
+                summary = asyncio.run(operate(config, b1, key, names, procs, args))
+                for nm, p in procs.items():
+                    try:
+                        p.wait(timeout=120)
+                    except subprocess.TimeoutExpired:
+                        say(f"agent {nm} did not exit after landing: stopping it")
+                        _stop(p)
+            finally:
+                # Before the emulator goes: a signalled agent holds and lands its vehicle.
+                _stop_all(list(procs.values()))
         wall = time.monotonic() - t0
     report = merged_report(config, agents_dir, names, args.start_alt)
     report.setdefault("run", {}).update(wall_s=wall, **summary)
@@ -168,6 +178,20 @@ def run_distributed(args: argparse.Namespace, raw: dict[str, Any], out: Path, n:
 
 def _ms(x: float | None) -> str:
     return "-" if x is None else f"{1000 * x:.1f} ms"
+
+
+def _stop_all(procs: list[subprocess.Popen[Any]], timeout_s: float = 60.0) -> None:
+    """SIGTERM every process at once, then wait for them together; kill what is left."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
 
 
 def _stop(p: subprocess.Popen[Any]) -> None:
@@ -206,10 +230,29 @@ async def operate(config: Any, broker: Any, key: bytes, names: list[str],
                     raise GcsError(f"{cmd} refused: {'; '.join(bad)}")
             t_start = time.monotonic()
             arrived = None
+            holding_since: float | None = None
+            out["resumes"] = []
             while time.monotonic() - t_start < MAX_FLIGHT_S / args.speedup:
                 dead = [nm for nm, p in procs.items() if p.poll() is not None]
                 if dead:
                     raise GcsError(f"agent(s) exited mid-flight: {', '.join(dead)}")
+                now = time.monotonic()
+                held = {nm: op.nav[nm].get("hold_reason") for nm in names
+                        if (op.nav.get(nm) or {}).get("state") == "holding"}
+                if not held:
+                    holding_since = None
+                elif holding_since is None:
+                    holding_since = now
+                elif (now - holding_since >= RESUME_AFTER_S / args.speedup
+                      and len(out["resumes"]) < MAX_RESUMES
+                      and all(now - op.nav_t.get(nm, 0.0) < 0.2 for nm in names)):
+                    why = "; ".join(f"{nm}: {r}" for nm, r in held.items())
+                    say(f"the formation holds ({why}); every agent is heard again: "
+                        "operator: start")
+                    bad = failed(await op.command("start", timeout_s=30.0))
+                    out["resumes"].append({"t_s": (now - t_start) * args.speedup,
+                                           "holding": held, "refused": bad})
+                    holding_since = None
                 if _arrived(op.nav, names, target, offsets):
                     arrived = arrived or time.monotonic()
                     if time.monotonic() - arrived >= HOLD_S / args.speedup:

@@ -16,7 +16,8 @@ Coordination without a centre, each piece one message field:
   it in its nav; the others follow it (``agent_control``);
 * an agent that starts holding (a stale neighbour, a safety breach, the operator's ``stop``)
   counts up ``hold_seq``; the reference agent, hearing a neighbour's count go up, holds the
-  reference, so the whole formation brakes as one;
+  reference, so the whole formation brakes as one; a follower seeing the published reference
+  become held holds too (not counted: no echo);
 * an agent leaving the formation (land, RTL) says ``in_formation: false``; the others take it
   out (it does not come back by itself; the operator's ``start`` re-admits every neighbour
   that is fresh and flying in formation again).
@@ -195,6 +196,8 @@ class AgentStation(Station):
         self.nav_wake: Any = None
         self.lost_since: float | None = None
         self._ref_was_fresh = False
+        self._ref_was_held = False
+        self._mirroring = False
         self._tick_s: float | None = None
         # Station time 0 as wall time: the nav stamps (wall) and the merged report need it.
         self.unix_at_zero = time.time() - self.clock.now_s() / self.clock.speedup
@@ -291,6 +294,17 @@ class AgentStation(Station):
                                      "rest")
             self._neighbour_lost()
         self._ref_was_fresh = fresh
+        if fresh and held and not self._ref_was_held and self.loop is not None \
+                and self.loop_running:
+            # The reference agent holds (a neighbour of its lost, a breach, the operator's
+            # stop): so does this agent, so that its own checks (the leader-stall watch) know
+            # the reference is held on purpose. Not counted in hold_seq: no echo.
+            self._mirroring = True
+            try:
+                self.loop.hold_formation(f"the reference agent ({r.name}) holds")
+            finally:
+                self._mirroring = False
+        self._ref_was_held = bool(fresh and held)
         return sample, fresh
 
     def _neighbour_law(self, j: int, now_s: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -380,8 +394,9 @@ class AgentStation(Station):
         self._neighbour_lost()
 
     def _on_hold(self, reason: str) -> None:
-        self.hold_seq += 1
-        self.hold_reason = reason
+        if not self._mirroring:
+            self.hold_seq += 1
+            self.hold_reason = reason
         super()._on_hold(reason)
         if self.nav_wake is not None:
             self.nav_wake.set()
