@@ -22,6 +22,10 @@ and the age of the states the law used (mean and p99: the station's telemetry; a
 neighbours' states from the broker). Run it under the machine's lock, one row at a time if
 the lock is shared (``--json`` each, then ``--table A.json B.json ...`` prints them together):
 ``flock /work/notes/heavy.lock python3 benchmarks/distributed.py --rows dist --json dist.json``.
+
+``--nav-latency``: fly nothing; five MQTT clients publish a nav-sized message at 50 Hz each and
+every client hears every other, through a local mosquitto directly and through the 50 ms
+relay (``station.delay_proxy``): the broker's share of a neighbour's state age (8 s each).
 """
 
 from __future__ import annotations
@@ -81,6 +85,63 @@ def fly(row: str, out: Path, args: argparse.Namespace) -> dict[str, Any]:
     return res
 
 
+def nav_latency(delay_ms: float, *, clients: int = 5, seconds: float = 8.0) -> str:
+    """Publish-to-receive time of nav-sized messages among ``clients`` agents' clients."""
+    import asyncio
+    import tempfile
+
+    import aiomqtt
+    import numpy as np
+
+    from gcs_formation.cli.demo_distributed import start_proxy
+    from gcs_formation.station.broker import LocalBroker
+    from gcs_formation.station.mqtt import NODELAY
+
+    names = [f"a{i}" for i in range(clients)]
+
+    async def run(port: int, pw: dict[str, str]) -> list[float]:
+        lat: list[float] = []
+        cs = [aiomqtt.Client("127.0.0.1", port, username=n, password=pw[n],
+                             protocol=aiomqtt.ProtocolVersion.V5, socket_options=NODELAY)
+              for n in names]
+        for c in cs:
+            await c.__aenter__()
+            await c.subscribe("gcs-formation/f/agent/+/nav")
+
+        async def rx(c: aiomqtt.Client) -> None:
+            async for m in c.messages:
+                lat.append(time.time() - json.loads(m.payload)["t"])  # type: ignore[arg-type]
+
+        async def tx(n: str, c: aiomqtt.Client) -> None:
+            for _ in range(int(seconds * 50)):
+                await c.publish(f"gcs-formation/f/agent/{n}/nav",
+                                json.dumps({"t": time.time(), "pad": "x" * 600}))
+                await asyncio.sleep(0.02)
+
+        tasks = [asyncio.create_task(rx(c)) for c in cs]
+        await asyncio.gather(*(tx(n, c) for n, c in zip(names, cs, strict=True)))
+        await asyncio.sleep(0.5)
+        for t in tasks:
+            t.cancel()
+        for c in cs:
+            await c.__aexit__(None, None, None)
+        return lat
+
+    with tempfile.TemporaryDirectory() as tmp, \
+            LocalBroker(Path(tmp) / "b", agents=names, verbose=False) as b:
+        port, proc = b.port, None
+        if delay_ms > 0:
+            proc, port = start_proxy(b.port, delay_ms, Path(tmp) / "proxy.log")
+        try:
+            a = 1000 * np.asarray(asyncio.run(run(port, {n: b.password(n) for n in names})))
+        finally:
+            if proc is not None:
+                proc.terminate()
+                proc.wait()
+    return (f"| {clients} clients, {delay_ms:g} ms relay | {a.size} | {np.median(a):.1f} ms | "
+            f"{np.percentile(a, 99):.1f} ms | {a.max():.1f} ms |")
+
+
 def fmt(x: Any, unit: str = "", scale: float = 1.0, nd: int = 3) -> str:
     if x is None:
         return "-"
@@ -112,11 +173,18 @@ def main() -> int:
     p.add_argument("--speedup", type=float, default=1.0)
     p.add_argument("--output", default="distributed-bench", help="one folder per row here")
     p.add_argument("--json", default=None, help="also write the rows as JSON here")
+    p.add_argument("--nav-latency", action="store_true",
+                   help="fly nothing: the broker's share of a neighbour's state age")
     p.add_argument("--table", nargs="+", metavar="JSON", default=None,
                    help="fly nothing: print the table of rows written earlier with --json")
     args = p.parse_args()
     if args.table:
         print(table([r for f in args.table for r in json.loads(Path(f).read_text())]))
+        return 0
+    if args.nav_latency:
+        print("| broker path | messages | median | p99 | max |\n|---|---|---|---|---|")
+        for d in (0.0, 50.0):
+            print(nav_latency(d), flush=True)
         return 0
     rows = [r.strip() for r in args.rows.split(",") if r.strip()]
     bad = [r for r in rows if r not in ROWS]
