@@ -180,7 +180,9 @@ class LocalBroker:
     def start(self, timeout_s: float = 15.0) -> None:
         if self._proc is not None and self._proc.poll() is None:
             return
-        if not self.conf_path.exists():
+        if not self._passwords or not self.conf_path.exists():
+            # A first start always writes its own files: a workdir left by an earlier broker
+            # holds another port and other passwords. A restart (stop, start) keeps them.
             self._configure()
         self._proc = subprocess.Popen([self.exe, "-c", str(self.conf_path)],
                                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
