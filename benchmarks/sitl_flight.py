@@ -46,6 +46,8 @@ AP_BIN = SITL_DIR / "ardupilot" / "build" / "sitl" / "bin" / "arducopter"
 CMAC = (-35.363261, 149.165230, 584.0)
 PX4_HOME = (47.397742, 8.545594, 489.4)
 AP_LON_STEP_DEG = 0.00005
+#: The parameters every PX4 SIH instance boots with (docs/sitl.md, "PX4 SIH's estimator").
+PX4_PARAMS = REPO / "vehicles" / "px4-sih.params"
 #: Seconds from start to armable (kit README §6: PX4 ~4.5 s, ArduCopter ~42 s), with margin.
 BOOT_WAIT_S = {"px4": 8.0, "ardupilot": 46.0}
 
@@ -58,6 +60,39 @@ def sitl_missing(kinds: set[str]) -> str | None:
         if kind in kinds and not path.is_file():
             return f"{kind} SITL not built: {path} missing (see {KIT / 'README.md'})"
     return None
+
+
+def read_px4_params(path: Path) -> dict[str, str]:
+    """``NAME VALUE`` per line (``#`` starts a comment) -> {NAME: VALUE}.
+
+    Raises ValueError naming the file and line when a line is not a parameter and a number.
+    """
+    params: dict[str, str] = {}
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        words = line.split("#", 1)[0].split()
+        if not words:
+            continue
+        if len(words) != 2 or not words[0].replace("_", "").isalnum():
+            raise ValueError(f"{path}:{n}: expected 'NAME VALUE' (got {line.strip()!r})")
+        try:
+            float(words[1])
+        except ValueError:
+            raise ValueError(f"{path}:{n}: {words[0]}: value is not a number "
+                             f"(got {words[1]!r})") from None
+        params[words[0].upper()] = words[1]
+    return params
+
+
+def px4_params_arg(value: str) -> dict[str, str]:
+    """``--px4-params FILE|none`` for argparse: the file's parameters, or none."""
+    if value == "none":
+        return {}
+    try:
+        return read_px4_params(Path(value))
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{value}: {exc.strerror}") from None
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 @dataclass
@@ -149,8 +184,12 @@ def run(cmd: list[str], *, env: dict[str, str] | None = None, log: Path | None =
 class SitlFleet:
     """Start the kit's instances for ``slots``; stop them on exit (always)."""
 
-    def __init__(self, slots: list[Slot], workdir: Path, nice: int = -10):
+    def __init__(self, slots: list[Slot], workdir: Path, nice: int = -10,
+                 px4_params: dict[str, str] | None = None):
         self.nice = nice
+        # Set at every boot through PX4's own PX4_PARAM_<NAME> mechanism (rcS), before ekf2
+        # and the simulator start.
+        self.px4_params = dict(px4_params or {})
         self.slots = slots
         self.workdir = workdir
         self.kinds = sorted({s.autopilot for s in slots})
@@ -167,7 +206,8 @@ class SitlFleet:
                     env = {"PX4_FRESH": "1", "PX4_HOME_LAT": f"{lat:.7f}",
                            "PX4_HOME_LON": f"{lon:.7f}", "PX4_HOME_ALT": f"{alt:.2f}",
                            "PX4_HOME_SPACING_M": f"{spacing:.3f}", "PX4_GCS_PORT": "off",
-                           "PX4_NICE": str(self.nice)}
+                           "PX4_NICE": str(self.nice),
+                           **{f"PX4_PARAM_{k}": v for k, v in self.px4_params.items()}}
                     run(["bash", str(KIT / "px4" / "start.sh"), str(len(mine))], env=env,
                         log=self.workdir / "px4-start.log", timeout=180)
                 else:
@@ -331,9 +371,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sitl-nice", type=int, default=-10,
                    help="nice level of the SITL processes (default -10: a real vehicle has its "
                         "own CPU; a loaded 2-core machine otherwise starves PX4's estimator)")
+    p.add_argument("--px4-params", type=px4_params_arg, default=None, metavar="FILE|none",
+                   help="PX4 parameters the SIH instances boot with (default "
+                        "vehicles/px4-sih.params: EKF2 tuned to SIH's sensors; none: stock)")
     p.add_argument("--output", type=Path, default=Path("sitl-output"))
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
+    if a.px4_params is None:
+        a.px4_params = px4_params_arg(str(PX4_PARAMS))
 
     src = a.file
     raw = yaml.safe_load(src.read_text(encoding="utf-8"))
@@ -361,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     if "sitl" in cols:
         for r in range(a.runs):
             label = f"sitl{r + 1}"
-            with SitlFleet(slots, out, nice=a.sitl_nice) as fleet:
+            with SitlFleet(slots, out, nice=a.sitl_nice, px4_params=a.px4_params) as fleet:
                 fleet.wait_armable()
                 columns.append((label, fly(flight_path, out, label, a.hold)))
     if "emulator" in cols:

@@ -3,6 +3,7 @@
     python3 benchmarks/sitl_probe.py --autopilot px4|ardupilot
         [--profile hold|hold_pva|step|lissajous] [--form pos|pos_vel_accel|vel_accel|accel]
         [--seconds S] [--rate 50] [--drag-ff D] [--out CSV]
+        [--px4-params FILE|none] [--px4-param NAME=VALUE ...]
 
 Starts one instance with the kit (``../shared/sitl``), arms, takes off to 5 m, switches to
 OFFBOARD / GUIDED, streams the profile as SET_POSITION_TARGET_LOCAL_NED at ``--rate`` Hz in the
@@ -10,6 +11,11 @@ chosen form, records every LOCAL_POSITION_NED with the setpoint sent at that tim
 stops the instance. Prints the tracking statistics (mean / p95 horizontal error, position std
 while holding, best constant delay). This is how the autopilots' own tracking, the floor under
 any formation error, is measured (docs/loop-design.md).
+
+PX4 boots with ``vehicles/px4-sih.params`` (``--px4-params none``: stock SIH), each
+``--px4-param`` on top. For PX4 it also reads the flight's ULog (pyulog, ``PYULOG_PATH``) and
+prints SIH's ground truth over the same window: the true position std and how far the EKF's
+position and velocity are from the truth (what the vehicle really does, not what it reports).
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import numpy as np
 from pymavlink import mavutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sitl_flight import CMAC, PX4_HOME, SitlFleet, Slot, sitl_missing
+from sitl_flight import CMAC, PX4_HOME, PX4_PARAMS, SitlFleet, Slot, px4_params_arg, sitl_missing
 
 MASKS = {"pos": 0x0DF8, "pos_vel_accel": 0x0C00, "vel_accel": 0x0C07, "accel": 0x0C3F}
 
@@ -66,7 +72,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="add D * velocity to the acceleration sent (1/s; PX4 SIH: 1)")
     ap.add_argument("--nice", type=int, default=-10)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--px4-params", type=px4_params_arg, default=None, metavar="FILE|none",
+                    help="PX4 parameters to boot with (default vehicles/px4-sih.params)")
+    ap.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
+                    help="one more PX4 parameter on top of --px4-params (repeatable)")
     a = ap.parse_args(argv)
+    params = a.px4_params if a.px4_params is not None else px4_params_arg(str(PX4_PARAMS))
+    for item in a.px4_param:
+        name, eq, value = item.partition("=")
+        if not eq or not name:
+            ap.error(f"--px4-param: expected NAME=VALUE (got {item!r})")
+        params[name.upper()] = value
     form = a.form or ("pos" if a.profile == "hold" else "pos_vel_accel")
     if (why := sitl_missing({a.autopilot})) is not None:
         print(f"sitl_probe: {why}", file=sys.stderr)
@@ -78,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     work = Path("/tmp/sitl-probe")
     work.mkdir(exist_ok=True)
     rows: list[list[float]] = []
-    with SitlFleet([slot], work, nice=a.nice) as fleet:
+    started = time.time()
+    with SitlFleet([slot], work, nice=a.nice, px4_params=params if px4 else None) as fleet:
         m = mavutil.mavlink_connection(url, source_system=255, source_component=190)
         m.wait_heartbeat(timeout=60)
         if not px4:
@@ -102,10 +119,13 @@ def main(argv: list[str] | None = None) -> int:
             if ack is not None and ack.command == 400 and ack.result == 0:
                 break
             time.sleep(1)
+        # The local height on the ground is not 0 when the EKF's height started off (GPS
+        # height noise at boot): the climb is judged from there.
+        ground = m.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
         m.mav.command_long_send(1, 1, 22, 0, 0, 0, 0, 0, float("nan"), float("nan"),
                                 5.0 if not px4 else float("nan"))
         # Wait for the climb to end (PX4: MIS_TAKEOFF_ALT 2.5 m; ArduPilot: the 5 m asked).
-        goal = -2.2 if px4 else -4.7
+        goal = (-2.2 if px4 else -4.7) + (ground.z if ground is not None else 0.0)
         deadline = time.monotonic() + 40
         lp = None
         while time.monotonic() < deadline:
@@ -153,9 +173,13 @@ def main(argv: list[str] | None = None) -> int:
                                timeout=max(0.0, next_t - time.monotonic()))
             if msg is not None and now - t0 > (2.0 if px4 else 0.0):
                 rows.append([now - t0, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz,
-                             *sp[0], *sp[1]])
+                             *sp[0], *sp[1], msg.time_boot_ms * 1e-3])
         mode("land")
-        time.sleep(3)
+        deadline = time.monotonic() + (40 if px4 else 3)
+        while time.monotonic() < deadline:   # PX4 closes its ULog at the disarm
+            hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+            if px4 and hb is not None and not hb.base_mode & 128:
+                break
     if not in_mode:
         hb = m.messages.get("HEARTBEAT")
         print("sitl_probe: the vehicle never showed OFFBOARD/GUIDED in its HEARTBEAT (last: "
@@ -166,12 +190,13 @@ def main(argv: list[str] | None = None) -> int:
         with a.out.open("w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["t_s", "x", "y", "z", "vx", "vy", "vz", "sp_x", "sp_y", "sp_z",
-                        "sp_vx", "sp_vy", "sp_vz"])
+                        "sp_vx", "sp_vy", "sp_vz", "time_boot_s"])
             w.writerows(r.tolist())
     err = np.linalg.norm(r[:, 1:3] - r[:, 7:9], axis=1)
     settled = r[:, 0] > r[0, 0] + 5.0
     print(f"{a.autopilot} {a.profile} form={form} rate={a.rate:g} Hz drag_ff={a.drag_ff:g}, "
-          f"{len(r)} samples")
+          f"{len(r)} samples" + (f"; params {' '.join(f'{k}={v}' for k, v in params.items())}"
+                                 if px4 and params else ""))
     print(f"horizontal error mean {err[settled].mean():.3f} m, p95 "
           f"{np.percentile(err[settled], 95):.3f} m; position std "
           f"{np.sqrt(r[settled, 1:3].var(axis=0).sum()):.3f} m; speed rms "
@@ -186,7 +211,33 @@ def main(argv: list[str] | None = None) -> int:
             if e < best[1]:
                 best = (float(lag), float(e))
         print(f"best constant delay {best[0]:.2f} s leaves {best[1]:.3f} m")
+    if px4:
+        truth_stats(started, r[settled, 13].min(), r[settled, 13].max())
     return 0
+
+
+def truth_stats(started: float, t_from: float, t_to: float) -> None:
+    """SIH's ground truth against the EKF over [t_from, t_to] (s since boot), from the ULog."""
+    from sitl_record import newest_ulog, read_ulog
+
+    ulog = newest_ulog(started)
+    if ulog is None:
+        print("sitl_probe: no ULog from this flight: no ground truth", file=sys.stderr)
+        return
+    u = read_ulog(ulog)
+    est, tru = u["vehicle_local_position"], u["vehicle_local_position_groundtruth"]
+    w = (tru[:, 0] >= t_from) & (tru[:, 0] <= t_to)
+    tt = tru[w]
+    e = np.column_stack([np.interp(tt[:, 0], est[:, 0], est[:, k]) for k in range(1, 7)])
+    # The EKF's origin is not SIH's: compare positions after removing the mean offset.
+    dp = e[:, 0:2] - tt[:, 1:3]
+    dp -= dp.mean(axis=0)
+    dv = e[:, 3:5] - tt[:, 4:6]
+    print(f"ground truth ({ulog.name}, {w.sum()} samples): position std "
+          f"{np.sqrt(tt[:, 1:3].var(axis=0).sum()):.3f} m, speed rms "
+          f"{np.sqrt((tt[:, 4:6] ** 2).sum(axis=1).mean()):.3f} m/s; EKF - truth: position "
+          f"{np.sqrt((dp ** 2).sum(axis=1).mean()):.3f} m rms (offset removed), velocity "
+          f"{np.sqrt((dv ** 2).sum(axis=1).mean()):.3f} m/s rms")
 
 
 if __name__ == "__main__":

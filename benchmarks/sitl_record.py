@@ -41,7 +41,17 @@ import numpy as np
 from pymavlink import mavutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sitl_flight import CMAC, PX4_HOME, REPO, SITL_DIR, SitlFleet, Slot, sitl_missing
+from sitl_flight import (
+    CMAC,
+    PX4_HOME,
+    PX4_PARAMS,
+    REPO,
+    SITL_DIR,
+    SitlFleet,
+    Slot,
+    px4_params_arg,
+    sitl_missing,
+)
 
 MASK = {"pos_vel_accel": 0x0C00, "vel_accel": 0x0C07, "accel": 0x0C3F}
 FORMS = tuple(MASK)
@@ -438,6 +448,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nice", type=int, default=-10)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--raw", type=Path, default=None)
+    ap.add_argument("--px4-params", type=px4_params_arg, default=None, metavar="FILE|none",
+                    help="PX4 parameters to boot with (default vehicles/px4-sih.params)")
     ap.add_argument("--from-raw", type=Path, default=None, metavar="RAW",
                     help="no flight: export a --raw file of an earlier run to --out")
     a = ap.parse_args(argv)
@@ -460,7 +472,8 @@ def main(argv: list[str] | None = None) -> int:
     if px4:
         os.environ["PX4_PARAM_MIS_TAKEOFF_ALT"] = f"{TAKEOFF_M:g}"
     started = time.time()
-    with SitlFleet([slot], work, nice=a.nice) as fleet:
+    params = a.px4_params if a.px4_params is not None else px4_params_arg(str(PX4_PARAMS))
+    with SitlFleet([slot], work, nice=a.nice, px4_params=params if px4 else None) as fleet:
         link = Link(url, px4)
         take_off(link, fleet)
         raw = fly(link, forms, a.rate)
