@@ -284,10 +284,16 @@ def hold_stats(log: Path, report: dict[str, Any]) -> dict[str, Any]:
 
 
 def emulator_flight(src: Path, slots: list[Slot], spacing: float, out: Path,
-                    hold_s: float, noise: str = "none") -> dict[str, Any]:
+                    hold_s: float, noise: str = "none",
+                    px4_params: dict[str, str] | None = None) -> dict[str, Any]:
     """The same file through sim-bridge: one emulated vehicle per slot, same home, same
-    personality, on free ports."""
+    personality, on free ports. PX4 vehicles boot with those of ``px4_params`` the emulator
+    has (its gains, MPC_XY_*); the EKF2 ones are what ``noise: sitl`` stands for."""
     from gcs_formation.station.emulator import EmulatorProcess, free_tcp_base, free_udp_ports
+    from sim_bridge.params import PX4_DEFAULTS
+
+    known = {name for name, _, _ in PX4_DEFAULTS}
+    emu_params = {k: float(v) for k, v in (px4_params or {}).items() if k in known}
 
     n = len(slots)
     udp, tcp = free_udp_ports(n), free_tcp_base(n)
@@ -299,6 +305,8 @@ def emulator_flight(src: Path, slots: list[Slot], spacing: float, out: Path,
         vehicles.append({"name": s.name, "sysid": k + 1, "autopilot": s.autopilot,
                          "link": "udp" if s.autopilot == "px4" else "tcp", "port": port,
                          "home": list(s.home)})
+        if s.autopilot == "px4" and emu_params:
+            vehicles[-1]["params"] = emu_params
         urls.append(f"udpin://127.0.0.1:{port}" if s.autopilot == "px4"
                     else f"tcp://127.0.0.1:{port}")
     fleet = {"autopilot": slots[0].autopilot, "model": "calibrated", "ready_after_s": 2.0,
@@ -411,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
                 columns.append((label, fly(flight_path, out, label, a.hold)))
     if "emulator" in cols:
         columns.append(("emulator", emulator_flight(src, slots, spacing, out, a.hold,
-                                                    a.emulator_noise)))
+                                                    a.emulator_noise, a.px4_params)))
     if "offline" in cols:
         t_f = next((c.get("run", {}).get("formation_time_s") for _, c in columns
                     if c.get("run", {}).get("formation_time_s")), None)

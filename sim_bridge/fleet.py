@@ -14,6 +14,8 @@ Fleet YAML (every key optional; flags given on the command line override the top
     host: 127.0.0.1           # bind address (TCP server / UDP local socket)
     target_host: 127.0.0.1    # UDP destination host
     ready_after_s: 5.0        # simulated boot + GPS/EKF warm-up (sim s) before arming works
+    params: {MPC_XY_P: 2.0}   # parameter values at boot (like PX4_PARAM_<NAME>); names must be
+                              # in the vehicle's autopilot's table (sim_bridge/params.py)
     seed: 0
     faults: {loss_in: 0.0, loss_out: 0.0, latency_s: 0.0, jitter_s: 0.0,
              cut_at_s: null, restore_at_s: null, freeze_at_s: null, freeze_for_s: .inf,
@@ -42,6 +44,7 @@ import yaml
 from sim_bridge.errors import FleetError
 from sim_bridge.faults import TIME_KEYS, FaultSpec
 from sim_bridge.geo import Geodetic, offset
+from sim_bridge.params import APM_DEFAULTS, PX4_DEFAULTS
 from sim_bridge.vehicle import VehicleSpec
 
 DEFAULT_HOME = {
@@ -50,9 +53,9 @@ DEFAULT_HOME = {
 }
 TOP_KEYS = {"autopilot", "count", "home", "offset_step_m", "model", "link", "udp_base",
             "tcp_base", "host", "target_host", "ready_after_s", "seed", "faults", "vehicles",
-            "speedup", "signing_key", "physics_hz", "max_stream_hz", "noise"}
+            "speedup", "signing_key", "physics_hz", "max_stream_hz", "noise", "params"}
 VEHICLE_KEYS = {"name", "autopilot", "sysid", "link", "port", "home", "offset_m", "model",
-                "ready_after_s", "faults", "seed", "noise"}
+                "ready_after_s", "faults", "seed", "noise", "params"}
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,27 @@ def _choice(value: Any, key: str, file: str | None, options: tuple[str, ...]) ->
         raise FleetError(f"expected one of {', '.join(options)} (got {value!r})", file=file,
                          key_path=key)
     return value
+
+
+_PARAM_NAMES = {"px4": {n for n, _, _ in PX4_DEFAULTS},
+                "ardupilot": {n for n, _, _ in APM_DEFAULTS}}
+
+
+def parse_params(value: Any, key: str, file: str | None, autopilot: str,
+                 base: dict[str, float] | None = None) -> dict[str, float]:
+    """``{NAME: number}`` over ``base``; every name must be in ``autopilot``'s table."""
+    out = dict(base or {})
+    if value is None:
+        return out
+    if not isinstance(value, dict):
+        raise FleetError(f"expected a mapping NAME: value (got {value!r})", file=file,
+                         key_path=key)
+    for name, v in value.items():
+        if str(name) not in _PARAM_NAMES[autopilot]:
+            raise FleetError(f"{autopilot} has no parameter {name!r} in the emulator "
+                             "(sim_bridge/params.py)", file=file, key_path=f"{key}.{name}")
+        out[str(name)] = _num(v, f"{key}.{name}", file)
+    return out
 
 
 def parse_home(value: Any, key: str = "home", file: str | None = None) -> Geodetic:
@@ -270,7 +294,10 @@ def build_fleet(cfg: dict, file: str | None = None) -> Fleet:
             faults=parse_faults(e.get("faults"), f"{kp}.faults", file, faults),
             seed=int(_num(e.get("seed", seed * 1000 + i), f"{kp}.seed", file, integer=True)),
             max_stream_hz=max_stream_hz,
-            noise=_choice(e.get("noise", noise), f"{kp}.noise", file, ("none", "sitl"))))
+            noise=_choice(e.get("noise", noise), f"{kp}.noise", file, ("none", "sitl")),
+            params=tuple(parse_params(
+                e.get("params"), f"{kp}.params", file, ap,
+                parse_params(cfg.get("params"), "params", file, ap)).items())))
     ids = [s.sysid for s in specs]
     if len(set(ids)) != len(ids):
         raise FleetError(f"duplicate sysids {sorted(ids)}", file=file, key_path="vehicles")

@@ -347,10 +347,13 @@ class NoiseModel:
 
     @classmethod
     def px4_sih(cls, seed: int = 0) -> NoiseModel:
-        """About the EKF-vs-truth error of the PX4 SIH reference: velocity ≈0.25 m/s rms,
-        position ≈0.22 m rms, peaks ≈0.7 m (recorded: within ±0.6 m horizontally)."""
-        return cls(pos_std_m=0.01, vel_std_mps=0.03, pos_walk_std_m=0.22,
-                   walk_period_s=10.0, vel_walk_std_mps=0.05, seed=seed)
+        """About the EKF-vs-truth error of PX4 SIH booted with ``vehicles/px4-sih.params``
+        (EKF2 told SIH's IMU noise; docs/sitl.md): position 0.035-0.065 m rms per
+        horizontal axis, velocity 0.06-0.16 m/s rms, decorrelated within ~2 s (two ULogs of
+        ``benchmarks/sitl_probe.py --profile hold``). Stock SIH's was ~4x larger (position
+        0.11-0.20 m, velocity 0.16-0.31 m/s)."""
+        return cls(pos_std_m=0.01, vel_std_mps=0.03, pos_walk_std_m=0.045,
+                   walk_period_s=12.0, vel_walk_std_mps=0.08, seed=seed)
 
     @classmethod
     def ardupilot_sitl(cls, seed: int = 0) -> NoiseModel:

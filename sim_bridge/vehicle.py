@@ -56,6 +56,7 @@ class VehicleSpec:
     seed: int = 0
     max_stream_hz: float | None = None
     noise: str = "none"               # 'none' (estimate = truth) | 'sitl'
+    params: tuple[tuple[str, float], ...] = ()   # parameter values at boot (fleet `params`)
 
 
 class Vehicle:

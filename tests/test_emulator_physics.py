@@ -212,28 +212,33 @@ def test_estimate_noise_is_seeded_and_sized() -> None:
 
 
 def test_px4_estimate_error_is_sized_and_self_consistent() -> None:
-    # PX4 SIH reference: EKF velocity error ≈0.24-0.31 m/s rms per axis, position within
-    # ±0.6 m. The position walk's derivative is in the velocity error, so the reported
-    # velocity integrates to the reported position (no white part here).
+    # PX4 SIH with vehicles/px4-sih.params: EKF position error 0.035-0.065 m rms per
+    # horizontal axis, velocity 0.06-0.16 m/s (docs/sitl.md). The position walk's derivative is
+    # in the velocity error, so the reported velocity integrates to the reported position.
     noise = NoiseModel.px4_sih(seed=5)
     slow = NoiseModel(pos_walk_std_m=noise.pos_walk_std_m, walk_period_s=noise.walk_period_s,
                       vel_walk_std_mps=0.0, seed=5)
     rng = np.random.default_rng(0)
     m = ideal_model()
     s = airborne(m, vel=(1.0, 0.0, 0.0))
-    pos, vel = [], []
+    pos, vel, full_pos, full_vel = [], [], [], []
     for _ in range(round(300 / DT)):
         s = step(s, Command("vel", vel_ned_mps=(1.0, 0.0, 0.0)), DT, m)
         p, v = estimate(s, slow, rng)
         pos.append(p - s.pos_ned_m)
         vel.append(v - s.vel_ned_mps)
+        p, v = estimate(s, noise, rng)
+        full_pos.append(p - s.pos_ned_m)
+        full_vel.append(v - s.vel_ned_mps)
     pe, ve = np.array(pos), np.array(vel)
-    assert np.all(np.sqrt((ve ** 2).mean(axis=0)) > 0.15)
-    assert np.all(np.sqrt((ve ** 2).mean(axis=0)) < 0.35)
-    assert np.abs(pe).max() < 0.9
     integrated = np.cumsum(ve, axis=0) * DT
     drift = (integrated - (pe - pe[0]))[:: round(4 / DT)]
-    assert np.abs(np.diff(drift, axis=0)).max() < 0.02  # < 2 cm per 4 s window
+    assert np.abs(np.diff(drift, axis=0)).max() < 0.005  # < 5 mm per 4 s window
+    fp, fv = np.array(full_pos)[:, :2], np.array(full_vel)[:, :2]
+    assert np.all((np.sqrt((fp ** 2).mean(axis=0)) > 0.035)
+                  & (np.sqrt((fp ** 2).mean(axis=0)) < 0.065))
+    assert np.all((np.sqrt((fv ** 2).mean(axis=0)) > 0.06)
+                  & (np.sqrt((fv ** 2).mean(axis=0)) < 0.16))
     full = np.array([estimate(s, noise, rng)[1] - s.vel_ned_mps for _ in range(200)])
     assert full.std(axis=0).max() == pytest.approx(0.03, rel=0.3)  # the white part
 

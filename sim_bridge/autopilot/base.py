@@ -123,6 +123,10 @@ class Autopilot:
         self.v = vehicle
         self.params = ParamStore(self.param_defaults, bytewise=self.bytewise_params)
         self.params.set(self.sysid_param, vehicle.sysid)
+        # Values at boot (fleet `params`, like PX4_PARAM_<NAME>); fleet.py checked the names.
+        self.boot_params = dict(getattr(vehicle.spec, "params", ()))
+        for name, value in self.boot_params.items():
+            self.params.set(name, value)
         self.ready_after_s = ready_after_s
         self.armed = False
         self.armed_at_s = 0.0

@@ -19,6 +19,7 @@ Rules (from PX4 mavlink_receiver.cpp and commander, shared/DESIGN.md):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -42,6 +43,9 @@ from sim_bridge.params import PX4_DEFAULTS
 MANUAL, ALTCTL, POSCTL, AUTO, ACRO, OFFBOARD, STABILIZED = 1, 2, 3, 4, 5, 6, 7
 READY, TAKEOFF, LOITER, MISSION, RTL, LAND = 1, 2, 3, 4, 5, 6
 OFFBOARD_SIGNAL_S = 0.5
+#: mc_pos_control's horizontal gains and the response model's fields that fly them.
+GAIN_PARAMS = {"MPC_XY_P": "pos_p_xy", "MPC_XY_VEL_P_ACC": "vel_p_xy",
+               "MPC_XY_VEL_I_ACC": "vel_i_xy", "MPC_XY_VEL_D_ACC": "vel_d_xy"}
 
 # PX4 "onboard" link defaults (mavlink_main.cpp, MAVLINK_MODE_ONBOARD), Hz.
 PX4_ONBOARD_RATES_HZ = {
@@ -84,6 +88,22 @@ class PX4(Autopilot):
         self.main_mode = AUTO
         self.sub_mode = LOITER
         self.gcs_seen = False
+        # The table reports the gains the model flies; boot values (fleet `params`, like
+        # PX4_PARAM_<NAME>) and PARAM_SET then change the model, as they change PX4's loop.
+        model = vehicle.plant.model
+        for name, fld in GAIN_PARAMS.items():
+            if name not in self.boot_params:
+                self.params.set(name, getattr(model, fld))
+        self._apply_gains()
+
+    def _apply_gains(self) -> None:
+        plant = self.v.plant
+        plant.model = dataclasses.replace(
+            plant.model, **{fld: self.params.get(n) for n, fld in GAIN_PARAMS.items()})
+
+    def on_param_set(self, msg: Any, src: Sender) -> None:
+        super().on_param_set(msg, src)
+        self._apply_gains()
 
     # ------------------------------------------------------------ identity
     def custom_mode(self) -> int:
