@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def truth_stats(started: float, t_from: float, t_to: float) -> None:
     """SIH's ground truth against the EKF over [t_from, t_to] (s since boot), from the ULog."""
-    from sitl_record import newest_ulog, read_ulog
+    from sitl_record import newest_ulog, quat_to_euler, read_ulog
 
     ulog = newest_ulog(started)
     if ulog is None:
@@ -238,6 +238,17 @@ def truth_stats(started: float, t_from: float, t_to: float) -> None:
           f"{np.sqrt((tt[:, 4:6] ** 2).sum(axis=1).mean()):.3f} m/s; EKF - truth: position "
           f"{np.sqrt((dp ** 2).sum(axis=1).mean()):.3f} m rms (offset removed), velocity "
           f"{np.sqrt((dv ** 2).sum(axis=1).mean()):.3f} m/s rms")
+    att, att_t = u["vehicle_attitude"], u["vehicle_attitude_groundtruth"]
+    wa = (att[:, 0] >= t_from) & (att[:, 0] <= t_to)
+    est_e = quat_to_euler(att[wa, 1:5])
+    tru_e = quat_to_euler(att_t[:, 1:5])
+    tru_e = np.column_stack([np.interp(att[wa, 0], att_t[:, 0], np.unwrap(tru_e[:, k]))
+                             for k in range(3)])
+    de = np.degrees((est_e - tru_e + np.pi) % (2 * np.pi) - np.pi)
+    print("EKF - truth attitude (deg, mean +- std): " + ", ".join(
+        f"{n} {m:+.2f} +- {sd:.2f}" for n, m, sd in zip(("roll", "pitch", "yaw"),
+                                                       de.mean(axis=0), de.std(axis=0),
+                                                       strict=True)))
 
 
 if __name__ == "__main__":
