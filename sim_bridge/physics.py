@@ -348,12 +348,14 @@ class NoiseModel:
     @classmethod
     def px4_sih(cls, seed: int = 0) -> NoiseModel:
         """About the EKF-vs-truth error of PX4 SIH booted with ``vehicles/px4-sih.params``
-        (EKF2 told SIH's IMU noise; docs/sitl.md): position 0.035-0.065 m rms per
-        horizontal axis, velocity 0.06-0.16 m/s rms, decorrelated within ~2 s (two ULogs of
-        ``benchmarks/sitl_probe.py --profile hold``). Stock SIH's was ~4x larger (position
-        0.11-0.20 m, velocity 0.16-0.31 m/s)."""
-        return cls(pos_std_m=0.01, vel_std_mps=0.03, pos_walk_std_m=0.045,
-                   walk_period_s=12.0, vel_walk_std_mps=0.08, seed=seed)
+        (EKF2 told SIH's IMU noise; docs/sitl.md): in the ULogs of the five vehicles of two
+        chevron flights (benchmarks/sitl_flight.py, 2026-12-17 11:41 and 11:44 UTC) position
+        0.042-0.052 m rms north, 0.059-0.074 m east, velocity 0.05-0.07 m/s north,
+        0.14-0.15 m/s east, decorrelated within ~2 s. This model is isotropic: 0.055 m and
+        0.11 m/s per axis (their rms). Stock SIH's was ~3x larger (one-vehicle hold:
+        position 0.11 / 0.20 m, velocity 0.16 / 0.31 m/s)."""
+        return cls(pos_std_m=0.01, vel_std_mps=0.03, pos_walk_std_m=0.055,
+                   walk_period_s=12.0, vel_walk_std_mps=0.10, seed=seed)
 
     @classmethod
     def ardupilot_sitl(cls, seed: int = 0) -> NoiseModel:

@@ -212,9 +212,10 @@ def test_estimate_noise_is_seeded_and_sized() -> None:
 
 
 def test_px4_estimate_error_is_sized_and_self_consistent() -> None:
-    # PX4 SIH with vehicles/px4-sih.params: EKF position error 0.035-0.065 m rms per
-    # horizontal axis, velocity 0.06-0.16 m/s (docs/sitl.md). The position walk's derivative is
-    # in the velocity error, so the reported velocity integrates to the reported position.
+    # PX4 SIH with vehicles/px4-sih.params: EKF position error 0.04-0.075 m rms per
+    # horizontal axis, velocity 0.05-0.15 m/s (five chevron vehicles' ULogs, docs/sitl.md).
+    # The position walk's derivative is in the velocity error, so the reported velocity
+    # integrates to the reported position.
     noise = NoiseModel.px4_sih(seed=5)
     slow = NoiseModel(pos_walk_std_m=noise.pos_walk_std_m, walk_period_s=noise.walk_period_s,
                       vel_walk_std_mps=0.0, seed=5)
@@ -235,10 +236,10 @@ def test_px4_estimate_error_is_sized_and_self_consistent() -> None:
     drift = (integrated - (pe - pe[0]))[:: round(4 / DT)]
     assert np.abs(np.diff(drift, axis=0)).max() < 0.005  # < 5 mm per 4 s window
     fp, fv = np.array(full_pos)[:, :2], np.array(full_vel)[:, :2]
-    assert np.all((np.sqrt((fp ** 2).mean(axis=0)) > 0.035)
-                  & (np.sqrt((fp ** 2).mean(axis=0)) < 0.065))
-    assert np.all((np.sqrt((fv ** 2).mean(axis=0)) > 0.06)
-                  & (np.sqrt((fv ** 2).mean(axis=0)) < 0.16))
+    assert np.all((np.sqrt((fp ** 2).mean(axis=0)) > 0.04)
+                  & (np.sqrt((fp ** 2).mean(axis=0)) < 0.075))
+    assert np.all((np.sqrt((fv ** 2).mean(axis=0)) > 0.05)
+                  & (np.sqrt((fv ** 2).mean(axis=0)) < 0.15))
     full = np.array([estimate(s, noise, rng)[1] - s.vel_ned_mps for _ in range(200)])
     assert full.std(axis=0).max() == pytest.approx(0.03, rel=0.3)  # the white part
 
