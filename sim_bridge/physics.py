@@ -347,10 +347,15 @@ class NoiseModel:
 
     @classmethod
     def px4_sih(cls, seed: int = 0) -> NoiseModel:
-        """About the EKF-vs-truth error of the PX4 SIH reference: velocity ≈0.25 m/s rms,
-        position ≈0.22 m rms, peaks ≈0.7 m (recorded: within ±0.6 m horizontally)."""
-        return cls(pos_std_m=0.01, vel_std_mps=0.03, pos_walk_std_m=0.22,
-                   walk_period_s=10.0, vel_walk_std_mps=0.05, seed=seed)
+        """About the EKF-vs-truth error of PX4 SIH booted with ``vehicles/px4-sih.params``
+        (EKF2 told SIH's IMU noise; docs/sitl.md): in the ULogs of the five vehicles of two
+        chevron flights (benchmarks/sitl_flight.py, 2026-12-17 11:41 and 11:44 UTC) position
+        0.042-0.052 m rms north, 0.059-0.074 m east, velocity 0.05-0.07 m/s north,
+        0.14-0.15 m/s east, decorrelated within ~2 s. This model is isotropic: 0.055 m and
+        0.11 m/s per axis (their rms). Stock SIH's was ~3x larger (one-vehicle hold:
+        position 0.11 / 0.20 m, velocity 0.16 / 0.31 m/s)."""
+        return cls(pos_std_m=0.01, vel_std_mps=0.03, pos_walk_std_m=0.055,
+                   walk_period_s=12.0, vel_walk_std_mps=0.10, seed=seed)
 
     @classmethod
     def ardupilot_sitl(cls, seed: int = 0) -> NoiseModel:

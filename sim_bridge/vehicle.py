@@ -57,6 +57,7 @@ class VehicleSpec:
     max_stream_hz: float | None = None
     noise: str = "none"               # 'none' (estimate = truth) | 'sitl'
     share_group: int | None = None    # UDP serve mode: the shared port's group (udp_share)
+    params: tuple[tuple[str, float], ...] = ()   # parameter values at boot (fleet `params`)
 
 
 class Vehicle:
