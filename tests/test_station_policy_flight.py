@@ -172,7 +172,9 @@ def test_vehicle_leaving_offboard_is_out_within_half_a_second(tmp_path: Path) ->
     ev = rep["safety"]["events"][0]
     assert ev["mode"] == "AUTO.LOITER"
     delay = fault_to_event_s(log, 11.0, ev["t_s"])
-    assert 0.0 < delay <= 0.5, delay
+    # The clock pairing is good to about one telemetry period (10 ms station at speedup 2): a
+    # detection at the very next HEARTBEAT can come out a fraction of a millisecond "early".
+    assert -0.02 < delay <= 0.5, delay
     assert all_landed(rep)
 
 
