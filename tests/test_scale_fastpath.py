@@ -103,6 +103,15 @@ async def _rig(form: str):
     return cfg, socks, links, vehicles, members
 
 
+async def _close(vehicles, links, socks) -> None:
+    for v in vehicles:
+        await v.__aexit__(None, None, None)
+    for link in links:
+        await link.__aexit__(None, None, None)
+    for s in socks:
+        s.sock.close()
+
+
 def _loop(cfg, members, clock, batch: FleetBatch | None, form: str) -> FormationLoop:
     st = Station(cfg, clock=clock)   # not entered: only its safety checks are used
     settings = dataclasses.replace(station_settings(cfg), setpoint_form=form)
@@ -146,11 +155,7 @@ def test_fast_path_sends_what_the_slow_path_sends(form: str) -> None:
             assert clamped >= 1   # far from their slots: the clamp acted
             assert batch.sender.slow_sent == 0
         finally:
-            for v, link in zip(vehicles, links, strict=True):
-                await v.__aexit__(None, None, None)
-                await link.__aexit__(None, None, None)
-            for s in socks:
-                s.sock.close()
+            await _close(vehicles, links, socks)
 
     asyncio.run(run())
 
@@ -175,11 +180,7 @@ def test_fast_path_signs_through_pymavlink_when_the_link_signs() -> None:
             assert batch.sender.slow_sent == 1
             assert not socks[0].sock.recv(65536)[2] & 1   # the others stay unsigned
         finally:
-            for v, link in zip(vehicles, links, strict=True):
-                await v.__aexit__(None, None, None)
-                await link.__aexit__(None, None, None)
-            for s in socks:
-                s.sock.close()
+            await _close(vehicles, links, socks)
 
     asyncio.run(run())
 
@@ -211,3 +212,114 @@ def test_fast_decode_matches_pymavlink_and_falls_back_on_damage() -> None:
     codec = PeerCodec(255, 190)
     got = codec.decode(bytes(bad), datagram=True)
     assert len(got) == len(msgs) - 1 and codec.stats.corrupt_frames == 1
+
+
+def _mixed_datagram(tx) -> tuple[bytes, list]:
+    msgs = [tx.heartbeat_encode(2, 12, 157, 6 << 16, 4),
+            tx.local_position_ned_encode(7, 1.5, -2.5, 0.0, 0.0, 0.0, 0.0),  # truncated zeros
+            tx.sys_status_encode(1, 2, 3, 400, 12000, -1, -1, 0, 0, 0, 0, 0, 0),
+            tx.local_position_ned_encode(9, 1.0, 2.0, -3.0, 0.25, -0.5, 0.75),
+            tx.param_value_encode(b"MPC_XY_P", 0.95, 9, 100, 3),  # through pymavlink
+            tx.gps_raw_int_encode(1, 3, 2, 3, 4, 5, 6, 7, 8, 9)]
+    frames = []
+    for m in msgs:
+        frames.append(bytes(m.pack(tx)))
+        tx.seq = (tx.seq + 1) % 256
+    return b"".join(frames), frames
+
+
+def test_datagram_decode_counts_and_matches_pymavlink_and_keeps_frames_around_damage() -> None:
+    tx = mav.MAVLink(None, 3, 1)
+    data, _ = _mixed_datagram(tx)
+    codec = PeerCodec(255, 190)
+    got = codec.decode_datagram(data)
+    want = PeerCodec(255, 190)._decode_slow(data, True)
+    assert got is not None and len(got) == len(want) == 6
+    for g, w in zip(got, want, strict=True):
+        if type(g) is tuple:    # a position sample: sysid, compid, start, end, fields
+            assert w.get_type() == "LOCAL_POSITION_NED"
+            assert data[g[2]:g[3]] == bytes(w.get_msgbuf())
+            assert (g[0], g[1]) == (3, 1)
+            assert g[4:] == pytest.approx((w.time_boot_ms, w.x, w.y, w.z, w.vx, w.vy, w.vz))
+        else:
+            assert g.get_type() == w.get_type()
+            assert g.get_msgbuf() == bytes(w.get_msgbuf())
+    assert codec.stats.packets_received == 6 and codec.stats.packets_lost == 0
+    # A lost frame shows as a sequence gap; a corrupt one in the middle costs only itself;
+    # a NaN position is counted invalid and is not a sample (nor counted as received).
+    _, frames2 = _mixed_datagram(tx)
+    bad = bytearray(frames2[2])
+    bad[12] ^= 0xFF
+    nan = bytes(tx.local_position_ned_encode(11, math.nan, 0, 0, 0, 0, 0).pack(tx))
+    tx.seq = (tx.seq + 1) % 256
+    got2 = codec.decode_datagram(frames2[0] + frames2[1] + bytes(bad) + frames2[3]
+                                 + nan + frames2[5])
+    assert got2 is not None
+    kinds = ["LOCAL_POSITION_NED" if type(g) is tuple else g.get_type() for g in got2]
+    assert kinds == ["HEARTBEAT", "LOCAL_POSITION_NED", "LOCAL_POSITION_NED", "GPS_RAW_INT"]
+    assert type(got2[1]) is tuple and type(got2[2]) is not tuple  # after the damage: pymavlink
+    assert codec.stats.corrupt_frames == 1 and codec.stats.invalid_frames == 1
+    assert codec.stats.packets_received == 10
+    assert codec.stats.packets_lost == 2     # the corrupt frame's and the NaN's sequence
+
+
+def test_one_peer_for_many_vehicles_fills_the_table_and_packs_setpoints() -> None:
+    """30 vehicles behind one UDP socket (a router): their positions reach the table in one
+    write per datagram, and their setpoints leave packed into datagrams of at most
+    ``DATAGRAM_MAX_BYTES``, each frame for its vehicle, the peer's sequence running on."""
+    from gcs_formation.mavlink.batch import DATAGRAM_MAX_BYTES, PositionTable, SetpointBatch
+
+    async def run() -> None:
+        n = 30
+        router = _FakeVehicleSocket(1)
+        txs = [mav.MAVLink(None, i + 1, 1) for i in range(n)]
+        link = Link(f"udpout://127.0.0.1:{router.port}", heartbeat_hz=0)
+        await link.__aenter__()
+        vehicles = []
+        try:
+            for i in range(n):
+                v = Vehicle(link, i + 1, name=f"v{i + 1}", autopilot="px4")
+                await v.__aenter__()
+                vehicles.append(v)
+            table = PositionTable(n)
+            for i, v in enumerate(vehicles):
+                v.use_table(table, i)
+            frames = []
+            for i, t in enumerate(txs):
+                for m in (t.heartbeat_encode(2, 12, 157, 6 << 16, 4),
+                          t.local_position_ned_encode(100 + i, i, -i, -5.0, 0.5, 0.0, 0.1)):
+                    frames.append(bytes(m.pack(t)))
+                    t.seq = (t.seq + 1) % 256
+            router.sock.sendto(b"".join(frames[: n]), link.local_address)
+            router.sock.sendto(b"".join(frames[n:]), link.local_address)
+            for _ in range(100):
+                if np.isfinite(table.data).all():
+                    break
+                await asyncio.sleep(0.01)
+            np.testing.assert_allclose(table.pos_ned_m, [[i, -i, -5.0] for i in range(n)],
+                                       atol=1e-6)
+            assert table.time_boot_ms.tolist() == [100 + i for i in range(n)]
+            assert vehicles[7].telemetry.local_position.pos_ned_m == pytest.approx((7, -7, -5))
+            sender = SetpointBatch(vehicles)
+            acc = np.array([[0.1 * i, 0.0, 0.0] for i in range(n)])
+            for _ in range(2):
+                assert sender.send(np.arange(n), pos_ned_m=None, vel_ned_mps=None,
+                                   acc_ned_mps2=acc).all()
+            await asyncio.sleep(0.05)
+            datagrams = []
+            while True:
+                try:
+                    datagrams.append(router.sock.recv(65536))
+                except BlockingIOError:
+                    break
+            assert len(datagrams) == 4 and max(map(len, datagrams)) <= DATAGRAM_MAX_BYTES
+            got = [m for d in datagrams for m in router.rx.parse_buffer(d) or []]
+            assert [m.target_system for m in got] == list(range(1, n + 1)) * 2
+            assert [m.afx for m in got] == pytest.approx(acc[:, 0].tolist() * 2, abs=1e-6)
+            seqs = [m.get_seq() for m in got]
+            assert seqs == [(seqs[0] + k) % 256 for k in range(2 * n)]
+            assert sender.slow_sent == 0
+        finally:
+            await _close(vehicles, [link], [router])
+
+    asyncio.run(run())

@@ -44,6 +44,10 @@ FRAME = np.dtype([
 ])
 assert FRAME.itemsize == 10 + _SPT_LEN + 2
 
+DATAGRAM_MAX_BYTES = 1400
+"""Frames for vehicles behind one peer (a router, a radio) share datagrams up to this size
+(under a 1500-byte MTU)."""
+
 
 class PositionTable:
     """LOCAL_POSITION_NED of ``n`` vehicles, one row each (see the module docstring).
@@ -61,6 +65,17 @@ class PositionTable:
     def write(self, row: int, m: Any, received_s: float) -> None:
         self.data[row] = (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.time_boot_ms, received_s)
         self.count[row] += 1
+
+    def write_samples(self, samples: dict[int, Any], received_s: float) -> None:
+        """Rows ``samples.keys()`` from ``codec.PositionSample`` tuples, all received at
+        ``received_s``."""
+        rows = np.fromiter(samples.keys(), dtype=np.intp, count=len(samples))
+        vals = np.array([s[4:] for s in samples.values()], dtype=float)
+        d = self.data
+        d[rows, 0:6] = vals[:, 1:7]
+        d[rows, 6] = vals[:, 0]
+        d[rows, 7] = received_s
+        self.count[rows] += 1
 
     @property
     def pos_ned_m(self) -> np.ndarray:
@@ -100,6 +115,11 @@ class SetpointBatch:
         self.slow_sent = 0
         self._limited = any(v.max_speed_mps is not None or v.max_accel_mps2 is not None
                             for v in self.vehicles)
+        inf = float("inf")
+        self._max_speed = np.array([inf if v.max_speed_mps is None else v.max_speed_mps
+                                    for v in self.vehicles])
+        self._max_accel = np.array([inf if v.max_accel_mps2 is None else v.max_accel_mps2
+                                    for v in self.vehicles])
 
     def send(self, rows: np.ndarray, *, pos_ned_m: np.ndarray | None,
              vel_ned_mps: np.ndarray | None, acc_ned_mps2: np.ndarray) -> np.ndarray:
@@ -121,7 +141,16 @@ class SetpointBatch:
                 raise SafetyError(f"{self.vehicles[rows[bad]].name}: refusing setpoint with "
                                   f"{label} {tuple(arr[bad])} (not 3 finite numbers)")
         has = (pos_ned_m is not None, vel_ned_mps is not None, True)
-        mask = autopilots.type_mask(*has)
+        vehicles = self.vehicles
+        rows_l = rows.tolist()
+        checked = set()
+        for i in rows_l:
+            ap = vehicles[i].autopilot
+            if ap.name not in checked:  # one verdict per autopilot and form
+                ap.check_setpoint(*has, vehicles[i].name)
+                checked.add(ap.name)
+        if self._limited:
+            self._check_limits(rows, vel_ned_mps, acc_ned_mps2)
         fr = self._frames[rows]
         fr["time_boot_ms"] = int((time.monotonic() - _vehicle._T0) * 1000) & 0xFFFFFFFF
         fl = fr["f"]
@@ -131,48 +160,64 @@ class SetpointBatch:
         if vel_ned_mps is not None:
             fl[:, 3:6] = vel_ned_mps
         fl[:, 6:9] = acc_ned_mps2
-        fr["type_mask"] = mask
-        vehicles = self.vehicles
-        checked = set()
-        for i in rows.tolist():
-            v = vehicles[i]
-            if v.autopilot.name not in checked:  # one verdict per autopilot and form
-                v.autopilot.check_setpoint(*has, v.name)
-                checked.add(v.autopilot.name)
-        if self._limited:
-            for j, i in enumerate(rows.tolist()):
-                vehicles[i].check_limits(None if vel_ned_mps is None else vel_ned_mps[j],
-                                         acc_ned_mps2[j])
-        buf = bytearray(fr.tobytes())
-        view = memoryview(buf)
-        size = FRAME.itemsize
-        extra = self._extra
-        crc16 = _mcrf4xx
-        for j, i in enumerate(rows.tolist()):
+        fr["type_mask"] = autopilots.type_mask(*has)
+        # Each peer's frames get that peer's next sequence numbers, in row order.
+        groups: dict[int, tuple[Any, Any, list[int]]] = {}
+        slow: list[int] = []
+        for j, i in enumerate(rows_l):
             v = vehicles[i]
             link = v.link
-            sysid = v.sysid
-            peer = link.route(sysid)
-            if peer is None or link._key_for(sysid) is not None:
-                # No route yet (the link decides what to do), or a signed link: pymavlink.
-                self.slow_sent += 1
-                ok[j] = v.send_setpoint(
-                    pos_ned_m=None if pos_ned_m is None else pos_ned_m[j],
-                    vel_ned_mps=None if vel_ned_mps is None else vel_ned_mps[j],
-                    acc_ned_mps2=acc_ned_mps2[j])
+            peer = link.route(v.sysid)
+            if peer is None or link._key_for(v.sysid) is not None:
+                slow.append(j)  # no route yet (the link decides), or a signed link: pymavlink
                 continue
-            o = j * size
-            buf[o + 4] = peer.codec.next_seq(size)
-            crc = crc16(extra, crc16(view[o + 1:o + size - 2]))
-            buf[o + size - 2] = crc & 0xFF
-            buf[o + size - 1] = crc >> 8
-            data = bytes(view[o:o + size])
-            if peer.write(data):
-                if link.tap is not None:
-                    link.tap(data, True)
-                v.count_setpoint(True)
-                ok[j] = True
-            else:
-                link.count_dropped()
-                v.count_setpoint(False)
+            g = groups.get(id(peer))
+            if g is None:
+                groups[id(peer)] = g = (peer, link, [])
+            g[2].append(j)
+        size = FRAME.itemsize
+        seq = fr["seq"]
+        for peer, _link, js in groups.values():
+            first = peer.codec.next_seqs(len(js), size)
+            seq[js] = (first + np.arange(len(js))) % 256
+        buf = fr.tobytes()
+        extra = self._extra
+        crc16 = _mcrf4xx
+        fr["crc"] = [crc16(extra, crc16(buf[o + 1:o + size - 2]))
+                     for o in range(0, len(buf), size)]
+        for peer, link, js in groups.values():
+            # Several frames per datagram, as a router sends them: a vehicle's MAVLink
+            # parser takes a datagram as a byte stream, whatever it holds.
+            per = max(1, DATAGRAM_MAX_BYTES // size)
+            for c in range(0, len(js), per):
+                chunk = js[c:c + per]
+                data = fr[chunk].tobytes()
+                sent = peer.write(data)
+                if sent and link.tap is not None:
+                    for o in range(0, len(data), size):
+                        link.tap(data[o:o + size], True)
+                for j in chunk:
+                    if sent:
+                        ok[j] = True
+                        vehicles[rows_l[j]].count_setpoint(True)
+                    else:
+                        link.count_dropped()
+                        vehicles[rows_l[j]].count_setpoint(False)
+        for j in slow:
+            self.slow_sent += 1
+            ok[j] = vehicles[rows_l[j]].send_setpoint(
+                pos_ned_m=None if pos_ned_m is None else pos_ned_m[j],
+                vel_ned_mps=None if vel_ned_mps is None else vel_ned_mps[j],
+                acc_ned_mps2=acc_ned_mps2[j])
         return ok
+
+    def _check_limits(self, rows: np.ndarray, vel: np.ndarray | None, acc: np.ndarray) -> None:
+        """``Vehicle.check_limits`` for every row at once (the first offender raises)."""
+        for arr, lim in ((vel, self._max_speed), (acc, self._max_accel)):
+            if arr is None:
+                continue
+            over = np.linalg.norm(arr, axis=1) > lim[rows] * (1 + 1e-9)
+            if over.any():
+                j = int(np.flatnonzero(over)[0])
+                v = self.vehicles[rows[j]]
+                v.check_limits(None if vel is None else vel[j], acc[j])

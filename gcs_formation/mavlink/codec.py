@@ -169,6 +169,42 @@ class LocalPositionFrame(RawFrame):
          self.vz) = _LPN_STRUCT.unpack(payload)
 
 
+def _frame_starts(data: bytes) -> list[int] | None:
+    """Where each frame of a datagram starts, if it holds only whole MAVLink 2 frames of
+    known message ids with good CRCs (else None)."""
+    n = len(data)
+    o = 0
+    starts: list[int] = []
+    crc_extra = _CRC_EXTRA
+    crc16 = _mcrf4xx
+    while o < n:
+        if n - o < 12 or data[o] != 0xFD or data[o + 2] & 0xFE:
+            return None
+        plen = data[o + 1]
+        end = o + 12 + plen + (13 if data[o + 2] & 1 else 0)
+        extra = crc_extra.get(data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16)
+        crc_at = o + 10 + plen
+        if end > n or extra is None or (crc16(extra, crc16(data[o + 1:crc_at]))
+                                        != data[crc_at] | data[crc_at + 1] << 8):
+            return None
+        starts.append(o)
+        o = end
+    return starts
+
+
+#: A LOCAL_POSITION_NED from :meth:`PeerCodec.decode_datagram`: sysid, compid, the frame's
+#: start and end in the datagram, time_boot_ms, x, y, z, vx, vy, vz.
+PositionSample = tuple[int, int, int, int, int, float, float, float, float, float, float]
+
+
+def position_frame(data: bytes, sample: PositionSample) -> LocalPositionFrame:
+    """The message object of a :data:`PositionSample` taken from ``data``."""
+    m = LocalPositionFrame.__new__(LocalPositionFrame)
+    RawFrame.__init__(m, data[sample[2]:sample[3]], _LPN)
+    m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz = sample[4:]
+    return m
+
+
 @dataclass
 class CodecStats:
     """Counters of one peer's codec (mutable, owned by the link)."""
@@ -205,9 +241,7 @@ class PeerCodec:
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError("a MAVLink 2 signing key is 32 bytes")
         self.stats = CodecStats()
-        self._last_seq: dict[int, int] = {}       # sysid << 8 | compid -> last sequence
-        # Per (sysid, compid): [packets, backward sequence jumps] in the current window.
-        self._seq_window: dict[int, list[int]] = {}
+        self._senders: dict[int, list[int]] = {}  # sysid << 8 | compid -> see _account
         #: (sysid, compid) whose packets look like two interleaved senders (see decode).
         self.interleaved: set[tuple[int, int]] = set()
 
@@ -282,55 +316,121 @@ class PeerCodec:
         """The fast path (see ``RAW_IDS``): the datagram's frames, or None when it does not
         split into whole MAVLink 2 frames with good CRCs (then pymavlink parses it, and
         counts what is wrong with it, as before)."""
+        starts = _frame_starts(data)
+        if starts is None:
+            return None
+        out: list[Any] = []
+        n = len(data)
+        last = len(starts) - 1
+        for k, o in enumerate(starts):
+            end = starts[k + 1] if k < last else n
+            m = self._frame(data, o, end)
+            if m is not None:
+                out.append(m)
+        if any(type(m) is bytes for m in out):
+            return self._decode_rest(out)
+        return out
+
+    def decode_datagram(self, data: bytes) -> list[Any] | None:
+        """:meth:`decode` + :meth:`account` of one whole UDP datagram, for a link that checks
+        no signatures: its frames in order, each counted; a LOCAL_POSITION_NED as a
+        :data:`PositionSample` tuple (no object), every other frame as :meth:`decode` gives
+        it. None when the parser holds a partial frame from an earlier datagram: then call
+        :meth:`decode` (and :meth:`account` what it returns).
+
+        From the first byte that does not start a whole, good frame on, the rest of the
+        datagram goes to pymavlink's parser, which resynchronises and counts the damage
+        (what it would have done with the whole datagram: the frames before are the same).
+        """
+        rx = self._rx
+        if len(rx.buf) != rx.buf_index:
+            return None
+        stats = self.stats
+        stats.bytes_received += len(data)
+        out: list[Any] = []
         n = len(data)
         o = 0
-        out: list[Any] = []
+        crc_extra = _CRC_EXTRA
+        crc16 = _mcrf4xx
+        unpack_from = _LPN_STRUCT.unpack_from
+        account = self._account
         invalid = 0
         while o < n:
             if n - o < 12 or data[o] != 0xFD or data[o + 2] & 0xFE:
-                return None
+                break
             plen = data[o + 1]
             end = o + 12 + plen + (13 if data[o + 2] & 1 else 0)
             msgid = data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16
-            extra = _CRC_EXTRA.get(msgid)
+            extra = crc_extra.get(msgid)
             crc_at = o + 10 + plen
-            if end > n or extra is None or (_mcrf4xx(extra, _mcrf4xx(data[o + 1:crc_at]))
+            if end > n or extra is None or (crc16(extra, crc16(data[o + 1:crc_at]))
                                             != data[crc_at] | data[crc_at + 1] << 8):
-                return None
-            frame = data[o:end] if (o or end != n) else data
+                break
             if msgid == _LPN:
-                payload = frame[10:10 + plen]
-                if plen < 28:
-                    payload += bytes(28 - plen)  # MAVLink 2 strips trailing zero bytes
-                m: Any = LocalPositionFrame(frame, msgid, payload)
-                if not (math.isfinite(m.x) and math.isfinite(m.y) and math.isfinite(m.z)
-                        and math.isfinite(m.vx) and math.isfinite(m.vy)
-                        and math.isfinite(m.vz)):
+                if plen >= 28:
+                    t, x, y, z, vx, vy, vz = unpack_from(data, o + 10)
+                else:   # MAVLink 2 strips trailing zero bytes
+                    t, x, y, z, vx, vy, vz = _LPN_STRUCT.unpack(
+                        data[o + 10:crc_at] + bytes(28 - plen))
+                f = x + y + z + vx + vy + vz
+                if f - f != 0.0:        # a NaN or an infinity among them
                     invalid += 1
-                    m = None
-            elif msgid in RAW_IDS:
-                m = RawFrame(frame, msgid)
-            elif msgid in FIELD_IDS:
-                m = FieldFrame(frame, msgid, frame[10:10 + plen])
-                names = FINITE_FIELDS.get(msgid)
-                if names is not None and not all(math.isfinite(getattr(m, k)) for k in names):
-                    invalid += 1
-                    m = None
-            else:
-                m = frame   # pymavlink's, once the whole datagram is known to be sound
-            if m is not None:
-                out.append(m)
-            o = end
-        self.stats.invalid_frames += invalid
-        if any(type(m) is bytes for m in out):
-            done: list[Any] = []
-            for m in out:
-                if type(m) is bytes:
-                    done.extend(self._decode_slow(m, False))
                 else:
-                    done.append(m)
-            return done
+                    account(data[o + 5], data[o + 6], data[o + 4])
+                    out.append((data[o + 5], data[o + 6], o, end, t, x, y, z, vx, vy, vz))
+            else:
+                m = self._frame(data, o, end)
+                if type(m) is bytes:
+                    for msg in self._decode_slow(m, False):
+                        self.account(msg)
+                        out.append(msg)
+                elif m is not None:
+                    self.account(m)
+                    out.append(m)
+            o = end
+        stats.invalid_frames += invalid
+        if o < n:
+            for msg in self._decode_slow(data[o:] if o else data, True):
+                self.account(msg)
+                out.append(msg)
         return out
+
+    def _frame(self, data: bytes, o: int, end: int) -> Any:
+        """One checked frame of a datagram as the fast path's object (``bytes`` for
+        pymavlink to decode; None: a NaN/inf where the station reads numbers, counted)."""
+        msgid = data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16
+        plen = data[o + 1]
+        frame = data[o:end] if (o or end != len(data)) else data
+        if msgid == _LPN:
+            payload = frame[10:10 + plen]
+            if plen < 28:
+                payload += bytes(28 - plen)  # MAVLink 2 strips trailing zero bytes
+            m: Any = LocalPositionFrame(frame, msgid, payload)
+            if not (math.isfinite(m.x) and math.isfinite(m.y) and math.isfinite(m.z)
+                    and math.isfinite(m.vx) and math.isfinite(m.vy)
+                    and math.isfinite(m.vz)):
+                self.stats.invalid_frames += 1
+                return None
+            return m
+        if msgid in RAW_IDS:
+            return RawFrame(frame, msgid)
+        if msgid in FIELD_IDS:
+            m = FieldFrame(frame, msgid, frame[10:10 + plen])
+            names = FINITE_FIELDS.get(msgid)
+            if names is not None and not all(math.isfinite(getattr(m, k)) for k in names):
+                self.stats.invalid_frames += 1
+                return None
+            return m
+        return frame   # pymavlink's, once the whole datagram is known to be sound
+
+    def _decode_rest(self, out: list[Any]) -> list[Any]:
+        done: list[Any] = []
+        for m in out:
+            if type(m) is bytes:
+                done.extend(self._decode_slow(m, False))
+            else:
+                done.append(m)
+        return done
 
     def account(self, m: Any) -> None:
         """Count one accepted message and follow its sender's sequence (loss, interleaving).
@@ -339,29 +439,30 @@ class PeerCodec:
         replayed or forged frame dropped by the signing check must not look like a second
         sender's sequence, nor hide a loss.
         """
+        self._account(m.get_srcSystem(), m.get_srcComponent(), m.get_seq())
+
+    def _account(self, sysid: int, compid: int, seq: int) -> None:
         self.stats.packets_received += 1
-        key = m.get_srcSystem() << 8 | m.get_srcComponent()
-        seq = m.get_seq()
-        last = self._last_seq.get(key)
-        if last is not None:
-            gap = (seq - last - 1) % 256
-            if gap < 128:  # a larger "gap" is a reordering or a restart, not loss
-                self.stats.packets_lost += gap
-            else:
-                self._backward(key)
-        self._last_seq[key] = seq
-        window = self._seq_window.setdefault(key, [0, 0])
-        window[0] += 1
-        if window[0] >= 64:
+        key = sysid << 8 | compid
+        # Per sender: [last sequence, packets in the window, backward jumps in the window].
+        st = self._senders.get(key)
+        if st is None:
+            self._senders[key] = [seq, 1, 0]
+            return
+        gap = (seq - st[0] - 1) & 0xFF
+        if gap < 128:  # a larger "gap" is a reordering or a restart, not loss
+            self.stats.packets_lost += gap
+        else:
+            st[2] += 1
+        st[0] = seq
+        st[1] += 1
+        if st[1] >= 64:
             # One sender's sequence only goes back on a reboot (and on UDP reordering,
             # rare); two senders with one sysid on one peer (a radio carrying two
             # vehicles) go back on about every other packet.
-            if window[1] >= 16:
-                self.interleaved.add((key >> 8, key & 0xFF))
-            window[0] = window[1] = 0
-
-    def _backward(self, key: int) -> None:
-        self._seq_window.setdefault(key, [0, 0])[1] += 1
+            if st[2] >= 16:
+                self.interleaved.add((sysid, compid))
+            st[1] = st[2] = 0
 
     def next_seq(self, nbytes: int) -> int:
         """The sequence number for one frame built outside pymavlink (``batch``), counted as
@@ -371,6 +472,16 @@ class PeerCodec:
         tx.seq = (seq + 1) % 256
         self.stats.packets_sent += 1
         self.stats.bytes_sent += nbytes
+        return seq
+
+    def next_seqs(self, count: int, nbytes_each: int) -> int:
+        """:meth:`next_seq` for ``count`` frames at once: returns the first; the others
+        follow it (mod 256)."""
+        tx = self._tx
+        seq = tx.seq
+        tx.seq = (seq + count) % 256
+        self.stats.packets_sent += count
+        self.stats.bytes_sent += count * nbytes_each
         return seq
 
     def encode(self, msg: Any, key: bytes | bool | None = True) -> bytes:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from gcs_formation.errors import LinkError, VehicleError
-from gcs_formation.mavlink.codec import PeerCodec, RawFrame, mav
+from gcs_formation.mavlink.codec import PeerCodec, RawFrame, mav, position_frame
 from gcs_formation.mavlink.signing import REJECT_REASONS, SigningKey, Verifier
 from gcs_formation.mavlink.tasks import TaskSet
 from gcs_formation.mavlink.url import LinkSpec, parse_url
@@ -71,6 +71,20 @@ class LinkStats:
     invalid_frames: int = 0
     #: Frames of a message id the dialect lacks (their CRC cannot be checked; dropped).
     unknown_frames: int = 0
+
+
+@dataclass(eq=False)
+class PositionSink:
+    """Where a system's LOCAL_POSITION_NED goes on the many-vehicle fast path: row ``row`` of
+    ``table`` (a ``batch.PositionTable``, written once per datagram for all its rows), then
+    ``written(received_s)`` tells the system's listener; ``superseded()`` counts a sample
+    that a later one of the same datagram replaced before it was written."""
+
+    compid: int
+    table: Any
+    row: int
+    written: Callable[[float], None]
+    superseded: Callable[[], None]
 
 
 @dataclass(frozen=True)
@@ -151,6 +165,7 @@ class Link:
         self.tap = tap
         self._keys: dict[int, bytes] = {}              # sysid -> its signing key
         self._verifiers: dict[int, Verifier] = {}      # sysid -> check (require mode)
+        self._position_sinks: dict[int, PositionSink] = {}
         self._rejected: dict[int, dict[str, int]] = {}
         self._reject_logged: dict[tuple[int, str], int] = {}
 
@@ -467,9 +482,13 @@ class Link:
         now = time.monotonic()
         peer.last_rx_s = now
         codec = peer.codec
-        msgs = codec.decode(data, datagram=datagram)
+        if datagram and not self._verifiers:
+            frames = codec.decode_datagram(data)
+            if frames is not None:
+                self._receive_counted(peer, data, frames, now)
+                return
         tap = self.tap
-        for msg in msgs:
+        for msg in codec.decode(data, datagram=datagram):
             sysid = msg.get_srcSystem()
             verifier = self._verifiers.get(sysid)
             if verifier is not None:
@@ -481,29 +500,90 @@ class Link:
                     continue
             codec.account(msg)
             if codec.interleaved:
-                for sid, _ in list(codec.interleaved):
-                    self._conflict(sid, [f"{peer.label} (two interleaved packet sequences)"])
-                codec.interleaved.clear()
+                self._interleaved(peer)
             if sysid == self.sysid and msg.get_srcComponent() == self.compid:
                 continue  # our own packets echoed by a broadcast or a router
             if tap is not None:
                 tap(msg.get_msgbuf(), False)
-            if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
-                self._heartbeat_seen(peer, msg, now)
-            elif sysid not in self._routes:
-                self._routes[sysid] = peer
-            if type(msg) is RawFrame:
-                continue  # recorded and counted; no listener reads a field of it
-            entry = self._listeners.get(sysid)
-            if entry is None:
+            self._dispatch(peer, msg, sysid, now)
+
+    def _receive_counted(self, peer: _Peer, data: bytes, frames: list[Any],
+                         now: float) -> None:
+        """What :meth:`_receive` does with a datagram ``PeerCodec.decode_datagram`` took
+        apart (every frame already counted): a position for a vehicle with a position sink
+        (``add_position_sink``) goes into its table, one write per table and datagram, with
+        no message object; everything else as one by one."""
+        codec = peer.codec
+        if codec.interleaved:
+            self._interleaved(peer)
+        tap = self.tap
+        own_sysid, own_compid = self.sysid, self.compid
+        routes = self._routes
+        sinks = self._position_sinks
+        batches: dict[int, tuple[Any, dict[int, Any]]] = {}
+        repeats: list[Any] = []
+        for f in frames:
+            if type(f) is not tuple:
+                sysid = f.get_srcSystem()
+                if sysid == own_sysid and f.get_srcComponent() == own_compid:
+                    continue  # our own packets echoed by a broadcast or a router
+                if tap is not None:
+                    tap(f.get_msgbuf(), False)
+                self._dispatch(peer, f, sysid, now)
                 continue
-            if self._routes.get(sysid) is not peer:
+            sysid, compid = f[0], f[1]
+            if sysid == own_sysid and compid == own_compid:
+                continue
+            if tap is not None:
+                tap(data[f[2]:f[3]], False)
+            route = routes.get(sysid)
+            if route is None:
+                routes[sysid] = route = peer
+            sink = sinks.get(sysid)
+            if sink is None or sink.compid != compid:
+                if sysid in self._listeners:
+                    self._dispatch(peer, position_frame(data, f), sysid, now)
+                continue
+            if route is not peer:
                 continue  # a conflicting duplicate: never mix two vehicles' data
-            try:
-                entry[1].on_message(msg, now)
-            except Exception:
-                log.exception("%s: handler for sysid %d failed on %s", self.spec.url, sysid,
-                              msg.get_type())
+            batch = batches.get(id(sink.table))
+            if batch is None:
+                batches[id(sink.table)] = batch = (sink.table, {}, {})
+            if sink.row in batch[1]:
+                repeats.append(sink)   # an older sample of this datagram: superseded
+            batch[1][sink.row] = f
+            batch[2][sink.row] = sink
+        for table, samples, _ in batches.values():
+            table.write_samples(samples, now)
+        for _, _, by_row in batches.values():
+            for sink in by_row.values():
+                sink.written(now)
+        for sink in repeats:
+            sink.superseded()
+
+    def _dispatch(self, peer: _Peer, msg: Any, sysid: int, now: float) -> None:
+        if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            self._heartbeat_seen(peer, msg, now)
+        elif sysid not in self._routes:
+            self._routes[sysid] = peer
+        if type(msg) is RawFrame:
+            return  # recorded and counted; no listener reads a field of it
+        entry = self._listeners.get(sysid)
+        if entry is None:
+            return
+        if self._routes.get(sysid) is not peer:
+            return  # a conflicting duplicate: never mix two vehicles' data
+        try:
+            entry[1].on_message(msg, now)
+        except Exception:
+            log.exception("%s: handler for sysid %d failed on %s", self.spec.url, sysid,
+                          msg.get_type())
+
+    def _interleaved(self, peer: _Peer) -> None:
+        codec = peer.codec
+        for sid, _ in list(codec.interleaved):
+            self._conflict(sid, [f"{peer.label} (two interleaved packet sequences)"])
+        codec.interleaved.clear()
 
     def _reject(self, sysid: int, reason: str, peer: _Peer, msg: Any) -> None:
         counts = self._rejected.setdefault(sysid, dict.fromkeys(REJECT_REASONS, 0))
@@ -570,10 +650,17 @@ class Link:
             listener.on_link_error(self._error or LinkError(f"{self.spec.url}: link closed"))
 
     def detach(self, sysid: int, listener: LinkListener) -> None:
-        """Undo :meth:`attach`."""
+        """Undo :meth:`attach` (and :meth:`add_position_sink`)."""
         entry = self._listeners.get(sysid)
         if entry is not None and entry[1] is listener:
             del self._listeners[sysid]
+            self._position_sinks.pop(sysid, None)
+
+    def add_position_sink(self, sysid: int, sink: PositionSink) -> None:
+        """Write ``sysid``'s LOCAL_POSITION_NED into ``sink``'s table instead of handing it
+        to the listener as a message (on the fast path: unsigned datagrams; otherwise the
+        listener still gets the message)."""
+        self._position_sinks[sysid] = sink
 
     def set_signing(self, sysid: int, key: SigningKey | bytes | None, *,
                     require: bool = False) -> None:

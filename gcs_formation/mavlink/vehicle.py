@@ -39,7 +39,7 @@ from gcs_formation.mavlink import autopilots
 from gcs_formation.mavlink.autopilots import Autopilot
 from gcs_formation.mavlink.codec import mav
 from gcs_formation.mavlink.commands import CommandAck, CommandChannel
-from gcs_formation.mavlink.link import Link
+from gcs_formation.mavlink.link import Link, PositionSink
 from gcs_formation.mavlink.tasks import TaskSet
 from gcs_formation.mavlink.telemetry import (
     HANDLERS,
@@ -214,9 +214,21 @@ class Vehicle:
         ``row`` as well: the many-vehicle loop reads positions from there."""
         self._materialise()
         self._table, self._row = table, row
+        self.link.add_position_sink(self.sysid, PositionSink(
+            self.compid, table, row, self._position_written, self._position_superseded))
         lp = self._parts.get("local_position")
         if lp is not None:
             table.data[row] = (*lp.pos_ned_m, *lp.vel_ned_mps, lp.time_boot_ms, lp.received_s)
+
+    def _position_written(self, received_s: float) -> None:
+        self._messages += 1
+        self._lp_lazy = True
+        self._snapshot = None
+        if self._subs or self._update_waiters:
+            self._publish(("local_position",))
+
+    def _position_superseded(self) -> None:
+        self._messages += 1
 
     def _materialise(self) -> None:
         if self._lp_lazy:
