@@ -385,7 +385,7 @@ class PeerCodec:
                         self.account(msg)
                         out.append(msg)
                 elif m is not None:
-                    self.account(m)
+                    account(data[o + 5], data[o + 6], data[o + 4])
                     out.append(m)
             o = end
         stats.invalid_frames += invalid

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import errno
 import logging
 import os
@@ -596,25 +597,39 @@ class Link:
                         msg.get_type(), peer.label, self.spec.url, n)
 
     def _heartbeat_seen(self, peer: _Peer, msg: Any, now: float) -> None:
-        sysid = msg.get_srcSystem()
-        compid = msg.get_srcComponent()
         if msg.type == mav.MAV_TYPE_GCS:
             return  # another ground station, not a vehicle
-        seen = self._hb_peers.setdefault(sysid, {})
-        seen[peer.label] = now
-        recent = [label for label, t in seen.items() if now - t <= CONFLICT_WINDOW_S]
-        if len(recent) > 1:
-            self._conflict(sysid, recent)
+        sysid = msg.get_srcSystem()
+        label = peer.label
+        seen = self._hb_peers.get(sysid)
+        if seen is None:
+            self._hb_peers[sysid] = seen = {}
+        seen[label] = now
+        if len(seen) > 1:
+            recent = [lb for lb, t in seen.items() if now - t <= CONFLICT_WINDOW_S]
+            if len(recent) > 1:
+                self._conflict(sysid, recent)
+        else:
+            recent = [label]
         route = self._routes.get(sysid)
         if route is None or route.closed or route.label not in recent:
             self._routes[sysid] = peer
         info = self._systems.get(sysid)
-        self._systems[sysid] = SystemInfo(
-            sysid=sysid, compid=compid, peer=peer.label, mav_type=msg.type,
-            autopilot=msg.autopilot, first_seen_s=info.first_seen_s if info else now,
-            last_heartbeat_s=now)
-        if info is None:
-            self._wake()
+        compid = msg.get_srcComponent()
+        if (info is None or info.peer != label or info.compid != compid
+                or info.mav_type != msg.type or info.autopilot != msg.autopilot):
+            self._systems[sysid] = SystemInfo(
+                sysid=sysid, compid=compid, peer=label, mav_type=msg.type,
+                autopilot=msg.autopilot, first_seen_s=info.first_seen_s if info else now,
+                last_heartbeat_s=now)
+            if info is None:
+                self._wake()
+
+    def _system_info(self, info: SystemInfo) -> SystemInfo:
+        """``info`` with the time of its last HEARTBEAT (kept apart: rebuilding the record
+        for every HEARTBEAT of hundreds of vehicles costs more than reading it)."""
+        last = max(self._hb_peers.get(info.sysid, {}).values(), default=info.last_heartbeat_s)
+        return dataclasses.replace(info, last_heartbeat_s=last)
 
     def _wake(self) -> None:
         self._system_event.set()
@@ -713,7 +728,7 @@ class Link:
 
     def systems(self) -> dict[int, SystemInfo]:
         """Every non-GCS sysid that sent a HEARTBEAT on this link so far."""
-        return dict(self._systems)
+        return {k: self._system_info(v) for k, v in self._systems.items()}
 
     async def wait_system(self, sysid: int | None = None, timeout_s: float = 10.0) -> SystemInfo:
         """Wait until ``sysid`` (or any system) has sent a HEARTBEAT; ``TimeoutError`` if not."""
@@ -727,7 +742,7 @@ class Link:
                 if self.closed:
                     raise self._error or LinkError(f"{self.spec.url}: link closed")
                 await self._system_event.wait()
-            return info
+            return self._system_info(info)
 
     def send(self, sysid: int | None, msg: Any) -> bool:
         """Send one message towards ``sysid`` (``None``: every peer). False if it was dropped.
