@@ -70,6 +70,32 @@ def test_separation_breach_names_both_and_gives_the_figures() -> None:
     assert b.escalates
 
 
+def test_separation_in_a_large_fleet_is_found_by_neighbour_search_like_all_pairs() -> None:
+    """120 vehicles 3 m apart (past the all-pairs size): the close pairs, and only those,
+    fire; a stale vehicle's old position and a pair of two vehicles out of the formation
+    do not."""
+    n = 120
+    grid = np.array([[3.0 * (i % 12), 3.0 * (i // 12), 5.0] for i in range(n)])
+    names = [f"v{i}" for i in range(n)]
+    s = Supervisor(names, offsets_m=grid, collision_distance_m=1.0, speed_limit_mps=5.0)
+    pos, vel = grid.copy(), np.zeros((n, 3))
+    pos[57] = pos[56] + [0.4, 0.3, 0.0]      # 0.5 m: fires
+    pos[100] = pos[99] + [0.0, 0.0, 0.99]    # 0.99 m: fires
+    pos[30] = pos[29] + [1.0, 0.0, 0.0]      # 1.0 m: not closer than the limit
+    pos[5] = pos[4] + [0.2, 0.0, 0.0]        # stale: says nothing
+    pos[11] = pos[10] + [0.2, 0.0, 0.0]      # both out of the formation
+    pos[70] = np.nan                          # no position at all
+    known = np.ones(n, dtype=bool)
+    known[5] = known[70] = False
+    active = np.ones(n, dtype=bool)
+    active[10] = active[11] = False
+    out = []
+    for k in range(10):
+        out += s.check(k * T, pos, vel, active, known=known)
+    got = sorted((b.vehicles, round(b.value, 6)) for b in out if b.kind == "separation")
+    assert got == [(("v56", "v57"), 0.5), (("v99", "v100"), 0.99)]
+
+
 def test_obstacle_breach_gives_the_depth_and_point_obstacles_never_fire() -> None:
     s = sup()
     pos, vel = nominal()

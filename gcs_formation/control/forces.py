@@ -423,6 +423,17 @@ def _within(x: np.ndarray, i: np.ndarray, j: np.ndarray,
 DENSE_PAIRS_MAX = 48
 
 
+def pairs_within(x: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every unordered pair (i, j), i < j, of rows of ``x`` (m, (n, 3), finite) closer than
+    ``d`` m: all pairs for a few vehicles, a grid of cells for many (O(n·k))."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[0] < 2 or d <= 0:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    found = None if x.shape[0] <= DENSE_PAIRS_MAX else _pairs_grid(x, d)
+    i, j = found if found is not None else _pairs_dense(x, d)
+    return np.minimum(i, j), np.maximum(i, j)
+
+
 def vehicle_repulsion(x: np.ndarray, *, alpha3: float, d_safe: float, corrected: bool = True,
                       active: np.ndarray | None = None) -> np.ndarray:
     """Σ_j F_rep(x_i, x_j) for each vehicle, (n, 3) m/s^2, pushing i away from j (corrected).

@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from gcs_formation.config import SafetyConfig
+from gcs_formation.control.forces import pairs_within
 from gcs_formation.station.breach import BREACH_KINDS, EPS, OUT_KINDS, RESPONSES, Breach
 from gcs_formation.station.breach import Debounce as _Debounce
 from gcs_formation.station.breach import norm as _norm
@@ -182,23 +183,32 @@ class Supervisor:
 
     def _check_separation(self, now_s: float, pos: np.ndarray, act: np.ndarray,
                           ok: np.ndarray) -> list[Breach]:
-        i, j = self._iu
-        if not len(i):
+        n = len(pos)
+        if n < 2:
             return []
-        d = _norm(pos[i] - pos[j])
-        pair = (act[i] | act[j]) & ok[i] & ok[j]
         bound = self.collision_distance_m
-        fire = self._separation.update(now_s, pair & (d < bound), self.config.debounce_s,
+        # The pairs closer than the bound, found by neighbour search (not all n² distances:
+        # 200 vehicles are 19,900 pairs); the debounce still runs over every pair's index.
+        idx = np.flatnonzero(ok)
+        lo, hi = pairs_within(pos[idx], bound)
+        lo, hi = idx[lo], idx[hi]
+        flown = act[lo] | act[hi]
+        lo, hi = lo[flown], hi[flown]
+        close = np.zeros(n * (n - 1) // 2, dtype=bool)
+        close[lo * (2 * n - lo - 1) // 2 + (hi - lo - 1)] = True
+        fire = self._separation.update(now_s, close, self.config.debounce_s,
                                        self.config.clear_s)
         if not fire.any():
             return []
         out = []
+        i, j = self._iu
         for k in np.flatnonzero(fire):
             a, b = int(i[k]), int(j[k])
             na, nb = self.names[a], self.names[b]
+            dk = float(_norm(pos[a] - pos[b]))
             out.append(Breach(
-                "separation", (na, nb), (a, b), float(d[k]), bound, now_s,
-                f"{na} and {nb} {d[k]:.2f} m apart (< limits.collision_distance_m "
+                "separation", (na, nb), (a, b), dk, bound, now_s,
+                f"{na} and {nb} {dk:.2f} m apart (< limits.collision_distance_m "
                 f"{bound:g} m)"))
         return out
 
