@@ -113,6 +113,9 @@ class SetpointBatch:
         self._extra = _CRC_EXTRA[_SPT]
         #: Frames built by pymavlink instead (a signing link), counted.
         self.slow_sent = 0
+        self._links = list({id(v.link): v.link for v in self.vehicles}.values())
+        self._plan_key: Any = None
+        self._cached_plan: tuple[list[Any], list[int]] = ([], [])
         self._limited = any(v.max_speed_mps is not None or v.max_accel_mps2 is not None
                             for v in self.vehicles)
         inf = float("inf")
@@ -161,8 +164,53 @@ class SetpointBatch:
             fl[:, 3:6] = vel_ned_mps
         fl[:, 6:9] = acc_ned_mps2
         fr["type_mask"] = autopilots.type_mask(*has)
-        # Each peer's frames get that peer's next sequence numbers, in row order.
-        groups: dict[int, tuple[Any, Any, list[int]]] = {}
+        groups, slow = self._plan(rows, rows_l)
+        size = FRAME.itemsize
+        seq = fr["seq"]
+        for peer, _link, js, _vs in groups:
+            # Each peer's frames get that peer's next sequence numbers, in row order.
+            first = peer.codec.next_seqs(len(js), size)
+            seq[js] = (first + np.arange(len(js))) % 256
+        buf = fr.tobytes()
+        extra = self._extra
+        crc16 = _mcrf4xx
+        fr["crc"] = [crc16(extra, crc16(buf[o + 1:o + size - 2]))
+                     for o in range(0, len(buf), size)]
+        per = max(1, DATAGRAM_MAX_BYTES // size)
+        for peer, link, js, vs in groups:
+            # Several frames per datagram, as a router sends them: a vehicle's MAVLink
+            # parser takes a datagram as a byte stream, whatever it holds.
+            for c in range(0, len(js), per):
+                chunk = js[c:c + per]
+                data = fr[chunk].tobytes()
+                sent = peer.write(data)
+                if sent and link.tap is not None:
+                    for o in range(0, len(data), size):
+                        link.tap(data[o:o + size], True)
+                if sent:
+                    ok[chunk] = True
+                else:
+                    for _ in chunk:
+                        link.count_dropped()
+                for v in vs[c:c + per]:
+                    v.count_setpoint(sent)
+        for j in slow:
+            self.slow_sent += 1
+            ok[j] = vehicles[rows_l[j]].send_setpoint(
+                pos_ned_m=None if pos_ned_m is None else pos_ned_m[j],
+                vel_ned_mps=None if vel_ned_mps is None else vel_ned_mps[j],
+                acc_ned_mps2=acc_ned_mps2[j])
+        return ok
+
+    def _plan(self, rows: np.ndarray, rows_l: list[int]) -> tuple[list[Any], list[int]]:
+        """The rows grouped by the peer their frames go to (peer, link, positions in rows,
+        vehicles), and the positions that pymavlink must build (no route yet, or a signed
+        link); cached while no link's ``route_epoch`` moves and the rows are the same."""
+        key = (rows.tobytes(), tuple(link.route_epoch for link in self._links))
+        if self._plan_key == key:
+            return self._cached_plan
+        vehicles = self.vehicles
+        by_peer: dict[int, tuple[Any, Any, list[int], list[Any]]] = {}
         slow: list[int] = []
         for j, i in enumerate(rows_l):
             v = vehicles[i]
@@ -171,45 +219,15 @@ class SetpointBatch:
             if peer is None or link._key_for(v.sysid) is not None:
                 slow.append(j)  # no route yet (the link decides), or a signed link: pymavlink
                 continue
-            g = groups.get(id(peer))
+            g = by_peer.get(id(peer))
             if g is None:
-                groups[id(peer)] = g = (peer, link, [])
+                by_peer[id(peer)] = g = (peer, link, [], [])
             g[2].append(j)
-        size = FRAME.itemsize
-        seq = fr["seq"]
-        for peer, _link, js in groups.values():
-            first = peer.codec.next_seqs(len(js), size)
-            seq[js] = (first + np.arange(len(js))) % 256
-        buf = fr.tobytes()
-        extra = self._extra
-        crc16 = _mcrf4xx
-        fr["crc"] = [crc16(extra, crc16(buf[o + 1:o + size - 2]))
-                     for o in range(0, len(buf), size)]
-        for peer, link, js in groups.values():
-            # Several frames per datagram, as a router sends them: a vehicle's MAVLink
-            # parser takes a datagram as a byte stream, whatever it holds.
-            per = max(1, DATAGRAM_MAX_BYTES // size)
-            for c in range(0, len(js), per):
-                chunk = js[c:c + per]
-                data = fr[chunk].tobytes()
-                sent = peer.write(data)
-                if sent and link.tap is not None:
-                    for o in range(0, len(data), size):
-                        link.tap(data[o:o + size], True)
-                for j in chunk:
-                    if sent:
-                        ok[j] = True
-                        vehicles[rows_l[j]].count_setpoint(True)
-                    else:
-                        link.count_dropped()
-                        vehicles[rows_l[j]].count_setpoint(False)
-        for j in slow:
-            self.slow_sent += 1
-            ok[j] = vehicles[rows_l[j]].send_setpoint(
-                pos_ned_m=None if pos_ned_m is None else pos_ned_m[j],
-                vel_ned_mps=None if vel_ned_mps is None else vel_ned_mps[j],
-                acc_ned_mps2=acc_ned_mps2[j])
-        return ok
+            g[3].append(v)
+        plan = ([(p, link, np.array(js, dtype=np.intp), vs)
+                 for p, link, js, vs in by_peer.values()], slow)
+        self._plan_key, self._cached_plan = key, plan
+        return plan
 
     def _check_limits(self, rows: np.ndarray, vel: np.ndarray | None, acc: np.ndarray) -> None:
         """``Vehicle.check_limits`` for every row at once (the first offender raises)."""

@@ -149,6 +149,9 @@ class Link:
         self._send_dropped = 0
         self._reconnects = 0
         self._routes: dict[int, _Peer] = {}
+        #: Changes whenever where a message for some sysid would go may have changed (a route,
+        #: a peer, a signing key, the link closing): a sender may cache routes meanwhile.
+        self.route_epoch = 0
         self._systems: dict[int, SystemInfo] = {}
         self._hb_peers: dict[int, dict[str, float]] = {}  # sysid -> peer label -> last HB
         self._listeners: dict[int, tuple[str, LinkListener]] = {}
@@ -192,6 +195,7 @@ class Link:
         if self._closed:
             return
         self._closed = True
+        self.route_epoch += 1
         await self._tasks.aclose()
         await self._close_transport()
         err = self._error or LinkError(f"{self.spec.url}: link closed")
@@ -206,6 +210,7 @@ class Link:
         if not isinstance(exc, LinkError):
             exc = LinkError(f"{self.spec.url}: {exc}")
         self._error = exc
+        self.route_epoch += 1
         self._wake()
         for _, listener in list(self._listeners.values()):
             listener.on_link_error(exc)
@@ -280,10 +285,12 @@ class Link:
         link_id = len(self._peers) + self._retired_peers
         peer = _Peer(label, PeerCodec(self.sysid, self.compid, self.signing_key, link_id), write)
         self._peers[key] = peer
+        self.route_epoch += 1
         return peer
 
     def _retire(self, peer: _Peer) -> None:
         peer.closed = True
+        self.route_epoch += 1
         for key, p in list(self._peers.items()):
             if p is peer:
                 del self._peers[key]
@@ -540,6 +547,7 @@ class Link:
             route = routes.get(sysid)
             if route is None:
                 routes[sysid] = route = peer
+                self.route_epoch += 1
             sink = sinks.get(sysid)
             if sink is None or sink.compid != compid:
                 if sysid in self._listeners:
@@ -567,6 +575,7 @@ class Link:
             self._heartbeat_seen(peer, msg, now)
         elif sysid not in self._routes:
             self._routes[sysid] = peer
+            self.route_epoch += 1
         if type(msg) is RawFrame:
             return  # recorded and counted; no listener reads a field of it
         entry = self._listeners.get(sysid)
@@ -612,8 +621,9 @@ class Link:
         else:
             recent = [label]
         route = self._routes.get(sysid)
-        if route is None or route.closed or route.label not in recent:
+        if route is not peer and (route is None or route.closed or route.label not in recent):
             self._routes[sysid] = peer
+            self.route_epoch += 1
         info = self._systems.get(sysid)
         compid = msg.get_srcComponent()
         if (info is None or info.peer != label or info.compid != compid
@@ -683,6 +693,7 @@ class Link:
         ``require``, drop what ``sysid`` sends unless it is signed with ``key`` and fresh
         (counted per reason in :meth:`signing_rejected`, logged)."""
         secret = key.secret if isinstance(key, SigningKey) else key
+        self.route_epoch += 1
         if secret is None:
             self._keys.pop(sysid, None)
         else:

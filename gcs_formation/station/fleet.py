@@ -34,8 +34,8 @@ class Member:
         self.setpoint_form = setpoint_form
         self.placement: Any = None
         self.origin_offset_m: np.ndarray | None = None
-        self.sent = 0
-        self.send_failures = 0
+        #: [setpoints sent, setpoints dropped]; a row of FleetBatch's counts once batched.
+        self._counts = np.zeros(2, dtype=np.int64)
         self.state = "connecting"
         #: The autopilot's guidance acceleration limit as read from it (ArduPilot WPNAV_ACCEL,
         #: m/s^2); None: not read (the profile's default applies).
@@ -43,6 +43,16 @@ class Member:
         #: One-way link latency (station s): half the TIMESYNC round trip measured at connect.
         #: The loop adds it to every telemetry age; the controller leads its setpoints by it.
         self.latency_s = 0.0
+
+    @property
+    def sent(self) -> int:
+        """Setpoints sent to this vehicle."""
+        return int(self._counts[0])
+
+    @property
+    def send_failures(self) -> int:
+        """Setpoints the link could not send (dropped, counted)."""
+        return int(self._counts[1])
 
     # -- telemetry -------------------------------------------------------------------------
 
@@ -93,13 +103,13 @@ class Member:
         try:
             if self.vehicle.send_setpoint(pos_ned_m=pos_ned, vel_ned_mps=vel_ned,
                                           acc_ned_mps2=pl.vec_from_common(accel_mps2)):
-                self.sent += 1
+                self._counts[0] += 1
             else:
-                self.send_failures += 1
+                self._counts[1] += 1
         except Exception:
             # A full socket buffer or a closed link must not stop the loop for the others;
             # staleness takes the vehicle out if its link is really gone.
-            self.send_failures += 1
+            self._counts[1] += 1
 
 
 class FleetBatch:
@@ -121,6 +131,11 @@ class FleetBatch:
         for i, m in enumerate(self.members):
             m.vehicle.use_table(self.table, i)
         self.sender = SetpointBatch([m.vehicle for m in self.members])
+        # Every member counts its setpoints in a row of one array (one add per tick).
+        self.counts = np.stack([m._counts for m in self.members]) if n else np.zeros((0, 2),
+                                                                                   np.int64)
+        for i, m in enumerate(self.members):
+            m._counts = self.counts[i]
         self.rotation = np.zeros((n, 3, 3))
         self.offset_m = np.zeros((n, 3))
         self.placed = np.zeros(n, dtype=bool)
@@ -173,12 +188,9 @@ class FleetBatch:
             # As one by one: a full buffer or a closed link must not stop the loop for the
             # others; staleness takes the vehicle out if its link is really gone.
             ok = np.zeros(len(rows), dtype=bool)
-        for j, i in enumerate(rows):
-            m = self.members[i]
-            if ok[j]:
-                m.sent += 1
-            else:
-                m.send_failures += 1
+        rows = np.asarray(rows, dtype=np.intp)
+        self.counts[rows[ok], 0] += 1
+        self.counts[rows[~ok], 1] += 1
 
 
 _NED_ENU = np.array([1.0, 1.0, -1.0])
