@@ -240,7 +240,8 @@ def test_datagram_decode_counts_and_matches_pymavlink_and_keeps_frames_around_da
             assert w.get_type() == "LOCAL_POSITION_NED"
             assert data[g[2]:g[3]] == bytes(w.get_msgbuf())
             assert (g[0], g[1]) == (3, 1)
-            assert g[4:] == pytest.approx((w.time_boot_ms, w.x, w.y, w.z, w.vx, w.vy, w.vz))
+            assert g[5:] == pytest.approx((w.time_boot_ms, w.x, w.y, w.z, w.vx, w.vy, w.vz))
+            assert len(g[4]) == 28     # the payload, stripped zeros restored
         else:
             assert g.get_type() == w.get_type()
             assert g.get_msgbuf() == bytes(w.get_msgbuf())

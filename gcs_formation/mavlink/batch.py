@@ -28,7 +28,7 @@ import numpy as np
 from gcs_formation.errors import SafetyError
 from gcs_formation.mavlink import autopilots
 from gcs_formation.mavlink import vehicle as _vehicle
-from gcs_formation.mavlink.codec import _CRC_EXTRA, _mcrf4xx, mav
+from gcs_formation.mavlink.codec import _CRC_EXTRA, POSITION_PAYLOAD, _mcrf4xx, mav
 
 _SPT = mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 _SPT_LEN = 53
@@ -68,12 +68,13 @@ class PositionTable:
 
     def write_samples(self, samples: dict[int, Any], received_s: float) -> None:
         """Rows ``samples.keys()`` from ``codec.PositionSample`` tuples, all received at
-        ``received_s``."""
+        ``received_s`` (their payloads read by numpy in one go: the same float32 values)."""
         rows = np.fromiter(samples.keys(), dtype=np.intp, count=len(samples))
-        vals = np.array([s[4:] for s in samples.values()], dtype=float)
+        vals = np.frombuffer(b"".join([s[4] for s in samples.values()]),
+                             dtype=POSITION_PAYLOAD)
         d = self.data
-        d[rows, 0:6] = vals[:, 1:7]
-        d[rows, 6] = vals[:, 0]
+        d[rows, 0:6] = vals["pos_vel_ned"]
+        d[rows, 6] = vals["time_boot_ms"]
         d[rows, 7] = received_s
         self.count[rows] += 1
 

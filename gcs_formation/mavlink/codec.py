@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 # The dialect module: message constructors, enums and constants live here.
@@ -193,15 +194,20 @@ def _frame_starts(data: bytes) -> list[int] | None:
 
 
 #: A LOCAL_POSITION_NED from :meth:`PeerCodec.decode_datagram`: sysid, compid, the frame's
-#: start and end in the datagram, time_boot_ms, x, y, z, vx, vy, vz.
-PositionSample = tuple[int, int, int, int, int, float, float, float, float, float, float]
+#: start and end in the datagram, its 28-byte payload (zeros restored), time_boot_ms, x, y,
+#: z, vx, vy, vz.
+PositionSample = tuple[int, int, int, int, bytes, int, float, float, float, float, float,
+                       float]
+
+#: The payload of LOCAL_POSITION_NED as numpy reads many of them at once.
+POSITION_PAYLOAD = np.dtype([("time_boot_ms", "<u4"), ("pos_vel_ned", "<f4", (6,))])
 
 
 def position_frame(data: bytes, sample: PositionSample) -> LocalPositionFrame:
     """The message object of a :data:`PositionSample` taken from ``data``."""
     m = LocalPositionFrame.__new__(LocalPositionFrame)
     RawFrame.__init__(m, data[sample[2]:sample[3]], _LPN)
-    m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz = sample[4:]
+    m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz = sample[5:]
     return m
 
 
@@ -352,7 +358,7 @@ class PeerCodec:
         o = 0
         crc_extra = _CRC_EXTRA
         crc16 = _mcrf4xx
-        unpack_from = _LPN_STRUCT.unpack_from
+        unpack = _LPN_STRUCT.unpack
         account = self._account
         invalid = 0
         while o < n:
@@ -367,17 +373,17 @@ class PeerCodec:
                                             != data[crc_at] | data[crc_at + 1] << 8):
                 break
             if msgid == _LPN:
-                if plen >= 28:
-                    t, x, y, z, vx, vy, vz = unpack_from(data, o + 10)
-                else:   # MAVLink 2 strips trailing zero bytes
-                    t, x, y, z, vx, vy, vz = _LPN_STRUCT.unpack(
-                        data[o + 10:crc_at] + bytes(28 - plen))
+                # MAVLink 2 strips trailing zero bytes
+                payload = (data[o + 10:o + 38] if plen >= 28
+                           else data[o + 10:crc_at] + bytes(28 - plen))
+                t, x, y, z, vx, vy, vz = unpack(payload)
                 f = x + y + z + vx + vy + vz
                 if f - f != 0.0:        # a NaN or an infinity among them
                     invalid += 1
                 else:
                     account(data[o + 5], data[o + 6], data[o + 4])
-                    out.append((data[o + 5], data[o + 6], o, end, t, x, y, z, vx, vy, vz))
+                    out.append((data[o + 5], data[o + 6], o, end, payload,
+                                t, x, y, z, vx, vy, vz))
             else:
                 m = self._frame(data, o, end)
                 if type(m) is bytes:
