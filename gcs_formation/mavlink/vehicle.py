@@ -147,6 +147,8 @@ class Vehicle:
         self._table: Any = None      # batch.PositionTable, when the station uses one
         self._row = -1
         self._lp_lazy = False         # the table holds a newer LOCAL_POSITION_NED
+        #: msgid -> (its telemetry update, the latest message, received_s) not applied yet.
+        self._pending: dict[int, tuple[Any, Any, float]] = {}
         self.commands = CommandChannel(
             self._send, vehicle=self.name, target_system=sysid, target_component=compid,
             station_sysid=link.sysid, station_compid=link.compid,
@@ -205,6 +207,15 @@ class Vehicle:
             if entry is None:
                 return
             parts, update = entry
+            self._snapshot = None  # rebuilt on the next read
+            if not self._subs and not self._update_waiters:
+                # Nobody waits for it: keep the message, build its part when someone reads
+                # it (hundreds of vehicles send thousands of these a second, read rarely).
+                pending = self._pending
+                pending.pop(msg_id, None)   # re-inserted: applied in arrival order
+                pending[msg_id] = (update, msg, received_s)
+                return
+            self._materialise()
             update(self._parts, msg, received_s)
         self._snapshot = None  # rebuilt on the next read
         self._publish(parts)
@@ -231,6 +242,10 @@ class Vehicle:
         self._messages += 1
 
     def _materialise(self) -> None:
+        if self._pending:
+            pending, self._pending = self._pending, {}
+            for update, msg, received_s in pending.values():
+                update(self._parts, msg, received_s)
         if self._lp_lazy:
             d = self._table.data[self._row]
             self._parts["local_position"] = LocalPosition(
@@ -241,7 +256,7 @@ class Vehicle:
     def part(self, name: str) -> Any:
         """The latest of one telemetry part (a :data:`PARTS` name), without building the
         whole snapshot (the per-tick reads of a many-vehicle loop)."""
-        if name == "local_position":
+        if self._pending or self._lp_lazy:
             self._materialise()
         return self._parts[name]
 
