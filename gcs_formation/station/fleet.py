@@ -137,6 +137,9 @@ class FleetBatch:
         for i, m in enumerate(self.members):
             m._counts = self.counts[i]
         self.rotation = np.zeros((n, 3, 3))
+        # The rotations with the NED <-> ENU axis swap folded in: one einsum per vector.
+        self._from_ned = np.zeros((n, 3, 3))
+        self._to_ned = np.zeros((n, 3, 3))
         self.offset_m = np.zeros((n, 3))
         self.placed = np.zeros(n, dtype=bool)
         self.latency_s = np.zeros(n)
@@ -150,16 +153,16 @@ class FleetBatch:
             if pl is not None:
                 self.rotation[i] = pl.rotation
                 self.offset_m[i] = pl.offset_m
+                self._from_ned[i] = pl.rotation @ _NED_TO_ENU
+                self._to_ned[i] = _NED_TO_ENU.T @ pl.rotation.T
             self.latency_s[i] = m.latency_s
 
     def states(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(pos (n, 3), vel (n, 3)) common ENU, the receive stamps (n,) on the monotonic clock
         and the samples' vehicle times (n,) s; NaN rows: no position yet (or not placed)."""
         d = self.table.data
-        enu_p = d[:, (1, 0, 2)] * _NED_ENU
-        enu_v = d[:, (4, 3, 5)] * _NED_ENU
-        pos = np.einsum("nij,nj->ni", self.rotation, enu_p) + self.offset_m
-        vel = np.einsum("nij,nj->ni", self.rotation, enu_v)
+        pos = np.einsum("nij,nj->ni", self._from_ned, d[:, 0:3]) + self.offset_m
+        vel = np.einsum("nij,nj->ni", self._from_ned, d[:, 3:6])
         stamp = d[:, 7].copy()
         # time_boot_ms counts whole milliseconds (truncated): half a one later on average.
         sample = (d[:, 6] + 0.5) / 1000.0
@@ -176,11 +179,11 @@ class FleetBatch:
              accel_mps2: np.ndarray) -> None:
         """Setpoints (len(rows), 3) common ENU for the members at ``rows``; counts each
         member's sent / failed like :meth:`Member.send_setpoint_enu`."""
-        R = self.rotation[rows]
-        pos_ned = None if pos_m is None else _to_ned(
-            np.einsum("nji,nj->ni", R, pos_m - self.offset_m[rows]))
-        vel_ned = None if vel_mps is None else _to_ned(np.einsum("nji,nj->ni", R, vel_mps))
-        acc_ned = _to_ned(np.einsum("nji,nj->ni", R, accel_mps2))
+        T = self._to_ned[rows]
+        pos_ned = None if pos_m is None else np.einsum("nij,nj->ni", T,
+                                                       pos_m - self.offset_m[rows])
+        vel_ned = None if vel_mps is None else np.einsum("nij,nj->ni", T, vel_mps)
+        acc_ned = np.einsum("nij,nj->ni", T, accel_mps2)
         try:
             ok = self.sender.send(rows, pos_ned_m=pos_ned, vel_ned_mps=vel_ned,
                                   acc_ned_mps2=acc_ned)
@@ -193,11 +196,8 @@ class FleetBatch:
         self.counts[rows[~ok], 1] += 1
 
 
-_NED_ENU = np.array([1.0, 1.0, -1.0])
-
-
-def _to_ned(enu: np.ndarray) -> np.ndarray:
-    return enu[:, (1, 0, 2)] * _NED_ENU
+#: ENU = _NED_TO_ENU @ NED: (e, n, u) = (y, x, −z).
+_NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
 LEAD_MIN_S = 0.01
