@@ -23,6 +23,7 @@ import logging
 import math
 import struct
 import time
+import weakref
 from collections import deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
@@ -40,7 +41,6 @@ from gcs_formation.mavlink.autopilots import Autopilot
 from gcs_formation.mavlink.codec import mav
 from gcs_formation.mavlink.commands import CommandAck, CommandChannel
 from gcs_formation.mavlink.link import Link, PositionSink
-from gcs_formation.mavlink.tasks import TaskSet
 from gcs_formation.mavlink.telemetry import (
     HANDLERS,
     PARTS,
@@ -99,6 +99,48 @@ class _Queue:
         return self.items.popleft()
 
 
+class _LivenessWatch:
+    """Every open vehicle's HEARTBEAT age, checked by one task per event loop: hundreds of
+    vehicles need one timer, not hundreds of tasks waking four times a second."""
+
+    @classmethod
+    def of_running_loop(cls) -> _LivenessWatch:
+        loop = asyncio.get_running_loop()
+        watch = _WATCHES.get(loop)
+        if watch is None:
+            _WATCHES[loop] = watch = cls()
+        return watch
+
+    def __init__(self) -> None:
+        self.vehicles: dict[Vehicle, None] = {}
+        self._task: asyncio.Task[None] | None = None
+
+    def add(self, v: Vehicle) -> None:
+        self.vehicles[v] = None
+        if self._task is None or self._task.done():
+            self._task = asyncio.get_running_loop().create_task(self._run(),
+                                                                name="vehicle liveness")
+
+    def discard(self, v: Vehicle) -> None:
+        self.vehicles.pop(v, None)
+        if not self.vehicles and self._task is not None:
+            self._task.cancel()
+            self._task = None
+
+    async def _run(self) -> None:
+        while self.vehicles:
+            await asyncio.sleep(min(v.liveness_period_s for v in self.vehicles))
+            for v in list(self.vehicles):
+                try:
+                    v.check_liveness()
+                except Exception:
+                    log.exception("%s: liveness check failed", v.name)
+
+
+_WATCHES: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _LivenessWatch] = \
+    weakref.WeakKeyDictionary()
+
+
 class Vehicle:
     """A vehicle on a :class:`Link` by sysid. See the module docstring.
 
@@ -140,7 +182,6 @@ class Vehicle:
         self._fatal: BaseException | None = None     # link died / sysid conflict
         self._lost: VehicleTimeout | None = None      # heartbeat too old (may come back)
         self._entered = False
-        self._tasks = TaskSet(f"vehicle {self.name}")
         self.warnings: list[str] = []
         self._param_waiters: dict[str, list[asyncio.Future[tuple[float, int]]]] = {}
         self._timesync: dict[int, asyncio.Future[float]] = {}   # ts1 (ns) -> answer time
@@ -160,12 +201,12 @@ class Vehicle:
             raise RuntimeError(f"vehicle {self.name} is not re-entrant")
         self._entered = True
         self.link.attach(self.sysid, self.name, self)
-        self._tasks.start(self._liveness_loop(), "liveness")
+        _LivenessWatch.of_running_loop().add(self)
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
+        _LivenessWatch.of_running_loop().discard(self)
         self.link.detach(self.sysid, self)
-        await self._tasks.aclose()
         closed = VehicleError("vehicle closed", vehicle=self.name)
         for queues in self._subs.values():
             for q in queues:
@@ -308,17 +349,21 @@ class Vehicle:
             if not f.done():
                 f.set_exception(exc)
 
-    async def _liveness_loop(self) -> None:
-        period = min(0.25, self.lost_after_s / 4)
-        while True:
-            await asyncio.sleep(period)
-            age = self.heartbeat_age_s()
-            if age is not None and age > self.lost_after_s and self._lost is None:
-                self._lost = VehicleTimeout(
-                    f"lost: no HEARTBEAT for {age:.1f} s on {self.link.spec.url}",
-                    vehicle=self.name)
-                log.warning("%s", self._lost)
-                self._fail_all(self._lost)
+    @property
+    def liveness_period_s(self) -> float:
+        """How often the HEARTBEAT age is checked against ``lost_after_s``."""
+        return min(0.25, self.lost_after_s / 4)
+
+    def check_liveness(self) -> None:
+        """Declare the vehicle lost (``VehicleTimeout`` to every waiter) when its last
+        HEARTBEAT is older than ``lost_after_s``; called by :class:`_LivenessWatch`."""
+        age = self.heartbeat_age_s()
+        if age is not None and age > self.lost_after_s and self._lost is None:
+            self._lost = VehicleTimeout(
+                f"lost: no HEARTBEAT for {age:.1f} s on {self.link.spec.url}",
+                vehicle=self.name)
+            log.warning("%s", self._lost)
+            self._fail_all(self._lost)
 
     def _send(self, msg: Any) -> bool:
         return self.link.send(self.sysid, msg)
