@@ -54,16 +54,12 @@ def _crc16(data: bytes) -> int:
     return mavlink.x25crc(data).crc
 
 
-def _fast_pack(msg: mavlink.MAVLink_message, mav: mavlink.MAVLink, crc_extra: int,
-               payload: bytes, force_mavlink1: bool = False) -> bytes:
-    """MAVLink 2 framing of ``payload``, byte-identical to pymavlink's ``_pack``.
-
-    pymavlink's version strips trailing zeros in a Python loop and rebuilds a header object per
-    message; at PX4's stream rates this was the emulator's biggest cost.
-    """
+def pack_frame(mav: mavlink.MAVLink, msgid: int, crc_extra: int, payload: bytes) -> bytes:
+    """MAVLink 2 frame of ``payload`` (the message's wire-order struct) with ``mav``'s ids,
+    current sequence number and, if signing is on, signature: byte-identical to pymavlink's
+    ``MAVLink_message._pack``. Does not advance ``mav.seq`` (see :func:`encode_payload`)."""
     body = payload.rstrip(b"\x00") or payload[:1]
     signed = bool(mav.signing.sign_outgoing)
-    msgid = msg._header.msgId
     frame = _HEADER_V2.pack(253, len(body), 1 if signed else 0, 0, mav.seq, mav.srcSystem,
                             mav.srcComponent, msgid & 0xFFFF, msgid >> 16) + body
     frame += _CRC.pack(_crc16(frame[1:] + bytes((crc_extra,))))
@@ -73,6 +69,24 @@ def _fast_pack(msg: mavlink.MAVLink_message, mav: mavlink.MAVLink, crc_extra: in
         frame += hashlib.sha256(sg.secret_key + frame).digest()[:6]
         sg.timestamp += 1
     return frame
+
+
+def encode_payload(mav: mavlink.MAVLink, msgid: int, crc_extra: int, payload: bytes) -> bytes:
+    """:func:`encode` without a pymavlink message object: the frame of a payload packed by the
+    caller (``sim_bridge.telemetry``), then the sequence number advanced."""
+    buf = pack_frame(mav, msgid, crc_extra, payload)
+    mav.seq = (mav.seq + 1) % 256
+    return buf
+
+
+def _fast_pack(msg: mavlink.MAVLink_message, mav: mavlink.MAVLink, crc_extra: int,
+               payload: bytes, force_mavlink1: bool = False) -> bytes:
+    """pymavlink's ``_pack`` replaced by :func:`pack_frame`, byte-identical.
+
+    pymavlink's version strips trailing zeros in a Python loop and rebuilds a header object per
+    message; at PX4's stream rates this was the emulator's biggest cost.
+    """
+    return pack_frame(mav, msg._header.msgId, crc_extra, payload)
 
 
 def encode(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes:

@@ -22,6 +22,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
+from sim_bridge import rxfast
 from sim_bridge.clock import SimClock
 from sim_bridge.codec import BadData, make_parser
 from sim_bridge.errors import EndpointError
@@ -41,6 +42,21 @@ def _reset_parser(mav: Any) -> None:
     mav.buf = bytearray()
     mav.buf_index = 0
     mav.expected_length = 8
+
+
+def _parse_datagram(parser: Any, data: bytes, addr: Any) -> list[Any]:
+    """pymavlink's parser over one datagram (self-contained: leftovers are not kept)."""
+    try:
+        msgs = parser.parse_buffer(data) or []
+    except Exception:
+        log.exception("parser failed on a datagram from %s", addr)
+        msgs = []
+    if parser.buf_len() > 0:
+        # A frame cut short by the end of its datagram: count it (as malformed) rather than
+        # dropping it silently with the parser's leftovers.
+        msgs.append(BadData(parser.buf[parser.buf_index:], "frame truncated by datagram end"))
+    _reset_parser(parser)
+    return msgs
 
 
 class UdpEndpoint(asyncio.DatagramProtocol):
@@ -84,16 +100,9 @@ class UdpEndpoint(asyncio.DatagramProtocol):
                 self._parsers.popitem(last=False)
         else:
             self._parsers.move_to_end(addr)
-        try:
-            msgs = parser.parse_buffer(data) or []
-        except Exception:
-            log.exception("parser failed on a datagram from %s", addr)
-            msgs = []
-        if parser.buf_len() > 0:
-            # A frame cut short by the end of its datagram: count it (as malformed) rather than
-            # dropping it silently with the parser's leftovers.
-            msgs.append(BadData(parser.buf[parser.buf_index:], "frame truncated by datagram end"))
-        _reset_parser(parser)
+        msgs = rxfast.split(data)
+        if msgs is None:
+            msgs = _parse_datagram(parser, data, addr)
         for m in msgs:
             self.sink(m, addr)
 
@@ -192,14 +201,9 @@ class SharedUdp(asyncio.DatagramProtocol):
             self._parsers[addr] = parser
             if len(self._parsers) > MAX_UDP_PEERS:
                 self._parsers.popitem(last=False)
-        try:
-            msgs = parser.parse_buffer(data) or []
-        except Exception:
-            log.exception("parser failed on a datagram from %s", addr)
-            msgs = []
-        if parser.buf_len() > 0:
-            msgs.append(BadData(parser.buf[parser.buf_index:], "frame truncated by datagram end"))
-        _reset_parser(parser)
+        msgs = rxfast.split(data)
+        if msgs is None:
+            msgs = _parse_datagram(parser, data, addr)
         for m in msgs:
             target = getattr(m, "target_system", 0)
             ports = self._by_sysid.get(target) if target else None

@@ -78,6 +78,8 @@ class Plant:
             base = self.env.estimator_error
             self.env = dataclasses.replace(self.env, estimator_error=_with_jump(base, jump_ned_m))
         self.state = physics.initial_state((0.0, 0.0, 0.0), model=self.model)
+        n = self.noise
+        self._exact = n.pos_std_m == 0 and n.vel_std_mps == 0 and n._walk is None
 
     def believed_pos_ned_m(self) -> np.ndarray:
         """Where the autopilot believes it is (the true position plus a position jump in
@@ -120,6 +122,16 @@ class Plant:
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """What the autopilot's estimator reports: (pos (3,), vel (3,)) NED."""
         return physics.estimate(self.state, self.noise, self._rng)
+
+    def estimate_lists(self) -> tuple[list[float], list[float]]:
+        """:meth:`estimate` as two lists of 3 Python floats (what the message builders use).
+        Without noise the estimate is the state itself: no arrays built, no draw taken (the
+        generator is untouched either way, as :func:`physics.estimate` leaves it)."""
+        if self._exact:
+            s = self.state
+            return list(s.pos), list(s.vel)
+        pos, vel = self.estimate()
+        return pos.tolist(), vel.tolist()
 
 
 def _with_jump(base: Callable[[float], tuple] | None,

@@ -17,11 +17,12 @@ from typing import Any
 from sim_bridge import signing
 from sim_bridge.autopilot.base import Autopilot, Sender
 from sim_bridge.clock import SimClock
-from sim_bridge.codec import encode, make_sender, mavlink, reject_reason
+from sim_bridge.codec import encode, encode_payload, make_sender, mavlink, reject_reason
 from sim_bridge.faults import FaultInjector, FaultSpec
 from sim_bridge.geo import Geodetic, ned_to_geodetic
 from sim_bridge.plant import IDLE, Plant
 from sim_bridge.stats import VehicleStats
+from sim_bridge.telemetry import FAST
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +167,14 @@ class Vehicle:
         self.stats.packets_out += 1
         self.endpoint.send(buf)
 
+    def send_payload(self, msgid: int, crc_extra: int, payload: bytes) -> None:
+        """:meth:`send` for a payload packed by ``sim_bridge.telemetry`` (no message object)."""
+        if self.verifier is not None:
+            signing.refresh_outgoing(self.mav)
+        buf = encode_payload(self.mav, msgid, crc_extra, payload)
+        self.stats.packets_out += 1
+        self.endpoint.send(buf)
+
     def can_send(self, msgid: int) -> bool:
         return msgid in self._builders
 
@@ -173,6 +182,10 @@ class Vehicle:
         return msgid in self._builders and msgid != M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 
     def send_now(self, msgid: int) -> None:
+        fast = FAST.get(msgid)
+        if fast is not None:
+            self.send_payload(msgid, fast[0], fast[1](self))
+            return
         build = self._builders.get(msgid)
         if build is not None:
             msg = build()
@@ -234,9 +247,8 @@ class Vehicle:
     # ------------------------------------------------------------------ estimate
     def _refresh_estimate(self) -> None:
         if self._est_stale:
-            pos, vel = self.plant.estimate()
             # Python floats: the builders do scalar maths, which is slow on numpy scalars.
-            self._est_pos, self._est_vel = pos.tolist(), vel.tolist()
+            self._est_pos, self._est_vel = self.plant.estimate_lists()
             jump = self.faults.jump_ned_m(self.clock.now())
             if jump is not None:
                 self._est_pos[0] += jump[0]
@@ -264,12 +276,16 @@ class Vehicle:
         return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, ap.mav_autopilot, ap.base_mode(),
                                            ap.custom_mode(), ap.system_status(), 3)
 
-    def _sys_status(self) -> Any:
-        ready = self.autopilot.is_ready()
+    def sensor_bits(self) -> tuple[int, int]:
+        """SYS_STATUS (present = enabled, health): position sensors healthy once ready."""
         present = SENSORS_BASE | SENSORS_POSITION | M.MAV_SYS_STATUS_PREARM_CHECK
         health = SENSORS_BASE
-        if ready:
+        if self.autopilot.is_ready():
             health |= SENSORS_POSITION | M.MAV_SYS_STATUS_PREARM_CHECK
+        return present, health
+
+    def _sys_status(self) -> Any:
+        present, health = self.sensor_bits()
         return M.MAVLink_sys_status_message(present, present, health, 200,
                                             self._battery_mv(), 500,
                                             round(self.battery_pct), 0, 0, 0, 0, 0, 0)
