@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import socket
 from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
@@ -35,6 +36,8 @@ Sink = Callable[[Any, Any], None]
 MAX_UDP_PEERS = 16          # parsers kept for distinct source addresses (LRU)
 MAX_TCP_BACKLOG = 1 << 20   # bytes queued for a slow TCP client before frames are dropped
 MAX_DATAGRAM = 1400         # bytes per batched UDP datagram (under a 1500-byte MTU)
+MAX_DRAIN = 512             # datagrams read in one callback beyond the first
+RECV_MAX = 65536            # bytes read per datagram (the UDP maximum is 65,507)
 
 
 def _reset_parser(mav: Any) -> None:
@@ -42,6 +45,50 @@ def _reset_parser(mav: Any) -> None:
     mav.buf = bytearray()
     mav.buf_index = 0
     mav.expected_length = 8
+
+
+class _Drained(asyncio.DatagramProtocol):
+    """A datagram protocol that reads every datagram waiting on its socket in one callback.
+
+    asyncio reads one datagram per loop iteration (a select call and a callback each); a
+    station streaming to hundreds of vehicles sends hundreds of datagrams a tick, and the
+    loop's own overhead per datagram cost as much as handling it. ``_drain`` reads on from a
+    duplicate of the transport's socket (the same socket, non-blocking) until it is empty, at
+    most ``MAX_DRAIN`` datagrams, so the physics loop still gets its turn.
+    """
+
+    _rx: socket.socket | None = None
+
+    def _received(self, data: bytes, addr: Any) -> None:
+        raise NotImplementedError
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        ts = transport.get_extra_info("socket")
+        self._rx = socket.fromfd(ts.fileno(), ts.family, ts.type)
+        self._rx.setblocking(False)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._close_drain()
+
+    def _close_drain(self) -> None:
+        if self._rx is not None:
+            self._rx.close()
+            self._rx = None
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self._received(data, addr)
+        rx = self._rx
+        if rx is None:
+            return
+        for _ in range(MAX_DRAIN):
+            try:
+                data, addr = rx.recvfrom(RECV_MAX)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:   # ICMP errors surface here as on the transport
+                self.error_received(exc)
+                return
+            self._received(data, addr)
 
 
 def _parse_datagram(parser: Any, data: bytes, addr: Any) -> list[Any]:
@@ -59,7 +106,7 @@ def _parse_datagram(parser: Any, data: bytes, addr: Any) -> list[Any]:
     return msgs
 
 
-class UdpEndpoint(asyncio.DatagramProtocol):
+class UdpEndpoint(_Drained):
     """PX4-style UDP endpoint: own port, default target, replies to senders."""
 
     def __init__(self, bind: tuple[str, int], target: tuple[str, int] | None) -> None:
@@ -91,7 +138,7 @@ class UdpEndpoint(asyncio.DatagramProtocol):
         tgt = f"{self.target[0]}:{self.target[1]}" if self.target else "-"
         return f"udp {self.bind[0]}:{self.local_port} -> {tgt}"
 
-    def datagram_received(self, data: bytes, addr: Any) -> None:
+    def _received(self, data: bytes, addr: Any) -> None:
         parser = self._parsers.get(addr)
         if parser is None:
             parser = make_parser()
@@ -148,11 +195,12 @@ class UdpEndpoint(asyncio.DatagramProtocol):
             self._transport.sendto(buf, addr)
 
     def close(self) -> None:
+        self._close_drain()
         if self._transport is not None:
             self._transport.close()
 
 
-class SharedUdp(asyncio.DatagramProtocol):
+class SharedUdp(_Drained):
     """One UDP port serving many vehicles, as a MAVLink router or a radio does: every
     vehicle's frames of one physics step go out together, packed into as few datagrams as
     fit (``flush``, called by the physics loop once every vehicle has ticked); what comes in
@@ -194,7 +242,7 @@ class SharedUdp(asyncio.DatagramProtocol):
         assert self._transport is not None
         return self._transport.get_extra_info("sockname")[1]
 
-    def datagram_received(self, data: bytes, addr: Any) -> None:
+    def _received(self, data: bytes, addr: Any) -> None:
         parser = self._parsers.get(addr)
         if parser is None:
             parser = make_parser()
@@ -240,6 +288,7 @@ class SharedUdp(asyncio.DatagramProtocol):
             self._transport.sendto(buf, addr)
 
     def close(self) -> None:
+        self._close_drain()
         if self._transport is not None:
             self._transport.close()
             self._transport = None

@@ -275,7 +275,7 @@ class ArduPilot(Autopilot):
         pos = None if tm & 0x007 else np.array([msg.x, msg.y, msg.z], float)
         vel = None if tm & 0x038 else np.array([msg.vx, msg.vy, msg.vz], float)
         acc = None if tm & 0x1C0 else np.array([msg.afx, msg.afy, msg.afz], float)
-        finite = all(g is None or bool(np.all(np.isfinite(g))) for g in (pos, vel, acc))
+        finite = all(self.finite(g) for g in (pos, vel, acc))
         valid = (pos is not None and vel is not None) or (pos is None and vel is not None) or \
             (pos is None and vel is None and acc is not None) or \
             (pos is not None and vel is None and acc is None)

@@ -374,6 +374,12 @@ class Autopilot:
         pass
 
     @staticmethod
+    def finite(g: np.ndarray | None) -> bool:
+        """A setpoint group is absent or three finite numbers (Python floats: a numpy
+        reduction per group per setpoint cost more than the rest of the check)."""
+        return g is None or all(map(math.isfinite, g.tolist()))
+
+    @staticmethod
     def groups(msg: Any) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
         """The position/velocity/acceleration groups a type_mask uses (any clear bit = used)."""
         tm = msg.type_mask

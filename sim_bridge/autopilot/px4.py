@@ -23,8 +23,6 @@ import dataclasses
 import math
 from typing import Any
 
-import numpy as np
-
 from sim_bridge.autopilot.base import (
     ACCEPTED,
     FORCE_BIT,
@@ -317,7 +315,7 @@ class PX4(Autopilot):
             stats.setpoints_ignored += 1
             return
         for g in (pos, vel, acc):
-            if g is not None and not np.all(np.isfinite(g)):
+            if not self.finite(g):
                 stats.reject("invalid_setpoint")
                 return
         now = self.now()
