@@ -692,6 +692,13 @@ def step(state: VehicleState, command: Command, dt: float, model: ResponseModel,
         return state
     n = 1 if dt <= model.max_substep_s else math.ceil(dt / model.max_substep_s - 1e-9)
     h = dt / n
+    if command.kind == "idle" and state.on_ground:
+        # Motors off on the ground: every sub-step gives this (what _substep returns); the
+        # common case of a fleet waiting on the ground, without n calls.
+        t = state.time_s
+        for _ in range(n):
+            t += h
+        return VehicleState(time_s=t, pos=state.pos, yaw_rad=state.yaw_rad, on_ground=True)
     for _ in range(n):
         state = _substep(state, command, h, model, env)
     return state

@@ -79,6 +79,9 @@ class Vehicle:
                            gust_std_mps=f.gust_std_mps, gust_seed=spec.seed // 1000,
                            jump_ned_m=self.faults.jump_ned_m if f.jump_at_s is not None else None)
         self.battery_pct = 100.0
+        # Faults that act on every tick, known at boot (most vehicles have neither).
+        self._battery_fault = f.battery_at_s is not None
+        self._may_freeze = f.freeze_at_s is not None
         self.mav = make_sender(spec.sysid, 1)
         self.verifier = signing.Verifier(signing_key) if signing_key else None
         if signing_key:
@@ -218,10 +221,11 @@ class Vehicle:
             cmd = self.command if self.command is not None else IDLE
         self.command = cmd
         self.plant.step(cmd, dt)
-        self._drain_battery(now, dt)
+        if ap.armed or self._battery_fault:
+            self._drain_battery(now, dt)
         # The estimate is drawn lazily (only on ticks that send a position message); a frozen
         # estimate keeps the last one.
-        self._est_stale = not self.faults.frozen(now)
+        self._est_stale = not self._may_freeze or not self.faults.frozen(now)
         if now + 1e-9 < self._next_any:
             return   # no stream due on this tick
         ep = self.endpoint

@@ -330,14 +330,15 @@ class PX4(Autopilot):
         if self.main_mode == OFFBOARD and now - self.last_setpoint_s > self.params.get(
                 "COM_OF_LOSS_T"):
             self.offboard_lost()
-        dll = int(self.params.get("NAV_DLL_ACT"))
         if self.last_gcs_heartbeat_s is None:
             return
         lost = now - self.last_gcs_heartbeat_s > self.params.get("COM_DL_LOSS_T")
-        if dll and self.armed and self.gcs_seen and lost and self.failsafe != "datalink":
-            # Also escalates an offboard-loss hold (PX4 runs the datalink action on top).
-            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated: no datalink")
-            self._failsafe_action({1: 5, 2: 5, 3: 3, 4: 4}.get(dll, 5), "datalink")
+        if self.armed and self.gcs_seen and lost and self.failsafe != "datalink":
+            dll = int(self.params.get("NAV_DLL_ACT"))
+            if dll:
+                # Also escalates an offboard-loss hold (PX4 runs the datalink action on top).
+                self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated: no datalink")
+                self._failsafe_action({1: 5, 2: 5, 3: 3, 4: 4}.get(dll, 5), "datalink")
         elif self.failsafe == "datalink" and not lost:
             self.failsafe = ""   # link back: a later loss triggers again (mode is kept)
 
