@@ -16,11 +16,15 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sim_bridge import models, physics
 from sim_bridge.physics import IDLE, Command
+
+if TYPE_CHECKING:
+    from sim_bridge.fleetplant import FleetPhysics
 
 __all__ = ["GRAVITY_MPS2", "HAVE_PHYSICS", "IDLE", "Command", "Plant"]
 
@@ -77,7 +81,11 @@ class Plant:
             # The jump fault: the estimator took in a position offset; the loops fly on it.
             base = self.env.estimator_error
             self.env = dataclasses.replace(self.env, estimator_error=_with_jump(base, jump_ned_m))
-        self.state = physics.initial_state((0.0, 0.0, 0.0), model=self.model)
+        self._state = physics.initial_state((0.0, 0.0, 0.0), model=self.model)
+        # Set by sim_bridge.fleetplant when this plant is stepped with the fleet: the state
+        # then lives in row _row of the fleet's arrays.
+        self._fleet: FleetPhysics | None = None
+        self._row = 0
         n = self.noise
         self._exact = n.pos_std_m == 0 and n.vel_std_mps == 0 and n._walk is None
 
@@ -91,29 +99,53 @@ class Plant:
             p = p + np.array([j[0], j[1], 0.0])
         return p
 
+    @property
+    def state(self) -> physics.VehicleState:
+        """The true state (physics.VehicleState); assigning one sets it."""
+        f = self._fleet
+        return self._state if f is None else f.state_of(self._row)
+
+    @state.setter
+    def state(self, value: physics.VehicleState) -> None:
+        if self._fleet is None:
+            self._state = value
+        else:
+            self._fleet.set_state(self._row, value)
+
     def step(self, cmd: Command, dt: float) -> None:
-        """Advance the true state by ``dt`` sim seconds under ``cmd``."""
-        self.state = physics.step(self.state, cmd, dt, self.model, self.env)
+        """Advance the true state by ``dt`` sim seconds under ``cmd`` (stepped with the fleet:
+        only record ``cmd``; ``FleetPhysics.step`` advances every plant of the tick)."""
+        f = self._fleet
+        if f is None:
+            self._state = physics.step(self._state, cmd, dt, self.model, self.env)
+        else:
+            f.set_command(self._row, cmd)
+
+    def _vec(self, name: str) -> np.ndarray:
+        f = self._fleet
+        return np.array(getattr(self._state, name)) if f is None else f.s[name][self._row].copy()
 
     @property
     def pos_ned_m(self) -> np.ndarray:
-        return self.state.pos_ned_m
+        return self._vec("pos")
 
     @property
     def vel_ned_mps(self) -> np.ndarray:
-        return self.state.vel_ned_mps
+        return self._vec("vel")
 
     @property
     def acc_ned_mps2(self) -> np.ndarray:
-        return self.state.acc_ned_mps2
+        return self._vec("acc")
 
     @property
     def on_ground(self) -> bool:
-        return bool(self.state.on_ground)
+        f = self._fleet
+        return bool(self._state.on_ground if f is None else f.s["on_ground"][self._row])
 
     @property
     def yaw_rad(self) -> float:
-        return float(self.state.yaw_rad)
+        f = self._fleet
+        return float(self._state.yaw_rad if f is None else f.s["yaw_rad"][self._row])
 
     def attitude(self) -> tuple[float, float, float]:
         """(roll, pitch, yaw) rad consistent with the rotor acceleration."""
@@ -128,7 +160,10 @@ class Plant:
         Without noise the estimate is the state itself: no arrays built, no draw taken (the
         generator is untouched either way, as :func:`physics.estimate` leaves it)."""
         if self._exact:
-            s = self.state
+            f = self._fleet
+            if f is not None:
+                return f.s["pos"][self._row].tolist(), f.s["vel"][self._row].tolist()
+            s = self._state
             return list(s.pos), list(s.vel)
         pos, vel = self.estimate()
         return pos.tolist(), vel.tolist()

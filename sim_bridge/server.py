@@ -17,6 +17,7 @@ import sys
 import time
 from typing import Any, TextIO
 
+from sim_bridge import fleetplant
 from sim_bridge.clock import SimClock
 from sim_bridge.fleet import Fleet
 from sim_bridge.link import FaultyEndpoint, SharedUdp, TcpEndpoint, UdpEndpoint
@@ -97,6 +98,20 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
     return 0
 
 
+def _step_fleet(fleet: fleetplant.FleetPhysics, dt: float) -> fleetplant.FleetPhysics | None:
+    try:
+        fleet.step(dt)
+    except Exception:
+        # Never expected; the scalar step is the reference, so fall back to it for good.
+        log.exception("vectorised physics failed; stepping every vehicle on its own")
+        fleet.unbind()
+        for p, cmd in zip(fleet.plants, fleet._last_cmd, strict=True):
+            if cmd is not None:
+                p.step(cmd, dt)
+        return None
+    return fleet
+
+
 def write_ports(path: str, vehicles: list[Vehicle]) -> None:
     """``{"vehicles": [{"sysid", "name", "link", "host", "port"}]}``: the ports as bound (a
     vehicle given port 0 reports the one the OS picked). Written to a temporary name and
@@ -115,6 +130,9 @@ async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: fl
                         ) -> None:
     dt = 1.0 / physics_hz
     max_lag_s = MAX_CATCHUP_STEPS * dt
+    # Vehicles with a plain environment step together (sim_bridge.fleetplant); a vehicle's
+    # control and streams stay its own, before and after the step.
+    batch = fleetplant.bind([v.plant for v in vehicles])
     while not stop.is_set():
         target = clock.wall_target_s()
         if target - clock.sim_s > max_lag_s:
@@ -125,7 +143,15 @@ async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: fl
             clock.sim_s += dt
             for v in vehicles:
                 try:
-                    v.tick(dt)
+                    v.control(dt)
+                except Exception:
+                    v.log_error("tick failed")
+                    v.stats.reject("handler_error")
+            if batch is not None:
+                batch = _step_fleet(batch, dt)
+            for v in vehicles:
+                try:
+                    v.after_step(dt)
                 except Exception:
                     v.log_error("tick failed")
                     v.stats.reject("handler_error")

@@ -211,17 +211,26 @@ class Vehicle:
     # ------------------------------------------------------------------ loop
     def tick(self, dt: float) -> None:
         """One fixed physics step of ``dt`` sim seconds, then the streams that are due."""
-        now = self.clock.now()
-        ap = self.autopilot
+        self.control(dt)
+        self.after_step(dt)
+
+    def control(self, dt: float) -> None:
+        """The first half of :meth:`tick`: the autopilot's command, given to the plant (which
+        steps now, or with the fleet when it is bound to a ``FleetPhysics``)."""
         try:
-            cmd = ap.update()
+            cmd = self.autopilot.update()
         except Exception:
             self.log_error("autopilot update failed; keeping the last command")
             self.stats.reject("handler_error")
             cmd = self.command if self.command is not None else IDLE
         self.command = cmd
         self.plant.step(cmd, dt)
-        if ap.armed or self._battery_fault:
+
+    def after_step(self, dt: float) -> None:
+        """The second half of :meth:`tick`, once the plant has stepped: battery, estimate,
+        the streams that are due."""
+        now = self.clock.now()
+        if self.autopilot.armed or self._battery_fault:
             self._drain_battery(now, dt)
         # The estimate is drawn lazily (only on ticks that send a position message); a frozen
         # estimate keeps the last one.
