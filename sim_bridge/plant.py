@@ -48,7 +48,11 @@ class Plant:
     atmosphere makes).
     """
 
-    backend = "physics"
+    @property
+    def backend(self) -> str:
+        """What steps it (the startup line): ``physics``, or ``physics (vectorised)`` when
+        stepped with the fleet (sim_bridge.fleetplant)."""
+        return "physics" if self._fleet is None else "physics (vectorised)"
 
     def __init__(self, personality: str, model: str = "calibrated", seed: int = 0,
                  noise: str = "none", wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0),

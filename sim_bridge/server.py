@@ -69,6 +69,9 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
     clock = SimClock(fleet.speedup)
     shared: dict[int, SharedUdp] = {}
     vehicles = build_vehicles(fleet, clock, shared)
+    # Vehicles with a plain environment step together (sim_bridge.fleetplant); a vehicle's
+    # control and streams stay its own, before and after the step.
+    batch = fleetplant.bind([v.plant for v in vehicles])
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -87,7 +90,7 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
             write_ports(ports_file, vehicles)
         print("sim-bridge: ready", file=out, flush=True)
         await _physics_loop(vehicles, clock, fleet.physics_hz, stop, truth, duration_s,
-                            list(shared.values()))
+                            list(shared.values()), batch)
     finally:
         for v in started:
             v.close()
@@ -126,13 +129,10 @@ def write_ports(path: str, vehicles: list[Vehicle]) -> None:
 
 async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: float,
                         stop: asyncio.Event, truth: TruthRecorder | None,
-                        duration_s: float | None, shared: list[SharedUdp] | None = None
-                        ) -> None:
+                        duration_s: float | None, shared: list[SharedUdp] | None = None,
+                        batch: fleetplant.FleetPhysics | None = None) -> None:
     dt = 1.0 / physics_hz
     max_lag_s = MAX_CATCHUP_STEPS * dt
-    # Vehicles with a plain environment step together (sim_bridge.fleetplant); a vehicle's
-    # control and streams stay its own, before and after the step.
-    batch = fleetplant.bind([v.plant for v in vehicles])
     while not stop.is_set():
         target = clock.wall_target_s()
         if target - clock.sim_s > max_lag_s:

@@ -69,8 +69,12 @@ def test_ardupilot_streams_only_on_request_and_refuses_before_ready():
         assert m.z == pytest.approx(0.0, abs=0.05)
 
 
-def test_ardupilot_guided_rules_type_mask_timeout_and_no_takeoff_from_setpoints():
-    with running_sim_bridge(autopilot="ardupilot", speedup=4, ready_after_s=0.5) as sb:
+@pytest.mark.parametrize("vehicles", [1, 40])
+def test_ardupilot_guided_rules_type_mask_timeout_and_no_takeoff_from_setpoints(vehicles: int):
+    # 40 vehicles: vehicle 0 flies while 39 stand idle, all stepped by the vectorised physics.
+    with running_sim_bridge(autopilot="ardupilot", vehicles=vehicles, speedup=4,
+                            ready_after_s=0.5) as sb:
+        assert ("physics (vectorised)" in sb.lines[0]) == (vehicles > 1), sb.lines[0]
         c = Client(sb.url(0))
         c.mav.request_data_stream_send(1, 1, mavlink.MAV_DATA_STREAM_ALL, 10, 1)
         c.wait_armable(30)

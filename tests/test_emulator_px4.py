@@ -91,8 +91,13 @@ def test_px4_arming_refused_until_ready_then_offboard_rules():
     assert s["sp_applied"] > 0 and s["sp_ignored"] > 0
 
 
-def test_px4_takeoff_land_autodisarm_and_loss_action_land():
-    with running_sim_bridge(speedup=5, ready_after_s=1) as sb:
+@pytest.mark.parametrize("vehicles", [1, 40])
+def test_px4_takeoff_land_autodisarm_and_loss_action_land(vehicles: int):
+    # 40 vehicles: vehicle 0 flies while 39 stand idle, all stepped by the vectorised physics
+    # (sim_bridge.fleetplant); streams capped so that the unread 39 cost little.
+    extra = ("--max-stream-hz", "20") if vehicles > 1 else ()
+    with running_sim_bridge(*extra, vehicles=vehicles, speedup=5, ready_after_s=1) as sb:
+        assert ("physics (vectorised)" in sb.lines[0]) == (vehicles > 1), sb.lines[0]
         c = Client(sb.url(0))
         c.wait_armable(30)
         assert set_param(c, "MIS_TAKEOFF_ALT", 4.0, mavlink.MAV_PARAM_TYPE_REAL32) == 4.0
