@@ -21,8 +21,12 @@ checkout (e.g. ``git archive main sim_bridge | tar -x -C DIR`` for "before"), se
 ``--tree`` give one row each. ``--profile OUT`` runs the emulator under cProfile (one size),
 writing OUT.
 
+``--inproc`` adds the emulator's own work measured in-process (no sockets, no event loop), per
+tree: the physics loop's CPU per simulated second and the setpoints' (one per vehicle at 50 Hz)
+— steadier than the process figures on a shared machine.
+
 Run:  python3 benchmarks/bench_emulator_scale.py [--counts 200,500] [--duration 10]
-          [--tree DIR ...] [--per-datagram 1] [--profile OUT]
+          [--tree DIR ...] [--per-datagram 1] [--profile OUT] [--inproc] [--json OUT]
 """
 
 from __future__ import annotations
@@ -237,6 +241,84 @@ def run_one(n: int, tree: Path, args: argparse.Namespace) -> dict:
             "real_time": sim_per_wall >= 0.99 and min(lpn) >= 0.95 * RATE_HZ}
 
 
+def inproc(n: int, seconds: float = 2.0) -> dict:
+    """The emulator's own work without sockets or the event loop, in this process (whatever
+    ``sim_bridge`` is on sys.path, so it runs for an older tree too): n vehicles built from
+    the scale fleet with the station's stream rates, stepped at 100 Hz; then one setpoint to
+    every vehicle handed to its shared port as a datagram. CPU seconds per simulated second
+    (time.process_time)."""
+    import importlib.util
+
+    from sim_bridge.clock import SimClock
+    from sim_bridge.codec import make_sender
+    from sim_bridge.fleet import build_fleet
+    from sim_bridge.server import build_vehicles
+
+    fleet = build_fleet(fleet_yaml(n))
+    clock = SimClock()
+    shared: dict = {}
+    vs = build_vehicles(fleet, clock, shared)
+    for v in vs:
+        for msgid, hz in STREAMS_HZ.items():
+            v.set_stream(msgid, 1.0 / hz if hz > 0 else None)
+
+    class Sink:   # the station's address: frames are built and packed, the syscall is skipped
+        def sendto(self, data: bytes, addr: object) -> None:
+            pass
+
+        def is_closing(self) -> bool:
+            return False
+
+    for g in shared.values():
+        g._transport = Sink()
+        g._reply[("127.0.0.1", 9)] = None
+    batch = None
+    if importlib.util.find_spec("sim_bridge.fleetplant") is not None:
+        from sim_bridge import fleetplant
+        batch = fleetplant.bind([v.plant for v in vs])
+    dt = 0.01
+
+    def ticks(k: int) -> None:
+        for _ in range(k):
+            clock.sim_s += dt
+            if batch is None:
+                for v in vs:
+                    v.tick(dt)
+            else:
+                for v in vs:
+                    v.control(dt)
+                batch.step(dt)
+                for v in vs:
+                    v.after_step(dt)
+            for g in shared.values():
+                g.flush()
+
+    ticks(100)
+    k = int(seconds / dt)
+    t0 = time.process_time()
+    ticks(k)
+    tick_cpu = (time.process_time() - t0) / (k * dt)
+    mav = make_sender(255, 190)
+    dgrams = [(v.endpoint.shared, mav.set_position_target_local_ned_encode(
+        0, v.sysid, 1, 1, TYPE_MASK_ACCEL, 0, 0, 0, 0, 0, 0, 0.1, -0.2, 0.05, 0, 0).pack(mav))
+        for v in vs]
+    addr = ("127.0.0.1", 9)
+    t0 = time.process_time()
+    rounds = 50
+    for _ in range(rounds):
+        for g, d in dgrams:
+            (g._received if hasattr(g, "_received") else g.datagram_received)(d, addr)
+    rx_cpu = (time.process_time() - t0) / rounds * RATE_HZ
+    return {"vehicles": n, "tick_cpu": tick_cpu, "rx_cpu": rx_cpu, "vectorised": batch is not None}
+
+
+def run_inproc(n: int, tree: Path) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run([sys.executable, __file__, "--inproc-worker", str(n)], env=env,
+                         cwd=str(tree), capture_output=True, text=True, timeout=600, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--counts", default="200,500")
@@ -250,7 +332,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--client-core", type=int, default=1, help="CPU of the client (-1: none)")
     p.add_argument("--profile", help="run the emulator under cProfile, stats to this file")
     p.add_argument("--json", help="write the rows to this file")
+    p.add_argument("--inproc", action="store_true",
+                   help="also measure the emulator's own work in-process (no sockets, no event "
+                        "loop), per tree and size")
+    p.add_argument("--inproc-worker", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.inproc_worker:
+        if args.core is not None and args.core >= 0:
+            os.sched_setaffinity(0, {args.core})
+        print(json.dumps(inproc(args.inproc_worker)))
+        return 0
     args.core = None if args.core < 0 else args.core
     args.client_core = None if args.client_core < 0 else args.client_core
     trees = [Path(t).resolve() for t in args.tree] or [ROOT]
@@ -277,6 +368,20 @@ def main(argv: list[str] | None = None) -> int:
     print("CPU share = emulator CPU s / wall s (1.00 = its core is full); CPU needed = CPU s per "
           "simulated s (> 1.00: one core cannot keep real time); load = 1-min load average "
           "after the row")
+    if args.inproc:
+        print(f"{'tree (in-process)':<28} {'vehicles':>8} {'vectorised':>10} {'tick CPU':>9} "
+              f"{'setpoint rx CPU':>15} {'sum':>6}")
+        for tree in trees:
+            for n in counts:
+                r = run_inproc(n, tree)
+                r["tree"] = str(tree)
+                results.append(r)
+                print(f"{str(tree)[-28:]:<28} {n:>8} {'yes' if r['vectorised'] else 'no':>10} "
+                      f"{r['tick_cpu']:>9.3f} {r['rx_cpu']:>15.3f} "
+                      f"{r['tick_cpu'] + r['rx_cpu']:>6.3f}", flush=True)
+        print("in-process: CPU s per simulated s of the physics loop (control, step, streams, "
+              "packing; sendto skipped) and of one setpoint per vehicle at 50 Hz (split, "
+              "validate, dispatch)")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0
