@@ -143,3 +143,40 @@ def bind(plants: list[Plant]) -> FleetPhysics | None:
         return None
     log.info("vectorised physics for %d of %d vehicles", len(ok), len(plants))
     return FleetPhysics(ok)
+
+
+def _bench() -> None:
+    """``python -m sim_bridge.fleetplant``: CPU per physics tick, one by one vs vectorised."""
+    import time
+
+    from sim_bridge.physics import Command, initial_state
+    from sim_bridge.plant import IDLE, Plant
+
+    fly = Command("vel_accel", vel_ned_mps=(1.0, 0.5, -1.0), acc_ned_mps2=(0.2, 0.0, 0.0))
+    print("CPU ms per tick (time.process_time, dt 0.01 s, 200 ticks)")
+    print(f"{'model':<22}{'vehicles':>9}{'situation':>12}{'one by one':>12}{'vectorised':>12}")
+    for personality, kind in (("px4", "ideal"), ("px4", "calibrated"),
+                              ("ardupilot", "calibrated")):
+        for n in (32, 200, 500, 1000):
+            for label, cmd in (("idle", IDLE), ("flying", fly)):
+                row = []
+                for vectorised in (False, True):
+                    plants = [Plant(personality, kind) for _ in range(n)]
+                    if cmd is not IDLE:
+                        for p in plants:
+                            p.state = initial_state((0.0, 0.0, -10.0), on_ground=False,
+                                                    model=p.model)
+                    fleet = FleetPhysics(plants) if vectorised else None
+                    t0 = time.process_time()
+                    for _ in range(200):
+                        for p in plants:
+                            p.step(cmd, 0.01)
+                        if fleet is not None:
+                            fleet.step(0.01)
+                    row.append((time.process_time() - t0) / 200 * 1e3)
+                print(f"{personality + '/' + kind:<22}{n:>9}{label:>12}{row[0]:>12.3f}"
+                      f"{row[1]:>12.3f}")
+
+
+if __name__ == "__main__":
+    _bench()
