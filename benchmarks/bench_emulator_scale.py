@@ -15,8 +15,10 @@ frames it receives from their headers.
 Printed per tree and size: the emulator's CPU share (CPU s / wall s over the window), sim/wall
 (simulated seconds per wall second from LOCAL_POSITION_NED's time_boot_ms: 1.00 = real time),
 CPU needed (CPU s per simulated s: the share of a core real time needs), LOCAL_POSITION_NED per
-vehicle per wall second (mean / worst vehicle) and whether it ran in real time (sim/wall >=
-0.99 and every vehicle >= 95 % of 50 Hz). ``--tree DIR`` runs the emulator from another
+vehicle per wall second (mean / worst vehicle), the share of the client's setpoints the
+emulator handled (its exit stats; what it did not read in time the kernel dropped from its
+socket buffer) and whether it ran in real time (sim/wall >= 0.99 and every vehicle >= 95 % of
+50 Hz). ``--tree DIR`` runs the emulator from another
 checkout (e.g. ``git archive main sim_bridge | tar -x -C DIR`` for "before"), several
 ``--tree`` give one row each. ``--profile OUT`` runs the emulator under cProfile (one size),
 writing OUT.
@@ -114,6 +116,8 @@ def client(ports: list[dict], per_datagram: int, warmup_s: float, window_s: floa
             0, sid, 1, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_ACCEL, 0, 0, 0, 0, 0, 0,
             0.1, -0.2, 0.05, 0, 0).pack(mav) for sid in sysids]
         setpoints.append(_pack(sps, 1400, per_datagram))
+    per_port = [len(v) for v in by_port.values()]
+    sp_sent = sp_failed = 0
     poller = select.epoll()
     index = {s.fileno(): i for i, s in enumerate(socks)}
     for s in socks:
@@ -150,12 +154,13 @@ def client(ports: list[dict], per_datagram: int, warmup_s: float, window_s: floa
             next_sp += period
             if next_sp < now:
                 next_sp = now + period
-            for s, dgrams in zip(socks, setpoints, strict=True):
+            for s, dgrams, nsp in zip(socks, setpoints, per_port, strict=True):
                 for d in dgrams:
                     try:
                         s.send(d)
                     except (BlockingIOError, ConnectionRefusedError):
-                        pass
+                        sp_failed += 1
+                sp_sent += nsp
         timeout = max(0.0, min(next_sp, next_hb) - time.monotonic())
         for fd, _ev in poller.poll(timeout):
             s = socks[index[fd]]
@@ -182,7 +187,8 @@ def client(ports: list[dict], per_datagram: int, warmup_s: float, window_s: floa
                     i += 12 + length + (13 if buf[i + 2] & 1 else 0)
     wall = time.monotonic() - window_start
     rows = [row for c in counts for row in c.values()]
-    out.put({"window_s": wall, "frames": frames, "rows": rows})
+    out.put({"window_s": wall, "frames": frames, "rows": rows, "sp_sent": sp_sent,
+             "sp_send_failed": sp_failed})
 
 
 def run_one(n: int, tree: Path, args: argparse.Namespace) -> dict:
@@ -206,17 +212,18 @@ def run_one(n: int, tree: Path, args: argparse.Namespace) -> dict:
         ctx = mp.get_context("fork")
         q: mp.Queue = ctx.Queue()
         rx = None
+        lines: list[str] = []
         try:
-            wait_ready(proc, 300.0)
+            lines = wait_ready(proc, 300.0)
             ports = json.loads(ports_file.read_text())["vehicles"]
             rx = ctx.Process(target=client, args=(ports, args.per_datagram, args.warmup,
                                                   args.duration, args.client_core, q),
                              daemon=True)
             rx.start()
             time.sleep(args.warmup)
-            cpu0, t0 = proc_cpu_s(proc.pid), time.monotonic()
+            cpu0, t0, sys0 = proc_cpu_s(proc.pid), time.monotonic(), _sys_s(proc.pid)
             time.sleep(args.duration)
-            cpu1, t1 = proc_cpu_s(proc.pid), time.monotonic()
+            cpu1, t1, sys1 = proc_cpu_s(proc.pid), time.monotonic(), _sys_s(proc.pid)
             res = q.get(timeout=args.warmup + args.duration + 60)
             rx.join(5)
         finally:
@@ -224,10 +231,11 @@ def run_one(n: int, tree: Path, args: argparse.Namespace) -> dict:
                 rx.terminate()
             proc.terminate()
             try:
-                proc.communicate(timeout=60)
+                proc.wait(timeout=60)
             except subprocess.TimeoutExpired:
                 proc.kill()
-                proc.communicate()
+                proc.wait()
+        handled = _setpoints_handled(lines, n)
     window = res["window_s"]
     rows = res["rows"]
     lpn = [r[0] / window for r in rows] + [0.0] * (n - len(rows))
@@ -235,10 +243,35 @@ def run_one(n: int, tree: Path, args: argparse.Namespace) -> dict:
     sim_s = spans[len(spans) // 2] if spans else float("nan")
     cpu = cpu1 - cpu0
     sim_per_wall = sim_s / window
-    return {"vehicles": n, "cpu_share": cpu / (t1 - t0), "sim_per_wall": sim_per_wall,
+    return {"vehicles": n, "cpu_share": cpu / (t1 - t0), "sys_share": (sys1 - sys0) / (t1 - t0),
+            "sim_per_wall": sim_per_wall,
             "cpu_needed": cpu / (t1 - t0) / sim_per_wall if sim_per_wall > 0 else float("nan"),
             "lpn_mean": sum(lpn) / n, "lpn_min": min(lpn), "frames_per_s": res["frames"] / window,
-            "real_time": sim_per_wall >= 0.99 and min(lpn) >= 0.95 * RATE_HZ}
+            "real_time": sim_per_wall >= 0.99 and min(lpn) >= 0.95 * RATE_HZ,
+            "setpoints_sent": res["sp_sent"], "setpoints_handled": handled,
+            "handled_share": handled / res["sp_sent"] if res["sp_sent"] else float("nan")}
+
+
+def _sys_s(pid: int) -> float:
+    """System (kernel) CPU seconds of a process: the sockets' share of its CPU."""
+    with open(f"/proc/{pid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[12]) / os.sysconf("SC_CLK_TCK")
+
+
+def _setpoints_handled(lines: list[str], n: int) -> int:
+    """sp_applied + sp_ignored summed over the emulator's stats table (printed on exit; the
+    output thread may still be reading it)."""
+    deadline = time.monotonic() + 10.0
+    while True:
+        try:
+            start = next(i for i, ln in enumerate(lines) if ln.strip() == "sim-bridge: stats")
+        except StopIteration:
+            start = None
+        rows = lines[start + 2:start + 2 + n] if start is not None else []
+        if len(rows) == n or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    return sum(int(r.split()[5]) + int(r.split()[6]) for r in rows)
 
 
 def inproc(n: int, seconds: float = 2.0) -> dict:
@@ -358,15 +391,20 @@ def main(argv: list[str] | None = None) -> int:
             r["load"] = os.getloadavg()[0]
             results.append(r)
             print(f"  measured {tree} {n}", flush=True)
-    print(f"{'tree':<28} {'vehicles':>8} {'CPU share':>9} {'sim/wall':>8} {'CPU needed':>10} "
-          f"{'LPN Hz mean/min':>16} {'frames/s':>9} {'real time':>9} {'load':>5}")
+    print(f"{'tree':<28} {'vehicles':>8} {'CPU share':>9} {'of it sys':>9} {'sim/wall':>8} "
+          f"{'CPU needed':>10} "
+          f"{'LPN Hz mean/min':>16} {'frames/s':>9} {'setpoints in':>12} {'real time':>9} "
+          f"{'load':>5}")
     for r in results:
         print(f"{r['tree'][-28:]:<28} {r['vehicles']:>8} {r['cpu_share']:>9.2f} "
-              f"{r['sim_per_wall']:>8.2f} {r['cpu_needed']:>10.2f} "
+              f"{r['sys_share']:>9.2f} {r['sim_per_wall']:>8.2f} {r['cpu_needed']:>10.2f} "
               f"{r['lpn_mean']:>8.1f} /{r['lpn_min']:>6.1f} {r['frames_per_s']:>9.0f} "
-              f"{'yes' if r['real_time'] else 'NO':>9} {r['load']:>5.2f}")
+              f"{100 * r['handled_share']:>11.1f}% {'yes' if r['real_time'] else 'NO':>9} "
+              f"{r['load']:>5.2f}")
     print("CPU share = emulator CPU s / wall s (1.00 = its core is full); CPU needed = CPU s per "
-          "simulated s (> 1.00: one core cannot keep real time); load = 1-min load average "
+          "simulated s (> 1.00: one core cannot keep real time); setpoints in = setpoints the "
+          "emulator handled (its stats: applied + ignored) / setpoints the client sent, whole "
+          "run (the rest were lost in the emulator's socket buffer); load = 1-min load average "
           "after the row")
     if args.inproc:
         print(f"{'tree (in-process)':<28} {'vehicles':>8} {'vectorised':>10} {'tick CPU':>9} "
