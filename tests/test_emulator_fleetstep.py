@@ -111,6 +111,14 @@ def test_plants_read_their_rows_and_unbind_back() -> None:
         for p in plants:
             p.step(up, 0.01)
         fleet.step(0.01)
+    # A PARAM_SET replaces a plant's model (PX4's gains): the next step flies the new one.
+    q = plants[3]
+    q.model = q.model.replace(vel_p_xy=7.5, max_speed_xy_mps=0.8)
+    want = physics.step(q.state, up, 0.01, q.model, q.env)
+    for p in plants:
+        p.step(up, 0.01)
+    fleet.step(0.01)
+    _close(q.state, want, "after a model change")
     p = plants[7]
     s = p.state
     np.testing.assert_array_equal(p.pos_ned_m, s.pos)
