@@ -17,6 +17,7 @@ import sys
 import time
 from typing import Any, TextIO
 
+from sim_bridge import fleetplant
 from sim_bridge.clock import SimClock
 from sim_bridge.fleet import Fleet
 from sim_bridge.link import FaultyEndpoint, SharedUdp, TcpEndpoint, UdpEndpoint
@@ -68,6 +69,9 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
     clock = SimClock(fleet.speedup)
     shared: dict[int, SharedUdp] = {}
     vehicles = build_vehicles(fleet, clock, shared)
+    # Vehicles with a plain environment step together (sim_bridge.fleetplant); a vehicle's
+    # control and streams stay its own, before and after the step.
+    batch = fleetplant.bind([v.plant for v in vehicles])
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -86,7 +90,7 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
             write_ports(ports_file, vehicles)
         print("sim-bridge: ready", file=out, flush=True)
         await _physics_loop(vehicles, clock, fleet.physics_hz, stop, truth, duration_s,
-                            list(shared.values()))
+                            list(shared.values()), batch)
     finally:
         for v in started:
             v.close()
@@ -95,6 +99,20 @@ async def serve(fleet: Fleet, *, truth_path: str | None = None, truth_hz: float 
         rows = [(v.sysid, v.name, v.stats) for v in vehicles]
         print(format_table(rows), file=out, flush=True)
     return 0
+
+
+def _step_fleet(fleet: fleetplant.FleetPhysics, dt: float) -> fleetplant.FleetPhysics | None:
+    try:
+        fleet.step(dt)
+    except Exception:
+        # Never expected; the scalar step is the reference, so fall back to it for good.
+        log.exception("vectorised physics failed; stepping every vehicle on its own")
+        fleet.unbind()
+        for p, cmd in zip(fleet.plants, fleet._last_cmd, strict=True):
+            if cmd is not None:
+                p.step(cmd, dt)
+        return None
+    return fleet
 
 
 def write_ports(path: str, vehicles: list[Vehicle]) -> None:
@@ -111,8 +129,8 @@ def write_ports(path: str, vehicles: list[Vehicle]) -> None:
 
 async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: float,
                         stop: asyncio.Event, truth: TruthRecorder | None,
-                        duration_s: float | None, shared: list[SharedUdp] | None = None
-                        ) -> None:
+                        duration_s: float | None, shared: list[SharedUdp] | None = None,
+                        batch: fleetplant.FleetPhysics | None = None) -> None:
     dt = 1.0 / physics_hz
     max_lag_s = MAX_CATCHUP_STEPS * dt
     while not stop.is_set():
@@ -125,7 +143,15 @@ async def _physics_loop(vehicles: list[Vehicle], clock: SimClock, physics_hz: fl
             clock.sim_s += dt
             for v in vehicles:
                 try:
-                    v.tick(dt)
+                    v.control(dt)
+                except Exception:
+                    v.log_error("tick failed")
+                    v.stats.reject("handler_error")
+            if batch is not None:
+                batch = _step_fleet(batch, dt)
+            for v in vehicles:
+                try:
+                    v.after_step(dt)
                 except Exception:
                     v.log_error("tick failed")
                     v.stats.reject("handler_error")

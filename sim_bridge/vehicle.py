@@ -17,11 +17,12 @@ from typing import Any
 from sim_bridge import signing
 from sim_bridge.autopilot.base import Autopilot, Sender
 from sim_bridge.clock import SimClock
-from sim_bridge.codec import encode, make_sender, mavlink, reject_reason
+from sim_bridge.codec import encode, encode_payload, make_sender, mavlink, reject_reason
 from sim_bridge.faults import FaultInjector, FaultSpec
 from sim_bridge.geo import Geodetic, ned_to_geodetic
 from sim_bridge.plant import IDLE, Plant
 from sim_bridge.stats import VehicleStats
+from sim_bridge.telemetry import FAST
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +79,9 @@ class Vehicle:
                            gust_std_mps=f.gust_std_mps, gust_seed=spec.seed // 1000,
                            jump_ned_m=self.faults.jump_ned_m if f.jump_at_s is not None else None)
         self.battery_pct = 100.0
+        # Faults that act on every tick, known at boot (most vehicles have neither).
+        self._battery_fault = f.battery_at_s is not None
+        self._may_freeze = f.freeze_at_s is not None
         self.mav = make_sender(spec.sysid, 1)
         self.verifier = signing.Verifier(signing_key) if signing_key else None
         if signing_key:
@@ -166,6 +170,14 @@ class Vehicle:
         self.stats.packets_out += 1
         self.endpoint.send(buf)
 
+    def send_payload(self, msgid: int, crc_extra: int, payload: bytes) -> None:
+        """:meth:`send` for a payload packed by ``sim_bridge.telemetry`` (no message object)."""
+        if self.verifier is not None:
+            signing.refresh_outgoing(self.mav)
+        buf = encode_payload(self.mav, msgid, crc_extra, payload)
+        self.stats.packets_out += 1
+        self.endpoint.send(buf)
+
     def can_send(self, msgid: int) -> bool:
         return msgid in self._builders
 
@@ -173,6 +185,10 @@ class Vehicle:
         return msgid in self._builders and msgid != M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 
     def send_now(self, msgid: int) -> None:
+        fast = FAST.get(msgid)
+        if fast is not None:
+            self.send_payload(msgid, fast[0], fast[1](self))
+            return
         build = self._builders.get(msgid)
         if build is not None:
             msg = build()
@@ -195,20 +211,30 @@ class Vehicle:
     # ------------------------------------------------------------------ loop
     def tick(self, dt: float) -> None:
         """One fixed physics step of ``dt`` sim seconds, then the streams that are due."""
-        now = self.clock.now()
-        ap = self.autopilot
+        self.control(dt)
+        self.after_step(dt)
+
+    def control(self, dt: float) -> None:
+        """The first half of :meth:`tick`: the autopilot's command, given to the plant (which
+        steps now, or with the fleet when it is bound to a ``FleetPhysics``)."""
         try:
-            cmd = ap.update()
+            cmd = self.autopilot.update()
         except Exception:
             self.log_error("autopilot update failed; keeping the last command")
             self.stats.reject("handler_error")
             cmd = self.command if self.command is not None else IDLE
         self.command = cmd
         self.plant.step(cmd, dt)
-        self._drain_battery(now, dt)
+
+    def after_step(self, dt: float) -> None:
+        """The second half of :meth:`tick`, once the plant has stepped: battery, estimate,
+        the streams that are due."""
+        now = self.clock.now()
+        if self.autopilot.armed or self._battery_fault:
+            self._drain_battery(now, dt)
         # The estimate is drawn lazily (only on ticks that send a position message); a frozen
         # estimate keeps the last one.
-        self._est_stale = not self.faults.frozen(now)
+        self._est_stale = not self._may_freeze or not self.faults.frozen(now)
         if now + 1e-9 < self._next_any:
             return   # no stream due on this tick
         ep = self.endpoint
@@ -234,9 +260,8 @@ class Vehicle:
     # ------------------------------------------------------------------ estimate
     def _refresh_estimate(self) -> None:
         if self._est_stale:
-            pos, vel = self.plant.estimate()
             # Python floats: the builders do scalar maths, which is slow on numpy scalars.
-            self._est_pos, self._est_vel = pos.tolist(), vel.tolist()
+            self._est_pos, self._est_vel = self.plant.estimate_lists()
             jump = self.faults.jump_ned_m(self.clock.now())
             if jump is not None:
                 self._est_pos[0] += jump[0]
@@ -264,12 +289,16 @@ class Vehicle:
         return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, ap.mav_autopilot, ap.base_mode(),
                                            ap.custom_mode(), ap.system_status(), 3)
 
-    def _sys_status(self) -> Any:
-        ready = self.autopilot.is_ready()
+    def sensor_bits(self) -> tuple[int, int]:
+        """SYS_STATUS (present = enabled, health): position sensors healthy once ready."""
         present = SENSORS_BASE | SENSORS_POSITION | M.MAV_SYS_STATUS_PREARM_CHECK
         health = SENSORS_BASE
-        if ready:
+        if self.autopilot.is_ready():
             health |= SENSORS_POSITION | M.MAV_SYS_STATUS_PREARM_CHECK
+        return present, health
+
+    def _sys_status(self) -> Any:
+        present, health = self.sensor_bits()
         return M.MAVLink_sys_status_message(present, present, health, 200,
                                             self._battery_mv(), 500,
                                             round(self.battery_pct), 0, 0, 0, 0, 0, 0)
