@@ -91,7 +91,7 @@ def station_yaml(n: int, urls: list[str]) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------- station worker
 
-async def _station(cfg_path: str, seconds: float) -> dict[str, Any]:
+async def _station(cfg_path: str, seconds: float, supervise: bool = False) -> dict[str, Any]:
     from gcs_formation.config import load_config
     from gcs_formation.station.clock import StationClock
     from gcs_formation.station.core import Station
@@ -101,6 +101,9 @@ async def _station(cfg_path: str, seconds: float) -> dict[str, Any]:
         loop = st.loop
         assert loop is not None
         loop.streaming[:] = True
+        # The safety supervisor as in flight: separation, obstacles, speed, the mode watch
+        # (armed once a vehicle is seen in its setpoint mode: these stay on the ground).
+        loop.supervising = supervise
         st.start_loop()
         await asyncio.sleep(WARMUP_S)
         stats = loop.scheduler.stats
@@ -122,7 +125,9 @@ async def _station(cfg_path: str, seconds: float) -> dict[str, Any]:
                "age_p99_ms": 1e3 * float(np.percentile(ages, 99)),
                "overruns": stats.overruns, "cpu_s": c1 - c0, "wall_s": t1 - t0,
                "updates": sent, "vehicles": len(st.members),
-               "slow_frames": st.batch.sender.slow_sent if st.batch is not None else None}
+               "slow_frames": st.batch.sender.slow_sent if st.batch is not None else None,
+               "active_at_end": int(loop.active.sum()), "supervised": loop.supervising,
+               "safety_events": len(loop.stats()["safety_events"])}
         await st.stop_loop()
     return out
 
@@ -295,7 +300,7 @@ class _Emulator:
         self.proc.__exit__(*exc)
 
 
-def measure(n: int, seconds: float, mavsdk_n: int) -> dict[str, Any]:
+def measure(n: int, seconds: float, mavsdk_n: int, supervise: bool = False) -> dict[str, Any]:
     """The station against ``n`` emulated vehicles, then MAVSDK against ``mavsdk_n`` (its own
     emulator process, the same fleet settings: a client must not pay for the telemetry of
     vehicles it does not fly)."""
@@ -305,8 +310,8 @@ def measure(n: int, seconds: float, mavsdk_n: int) -> dict[str, Any]:
             cfg = Path(tmp) / "station.yaml"
             cfg.write_text(yaml.safe_dump(station_yaml(n, urls)))
             out["station"] = _run_worker(
-                ["--worker", "station", "--config", str(cfg), "--seconds", str(seconds)],
-                pid, 600)
+                ["--worker", "station", "--config", str(cfg), "--seconds", str(seconds),
+                 *(["--supervise"] if supervise else [])], pid, 600)
         if mavsdk_n:
             with _Emulator(mavsdk_n, Path(tmp) / "emu-mavsdk") as (pid, urls):
                 out["mavsdk"] = _run_worker(
@@ -323,12 +328,15 @@ def main() -> int:
     ap.add_argument("--mavsdk-max", type=int, default=25,
                     help="the MAVSDK loop flies min(size, this) vehicles (default 25)")
     ap.add_argument("--no-mavsdk", action="store_true")
+    ap.add_argument("--supervise", action="store_true",
+                    help="run the station's safety supervisor every tick, as in flight")
     ap.add_argument("--worker", choices=("station", "mavsdk"), help=argparse.SUPPRESS)
     ap.add_argument("--config", help=argparse.SUPPRESS)
     ap.add_argument("--urls", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker == "station":
-        print("RESULT " + json.dumps(asyncio.run(_station(args.config, args.seconds))),
+        print("RESULT " + json.dumps(asyncio.run(_station(args.config, args.seconds,
+                                                          args.supervise))),
               flush=True)
         return 0
     if args.worker == "mavsdk":
@@ -351,7 +359,7 @@ def main() -> int:
     results: dict[str, Any] = {}
     for n in sizes:
         mn = 0 if args.no_mavsdk else min(n, args.mavsdk_max, SHARE)
-        r = measure(n, args.seconds, mn)
+        r = measure(n, args.seconds, mn, args.supervise)
         s = r["station"]
         s_ups = s["updates"] / s["cpu_s"]
         row = {"rate_hz": s["rate_hz"], "tick_p50_ms": s["tick_p50_ms"],

@@ -94,7 +94,10 @@ async def _rig(form: str):
         members.append(m)
     for i, s in enumerate(socks):
         s.send(links[i].local_address,
-               s.tx.heartbeat_encode(2, 12, 157, 6 << 16, 4),
+               # vehicle 3 in POSCTL (main mode 3), the others in OFFBOARD (6)
+               s.tx.heartbeat_encode(2, 12, 157, (3 if i == 2 else 6) << 16, 4),
+               s.tx.sys_status_encode(1, 2, 3, 400, 12000, -1, -1 if i == 1 else 60 + i,
+                                      0, 0, 0, 0, 0, 0),
                s.tx.local_position_ned_encode(1000 + i, *POS_NED[i], *VEL_NED[i]))
     for _ in range(100):
         if all(v.telemetry.local_position is not None for v in vehicles):
@@ -136,6 +139,12 @@ def test_fast_path_sends_what_the_slow_path_sends(form: str) -> None:
             now = clock.now_s()
             for a, b in zip(fast.snapshot(now), slow.snapshot(now), strict=True):
                 np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+            # What the supervisor reads every tick: the same from the status table.
+            (ok_f, names_f), (ok_s, names_s) = fast._modes(), slow._modes()
+            assert ok_f.tolist() == ok_s.tolist() == [True, True, False]
+            assert names_f == names_s == ["OFFBOARD", "OFFBOARD", "POSCTL"]
+            np.testing.assert_array_equal(fast._batteries(), slow._batteries())
+            assert np.isnan(slow._batteries()[1]) and slow._batteries()[0] == 60
             for loop in (fast, slow):
                 loop.tick(now)
             await asyncio.sleep(0.05)

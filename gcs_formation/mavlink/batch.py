@@ -95,6 +95,18 @@ class PositionTable:
         return self.data[:, 7]
 
 
+class StatusTable:
+    """What the many-vehicle loop checks of every vehicle on every tick, kept up to date by
+    the vehicles as HEARTBEAT and SYS_STATUS arrive (``Vehicle.use_status_table``): whether
+    the last HEARTBEAT shows the mode in which setpoints are obeyed (1, 0; −1 before the
+    first), that mode's name, and the battery's charge (percent; NaN: not reported)."""
+
+    def __init__(self, n: int):
+        self.setpoint_mode = np.full(n, -1, dtype=np.int8)
+        self.mode: list[str | None] = [None] * n
+        self.battery_pct = np.full(n, np.nan)
+
+
 class SetpointBatch:
     """Sends one SET_POSITION_TARGET_LOCAL_NED to each of ``vehicles`` per :meth:`send`."""
 

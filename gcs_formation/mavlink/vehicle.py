@@ -190,6 +190,8 @@ class Vehicle:
         self._lp_lazy = False         # the table holds a newer LOCAL_POSITION_NED
         #: msgid -> (its telemetry update, the latest message, received_s) not applied yet.
         self._pending: dict[int, tuple[Any, Any, float]] = {}
+        self._status_table: Any = None   # batch.StatusTable, when the station uses one
+        self._status_row = -1
         self.commands = CommandChannel(
             self._send, vehicle=self.name, target_system=sysid, target_component=compid,
             station_sysid=link.sysid, station_compid=link.compid,
@@ -231,6 +233,8 @@ class Vehicle:
             return
         if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             self._on_heartbeat(msg, received_s)
+            if self._status_table is not None:
+                self._write_status()
             parts: tuple[str, ...] = ("status",)
         elif msg_id == mav.MAVLINK_MSG_ID_COMMAND_ACK:
             self.commands.on_ack(msg)
@@ -248,6 +252,10 @@ class Vehicle:
             if entry is None:
                 return
             parts, update = entry
+            if msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS and self._status_table is not None:
+                # As telemetry's Battery reads it (-1: not reported).
+                self._status_table.battery_pct[self._status_row] = (
+                    math.nan if msg.battery_remaining == -1 else float(msg.battery_remaining))
             self._snapshot = None  # rebuilt on the next read
             if not self._subs and not self._update_waiters:
                 # Nobody waits for it: keep the message, build its part when someone reads
@@ -272,6 +280,22 @@ class Vehicle:
         if lp is not None:
             table.data[row] = (*lp.pos_ned_m, *lp.vel_ned_mps, lp.time_boot_ms, lp.received_s)
 
+    def use_status_table(self, table: Any, row: int) -> None:
+        """Keep row ``row`` of ``table`` (a ``batch.StatusTable``) up to date: the setpoint
+        mode from every HEARTBEAT, the battery from every SYS_STATUS."""
+        self._status_table, self._status_row = table, row
+        self._write_status()
+        battery = self.part("battery")
+        if battery is not None and battery.remaining_pct is not None:
+            table.battery_pct[row] = battery.remaining_pct
+
+    def _write_status(self) -> None:
+        status = self._parts["status"]
+        if status is not None:
+            t, row = self._status_table, self._status_row
+            t.setpoint_mode[row] = 1 if self.autopilot.is_offboard(status.mode) else 0
+            t.mode[row] = status.mode
+
     def _position_written(self, received_s: float) -> None:
         self._messages += 1
         self._lp_lazy = True
@@ -284,9 +308,7 @@ class Vehicle:
 
     def _materialise(self) -> None:
         if self._pending:
-            pending, self._pending = self._pending, {}
-            for update, msg, received_s in pending.values():
-                update(self._parts, msg, received_s)
+            self._apply_pending()
         if self._lp_lazy:
             d = self._table.data[self._row]
             self._parts["local_position"] = LocalPosition(
@@ -294,11 +316,18 @@ class Vehicle:
                 int(d[6]), float(d[7]))
             self._lp_lazy = False
 
+    def _apply_pending(self) -> None:
+        pending, self._pending = self._pending, {}
+        for update, msg, received_s in pending.values():
+            update(self._parts, msg, received_s)
+
     def part(self, name: str) -> Any:
         """The latest of one telemetry part (a :data:`PARTS` name), without building the
         whole snapshot (the per-tick reads of a many-vehicle loop)."""
-        if self._pending or self._lp_lazy:
+        if name == "local_position":
             self._materialise()
+        elif self._pending:
+            self._apply_pending()
         return self._parts[name]
 
     def _on_heartbeat(self, msg: Any, now: float) -> None:

@@ -123,13 +123,15 @@ class FleetBatch:
     """
 
     def __init__(self, members: list[Member]):
-        from gcs_formation.mavlink.batch import PositionTable, SetpointBatch
+        from gcs_formation.mavlink.batch import PositionTable, SetpointBatch, StatusTable
 
         self.members = list(members)
         n = len(self.members)
         self.table = PositionTable(n)
+        self.status = StatusTable(n)
         for i, m in enumerate(self.members):
             m.vehicle.use_table(self.table, i)
+            m.vehicle.use_status_table(self.status, i)
         self.sender = SetpointBatch([m.vehicle for m in self.members])
         # Every member counts its setpoints in a row of one array (one add per tick).
         self.counts = np.stack([m._counts for m in self.members]) if n else np.zeros((0, 2),

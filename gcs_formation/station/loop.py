@@ -308,6 +308,9 @@ class FormationLoop:
 
     def _batteries(self) -> np.ndarray | None:
         """Each member's reported charge, percent (NaN: not reported; None: no member can)."""
+        if self.batch is not None:
+            b = self.batch.status.battery_pct
+            return None if np.isnan(b).all() else b.copy()
         out = np.full(len(self.members), np.nan)
         any_known = False
         for i, m in enumerate(self.members):
@@ -320,6 +323,11 @@ class FormationLoop:
 
     def _modes(self) -> tuple[np.ndarray | None, list[str | None] | None]:
         """Which members' last HEARTBEAT shows their setpoint mode (None if none can say)."""
+        if self.batch is not None:
+            st = self.batch.status
+            if not (st.setpoint_mode >= 0).any():
+                return None, None
+            return st.setpoint_mode == 1, list(st.mode)
         ok = np.zeros(len(self.members), dtype=bool)
         names: list[str | None] = []
         any_known = False
