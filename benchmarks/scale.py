@@ -24,7 +24,11 @@ CPU time (``time.process_time``, all threads) counts all of it; the worker also 
 has no child process.
 
 Usage: ``python3 benchmarks/scale.py [--sizes 5,50,200,500] [--seconds S] [--json OUT]
-[--mavsdk-max N] [--no-mavsdk]``. MAVSDK runs at min(size, ``--mavsdk-max``, default 25)
+[--mavsdk-max N] [--no-mavsdk] [--pin] [--supervise]``. ``--pin``: the client (station or
+MAVSDK, with all its threads) on one core and the emulator on another, as on two machines
+(unpinned, the OS often runs both on one core for a while: the station's tick waits for the
+emulator, and MAVSDK's threads hop cores). ``--supervise``: the station runs its safety
+supervisor every tick, as in flight. MAVSDK runs at min(size, ``--mavsdk-max``, default 25)
 vehicles. ``--json`` writes ``{"<size>": {"rate_hz", "tick_p99_ms", "updates_per_cpu_s",
 "mavsdk_updates_per_cpu_s", "ratio", ...}}``. Run it alone on the machine (other load shows
 up in every figure).
@@ -61,6 +65,10 @@ def _proc_cpu_s(pid: int) -> float:
     ticks = sum(int(x) for x in fields[11:15])
     return ticks / os.sysconf("SC_CLK_TCK")
 
+
+PIN: tuple[int, int] | None = None
+"""(client core, emulator core) when ``--pin``: each process on a core of its own, as on two
+machines; the orchestrator (idle while measuring) stays with the emulator."""
 
 SHARE = 250
 """Vehicles per emulator UDP port (``udp_share``): one port is one link, like a router or a
@@ -246,6 +254,8 @@ def _run_worker(args: list[str], emu_pid: int, timeout_s: float) -> dict[str, An
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     log = tempfile.TemporaryFile(mode="w+")   # MAVSDK's core logs every system it sees
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, env=env)
+    if PIN is not None:
+        os.sched_setaffinity(proc.pid, {PIN[0]})   # its threads, started later, inherit it
     emu0 = emu1 = None
     result = None
     assert proc.stdout is not None
@@ -294,6 +304,8 @@ class _Emulator:
 
         emu = self.proc.__enter__()
         assert emu.proc is not None
+        if PIN is not None:
+            os.sched_setaffinity(emu.proc.pid, {PIN[1]})
         return emu.proc.pid, served_urls(emu.ports)
 
     def __exit__(self, *exc: object) -> None:
@@ -328,6 +340,8 @@ def main() -> int:
     ap.add_argument("--mavsdk-max", type=int, default=25,
                     help="the MAVSDK loop flies min(size, this) vehicles (default 25)")
     ap.add_argument("--no-mavsdk", action="store_true")
+    ap.add_argument("--pin", action="store_true",
+                    help="pin the client and the emulator to cores of their own")
     ap.add_argument("--supervise", action="store_true",
                     help="run the station's safety supervisor every tick, as in flight")
     ap.add_argument("--worker", choices=("station", "mavsdk"), help=argparse.SUPPRESS)
@@ -349,10 +363,16 @@ def main() -> int:
         ap.error(f"--sizes: expected numbers like 5,50,200 (got {args.sizes!r})")
     if any(s < 1 or s > 1000 for s in sizes):
         ap.error("--sizes: each size must be 1..1000")
+    global PIN
+    cores = sorted(os.sched_getaffinity(0))
+    if args.pin and len(cores) >= 2:
+        PIN = (cores[0], cores[1])
+        os.sched_setaffinity(0, {cores[1]})
     load = os.getloadavg()
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, nproc {os.cpu_count()}, "
           f"load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; {args.seconds:g} s per "
-          f"measurement at {RATE_HZ:g} Hz")
+          f"measurement at {RATE_HZ:g} Hz; "
+          + (f"client on core {PIN[0]}, emulator on core {PIN[1]}" if PIN else "not pinned"))
     print(f"{'vehicles':>8} {'loop':>6} {'rate':>8} {'tick p50':>9} {'tick p99':>9} "
           f"{'age p50/p99':>12} {'CPU s':>6} {'emu CPU s':>9} {'updates/CPU-s':>13} "
           f"{'ratio':>6}")

@@ -79,6 +79,7 @@ from gcs_formation import safety
 from gcs_formation.errors import SafetyError
 
 from .law import FormationLaw
+from .leader import leader_accel
 
 if TYPE_CHECKING:
     from .escape import Escape
@@ -381,7 +382,12 @@ class FormationController:
         goal = None
         if self.escape is not None:
             goal = self.escape.goal(self._steps * self.h, self._xd)
-        out = self.law.leader(self._xd, self._vd, self.rng, goal_m=goal)
+        # leader_accel, not law.leader: the reference is this controller's own state (checked
+        # finite every tick), so the per-call input checks would run ~20 times a tick for
+        # nothing.
+        law = self.law
+        out = leader_accel(self._xd, self._vd, law.target_m, law.obstacles, law.gains,
+                           law.switches, self.rng, goal=goal)
         self._lc = bool(out.loop_closure_active)
         return np.array(out.accel_mps2, dtype=np.float64)
 
