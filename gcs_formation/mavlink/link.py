@@ -528,7 +528,7 @@ class Link:
         own_sysid, own_compid = self.sysid, self.compid
         routes = self._routes
         sinks = self._position_sinks
-        batches: dict[int, tuple[Any, dict[int, Any]]] = {}
+        batches: dict[int, tuple[Any, dict[int, Any], dict[int, PositionSink]]] = {}
         repeats: list[Any] = []
         for f in frames:
             if type(f) is not tuple:
