@@ -160,37 +160,9 @@ _FIELDS: dict[int, tuple[list[str], struct.Struct]] = {
 
 
 class LocalPositionFrame(RawFrame):
-    """LOCAL_POSITION_NED decoded with one struct call (the fields pymavlink would give)."""
+    """LOCAL_POSITION_NED with the fields pymavlink would give (see :func:`position_frame`)."""
 
     __slots__ = ("time_boot_ms", "vx", "vy", "vz", "x", "y", "z")
-
-    def __init__(self, buf: bytes, msgid: int, payload: bytes) -> None:
-        super().__init__(buf, msgid)
-        (self.time_boot_ms, self.x, self.y, self.z, self.vx, self.vy,
-         self.vz) = _LPN_STRUCT.unpack(payload)
-
-
-def _frame_starts(data: bytes) -> list[int] | None:
-    """Where each frame of a datagram starts, if it holds only whole MAVLink 2 frames of
-    known message ids with good CRCs (else None)."""
-    n = len(data)
-    o = 0
-    starts: list[int] = []
-    crc_extra = _CRC_EXTRA
-    crc16 = _mcrf4xx
-    while o < n:
-        if n - o < 12 or data[o] != 0xFD or data[o + 2] & 0xFE:
-            return None
-        plen = data[o + 1]
-        end = o + 12 + plen + (13 if data[o + 2] & 1 else 0)
-        extra = crc_extra.get(data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16)
-        crc_at = o + 10 + plen
-        if end > n or extra is None or (crc16(extra, crc16(data[o + 1:crc_at]))
-                                        != data[crc_at] | data[crc_at + 1] << 8):
-            return None
-        starts.append(o)
-        o = end
-    return starts
 
 
 #: A LOCAL_POSITION_NED from :meth:`PeerCodec.decode_datagram`: sysid, compid, the frame's
@@ -205,8 +177,7 @@ POSITION_PAYLOAD = np.dtype([("time_boot_ms", "<u4"), ("pos_vel_ned", "<f4", (6,
 
 def position_frame(data: bytes, sample: PositionSample) -> LocalPositionFrame:
     """The message object of a :data:`PositionSample` taken from ``data``."""
-    m = LocalPositionFrame.__new__(LocalPositionFrame)
-    RawFrame.__init__(m, data[sample[2]:sample[3]], _LPN)
+    m = LocalPositionFrame(data[sample[2]:sample[3]], _LPN)
     m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz = sample[5:]
     return m
 
@@ -282,9 +253,10 @@ class PeerCodec:
         self.stats.bytes_received += len(data)
         rx = self._rx
         if datagram and len(rx.buf) == rx.buf_index:
-            fast = self._split(data)
-            if fast is not None:
-                return fast
+            # The fast path (see ``RAW_IDS``), as message objects: not counted here (the
+            # link counts what it keeps, after the signature check).
+            return [position_frame(data, m) if type(m) is tuple else m
+                    for m in self._walk(data, count=False)]
         return self._decode_slow(data, datagram)
 
     def _decode_slow(self, data: bytes, datagram: bool) -> list[Any]:
@@ -318,48 +290,31 @@ class PeerCodec:
             good.append(m)
         return good
 
-    def _split(self, data: bytes) -> list[Any] | None:
-        """The fast path (see ``RAW_IDS``): the datagram's frames, or None when it does not
-        split into whole MAVLink 2 frames with good CRCs (then pymavlink parses it, and
-        counts what is wrong with it, as before)."""
-        starts = _frame_starts(data)
-        if starts is None:
-            return None
-        out: list[Any] = []
-        n = len(data)
-        last = len(starts) - 1
-        for k, o in enumerate(starts):
-            end = starts[k + 1] if k < last else n
-            m = self._frame(data, o, end)
-            if m is not None:
-                out.append(m)
-        if any(type(m) is bytes for m in out):
-            return self._decode_rest(out)
-        return out
-
     def decode_datagram(self, data: bytes) -> list[Any] | None:
         """:meth:`decode` + :meth:`account` of one whole UDP datagram, for a link that checks
         no signatures: its frames in order, each counted; a LOCAL_POSITION_NED as a
         :data:`PositionSample` tuple (no object), every other frame as :meth:`decode` gives
         it. None when the parser holds a partial frame from an earlier datagram: then call
-        :meth:`decode` (and :meth:`account` what it returns).
-
-        From the first byte that does not start a whole, good frame on, the rest of the
-        datagram goes to pymavlink's parser, which resynchronises and counts the damage
-        (what it would have done with the whole datagram: the frames before are the same).
-        """
+        :meth:`decode` (and :meth:`account` what it returns)."""
         rx = self._rx
         if len(rx.buf) != rx.buf_index:
             return None
-        stats = self.stats
-        stats.bytes_received += len(data)
+        self.stats.bytes_received += len(data)
+        return self._walk(data, count=True)
+
+    def _walk(self, data: bytes, *, count: bool) -> list[Any]:
+        """The datagram's frames, split by their MAVLink 2 headers and CRC-checked, in order
+        (``count``: each kept frame counted as it is met). From the first byte that does not
+        start a whole, good frame on, the rest of the datagram goes to pymavlink's parser,
+        which resynchronises and counts the damage (what it would have done with the whole
+        datagram: the frames before are the same)."""
         out: list[Any] = []
         n = len(data)
         o = 0
         crc_extra = _CRC_EXTRA
         crc16 = _mcrf4xx
         unpack = _LPN_STRUCT.unpack
-        account = self._account
+        account = self._account if count else None
         invalid = 0
         while o < n:
             if n - o < 12 or data[o] != 0xFD or data[o + 2] & 0xFE:
@@ -381,43 +336,37 @@ class PeerCodec:
                 if f - f != 0.0:        # a NaN or an infinity among them
                     invalid += 1
                 else:
-                    account(data[o + 5], data[o + 6], data[o + 4])
+                    if account is not None:
+                        account(data[o + 5], data[o + 6], data[o + 4])
                     out.append((data[o + 5], data[o + 6], o, end, payload,
                                 t, x, y, z, vx, vy, vz))
             else:
                 m = self._frame(data, o, end)
                 if type(m) is bytes:
                     for msg in self._decode_slow(m, False):
-                        self.account(msg)
+                        if account is not None:
+                            self.account(msg)
                         out.append(msg)
                 elif m is not None:
-                    account(data[o + 5], data[o + 6], data[o + 4])
+                    if account is not None:
+                        account(data[o + 5], data[o + 6], data[o + 4])
                     out.append(m)
             o = end
-        stats.invalid_frames += invalid
+        self.stats.invalid_frames += invalid
         if o < n:
             for msg in self._decode_slow(data[o:] if o else data, True):
-                self.account(msg)
+                if account is not None:
+                    self.account(msg)
                 out.append(msg)
         return out
 
     def _frame(self, data: bytes, o: int, end: int) -> Any:
-        """One checked frame of a datagram as the fast path's object (``bytes`` for
-        pymavlink to decode; None: a NaN/inf where the station reads numbers, counted)."""
+        """One checked frame of a datagram, not a position, as the fast path's object
+        (``bytes`` for pymavlink to decode; None: a NaN/inf where the station reads numbers,
+        counted)."""
         msgid = data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16
         plen = data[o + 1]
         frame = data[o:end] if (o or end != len(data)) else data
-        if msgid == _LPN:
-            payload = frame[10:10 + plen]
-            if plen < 28:
-                payload += bytes(28 - plen)  # MAVLink 2 strips trailing zero bytes
-            m: Any = LocalPositionFrame(frame, msgid, payload)
-            if not (math.isfinite(m.x) and math.isfinite(m.y) and math.isfinite(m.z)
-                    and math.isfinite(m.vx) and math.isfinite(m.vy)
-                    and math.isfinite(m.vz)):
-                self.stats.invalid_frames += 1
-                return None
-            return m
         if msgid in RAW_IDS:
             return RawFrame(frame, msgid)
         if msgid in FIELD_IDS:
@@ -428,15 +377,6 @@ class PeerCodec:
                 return None
             return m
         return frame   # pymavlink's, once the whole datagram is known to be sound
-
-    def _decode_rest(self, out: list[Any]) -> list[Any]:
-        done: list[Any] = []
-        for m in out:
-            if type(m) is bytes:
-                done.extend(self._decode_slow(m, False))
-            else:
-                done.append(m)
-        return done
 
     def account(self, m: Any) -> None:
         """Count one accepted message and follow its sender's sequence (loss, interleaving).
