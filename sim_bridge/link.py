@@ -58,9 +58,53 @@ class _Drained(asyncio.DatagramProtocol):
     """
 
     _rx: socket.socket | None = None
+    _transport: asyncio.DatagramTransport | None = None
+    #: One parser per source address (the least recently heard dropped past MAX_UDP_PEERS),
+    #: and the addresses that sent something valid: replies go to them.
+    _parsers: OrderedDict[Any, Any]
+    _reply: OrderedDict[Any, None]
 
     def _received(self, data: bytes, addr: Any) -> None:
         raise NotImplementedError
+
+    def _messages(self, data: bytes, addr: Any) -> list[Any]:
+        """One datagram from ``addr`` as messages: split by their headers when it holds only
+        whole setpoint frames, else through that sender's pymavlink parser."""
+        msgs = rxfast.split(data)
+        if msgs is not None:
+            return msgs
+        parser = self._parsers.get(addr)
+        if parser is None:
+            parser = make_parser()
+            self._parsers[addr] = parser
+            if len(self._parsers) > MAX_UDP_PEERS:
+                self._parsers.popitem(last=False)
+        else:
+            self._parsers.move_to_end(addr)
+        return _parse_datagram(parser, data, addr)
+
+    @property
+    def local_port(self) -> int:
+        assert self._transport is not None
+        return self._transport.get_extra_info("sockname")[1]
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable when nobody listens on the target: normal for UDP.
+        log.debug("udp error %s", exc)
+
+    def confirm_peer(self, peer: Any) -> None:
+        """A valid message came from ``peer``: send to it from now on."""
+        if peer not in self._reply:
+            self._reply[peer] = None
+            while len(self._reply) > MAX_UDP_PEERS:
+                self._reply.popitem(last=False)
+
+    def _send_to_peers(self, buf: bytes) -> None:
+        """Send ``buf`` as one datagram to every reply peer now."""
+        if self._transport is None or self._transport.is_closing():
+            return
+        for addr in self._reply:
+            self._transport.sendto(buf, addr)
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         ts = transport.get_extra_info("socket")
@@ -129,40 +173,13 @@ class UdpEndpoint(_Drained):
         except OSError as exc:
             raise EndpointError(f"cannot bind UDP {self.bind[0]}:{self.bind[1]}: {exc}") from exc
 
-    @property
-    def local_port(self) -> int:
-        assert self._transport is not None
-        return self._transport.get_extra_info("sockname")[1]
-
     def describe(self) -> str:
         tgt = f"{self.target[0]}:{self.target[1]}" if self.target else "-"
         return f"udp {self.bind[0]}:{self.local_port} -> {tgt}"
 
     def _received(self, data: bytes, addr: Any) -> None:
-        parser = self._parsers.get(addr)
-        if parser is None:
-            parser = make_parser()
-            self._parsers[addr] = parser
-            if len(self._parsers) > MAX_UDP_PEERS:
-                self._parsers.popitem(last=False)
-        else:
-            self._parsers.move_to_end(addr)
-        msgs = rxfast.split(data)
-        if msgs is None:
-            msgs = _parse_datagram(parser, data, addr)
-        for m in msgs:
+        for m in self._messages(data, addr):
             self.sink(m, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable when nobody listens on the target: normal for UDP.
-        log.debug("udp error %s", exc)
-
-    def confirm_peer(self, peer: Any) -> None:
-        """A valid message came from ``peer``: send to it from now on."""
-        if peer not in self._reply:
-            self._reply[peer] = None
-            while len(self._reply) > MAX_UDP_PEERS:
-                self._reply.popitem(last=False)
 
     def begin_batch(self) -> None:
         """Collect frames into as few datagrams as possible until ``end_batch`` (PX4 packs a
@@ -189,10 +206,7 @@ class UdpEndpoint(_Drained):
 
     def send_unbatched(self, buf: bytes) -> None:
         """Send ``buf`` as one datagram to every reply peer now."""
-        if self._transport is None or self._transport.is_closing():
-            return
-        for addr in self._reply:
-            self._transport.sendto(buf, addr)
+        self._send_to_peers(buf)
 
     def close(self) -> None:
         self._close_drain()
@@ -237,35 +251,12 @@ class SharedUdp(_Drained):
                 self._starting.set_result(None)
         await asyncio.shield(self._starting)
 
-    @property
-    def local_port(self) -> int:
-        assert self._transport is not None
-        return self._transport.get_extra_info("sockname")[1]
-
     def _received(self, data: bytes, addr: Any) -> None:
-        parser = self._parsers.get(addr)
-        if parser is None:
-            parser = make_parser()
-            self._parsers[addr] = parser
-            if len(self._parsers) > MAX_UDP_PEERS:
-                self._parsers.popitem(last=False)
-        msgs = rxfast.split(data)
-        if msgs is None:
-            msgs = _parse_datagram(parser, data, addr)
-        for m in msgs:
+        for m in self._messages(data, addr):
             target = getattr(m, "target_system", 0)
             ports = self._by_sysid.get(target) if target else None
             for port in (ports if ports is not None else self.ports):
                 port.sink(m, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        log.debug("udp error %s", exc)
-
-    def confirm_peer(self, peer: Any) -> None:
-        if peer not in self._reply:
-            self._reply[peer] = None
-            while len(self._reply) > MAX_UDP_PEERS:
-                self._reply.popitem(last=False)
 
     def queue(self, buf: bytes) -> None:
         if self._pending_len + len(buf) > MAX_DATAGRAM:
@@ -282,10 +273,7 @@ class SharedUdp(_Drained):
             self.send_now(data)
 
     def send_now(self, buf: bytes) -> None:
-        if self._transport is None or self._transport.is_closing():
-            return
-        for addr in self._reply:
-            self._transport.sendto(buf, addr)
+        self._send_to_peers(buf)
 
     def close(self) -> None:
         self._close_drain()
