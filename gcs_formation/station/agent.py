@@ -208,7 +208,6 @@ class AgentStation(Station):
         import asyncio
 
         from gcs_formation.mavlink import Link, Vehicle
-        from gcs_formation.station.policy import set_lost_link_failsafes, watch_modes
 
         assert self._stack is not None
         st = self.config.station
@@ -231,13 +230,7 @@ class AgentStation(Station):
         self.members.append(Member(self.own, v.name, vehicle, autopilot,
                                    setpoint_forms(self.config)[autopilot]))
         await self._wait_connected(st.connect_timeout_s)
-        await watch_modes(self, self.members)
-        self._place_in_frame()
-        await self._read_guidance_limits()
-        await set_lost_link_failsafes(self)
-        await self._measure_latencies()
-        self._build_controller()
-        self.state = "connected"
+        await self._after_connect()
 
     @property
     def me(self) -> Member:

@@ -202,15 +202,18 @@ class Station:
             vehicle.commands.retries = max(vehicle.commands.retries, COMMAND_RETRIES)
             self.members.append(Member(i, v.name, vehicle, autopilot, forms[autopilot]))
         await self._wait_connected(st.connect_timeout_s)
-        from gcs_formation.station.policy import watch_modes
+        await self._after_connect()
+
+    async def _after_connect(self) -> None:
+        """Every member heard from: its mode watch and failsafes, its place in the frame, its
+        limits and latency, then the controller (the agent runs the same)."""
+        from gcs_formation.station.policy import set_lost_link_failsafes, watch_modes
 
         # From now on: a mode change shows within 0.1 s, and a lossy link never goes 3 s
         # without a HEARTBEAT (the MAVLink layer's "lost"; 20 % loss at 1 Hz does, often).
         await watch_modes(self, self.members)
         self._place_in_frame()
         await self._read_guidance_limits()
-        from gcs_formation.station.policy import set_lost_link_failsafes
-
         await set_lost_link_failsafes(self)
         await self._measure_latencies()
         self._build_controller()
