@@ -138,10 +138,9 @@ class FleetBatch:
                                                                                    np.int64)
         for i, m in enumerate(self.members):
             m._counts = self.counts[i]
-        self.rotation = np.zeros((n, 3, 3))
-        # The rotations with the NED <-> ENU axis swap folded in: one einsum per vector.
+        # Each member's rotation with the NED -> ENU axis swap folded in (one einsum per
+        # vector; its transpose takes common ENU back to the member's NED).
         self._from_ned = np.zeros((n, 3, 3))
-        self._to_ned = np.zeros((n, 3, 3))
         self.offset_m = np.zeros((n, 3))
         self.placed = np.zeros(n, dtype=bool)
         self.latency_s = np.zeros(n)
@@ -153,10 +152,8 @@ class FleetBatch:
             pl = m.placement
             self.placed[i] = pl is not None
             if pl is not None:
-                self.rotation[i] = pl.rotation
                 self.offset_m[i] = pl.offset_m
                 self._from_ned[i] = pl.rotation @ _NED_TO_ENU
-                self._to_ned[i] = _NED_TO_ENU.T @ pl.rotation.T
             self.latency_s[i] = m.latency_s
 
     def states(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -181,11 +178,11 @@ class FleetBatch:
              accel_mps2: np.ndarray) -> None:
         """Setpoints (len(rows), 3) common ENU for the members at ``rows``; counts each
         member's sent / failed like :meth:`Member.send_setpoint_enu`."""
-        T = self._to_ned[rows]
-        pos_ned = None if pos_m is None else np.einsum("nij,nj->ni", T,
+        F = self._from_ned[rows]
+        pos_ned = None if pos_m is None else np.einsum("nji,nj->ni", F,
                                                        pos_m - self.offset_m[rows])
-        vel_ned = None if vel_mps is None else np.einsum("nij,nj->ni", T, vel_mps)
-        acc_ned = np.einsum("nij,nj->ni", T, accel_mps2)
+        vel_ned = None if vel_mps is None else np.einsum("nji,nj->ni", F, vel_mps)
+        acc_ned = np.einsum("nji,nj->ni", F, accel_mps2)
         try:
             ok = self.sender.send(rows, pos_ned_m=pos_ned, vel_ned_mps=vel_ned,
                                   acc_ned_mps2=acc_ned)
