@@ -273,11 +273,20 @@ def test_datagram_decode_counts_and_matches_pymavlink_and_keeps_frames_around_da
     assert codec.stats.packets_lost == 2     # the corrupt frame's and the NaN's sequence
 
 
-def test_one_peer_for_many_vehicles_fills_the_table_and_packs_setpoints() -> None:
+@pytest.mark.parametrize("walk", ["c", "python"])
+def test_one_peer_for_many_vehicles_fills_the_table_and_packs_setpoints(
+        walk: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """30 vehicles behind one UDP socket (a router): their positions reach the table in one
-    write per datagram, and their setpoints leave packed into datagrams of at most
-    ``DATAGRAM_MAX_BYTES``, each frame for its vehicle, the peer's sequence running on."""
+    write per datagram (by the C walk, and by the Python one where no C compiler built it),
+    and their setpoints leave packed into datagrams of at most ``DATAGRAM_MAX_BYTES``, each
+    frame for its vehicle, the peer's sequence running on."""
+    from gcs_formation.mavlink import codec as codec_mod
     from gcs_formation.mavlink.batch import DATAGRAM_MAX_BYTES, PositionTable, SetpointBatch
+
+    if walk == "c" and codec_mod._fastwalk is None:
+        pytest.skip("the C walk is not built (no C compiler at install)")
+    if walk == "python":
+        monkeypatch.setattr(codec_mod, "_fastwalk", None)
 
     async def run() -> None:
         n = 30
@@ -310,6 +319,11 @@ def test_one_peer_for_many_vehicles_fills_the_table_and_packs_setpoints() -> Non
                                        atol=1e-6)
             assert table.time_boot_ms.tolist() == [100 + i for i in range(n)]
             assert vehicles[7].telemetry.local_position.pos_ned_m == pytest.approx((7, -7, -5))
+            assert table.count.tolist() == [1] * n
+            peer = next(iter(link._peers.values()))
+            walked = peer.plan is not None and peer.plan.data is not None
+            assert walked == (walk == "c")
+            assert [v.stats().messages for v in vehicles] == [2] * n  # a heartbeat, a position
             sender = SetpointBatch(vehicles)
             acc = np.array([[0.1 * i, 0.0, 0.0] for i in range(n)])
             for _ in range(2):

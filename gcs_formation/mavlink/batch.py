@@ -28,7 +28,7 @@ import numpy as np
 from gcs_formation.errors import SafetyError
 from gcs_formation.mavlink import autopilots
 from gcs_formation.mavlink import vehicle as _vehicle
-from gcs_formation.mavlink.codec import _CRC_EXTRA, POSITION_PAYLOAD, _mcrf4xx, mav
+from gcs_formation.mavlink.codec import _CRC_EXTRA, POSITION_PAYLOAD, mav, stamp_crcs
 
 _SPT = mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 _SPT_LEN = 53
@@ -123,12 +123,19 @@ class SetpointBatch:
         f["coordinate_frame"] = mav.MAV_FRAME_LOCAL_NED
         f["sysid"] = [v.link.sysid for v in self.vehicles]
         f["compid"] = [v.link.compid for v in self.vehicles]
-        self._extra = _CRC_EXTRA[_SPT]
+        self._extra = _CRC_EXTRA[_SPT][0]
         #: Frames built by pymavlink instead (a signing link), counted.
         self.slow_sent = 0
+        #: Setpoints this batch sent (or the link dropped) per vehicle; each vehicle's
+        #: ``stats()`` adds them (one array write per datagram, no call per vehicle).
+        self.sent = np.zeros(n, dtype=np.int64)
+        self.dropped = np.zeros(n, dtype=np.int64)
+        for i, v in enumerate(self.vehicles):
+            v.add_setpoint_counts(self.sent, self.dropped, i)
         self._links = list({id(v.link): v.link for v in self.vehicles}.values())
         self._plan_key: Any = None
-        self._cached_plan: tuple[list[Any], list[int]] = ([], [])
+        self._cached_plan: tuple[list[Any], list[int], list[tuple[Any, str]]] = (
+            [], [], [])
         self._limited = any(v.max_speed_mps is not None or v.max_accel_mps2 is not None
                             for v in self.vehicles)
         inf = float("inf")
@@ -159,12 +166,9 @@ class SetpointBatch:
         has = (pos_ned_m is not None, vel_ned_mps is not None, True)
         vehicles = self.vehicles
         rows_l = rows.tolist()
-        checked = set()
-        for i in rows_l:
-            ap = vehicles[i].autopilot
-            if ap.name not in checked:  # one verdict per autopilot and form
-                ap.check_setpoint(*has, vehicles[i].name)
-                checked.add(ap.name)
+        groups, slow, autopilots_of_rows = self._plan(rows, rows_l)
+        for ap, name in autopilots_of_rows:   # one verdict per autopilot and form
+            ap.check_setpoint(*has, name)
         if self._limited:
             self._check_limits(rows, vel_ned_mps, acc_ned_mps2)
         fr = self._frames[rows]
@@ -177,20 +181,15 @@ class SetpointBatch:
             fl[:, 3:6] = vel_ned_mps
         fl[:, 6:9] = acc_ned_mps2
         fr["type_mask"] = autopilots.type_mask(*has)
-        groups, slow = self._plan(rows, rows_l)
         size = FRAME.itemsize
         seq = fr["seq"]
-        for peer, _link, js, _vs in groups:
+        for peer, _link, js in groups:
             # Each peer's frames get that peer's next sequence numbers, in row order.
             first = peer.codec.next_seqs(len(js), size)
             seq[js] = (first + np.arange(len(js))) % 256
-        buf = fr.tobytes()
-        extra = self._extra
-        crc16 = _mcrf4xx
-        fr["crc"] = [crc16(extra, crc16(buf[o + 1:o + size - 2]))
-                     for o in range(0, len(buf), size)]
+        stamp_crcs(fr, size, self._extra)
         per = max(1, DATAGRAM_MAX_BYTES // size)
-        for peer, link, js, vs in groups:
+        for peer, link, js in groups:
             # Several frames per datagram, as a router sends them: a vehicle's MAVLink
             # parser takes a datagram as a byte stream, whatever it holds.
             for c in range(0, len(js), per):
@@ -202,11 +201,11 @@ class SetpointBatch:
                         link.tap(data[o:o + size], True)
                 if sent:
                     ok[chunk] = True
+                    self.sent[rows[chunk]] += 1
                 else:
                     for _ in chunk:
                         link.count_dropped()
-                for v in vs[c:c + per]:
-                    v.count_setpoint(sent)
+                    self.dropped[rows[chunk]] += 1
         for j in slow:
             self.slow_sent += 1
             ok[j] = vehicles[rows_l[j]].send_setpoint(
@@ -215,15 +214,17 @@ class SetpointBatch:
                 acc_ned_mps2=acc_ned_mps2[j])
         return ok
 
-    def _plan(self, rows: np.ndarray, rows_l: list[int]) -> tuple[list[Any], list[int]]:
-        """The rows grouped by the peer their frames go to (peer, link, positions in rows,
-        vehicles), and the positions that pymavlink must build (no route yet, or a signed
-        link); cached while no link's ``route_epoch`` moves and the rows are the same."""
+    def _plan(self, rows: np.ndarray, rows_l: list[int]
+              ) -> tuple[list[Any], list[int], list[tuple[Any, str]]]:
+        """The rows grouped by the peer their frames go to (peer, link, positions in rows),
+        the positions that pymavlink must build (no route yet, or a signed
+        link), and one (autopilot, vehicle name) per autopilot among the rows; cached while
+        no link's ``route_epoch`` moves and the rows are the same."""
         key = (rows.tobytes(), tuple(link.route_epoch for link in self._links))
         if self._plan_key == key:
             return self._cached_plan
         vehicles = self.vehicles
-        by_peer: dict[int, tuple[Any, Any, list[int], list[Any]]] = {}
+        by_peer: dict[int, tuple[Any, Any, list[int]]] = {}
         slow: list[int] = []
         for j, i in enumerate(rows_l):
             v = vehicles[i]
@@ -234,11 +235,14 @@ class SetpointBatch:
                 continue
             g = by_peer.get(id(peer))
             if g is None:
-                by_peer[id(peer)] = g = (peer, link, [], [])
+                by_peer[id(peer)] = g = (peer, link, [])
             g[2].append(j)
-            g[3].append(v)
-        plan = ([(p, link, np.array(js, dtype=np.intp), vs)
-                 for p, link, js, vs in by_peer.values()], slow)
+        kinds: dict[str, tuple[Any, str]] = {}
+        for i in rows_l:
+            kinds.setdefault(vehicles[i].autopilot.name, (vehicles[i].autopilot,
+                                                          vehicles[i].name))
+        plan = ([(p, link, np.array(js, dtype=np.intp))
+                 for p, link, js in by_peer.values()], slow, list(kinds.values()))
         self._plan_key, self._cached_plan = key, plan
         return plan
 

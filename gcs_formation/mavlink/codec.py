@@ -75,6 +75,40 @@ except ImportError:  # pragma: no cover
 
 _MSG_CLASSES: dict[int, Any] = dict(mavlink.mavlink_map)
 _CRC_EXTRA: dict[int, bytes] = {i: bytes((c.crc_extra,)) for i, c in _MSG_CLASSES.items()}
+
+try:  # the C walk (setup.py builds it where a compiler is found); the Python one is the same
+    from gcs_formation.mavlink import _fastwalk
+except ImportError:  # pragma: no cover - exercised by machines without a compiler
+    _fastwalk = None
+
+
+def c_walk_built() -> bool:
+    """Whether the C walk (``PeerCodec.walk_into``) is there (setup.py builds it)."""
+    return _fastwalk is not None
+
+
+def stamp_crcs(frames: np.ndarray, size: int, extra: int) -> None:
+    """Write the CRC of every frame of ``frames`` (whole unsigned MAVLink 2 frames of
+    ``size`` bytes, back to back, one message id whose CRC extra is ``extra``) in place, in
+    its last two bytes: in C where built, else with fastcrc frame by frame."""
+    if _fastwalk is not None:
+        _fastwalk.stamp_crcs(frames, size, extra)
+        return
+    raw = frames.view(np.uint8).reshape(-1, size)
+    buf = raw.tobytes()
+    ex = bytes((extra,))
+    crcs = np.array([_mcrf4xx(ex, _mcrf4xx(buf[o + 1:o + size - 2]))
+                     for o in range(0, len(buf), size)], dtype="<u2")
+    raw[:, size - 2:] = crcs.view(np.uint8).reshape(-1, 2)
+
+
+#: The C walk's CRC-extra table: CRC extra + 1 per message id below 65536 (0: unknown).
+_EXTRA_TABLE = np.zeros(65536, dtype="<u2")
+for _i, _c in _MSG_CLASSES.items():
+    if _i < 65536:
+        _EXTRA_TABLE[_i] = _c.crc_extra + 1
+_EXTRA_BYTES = _EXTRA_TABLE.tobytes()
+del _i, _c
 _LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 _LPN_STRUCT = struct.Struct("<I6f")
 
@@ -359,6 +393,48 @@ class PeerCodec:
                     self.account(msg)
                 out.append(msg)
         return out
+
+    def walk_into(self, data: bytes, rows: bytes, compids: bytes, table: Any, counts: Any,
+                  own: int, now: float) -> tuple[list[Any], list[int], list[int]] | None:
+        """:meth:`decode_datagram` with the positions of some systems written straight into
+        a ``batch.PositionTable`` (``table``: its ``data``, ``counts``: its ``count``), by the
+        C walk: ``rows`` (256 int32) gives each sysid's row (−1: none), ``compids`` (256
+        bytes) the component it must come from; ``own`` (sysid << 8 | compid) is the
+        station's, whose echoes are counted and dropped. Returns the other frames as
+        :meth:`decode` gives them (in order, counted), the sysids whose rows were written and
+        those whose earlier sample of this datagram a later one replaced; None when the C walk
+        is not built or the parser holds a partial frame (then use :meth:`decode_datagram`)."""
+        rx = self._rx
+        if _fastwalk is None or len(rx.buf) != rx.buf_index:
+            return None
+        stats = self.stats
+        stats.bytes_received += len(data)
+        stop, spans, written, repeats, received, lost, invalid = _fastwalk.walk(
+            data, _EXTRA_BYTES, self._senders, self.interleaved, rows, compids, table, counts,
+            own, now)
+        stats.packets_received += received
+        stats.packets_lost += lost
+        stats.invalid_frames += invalid
+        out: list[Any] = []
+        for o, end in spans:
+            if data[o + 7] == _LPN and not data[o + 8] and not data[o + 9]:
+                plen = data[o + 1]
+                payload = (data[o + 10:o + 38] if plen >= 28
+                           else data[o + 10:o + 10 + plen] + bytes(28 - plen))
+                out.append(position_frame(data, (data[o + 5], data[o + 6], o, end, payload,
+                                                 *_LPN_STRUCT.unpack(payload))))
+                continue
+            m = self._frame(data, o, end)   # the C walk checked ATTITUDE's numbers already
+            if type(m) is bytes:
+                out.extend(self._decode_slow(m, False))
+            elif m is not None:
+                out.append(m)
+        if stop < len(data):
+            for msg in self._decode_slow(data[stop:] if stop else data, True):
+                self.account(msg)
+                if msg.get_srcSystem() << 8 | msg.get_srcComponent() != own:
+                    out.append(msg)
+        return out, written, repeats
 
     def _frame(self, data: bytes, o: int, end: int) -> Any:
         """One checked frame of a datagram, not a position, as the fast path's object

@@ -32,8 +32,15 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from gcs_formation.errors import LinkError, VehicleError
-from gcs_formation.mavlink.codec import PeerCodec, RawFrame, mav, position_frame
+from gcs_formation.mavlink.codec import (
+    PeerCodec,
+    RawFrame,
+    c_walk_built,
+    mav,
+    position_frame,
+)
 from gcs_formation.mavlink.signing import REJECT_REASONS, SigningKey, Verifier
+from gcs_formation.mavlink.sinks import PositionSink, SinkPlan
 from gcs_formation.mavlink.tasks import TaskSet
 from gcs_formation.mavlink.url import LinkSpec, parse_url
 
@@ -74,20 +81,6 @@ class LinkStats:
     unknown_frames: int = 0
 
 
-@dataclass(eq=False)
-class PositionSink:
-    """Where a system's LOCAL_POSITION_NED goes on the many-vehicle fast path: row ``row`` of
-    ``table`` (a ``batch.PositionTable``, written once per datagram for all its rows), then
-    ``written(received_s)`` tells the system's listener; ``superseded()`` counts a sample
-    that a later one of the same datagram replaced before it was written."""
-
-    compid: int
-    table: Any
-    row: int
-    written: Callable[[float], None]
-    superseded: Callable[[], None]
-
-
 @dataclass(frozen=True)
 class SystemInfo:
     """A sysid heard on the link (from its HEARTBEATs)."""
@@ -110,6 +103,7 @@ class _Peer:
         self._write = write
         self.last_rx_s = time.monotonic()
         self.closed = False
+        self.plan: SinkPlan | None = None   # the C walk's sinks for this peer
 
     def write(self, data: bytes) -> bool:
         if self.closed:
@@ -170,6 +164,7 @@ class Link:
         self._keys: dict[int, bytes] = {}              # sysid -> its signing key
         self._verifiers: dict[int, Verifier] = {}      # sysid -> check (require mode)
         self._position_sinks: dict[int, PositionSink] = {}
+        self._sinks_epoch = 0   # moves whenever a sink is added or removed
         self._rejected: dict[int, dict[str, int]] = {}
         self._reject_logged: dict[tuple[int, str], int] = {}
 
@@ -491,6 +486,17 @@ class Link:
         peer.last_rx_s = now
         codec = peer.codec
         if datagram and not self._verifiers:
+            if self.tap is None and self._position_sinks and c_walk_built():
+                plan = peer.plan
+                key = (self.route_epoch, self._sinks_epoch)
+                if plan is None or plan.key != key:
+                    plan = peer.plan = SinkPlan(key, self._position_sinks, self._routes, peer)
+                if plan.data is not None:
+                    got = codec.walk_into(data, plan.rows, plan.compids, plan.data,
+                                          plan.counts, self.sysid << 8 | self.compid, now)
+                    if got is not None:
+                        self._receive_walked(peer, plan, *got, now)
+                        return
             frames = codec.decode_datagram(data)
             if frames is not None:
                 self._receive_counted(peer, data, frames, now)
@@ -569,6 +575,21 @@ class Link:
                 sink.written(now)
         for sink in repeats:
             sink.superseded()
+
+    def _receive_walked(self, peer: _Peer, plan: SinkPlan, frames: list[Any],
+                        written: list[int], repeats: list[int], now: float) -> None:
+        """What :meth:`_receive` does after the C walk (``PeerCodec.walk_into``) wrote the
+        positions of ``plan``'s systems into their table: tell those systems, dispatch the
+        other frames (counted already) one by one."""
+        if peer.codec.interleaved:
+            self._interleaved(peer)
+        for f in frames:   # our own echoes are not among them
+            self._dispatch(peer, f, f.get_srcSystem(), now)
+        sinks = plan.by_sysid
+        for sysid in written:
+            sinks[sysid].written(now)
+        for sysid in repeats:
+            sinks[sysid].superseded()
 
     def _dispatch(self, peer: _Peer, msg: Any, sysid: int, now: float) -> None:
         if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
@@ -680,12 +701,14 @@ class Link:
         if entry is not None and entry[1] is listener:
             del self._listeners[sysid]
             self._position_sinks.pop(sysid, None)
+            self._sinks_epoch += 1
 
     def add_position_sink(self, sysid: int, sink: PositionSink) -> None:
         """Write ``sysid``'s LOCAL_POSITION_NED into ``sink``'s table instead of handing it
         to the listener as a message (on the fast path: unsigned datagrams; otherwise the
         listener still gets the message)."""
         self._position_sinks[sysid] = sink
+        self._sinks_epoch += 1
 
     def set_signing(self, sysid: int, key: SigningKey | bytes | None, *,
                     require: bool = False) -> None:

@@ -27,7 +27,7 @@ import weakref
 from collections import deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gcs_formation.errors import (
     CommandRejected,
@@ -40,7 +40,8 @@ from gcs_formation.mavlink import autopilots
 from gcs_formation.mavlink.autopilots import Autopilot
 from gcs_formation.mavlink.codec import mav
 from gcs_formation.mavlink.commands import CommandAck, CommandChannel
-from gcs_formation.mavlink.link import Link, PositionSink
+from gcs_formation.mavlink.link import Link
+from gcs_formation.mavlink.sinks import PositionSink
 from gcs_formation.mavlink.telemetry import (
     HANDLERS,
     PARTS,
@@ -49,6 +50,9 @@ from gcs_formation.mavlink.telemetry import (
     Telemetry,
     Vec3,
 )
+
+if TYPE_CHECKING:
+    import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +180,7 @@ class Vehicle:
         self._messages = 0
         self._setpoints_sent = 0
         self._setpoints_dropped = 0
+        self._setpoint_counts: list[tuple[np.ndarray, np.ndarray, int]] = []
         self._dropped_closed = 0
         self._subs: dict[str | None, list[_Queue]] = {}
         self._update_waiters: list[asyncio.Future[None]] = []
@@ -506,8 +511,10 @@ class Vehicle:
         """Counters so far."""
         live = sum(q.dropped for qs in self._subs.values() for q in qs)
         return VehicleStats(messages=self._messages, stream_dropped=live + self._dropped_closed,
-                            setpoints_sent=self._setpoints_sent,
-                            setpoints_dropped=self._setpoints_dropped,
+                            setpoints_sent=self._setpoints_sent + sum(
+                                int(s[r]) for s, _, r in self._setpoint_counts),
+                            setpoints_dropped=self._setpoints_dropped + sum(
+                                int(d[r]) for _, d, r in self._setpoint_counts),
                             heartbeat_age_s=self.heartbeat_age_s())
 
     def altitude_above_home_m(self) -> float | None:
@@ -733,6 +740,11 @@ class Vehicle:
             if norm > self.max_accel_mps2 * (1 + 1e-9):
                 raise SafetyError(f"{self.name}: refusing setpoint acceleration {norm:.3f} "
                                   f"m/s² > limit {self.max_accel_mps2:g} m/s²")
+
+    def add_setpoint_counts(self, sent: np.ndarray, dropped: np.ndarray, row: int) -> None:
+        """Count the setpoints another sender (``batch.SetpointBatch``) keeps at ``row`` of
+        its ``sent`` and ``dropped`` arrays as this vehicle's too (in :meth:`stats`)."""
+        self._setpoint_counts.append((sent, dropped, row))
 
     def count_setpoint(self, sent: bool) -> None:
         """Count one setpoint sent (or dropped by the link), whoever built its frame."""
