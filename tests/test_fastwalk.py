@@ -102,7 +102,39 @@ def _describe(m) -> tuple:
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_c_walk_matches_the_python_walk(seed: int) -> None:
-    datagrams = _datagrams(seed)
+    py = _compare(_datagrams(seed))
+    assert py.interleaved == {(4, 1)}
+    assert py.stats.packets_lost > 0 and py.stats.invalid_frames > 0
+    assert py.stats.corrupt_frames > 0 and py.stats.unknown_frames > 0
+
+
+def test_c_walk_matches_the_python_walk_on_mangled_datagrams() -> None:
+    """Random bytes flipped, cut, doubled and inserted: the C walk never reads past a
+    datagram, and where the two walks stop and what they keep stay the same."""
+    rng = random.Random(7)
+    mangled = []
+    for data in _datagrams(4) * 3:
+        b = bytearray(data)
+        for _ in range(rng.randint(1, 4)):
+            what = rng.random()
+            at = rng.randrange(len(b))
+            if what < 0.4:
+                b[at] = rng.randrange(256)
+            elif what < 0.6:
+                del b[at:]
+            elif what < 0.8:
+                b[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 40)))
+            else:
+                b += b[at:at + rng.randint(1, 60)]
+            if not b:
+                b = bytearray(b"\xfd")
+        mangled.append(bytes(b))
+    py = _compare(mangled)
+    assert py.stats.corrupt_frames > 50
+
+
+def _compare(datagrams: list[bytes]) -> PeerCodec:
+    """Both walks over ``datagrams``; asserts they agree; returns the Python one's codec."""
     py, c = PeerCodec(*OWN), PeerCodec(*OWN)
     sunk = {3: 0, 4: 1}   # sysid -> row; sysid 5 has no sink: its positions come back
     rows = np.full(256, -1, dtype="<i4")
@@ -117,7 +149,17 @@ def test_c_walk_matches_the_python_walk(seed: int) -> None:
         want = py.decode_datagram(data)
         got = c.walk_into(data, rows.tobytes(), compids.tobytes(), table.data, table.count,
                           OWN[0] << 8 | OWN[1], now)
-        assert want is not None and got is not None
+        if want is None:
+            # A partial frame left in the parser (a datagram cut short): both hand the
+            # next datagram to decode(), as the link does, and count what it gives.
+            assert got is None
+            a, b = py.decode(data, datagram=True), c.decode(data, datagram=True)
+            for codec, msgs in ((py, a), (c, b)):
+                for m in msgs:
+                    codec.account(m)
+            assert [_describe(m) for m in a] == [_describe(m) for m in b], k
+            continue
+        assert got is not None
         others, written, repeats = got
         expect_others, expect_written, expect_repeats = [], [], []
         for f in want:
@@ -144,9 +186,8 @@ def test_c_walk_matches_the_python_walk(seed: int) -> None:
     np.testing.assert_array_equal(table.count, want_counts)
     assert c.stats == py.stats
     assert c._senders == py._senders
-    assert c.interleaved == py.interleaved == {(4, 1)}
-    assert py.stats.packets_lost > 0 and py.stats.invalid_frames > 0
-    assert py.stats.corrupt_frames > 0 and py.stats.unknown_frames > 0
+    assert c.interleaved == py.interleaved
+    return py
 
 
 def test_c_walk_refuses_tables_of_the_wrong_shape() -> None:

@@ -16,6 +16,7 @@ import dataclasses
 import math
 import os
 import socket
+import time
 from pathlib import Path
 
 import numpy as np
@@ -203,9 +204,11 @@ def test_fast_decode_matches_pymavlink_and_falls_back_on_damage() -> None:
             tx.sys_status_encode(1, 2, 3, 400, 12000, -1, -1, 0, 0, 0, 0, 0, 0),
             tx.extended_sys_state_encode(0, 2), tx.command_ack_encode(176, 0, 0, 0, 255, 190),
             tx.timesync_encode(0, 123456789012), tx.gps_global_origin_encode(1, 2, 3, 0),
+            tx.home_position_encode(473977420, 85455940, 488000, 0.5, -1.0, 0.25,
+                                    [1.0, 0.0, 0.5, -0.5], 0.0, 0.0, 0.0, 123),  # an array
             tx.local_position_ned_encode(7, 1.5, -2.5, 0.0, 0.0, 0.0, 0.0),  # truncated zeros
             tx.gps_raw_int_encode(1, 3, 2, 3, 4, 5, 6, 7, 8, 9)]
-    assert {m.get_msgId() for m in msgs[:8]} == FIELD_IDS
+    assert {m.get_msgId() for m in msgs[:9]} == FIELD_IDS
     data = b"".join(bytes(m.pack(tx)) for m in msgs)
     fast = PeerCodec(255, 190).decode(data, datagram=True)
     slow = PeerCodec(255, 190)._decode_slow(data, True)
@@ -345,5 +348,50 @@ def test_one_peer_for_many_vehicles_fills_the_table_and_packs_setpoints(
             assert sender.slow_sent == 0
         finally:
             await _close(vehicles, [link], [router])
+
+    asyncio.run(run())
+
+
+def test_a_repeated_heartbeat_only_restamps_and_a_changed_one_is_seen_at_once() -> None:
+    """HEARTBEATs equal to the last one take the short path (their time only); the first one
+    that differs (the vehicle left OFFBOARD) reaches the status part and the status table."""
+    from gcs_formation.mavlink.batch import StatusTable
+
+    async def run() -> None:
+        sock = _FakeVehicleSocket(1)
+        link = Link(f"udpout://127.0.0.1:{sock.port}", heartbeat_hz=0)
+        await link.__aenter__()
+        v = Vehicle(link, 1, name="v1", autopilot="px4")
+        await v.__aenter__()
+        try:
+            table = StatusTable(1)
+            v.use_status_table(table, 0)
+
+            async def send_heartbeat(main_mode: int) -> float:
+                before = v.stats().messages
+                t0 = time.monotonic()
+                sock.send(link.local_address,
+                          sock.tx.heartbeat_encode(2, 12, 157, main_mode << 16, 4))
+                for _ in range(200):
+                    if v.stats().messages > before:
+                        return t0
+                    await asyncio.sleep(0.005)
+                raise AssertionError("the heartbeat did not arrive")
+
+            await send_heartbeat(6)
+            first = v.part("status")
+            assert first.mode == "OFFBOARD" and table.setpoint_mode[0] == 1
+            await asyncio.sleep(0.05)
+            t_repeat = await send_heartbeat(6)
+            assert mav.MAVLINK_MSG_ID_HEARTBEAT in v._pending     # the short path was taken
+            again = v.part("status")
+            assert again.mode == "OFFBOARD" and again.received_s >= t_repeat > first.received_s
+            assert v.telemetry.status == again
+            assert v.heartbeat_age_s() is not None and v.heartbeat_age_s() < 1.0
+            await send_heartbeat(3)                              # POSCTL: left OFFBOARD
+            assert table.setpoint_mode[0] == 0 and table.mode[0] == "POSCTL"
+            assert v.part("status").mode == v.telemetry.mode == "POSCTL"
+        finally:
+            await _close([v], [link], [sock])
 
     asyncio.run(run())

@@ -134,8 +134,8 @@ class SetpointBatch:
             v.add_setpoint_counts(self.sent, self.dropped, i)
         self._links = list({id(v.link): v.link for v in self.vehicles}.values())
         self._plan_key: Any = None
-        self._cached_plan: tuple[list[Any], list[int], list[tuple[Any, str]]] = (
-            [], [], [])
+        self._cached_plan: tuple[list[Any], list[int], list[tuple[Any, str]], bool] = (
+            [], [], [], False)
         self._limited = any(v.max_speed_mps is not None or v.max_accel_mps2 is not None
                             for v in self.vehicles)
         inf = float("inf")
@@ -166,12 +166,14 @@ class SetpointBatch:
         has = (pos_ned_m is not None, vel_ned_mps is not None, True)
         vehicles = self.vehicles
         rows_l = rows.tolist()
-        groups, slow, autopilots_of_rows = self._plan(rows, rows_l)
+        groups, slow, autopilots_of_rows, full = self._plan(rows, rows_l)
         for ap, name in autopilots_of_rows:   # one verdict per autopilot and form
             ap.check_setpoint(*has, name)
         if self._limited:
             self._check_limits(rows, vel_ned_mps, acc_ned_mps2)
-        fr = self._frames[rows]
+        # Indexing a structured array by a list of rows costs microseconds; all rows in
+        # order (the usual tick) is the buffer itself.
+        fr = self._frames if full else self._frames[rows]
         fr["time_boot_ms"] = int((time.monotonic() - _vehicle._T0) * 1000) & 0xFFFFFFFF
         fl = fr["f"]
         fl[:] = 0.0
@@ -192,9 +194,10 @@ class SetpointBatch:
         for peer, link, js in groups:
             # Several frames per datagram, as a router sends them: a vehicle's MAVLink
             # parser takes a datagram as a byte stream, whatever it holds.
+            run = len(js) and js[-1] - js[0] == len(js) - 1   # consecutive rows: slices
             for c in range(0, len(js), per):
                 chunk = js[c:c + per]
-                data = fr[chunk].tobytes()
+                data = (fr[chunk[0]:chunk[-1] + 1] if run else fr[chunk]).tobytes()
                 sent = peer.write(data)
                 if sent and link.tap is not None:
                     for o in range(0, len(data), size):
@@ -215,11 +218,12 @@ class SetpointBatch:
         return ok
 
     def _plan(self, rows: np.ndarray, rows_l: list[int]
-              ) -> tuple[list[Any], list[int], list[tuple[Any, str]]]:
+              ) -> tuple[list[Any], list[int], list[tuple[Any, str]], bool]:
         """The rows grouped by the peer their frames go to (peer, link, positions in rows),
         the positions that pymavlink must build (no route yet, or a signed
-        link), and one (autopilot, vehicle name) per autopilot among the rows; cached while
-        no link's ``route_epoch`` moves and the rows are the same."""
+        link), one (autopilot, vehicle name) per autopilot among the rows, and whether the
+        rows are all rows in order; cached while no link's ``route_epoch`` moves and the rows
+        are the same."""
         key = (rows.tobytes(), tuple(link.route_epoch for link in self._links))
         if self._plan_key == key:
             return self._cached_plan
@@ -242,7 +246,8 @@ class SetpointBatch:
             kinds.setdefault(vehicles[i].autopilot.name, (vehicles[i].autopilot,
                                                           vehicles[i].name))
         plan = ([(p, link, np.array(js, dtype=np.intp))
-                 for p, link, js in by_peer.values()], slow, list(kinds.values()))
+                 for p, link, js in by_peer.values()], slow, list(kinds.values()),
+                rows_l == list(range(len(vehicles))))
         self._plan_key, self._cached_plan = key, plan
         return plan
 

@@ -168,29 +168,47 @@ class FieldFrame(RawFrame):
 
     def __init__(self, buf: bytes, msgid: int, payload: bytes) -> None:
         super().__init__(buf, msgid)
-        names, unpacker = _FIELDS[msgid]
+        names, unpacker, spans = _FIELDS[msgid]
         size = unpacker.size
         if len(payload) < size:
             payload += bytes(size - len(payload))
-        self.__dict__.update(zip(names, unpacker.unpack(payload[:size]), strict=True))
+        vals = unpacker.unpack(payload[:size])
+        if spans is None:
+            self.__dict__.update(zip(names, vals, strict=True))
+        else:   # a numeric array is a list, as pymavlink gives it
+            self.__dict__.update((n, vals[t] if k == 1 else list(vals[t:t + k]))
+                                 for n, (t, k) in zip(names, spans, strict=True))
 
 
-def _scalar_only(cls: Any) -> bool:
-    return (all(n == 0 for n in cls.array_lengths)
-            and not any(t == "char" for t in cls.fieldtypes))
+def _no_strings(cls: Any) -> bool:
+    return not any(t == "char" for t in cls.fieldtypes)
+
+
+def _layout(cls: Any) -> tuple[list[str], struct.Struct, list[tuple[int, int]] | None]:
+    """Wire-order names, the struct, and (first value, count) per field when some field is
+    an array (``lengths`` is in wire order, as pymavlink's decode reads it)."""
+    names = list(cls.ordered_fieldnames)
+    if all(k == 1 for k in cls.lengths):
+        return names, cls.unpacker, None
+    spans, t = [], 0
+    for k in cls.lengths:
+        spans.append((t, k))
+        t += k
+    return names, cls.unpacker, spans
 
 
 #: What the station reads fields of, often: decoded by one struct call on the fast path.
-#: Only messages with scalar fields (no strings, no arrays), where the struct's values are
-#: exactly pymavlink's; PARAM_VALUE, STATUSTEXT, HOME_POSITION... stay with pymavlink.
+#: Only messages without strings (numbers and arrays of numbers), where the struct's values
+#: are exactly pymavlink's; PARAM_VALUE, STATUSTEXT... stay with pymavlink.
 FIELD_IDS: frozenset[int] = frozenset(i for i in (
     mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYS_STATUS,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
-    mavlink.MAVLINK_MSG_ID_TIMESYNC, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
-    if _scalar_only(_MSG_CLASSES[i]))
-_FIELDS: dict[int, tuple[list[str], struct.Struct]] = {
-    i: (list(_MSG_CLASSES[i].ordered_fieldnames), _MSG_CLASSES[i].unpacker) for i in FIELD_IDS}
+    mavlink.MAVLINK_MSG_ID_TIMESYNC, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    if _no_strings(_MSG_CLASSES[i]))
+_FIELDS: dict[int, tuple[list[str], struct.Struct, list[tuple[int, int]] | None]] = {
+    i: _layout(_MSG_CLASSES[i]) for i in FIELD_IDS}
 
 
 class LocalPositionFrame(RawFrame):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
 import struct
@@ -58,6 +59,13 @@ log = logging.getLogger(__name__)
 
 _T0 = time.monotonic()
 _LPN = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
+
+def _restamp_status(parts: dict[str, Any], msg: Any, received_s: float) -> None:
+    """A HEARTBEAT equal to the last one: the status part as it was, received now."""
+    status = parts.get("status")
+    if status is not None:
+        parts["status"] = dataclasses.replace(status, received_s=received_s)
 
 
 @dataclass(frozen=True)
@@ -181,6 +189,7 @@ class Vehicle:
         self._setpoints_sent = 0
         self._setpoints_dropped = 0
         self._setpoint_counts: list[tuple[np.ndarray, np.ndarray, int]] = []
+        self._heartbeat_key: tuple[int, ...] | None = None   # the last HEARTBEAT's fields
         self._dropped_closed = 0
         self._subs: dict[str | None, list[_Queue]] = {}
         self._update_waiters: list[asyncio.Future[None]] = []
@@ -237,6 +246,18 @@ class Vehicle:
                 self._publish(("local_position",))
             return
         if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            key = (msg.custom_mode, msg.type, msg.autopilot, msg.base_mode, msg.system_status)
+            if (key == self._heartbeat_key and self._lost is None and not self._subs
+                    and not self._update_waiters):
+                # The same as the last one (nearly every HEARTBEAT, at 10 Hz a vehicle): only
+                # its time is news; the status part takes it when someone reads it.
+                self._last_heartbeat_s = received_s
+                pending = self._pending
+                pending.pop(msg_id, None)
+                pending[msg_id] = (_restamp_status, msg, received_s)
+                self._snapshot = None
+                return
+            self._heartbeat_key = key
             self._on_heartbeat(msg, received_s)
             if self._status_table is not None:
                 self._write_status()
