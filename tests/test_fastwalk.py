@@ -95,6 +95,16 @@ def _datagrams(seed: int) -> list[bytes]:
     return out
 
 
+def _content(m) -> tuple:
+    return _content_of(_describe(m))
+
+
+def _content_of(described: tuple) -> tuple:
+    """Type, sender and payload: what a repeated frame shares with the one it repeats."""
+    kind, sysid, compid, _seq, buf = described
+    return kind, sysid, compid, buf[10:10 + buf[1]]
+
+
 def _describe(m) -> tuple:
     return (m.get_type(), m.get_srcSystem(), m.get_srcComponent(), m.get_seq(),
             bytes(m.get_msgbuf()))
@@ -142,6 +152,8 @@ def _compare(datagrams: list[bytes]) -> PeerCodec:
     for s, r in sunk.items():
         rows[s], compids[s] = r, 1
     table = PositionTable(2)
+    n_same = 0
+    seen_payloads: set[tuple] = set()
     want_rows = np.full((2, 8), np.nan)
     want_counts = np.zeros(2, dtype=np.int64)
     for k, data in enumerate(datagrams):
@@ -160,7 +172,8 @@ def _compare(datagrams: list[bytes]) -> PeerCodec:
             assert [_describe(m) for m in a] == [_describe(m) for m in b], k
             continue
         assert got is not None
-        others, written, repeats = got
+        others, same, written, repeats = got
+        n_same += len(same)
         expect_others, expect_written, expect_repeats = [], [], []
         for f in want:
             if type(f) is tuple:
@@ -176,17 +189,34 @@ def _compare(datagrams: list[bytes]) -> PeerCodec:
                 expect_others.append(_describe(f))
         for s in set(expect_written):
             want_counts[sunk[s]] += 1
-        assert [_describe(m) for m in others] == expect_others, k
+        # Each expected frame is the next of ``others`` or, a HEARTBEAT or
+        # EXTENDED_SYS_STATE equal to an earlier one of its sender, the next of ``same``
+        # (which is the message decoded then: same content, that frame's bytes).
+        got_others = iter([_describe(m) for m in others])
+        got_same = iter([_content(m) for m in same])
+        nxt = next(got_others, None)
+        for e in expect_others:
+            if e == nxt:
+                nxt = next(got_others, None)
+                continue
+            assert e[0] in ("HEARTBEAT", "EXTENDED_SYS_STATE"), (k, e[0])
+            assert next(got_same) == _content_of(e), k
+            assert _content_of(e) in seen_payloads, k
+        assert nxt is None and next(got_same, None) is None, k
+        for e in expect_others:
+            seen_payloads.add(_content_of(e))
         assert written == expect_written and repeats == expect_repeats, k
-        for f, g in zip(others, expect_others, strict=True):
-            if g[0] == "LOCAL_POSITION_NED":
+        for f in others:
+            if f.get_type() == "LOCAL_POSITION_NED":   # its fields are its bytes
+                buf = bytes(f.get_msgbuf())
                 assert (f.x, f.y, f.z, f.vx, f.vy, f.vz) == pytest.approx(
-                    codec_mod._LPN_STRUCT.unpack((g[4][10:-2] + bytes(28))[:28])[1:])
+                    codec_mod._LPN_STRUCT.unpack((buf[10:10 + buf[1]] + bytes(28))[:28])[1:])
     np.testing.assert_array_equal(table.data, want_rows)
     np.testing.assert_array_equal(table.count, want_counts)
     assert c.stats == py.stats
     assert c._senders == py._senders
     assert c.interleaved == py.interleaved
+    assert n_same > 0
     return py
 
 

@@ -352,10 +352,19 @@ def test_one_peer_for_many_vehicles_fills_the_table_and_packs_setpoints(
     asyncio.run(run())
 
 
-def test_a_repeated_heartbeat_only_restamps_and_a_changed_one_is_seen_at_once() -> None:
-    """HEARTBEATs equal to the last one take the short path (their time only); the first one
-    that differs (the vehicle left OFFBOARD) reaches the status part and the status table."""
-    from gcs_formation.mavlink.batch import StatusTable
+@pytest.mark.parametrize("walk", ["c", "python"])
+def test_a_repeated_heartbeat_only_restamps_and_a_changed_one_is_seen_at_once(
+        walk: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """HEARTBEATs equal to the last one take the short path (their time only; on the C walk
+    not even decoded again); the first one that differs (the vehicle left OFFBOARD) reaches
+    the status part and the status table."""
+    from gcs_formation.mavlink import codec as codec_mod
+    from gcs_formation.mavlink.batch import PositionTable, StatusTable
+
+    if walk == "c" and codec_mod._fastwalk is None:
+        pytest.skip("the C walk is not built (no C compiler at install)")
+    if walk == "python":
+        monkeypatch.setattr(codec_mod, "_fastwalk", None)
 
     async def run() -> None:
         sock = _FakeVehicleSocket(1)
@@ -366,6 +375,7 @@ def test_a_repeated_heartbeat_only_restamps_and_a_changed_one_is_seen_at_once() 
         try:
             table = StatusTable(1)
             v.use_status_table(table, 0)
+            v.use_table(PositionTable(1), 0)     # a position sink: the C walk's link
 
             async def send_heartbeat(main_mode: int) -> float:
                 before = v.stats().messages
@@ -382,8 +392,13 @@ def test_a_repeated_heartbeat_only_restamps_and_a_changed_one_is_seen_at_once() 
             first = v.part("status")
             assert first.mode == "OFFBOARD" and table.setpoint_mode[0] == 1
             await asyncio.sleep(0.05)
+            kept = dict(next(iter(link._peers.values())).codec._last_frames)
+            assert len(kept) == (1 if walk == "c" else 0)   # the C walk keeps the first one
             t_repeat = await send_heartbeat(6)
-            assert mav.MAVLINK_MSG_ID_HEARTBEAT in v._pending     # the short path was taken
+            hb = mav.MAVLINK_MSG_ID_HEARTBEAT
+            assert hb in v._pending                              # the short path was taken
+            if walk == "c":     # ... with the message decoded the first time, not again
+                assert v._pending[hb][1] is next(iter(kept.values()))
             again = v.part("status")
             assert again.mode == "OFFBOARD" and again.received_s >= t_repeat > first.received_s
             assert v.telemetry.status == again
@@ -391,6 +406,72 @@ def test_a_repeated_heartbeat_only_restamps_and_a_changed_one_is_seen_at_once() 
             await send_heartbeat(3)                              # POSCTL: left OFFBOARD
             assert table.setpoint_mode[0] == 0 and table.mode[0] == "POSCTL"
             assert v.part("status").mode == v.telemetry.mode == "POSCTL"
+        finally:
+            await _close([v], [link], [sock])
+
+    asyncio.run(run())
+
+
+@pytest.mark.parametrize("walk", ["c", "python"])
+def test_table_positions_reach_subscribers_waiters_and_readers(
+        walk: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A vehicle whose positions go into the table: a subscriber gets each one, a waiter
+    wakes on the one it waits for, and a reader with neither sees the latest (on the C walk
+    only watched vehicles are called per position; the others read their row when asked)."""
+    from gcs_formation.mavlink import codec as codec_mod
+    from gcs_formation.mavlink.batch import PositionTable
+
+    if walk == "c" and codec_mod._fastwalk is None:
+        pytest.skip("the C walk is not built (no C compiler at install)")
+    if walk == "python":
+        monkeypatch.setattr(codec_mod, "_fastwalk", None)
+
+    async def run() -> None:
+        sock = _FakeVehicleSocket(1)
+        link = Link(f"udpout://127.0.0.1:{sock.port}", heartbeat_hz=0)
+        await link.__aenter__()
+        v = Vehicle(link, 1, name="v1", autopilot="px4")
+        await v.__aenter__()
+        try:
+            table = PositionTable(1)
+            v.use_table(table, 0)
+
+            def position(k: int) -> object:
+                return sock.tx.local_position_ned_encode(k, float(k), 0.0, -5.0, 0, 0, 0)
+
+            sock.send(link.local_address, sock.tx.heartbeat_encode(2, 12, 157, 6 << 16, 4))
+            got: list[float] = []
+
+            async def subscriber() -> None:
+                async for lp in v.stream("local_position"):
+                    got.append(lp.pos_ned_m[0])
+                    if len(got) == 3:
+                        return
+
+            task = asyncio.ensure_future(subscriber())
+            await asyncio.sleep(0.02)
+            assert link._watched == {1}                # the subscriber watches
+            for k in (1, 2, 3):
+                sock.send(link.local_address, position(k))
+                await asyncio.sleep(0.02)
+            await asyncio.wait_for(task, 2.0)
+            assert got == [1.0, 2.0, 3.0]
+            assert link._watched == set()              # the subscriber has gone
+            for k in (4, 5):
+                sock.send(link.local_address, position(k))
+                await asyncio.sleep(0.02)
+            assert v.telemetry.local_position.pos_ned_m[0] == 5.0   # read from the row
+            assert v.part("local_position").time_boot_ms == 5
+            waiter = asyncio.ensure_future(v.wait_for(
+                lambda t: t.local_position is not None and t.local_position.pos_ned_m[0] >= 7,
+                2.0, "position 7"))
+            await asyncio.sleep(0.02)
+            for k in (6, 7):
+                sock.send(link.local_address, position(k))
+                await asyncio.sleep(0.02)
+            t = await asyncio.wait_for(waiter, 2.0)
+            assert t.local_position.pos_ned_m[0] == 7.0
+            assert v.stats().messages == 1 + 7 and int(table.count[0]) == 7
         finally:
             await _close([v], [link], [sock])
 

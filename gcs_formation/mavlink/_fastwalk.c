@@ -127,32 +127,36 @@ static int append_int(PyObject *list, long v)
 }
 
 PyDoc_STRVAR(walk_doc,
-"walk(data, crc_extra, senders, interleaved, rows, compids, table, counts, own, now)\n"
-"-> (stop, others, written, repeats, received, lost, invalid)\n\n"
+"walk(data, crc_extra, senders, interleaved, rows, compids, table, counts, own, now,\n"
+"     repeatable, last)\n"
+"-> (stop, others, written, repeats, same, received, lost, invalid)\n\n"
 "data: one datagram. crc_extra: 65536 little-endian uint16, CRC extra + 1 per message id\n"
 "(0: unknown). senders, interleaved: the codec's sequence state (dict, set), updated.\n"
 "rows: 256 int32, the table row of each sysid whose positions this peer writes (-1: none);\n"
 "compids: 256 uint8, the component they must come from. table: float64 (n, 8) C-contiguous\n"
 "writable; counts: int64 (n) writable. own: sysid << 8 | compid of the station (its echoes\n"
-"are counted and skipped). now: the receive time written in column 7.\n"
+"are counted and skipped). now: the receive time written in column 7. repeatable: 256\n"
+"bytes, non-zero for the message ids (< 256) whose frames equal to their sender's last are\n"
+"only reported; last: sysid << 16 | compid << 8 | msgid -> that last payload (updated).\n"
 "Returns where the walk stopped (len(data) when every byte was a good frame), the other\n"
 "frames as (start, end) in order, the sysids whose rows were written, the sysids whose\n"
-"earlier sample of this datagram a later one replaced, and the counts of frames accepted,\n"
-"packets lost and frames dropped for a NaN/inf.");
+"earlier sample of this datagram a later one replaced, the keys of the repeated frames, and\n"
+"the counts of frames accepted, packets lost and frames dropped for a NaN/inf.");
 
 static PyObject *walk(PyObject *self, PyObject *args)
 {
-    Py_buffer data, extra, rows_b, comp_b, table_b, counts_b;
-    PyObject *senders, *interleaved;
+    Py_buffer data, extra, rows_b, comp_b, table_b, counts_b, same_b;
+    PyObject *senders, *interleaved, *last;
     long own;
     double now;
     (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*O!O!y*y*w*w*ld", &data, &extra, &PyDict_Type, &senders,
-                          &PySet_Type, &interleaved, &rows_b, &comp_b, &table_b, &counts_b,
-                          &own, &now))
+    if (!PyArg_ParseTuple(args, "y*y*O!O!y*y*w*w*ldy*O!", &data, &extra, &PyDict_Type,
+                          &senders, &PySet_Type, &interleaved, &rows_b, &comp_b, &table_b,
+                          &counts_b, &own, &now, &same_b, &PyDict_Type, &last))
         return NULL;
-    PyObject *result = NULL, *others = NULL, *written = NULL, *repeats = NULL;
+    PyObject *result = NULL, *others = NULL, *written = NULL, *repeats = NULL, *same = NULL;
     if (extra.len != 65536 * 2 || rows_b.len != 256 * 4 || comp_b.len != 256 ||
+        same_b.len != 256 ||
         table_b.len % (TABLE_COLS * 8) != 0 ||
         counts_b.len != (table_b.len / (TABLE_COLS * 8)) * 8) {
         PyErr_SetString(PyExc_ValueError, "walk: a table of the wrong size");
@@ -161,8 +165,10 @@ static PyObject *walk(PyObject *self, PyObject *args)
     others = PyList_New(0);
     written = PyList_New(0);
     repeats = PyList_New(0);
-    if (others == NULL || written == NULL || repeats == NULL)
+    same = PyList_New(0);
+    if (others == NULL || written == NULL || repeats == NULL || same == NULL)
         goto done;
+    const uint8_t *repeatable = (const uint8_t *)same_b.buf;
 
     const uint8_t *d = (const uint8_t *)data.buf;
     const Py_ssize_t n = data.len;
@@ -251,22 +257,54 @@ static PyObject *walk(PyObject *self, PyObject *args)
                 o = end;
                 continue;
             }
+            if (msgid < 256 && repeatable[msgid]) {
+                /* the same payload as this sender's last of this message: only its time
+                 * is news (Python hands on the message it decoded last time) */
+                const long key = (long)(sysid << 16 | compid << 8 | (int)msgid);
+                PyObject *k = PyLong_FromLong(key);
+                if (k == NULL)
+                    goto done;
+                PyObject *prev = PyDict_GetItemWithError(last, k);   /* borrowed */
+                if (prev == NULL && PyErr_Occurred()) {
+                    Py_DECREF(k);
+                    goto done;
+                }
+                if (prev != NULL && PyBytes_Check(prev) && PyBytes_GET_SIZE(prev) == plen
+                        && memcmp(PyBytes_AS_STRING(prev), d + o + 10, (size_t)plen) == 0) {
+                    Py_DECREF(k);
+                    if (append_int(same, key) < 0)
+                        goto done;
+                    o = end;
+                    continue;
+                }
+                PyObject *payload = PyBytes_FromStringAndSize((const char *)d + o + 10, plen);
+                if (payload == NULL || PyDict_SetItem(last, k, payload) < 0) {
+                    Py_XDECREF(payload);
+                    Py_DECREF(k);
+                    goto done;
+                }
+                Py_DECREF(payload);
+                Py_DECREF(k);
+            }
         }
         if (append_pair(others, o, end) < 0)
             goto done;
         o = end;
     }
-    result = Py_BuildValue("(nOOOlll)", o, others, written, repeats, received, lost, invalid);
+    result = Py_BuildValue("(nOOOOlll)", o, others, written, repeats, same, received, lost,
+                           invalid);
 done:
     Py_XDECREF(others);
     Py_XDECREF(written);
     Py_XDECREF(repeats);
+    Py_XDECREF(same);
     PyBuffer_Release(&data);
     PyBuffer_Release(&extra);
     PyBuffer_Release(&rows_b);
     PyBuffer_Release(&comp_b);
     PyBuffer_Release(&table_b);
     PyBuffer_Release(&counts_b);
+    PyBuffer_Release(&same_b);
     return result;
 }
 

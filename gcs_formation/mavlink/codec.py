@@ -109,6 +109,12 @@ for _i, _c in _MSG_CLASSES.items():
         _EXTRA_TABLE[_i] = _c.crc_extra + 1
 _EXTRA_BYTES = _EXTRA_TABLE.tobytes()
 del _i, _c
+#: Messages a vehicle sends over and over unchanged in steady flight (its mode, its landed
+#: state): on the C walk a frame equal to its sender's last is only reported, and the link
+#: hands on the message it decoded last time, received now.
+REPEATABLE_IDS = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+                            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE})
+_REPEATABLE = bytes(1 if i in REPEATABLE_IDS else 0 for i in range(256))
 _LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 _LPN_STRUCT = struct.Struct("<I6f")
 
@@ -273,6 +279,10 @@ class PeerCodec:
         self._senders: dict[int, list[int]] = {}  # sysid << 8 | compid -> see _account
         #: (sysid, compid) whose packets look like two interleaved senders (see decode).
         self.interleaved: set[tuple[int, int]] = set()
+        # The C walk's last payload and the message decoded from it, per sender and
+        # REPEATABLE_IDS message (sysid << 16 | compid << 8 | msgid).
+        self._last_payloads: dict[int, bytes] = {}
+        self._last_frames: dict[int, Any] = {}
 
     @property
     def encoder(self) -> Any:
@@ -413,23 +423,26 @@ class PeerCodec:
         return out
 
     def walk_into(self, data: bytes, rows: bytes, compids: bytes, table: Any, counts: Any,
-                  own: int, now: float) -> tuple[list[Any], list[int], list[int]] | None:
+                  own: int, now: float
+                  ) -> tuple[list[Any], list[Any], list[int], list[int]] | None:
         """:meth:`decode_datagram` with the positions of some systems written straight into
         a ``batch.PositionTable`` (``table``: its ``data``, ``counts``: its ``count``), by the
         C walk: ``rows`` (256 int32) gives each sysid's row (−1: none), ``compids`` (256
         bytes) the component it must come from; ``own`` (sysid << 8 | compid) is the
         station's, whose echoes are counted and dropped. Returns the other frames as
-        :meth:`decode` gives them (in order, counted), the sysids whose rows were written and
-        those whose earlier sample of this datagram a later one replaced; None when the C walk
-        is not built or the parser holds a partial frame (then use :meth:`decode_datagram`)."""
+        :meth:`decode` gives them (in order, counted), the frames of :data:`REPEATABLE_IDS`
+        equal to their sender's last (the message decoded then; counted), the sysids whose
+        rows were written and those whose earlier sample of this datagram a later one
+        replaced; None when the C walk is not built or the parser holds a partial frame (then
+        use :meth:`decode_datagram`)."""
         rx = self._rx
         if _fastwalk is None or len(rx.buf) != rx.buf_index:
             return None
         stats = self.stats
         stats.bytes_received += len(data)
-        stop, spans, written, repeats, received, lost, invalid = _fastwalk.walk(
+        stop, spans, written, repeats, same, received, lost, invalid = _fastwalk.walk(
             data, _EXTRA_BYTES, self._senders, self.interleaved, rows, compids, table, counts,
-            own, now)
+            own, now, _REPEATABLE, self._last_payloads)
         stats.packets_received += received
         stats.packets_lost += lost
         stats.invalid_frames += invalid
@@ -447,12 +460,15 @@ class PeerCodec:
                 out.extend(self._decode_slow(m, False))
             elif m is not None:
                 out.append(m)
+                if m._msgid in REPEATABLE_IDS:
+                    self._last_frames[m._sysid << 16 | m._compid << 8 | m._msgid] = m
         if stop < len(data):
             for msg in self._decode_slow(data[stop:] if stop else data, True):
                 self.account(msg)
                 if msg.get_srcSystem() << 8 | msg.get_srcComponent() != own:
                     out.append(msg)
-        return out, written, repeats
+        last = self._last_frames
+        return out, [last[k] for k in same if k in last], written, repeats
 
     def _frame(self, data: bytes, o: int, end: int) -> Any:
         """One checked frame of a datagram, not a position, as the fast path's object

@@ -165,6 +165,7 @@ class Link:
         self._verifiers: dict[int, Verifier] = {}      # sysid -> check (require mode)
         self._position_sinks: dict[int, PositionSink] = {}
         self._sinks_epoch = 0   # moves whenever a sink is added or removed
+        self._watched: set[int] = set()   # sysids whose sink wants a call per position
         self._rejected: dict[int, dict[str, int]] = {}
         self._reject_logged: dict[tuple[int, str], int] = {}
 
@@ -577,17 +578,24 @@ class Link:
             sink.superseded()
 
     def _receive_walked(self, peer: _Peer, plan: SinkPlan, frames: list[Any],
-                        written: list[int], repeats: list[int], now: float) -> None:
+                        same: list[Any], written: list[int], repeats: list[int],
+                        now: float) -> None:
         """What :meth:`_receive` does after the C walk (``PeerCodec.walk_into``) wrote the
         positions of ``plan``'s systems into their table: tell those systems, dispatch the
-        other frames (counted already) one by one."""
+        other frames (counted already) one by one, and the repeated ones (equal to their
+        sender's last) as that last message, received now."""
         if peer.codec.interleaved:
             self._interleaved(peer)
         for f in frames:   # our own echoes are not among them
             self._dispatch(peer, f, f.get_srcSystem(), now)
+        for f in same:
+            self._dispatch(peer, f, f.get_srcSystem(), now)
         sinks = plan.by_sysid
-        for sysid in written:
-            sinks[sysid].written(now)
+        watched = self._watched
+        if watched:   # the others read their row when asked (``Vehicle._materialise``)
+            for sysid in written:
+                if sysid in watched:
+                    sinks[sysid].written(now)
         for sysid in repeats:
             sinks[sysid].superseded()
 
@@ -709,6 +717,15 @@ class Link:
         listener still gets the message)."""
         self._position_sinks[sysid] = sink
         self._sinks_epoch += 1
+
+    def watch_positions(self, sysid: int, on: bool) -> None:
+        """Whether ``sysid``'s position sink is called (``written``) for every position the C
+        walk writes into its table (subscribers, waiters), or not (the vehicle reads its row
+        when asked). The Python walk calls every sink."""
+        if on:
+            self._watched.add(sysid)
+        else:
+            self._watched.discard(sysid)
 
     def set_signing(self, sysid: int, key: SigningKey | bytes | None, *,
                     require: bool = False) -> None:

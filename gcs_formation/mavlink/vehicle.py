@@ -201,7 +201,9 @@ class Vehicle:
         self._timesync: dict[int, asyncio.Future[float]] = {}   # ts1 (ns) -> answer time
         self._table: Any = None      # batch.PositionTable, when the station uses one
         self._row = -1
-        self._lp_lazy = False         # the table holds a newer LOCAL_POSITION_NED
+        self._lp_count = 0            # the table row's count when last read
+        self._count_base = 0          # ... and when it became this vehicle's
+        self._watching = False        # the link calls us for every position (see _watch)
         #: msgid -> (its telemetry update, the latest message, received_s) not applied yet.
         self._pending: dict[int, tuple[Any, Any, float]] = {}
         self._status_table: Any = None   # batch.StatusTable, when the station uses one
@@ -234,17 +236,15 @@ class Vehicle:
         """Called by the link for every message from this sysid."""
         if msg.get_srcComponent() != self.compid:
             return
-        self._messages += 1
         msg_id = msg.get_msgId()
         if msg_id == _LPN and self._table is not None:
             # The loop reads the table; the LocalPosition object is built only when someone
-            # reads this vehicle's snapshot (or subscribes).
+            # reads this vehicle's snapshot (or subscribes). Counted by the table.
             self._table.write(self._row, msg, received_s)
-            self._lp_lazy = True
-            self._snapshot = None
             if self._subs or self._update_waiters:
                 self._publish(("local_position",))
             return
+        self._messages += 1
         if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             key = (msg.custom_mode, msg.type, msg.autopilot, msg.base_mode, msg.system_status)
             if (key == self._heartbeat_key and self._lost is None and not self._subs
@@ -299,7 +299,9 @@ class Vehicle:
         """Write every LOCAL_POSITION_NED into ``table`` (a ``batch.PositionTable``) at
         ``row`` as well: the many-vehicle loop reads positions from there."""
         self._materialise()
+        self._messages += self._table_positions()
         self._table, self._row = table, row
+        self._count_base = self._lp_count = int(table.count[row])
         self.link.add_position_sink(self.sysid, PositionSink(
             self.compid, table, row, self._position_written, self._position_superseded))
         lp = self._parts.get("local_position")
@@ -323,11 +325,23 @@ class Vehicle:
             t.mode[row] = status.mode
 
     def _position_written(self, received_s: float) -> None:
-        self._messages += 1
-        self._lp_lazy = True
-        self._snapshot = None
+        # Counted by the table; the C walk calls this only while someone watches.
         if self._subs or self._update_waiters:
             self._publish(("local_position",))
+
+    def _table_positions(self) -> int:
+        """The positions written into this vehicle's table row since ``use_table``."""
+        if self._table is None:
+            return 0
+        return int(self._table.count[self._row]) - self._count_base
+
+    def _watch(self) -> None:
+        """Tell the link whether this vehicle wants a call for every position it writes
+        into the table (subscribers or waiters), or only reads the table when asked."""
+        want = any(self._subs.values()) or bool(self._update_waiters)
+        if want != self._watching:
+            self._watching = want
+            self.link.watch_positions(self.sysid, want)
 
     def _position_superseded(self) -> None:
         self._messages += 1
@@ -335,12 +349,15 @@ class Vehicle:
     def _materialise(self) -> None:
         if self._pending:
             self._apply_pending()
-        if self._lp_lazy:
-            d = self._table.data[self._row]
+        table = self._table
+        if table is not None and table.count[self._row] != self._lp_count:
+            # the table holds a newer LOCAL_POSITION_NED
+            d = table.data[self._row]
             self._parts["local_position"] = LocalPosition(
                 (float(d[0]), float(d[1]), float(d[2])), (float(d[3]), float(d[4]), float(d[5])),
                 int(d[6]), float(d[7]))
-            self._lp_lazy = False
+            self._lp_count = int(table.count[self._row])
+            self._snapshot = None
 
     def _apply_pending(self) -> None:
         pending, self._pending = self._pending, {}
@@ -386,6 +403,8 @@ class Vehicle:
         for f in waiters:
             if not f.done():
                 f.set_result(None)
+        if waiters:
+            self._watch()
 
     def on_link_error(self, exc: BaseException) -> None:
         """Called by the link when it dies or sees a sysid conflict: permanent."""
@@ -403,6 +422,8 @@ class Vehicle:
         for f in waiters:
             if not f.done():
                 f.set_exception(exc)
+        if waiters:
+            self._watch()
 
     @property
     def liveness_period_s(self) -> float:
@@ -428,7 +449,8 @@ class Vehicle:
     def telemetry(self) -> Telemetry:
         """The latest snapshot (frozen; a new one after every message, built when read)."""
         snap = self._snapshot
-        if snap is None:
+        table = self._table
+        if snap is None or (table is not None and table.count[self._row] != self._lp_count):
             self._materialise()
             snap = self._snapshot = Telemetry(self.sysid, self.compid, **self._parts)
         return snap
@@ -463,6 +485,7 @@ class Vehicle:
                                      vehicle=self.name)
             fut = asyncio.get_running_loop().create_future()
             self._update_waiters.append(fut)
+            self._watch()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(fut, remaining)
 
@@ -521,17 +544,20 @@ class Vehicle:
             raise self._lost
         q = _Queue(maxsize or self.queue_size)
         self._subs.setdefault(part, []).append(q)
+        self._watch()
         try:
             while True:
                 yield await q.get()
         finally:
             self._subs[part].remove(q)
             self._dropped_closed += q.dropped
+            self._watch()
 
     def stats(self) -> VehicleStats:
         """Counters so far."""
         live = sum(q.dropped for qs in self._subs.values() for q in qs)
-        return VehicleStats(messages=self._messages, stream_dropped=live + self._dropped_closed,
+        return VehicleStats(messages=self._messages + self._table_positions(),
+                            stream_dropped=live + self._dropped_closed,
                             setpoints_sent=self._setpoints_sent + sum(
                                 int(s[r]) for s, _, r in self._setpoint_counts),
                             setpoints_dropped=self._setpoints_dropped + sum(
