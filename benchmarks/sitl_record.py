@@ -432,8 +432,8 @@ def summary(raw: dict) -> str:
             f"vehicle clock / host clock {rate:.4f}")
 
 
-def newest_ulog(after: float) -> Path | None:
-    logs = sorted((SITL_DIR / "run" / "px4" / "I0" / "log").glob("*/*.ulg"),
+def newest_ulog(after: float, instance: int = 0) -> Path | None:
+    logs = sorted((SITL_DIR / "run" / "px4" / f"I{instance}" / "log").glob("*/*.ulg"),
                   key=lambda p: p.stat().st_mtime)
     logs = [p for p in logs if p.stat().st_mtime >= after]
     return logs[-1] if logs else None
