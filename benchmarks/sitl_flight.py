@@ -378,7 +378,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="hold at the target this long (s) before landing (default 20)")
     p.add_argument("--sitl-nice", type=int, default=-10,
                    help="nice level of the SITL processes (default -10: a real vehicle has its "
-                        "own CPU; a loaded 2-core machine otherwise starves PX4's estimator)")
+                        "own CPU; measured, PX4 SIH keeps real time on a saturated machine "
+                        "anyway, docs/sitl.md)")
     p.add_argument("--px4-params", type=px4_params_arg, default=None, metavar="FILE|none",
                    help="PX4 parameters the SIH instances boot with (default "
                         "vehicles/px4-sih.params: EKF2 tuned to SIH's sensors; none: stock)")
