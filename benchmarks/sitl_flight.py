@@ -240,12 +240,13 @@ class SitlFleet:
         self.stop()
 
 
-def fly(flight_path: Path, out: Path, label: str, hold_s: float) -> dict[str, Any]:
+def fly(flight_path: Path, out: Path, label: str, hold_s: float,
+        tlog: bool = True) -> dict[str, Any]:
     """``gcs-formation fly`` on the file; its report (plus the hold statistics)."""
     report, log = out / f"{label}-report.json", out / f"{label}-log.npz"
     cmd = [sys.executable, "-m", "gcs_formation", "fly", str(flight_path), "--no-table",
            "--report", str(report), "--log", str(log), "--plot", str(out / f"{label}.png"),
-           "--hold", f"{hold_s:g}"]
+           "--hold", f"{hold_s:g}", *([] if tlog else ["--no-tlog"])]
     t0 = time.monotonic()
     rc, _ = run(cmd, log=out / f"{label}-fly.log", check=False, timeout=1200, echo=True)
     print(f"sitl_flight: {label}: fly exited {rc} after "
@@ -376,6 +377,9 @@ def main(argv: list[str] | None = None) -> int:
                         "estimator error; PX4 SIH's is large, docs/sitl.md)")
     p.add_argument("--hold", type=float, default=20.0,
                    help="hold at the target this long (s) before landing (default 20)")
+    p.add_argument("--no-tlog", action="store_true",
+                   help="fly without a .tlog (the station's receive path is then the walk in "
+                        "C, as in the scale runs; with one, every frame goes through the tap)")
     p.add_argument("--sitl-nice", type=int, default=-10,
                    help="nice level of the SITL processes (default -10: a real vehicle has its "
                         "own CPU; measured, PX4 SIH keeps real time on a saturated machine "
@@ -417,7 +421,8 @@ def main(argv: list[str] | None = None) -> int:
             label = f"sitl{r + 1}"
             with SitlFleet(slots, out, nice=a.sitl_nice, px4_params=a.px4_params) as fleet:
                 fleet.wait_armable()
-                columns.append((label, fly(flight_path, out, label, a.hold)))
+                columns.append((label, fly(flight_path, out, label, a.hold,
+                                           tlog=not a.no_tlog)))
     if "emulator" in cols:
         columns.append(("emulator", emulator_flight(src, slots, spacing, out, a.hold,
                                                     a.emulator_noise, a.px4_params)))
