@@ -338,7 +338,7 @@ class Vehicle:
     def _watch(self) -> None:
         """Tell the link whether this vehicle wants a call for every position it writes
         into the table (subscribers or waiters), or only reads the table when asked."""
-        want = any(self._subs.values()) or bool(self._update_waiters)
+        want = bool(self._subs) or bool(self._update_waiters)
         if want != self._watching:
             self._watching = want
             self.link.watch_positions(self.sysid, want)
@@ -549,7 +549,10 @@ class Vehicle:
             while True:
                 yield await q.get()
         finally:
-            self._subs[part].remove(q)
+            queues = self._subs[part]
+            queues.remove(q)
+            if not queues:
+                del self._subs[part]   # so that "not self._subs" means nobody subscribes
             self._dropped_closed += q.dropped
             self._watch()
 
