@@ -340,8 +340,9 @@ def main() -> int:
     ap.add_argument("--mavsdk-max", type=int, default=25,
                     help="the MAVSDK loop flies min(size, this) vehicles (default 25)")
     ap.add_argument("--no-mavsdk", action="store_true")
-    ap.add_argument("--pin", action="store_true",
-                    help="pin the client and the emulator to cores of their own")
+    ap.add_argument("--pin", nargs="?", const="auto", default=None, metavar="CLIENT,EMULATOR",
+                    help="pin the client and the emulator to cores of their own (default the "
+                         "first two cores, client first; e.g. --pin 1,0 swaps them)")
     ap.add_argument("--supervise", action="store_true",
                     help="run the station's safety supervisor every tick, as in flight")
     ap.add_argument("--worker", choices=("station", "mavsdk"), help=argparse.SUPPRESS)
@@ -365,9 +366,18 @@ def main() -> int:
         ap.error("--sizes: each size must be 1..1000")
     global PIN
     cores = sorted(os.sched_getaffinity(0))
-    if args.pin and len(cores) >= 2:
+    if args.pin is not None and args.pin != "auto":
+        try:
+            client, emulator = (int(x) for x in args.pin.split(","))
+        except ValueError:
+            ap.error(f"--pin: expected two core numbers like 1,0 (got {args.pin!r})")
+        if client == emulator or not {client, emulator} <= set(cores):
+            ap.error(f"--pin: two different cores of {cores} (got {args.pin!r})")
+        PIN = (client, emulator)
+    elif args.pin is not None and len(cores) >= 2:
         PIN = (cores[0], cores[1])
-        os.sched_setaffinity(0, {cores[1]})
+    if PIN is not None:
+        os.sched_setaffinity(0, {PIN[1]})
     load = os.getloadavg()
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, nproc {os.cpu_count()}, "
           f"load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; {args.seconds:g} s per "
