@@ -276,20 +276,35 @@ def test_datagram_decode_counts_and_matches_pymavlink_and_keeps_frames_around_da
     assert codec.stats.packets_lost == 2     # the corrupt frame's and the NaN's sequence
 
 
-@pytest.mark.parametrize("walk", ["c", "python"])
-def test_one_peer_for_many_vehicles_fills_the_table_and_packs_setpoints(
-        walk: str, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.fixture(params=["c", "python"])
+def walk(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Each test twice: through the C walk, and through the Python one (as on a machine where
+    no C compiler built it)."""
+    from gcs_formation.mavlink import codec as codec_mod
+
+    if request.param == "c" and codec_mod._fastwalk is None:
+        pytest.skip("the C walk is not built (no C compiler at install)")
+    if request.param == "python":
+        monkeypatch.setattr(codec_mod, "_fastwalk", None)
+    return request.param
+
+
+async def _one_vehicle() -> tuple[_FakeVehicleSocket, Link, Vehicle]:
+    sock = _FakeVehicleSocket(1)
+    link = Link(f"udpout://127.0.0.1:{sock.port}", heartbeat_hz=0)
+    await link.__aenter__()
+    v = Vehicle(link, 1, name="v1", autopilot="px4")
+    await v.__aenter__()
+    return sock, link, v
+
+
+def test_one_peer_for_many_vehicles_fills_the_table_and_packs_setpoints(walk: str) -> None:
     """30 vehicles behind one UDP socket (a router): their positions reach the table in one
     write per datagram (by the C walk, and by the Python one where no C compiler built it),
     and their setpoints leave packed into datagrams of at most ``DATAGRAM_MAX_BYTES``, each
     frame for its vehicle, the peer's sequence running on."""
-    from gcs_formation.mavlink import codec as codec_mod
     from gcs_formation.mavlink.batch import DATAGRAM_MAX_BYTES, PositionTable, SetpointBatch
 
-    if walk == "c" and codec_mod._fastwalk is None:
-        pytest.skip("the C walk is not built (no C compiler at install)")
-    if walk == "python":
-        monkeypatch.setattr(codec_mod, "_fastwalk", None)
 
     async def run() -> None:
         n = 30
@@ -352,26 +367,16 @@ def test_one_peer_for_many_vehicles_fills_the_table_and_packs_setpoints(
     asyncio.run(run())
 
 
-@pytest.mark.parametrize("walk", ["c", "python"])
 def test_a_repeated_heartbeat_only_restamps_and_a_changed_one_is_seen_at_once(
-        walk: str, monkeypatch: pytest.MonkeyPatch) -> None:
+        walk: str) -> None:
     """HEARTBEATs equal to the last one take the short path (their time only; on the C walk
     not even decoded again); the first one that differs (the vehicle left OFFBOARD) reaches
     the status part and the status table."""
-    from gcs_formation.mavlink import codec as codec_mod
     from gcs_formation.mavlink.batch import PositionTable, StatusTable
 
-    if walk == "c" and codec_mod._fastwalk is None:
-        pytest.skip("the C walk is not built (no C compiler at install)")
-    if walk == "python":
-        monkeypatch.setattr(codec_mod, "_fastwalk", None)
 
     async def run() -> None:
-        sock = _FakeVehicleSocket(1)
-        link = Link(f"udpout://127.0.0.1:{sock.port}", heartbeat_hz=0)
-        await link.__aenter__()
-        v = Vehicle(link, 1, name="v1", autopilot="px4")
-        await v.__aenter__()
+        sock, link, v = await _one_vehicle()
         try:
             table = StatusTable(1)
             v.use_status_table(table, 0)
@@ -412,26 +417,15 @@ def test_a_repeated_heartbeat_only_restamps_and_a_changed_one_is_seen_at_once(
     asyncio.run(run())
 
 
-@pytest.mark.parametrize("walk", ["c", "python"])
-def test_table_positions_reach_subscribers_waiters_and_readers(
-        walk: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_table_positions_reach_subscribers_waiters_and_readers(walk: str) -> None:
     """A vehicle whose positions go into the table: a subscriber gets each one, a waiter
     wakes on the one it waits for, and a reader with neither sees the latest (on the C walk
     only watched vehicles are called per position; the others read their row when asked)."""
-    from gcs_formation.mavlink import codec as codec_mod
     from gcs_formation.mavlink.batch import PositionTable
 
-    if walk == "c" and codec_mod._fastwalk is None:
-        pytest.skip("the C walk is not built (no C compiler at install)")
-    if walk == "python":
-        monkeypatch.setattr(codec_mod, "_fastwalk", None)
 
     async def run() -> None:
-        sock = _FakeVehicleSocket(1)
-        link = Link(f"udpout://127.0.0.1:{sock.port}", heartbeat_hz=0)
-        await link.__aenter__()
-        v = Vehicle(link, 1, name="v1", autopilot="px4")
-        await v.__aenter__()
+        sock, link, v = await _one_vehicle()
         try:
             table = PositionTable(1)
             v.use_table(table, 0)
