@@ -233,6 +233,14 @@ PositionSample = tuple[int, int, int, int, bytes, int, float, float, float, floa
 POSITION_PAYLOAD = np.dtype([("time_boot_ms", "<u4"), ("pos_vel_ned", "<f4", (6,))])
 
 
+def _position_payload(data: bytes, o: int, plen: int) -> bytes:
+    """The 28-byte payload of the LOCAL_POSITION_NED frame at ``o`` (MAVLink 2 strips
+    trailing zero bytes: they are put back)."""
+    if plen >= 28:
+        return data[o + 10:o + 38]
+    return data[o + 10:o + 10 + plen] + bytes(28 - plen)
+
+
 def position_frame(data: bytes, sample: PositionSample) -> LocalPositionFrame:
     """The message object of a :data:`PositionSample` taken from ``data``."""
     m = LocalPositionFrame(data[sample[2]:sample[3]], _LPN)
@@ -390,9 +398,7 @@ class PeerCodec:
                                             != data[crc_at] | data[crc_at + 1] << 8):
                 break
             if msgid == _LPN:
-                # MAVLink 2 strips trailing zero bytes
-                payload = (data[o + 10:o + 38] if plen >= 28
-                           else data[o + 10:crc_at] + bytes(28 - plen))
+                payload = _position_payload(data, o, plen)
                 t, x, y, z, vx, vy, vz = unpack(payload)
                 f = x + y + z + vx + vy + vz
                 if f - f != 0.0:        # a NaN or an infinity among them
@@ -449,9 +455,7 @@ class PeerCodec:
         out: list[Any] = []
         for o, end in spans:
             if data[o + 7] == _LPN and not data[o + 8] and not data[o + 9]:
-                plen = data[o + 1]
-                payload = (data[o + 10:o + 38] if plen >= 28
-                           else data[o + 10:o + 10 + plen] + bytes(28 - plen))
+                payload = _position_payload(data, o, data[o + 1])
                 out.append(position_frame(data, (data[o + 5], data[o + 6], o, end, payload,
                                                  *_LPN_STRUCT.unpack(payload))))
                 continue
@@ -520,19 +524,10 @@ class PeerCodec:
                 self.interleaved.add((sysid, compid))
             st[1] = st[2] = 0
 
-    def next_seq(self, nbytes: int) -> int:
-        """The sequence number for one frame built outside pymavlink (``batch``), counted as
-        sent like :meth:`encode`'s: one sequence per peer, whoever builds the frame."""
-        tx = self._tx
-        seq = tx.seq
-        tx.seq = (seq + 1) % 256
-        self.stats.packets_sent += 1
-        self.stats.bytes_sent += nbytes
-        return seq
-
     def next_seqs(self, count: int, nbytes_each: int) -> int:
-        """:meth:`next_seq` for ``count`` frames at once: returns the first; the others
-        follow it (mod 256)."""
+        """The sequence numbers for ``count`` frames built outside pymavlink (``batch``),
+        counted as sent like :meth:`encode`'s (one sequence per peer, whoever builds the
+        frame): returns the first; the others follow it (mod 256)."""
         tx = self._tx
         seq = tx.seq
         tx.seq = (seq + count) % 256

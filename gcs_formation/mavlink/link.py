@@ -586,9 +586,7 @@ class Link:
         sender's last) as that last message, received now."""
         if peer.codec.interleaved:
             self._interleaved(peer)
-        for f in frames:   # our own echoes are not among them
-            self._dispatch(peer, f, f.get_srcSystem(), now)
-        for f in same:
+        for f in (*frames, *same):   # our own echoes are not among them
             self._dispatch(peer, f, f.get_srcSystem(), now)
         sinks = plan.by_sysid
         watched = self._watched

@@ -448,10 +448,9 @@ class Vehicle:
     @property
     def telemetry(self) -> Telemetry:
         """The latest snapshot (frozen; a new one after every message, built when read)."""
+        self._materialise()   # drops the snapshot when the table row holds a newer position
         snap = self._snapshot
-        table = self._table
-        if snap is None or (table is not None and table.count[self._row] != self._lp_count):
-            self._materialise()
+        if snap is None:
             snap = self._snapshot = Telemetry(self.sysid, self.compid, **self._parts)
         return snap
 
