@@ -259,12 +259,15 @@ def test_datagram_decode_counts_and_matches_pymavlink_and_keeps_frames_around_da
             assert g.get_msgbuf() == bytes(w.get_msgbuf())
     assert codec.stats.packets_received == 6 and codec.stats.packets_lost == 0
     # A lost frame shows as a sequence gap; a corrupt one in the middle costs only itself;
-    # a NaN position is counted invalid and is not a sample (nor counted as received).
+    # a NaN position is counted invalid and is not a sample (nor counted as received, nor
+    # as lost).
     _, frames2 = _mixed_datagram(tx)
     bad = bytearray(frames2[2])
     bad[12] ^= 0xFF
+    after = tx.seq
+    tx.seq = frames2[4][4]        # in the place (and sequence) of the frame it replaces
     nan = bytes(tx.local_position_ned_encode(11, math.nan, 0, 0, 0, 0, 0).pack(tx))
-    tx.seq = (tx.seq + 1) % 256
+    tx.seq = after
     got2 = codec.decode_datagram(frames2[0] + frames2[1] + bytes(bad) + frames2[3]
                                  + nan + frames2[5])
     assert got2 is not None
@@ -273,7 +276,8 @@ def test_datagram_decode_counts_and_matches_pymavlink_and_keeps_frames_around_da
     assert type(got2[1]) is tuple and type(got2[2]) is not tuple  # after the damage: pymavlink
     assert codec.stats.corrupt_frames == 1 and codec.stats.invalid_frames == 1
     assert codec.stats.packets_received == 10
-    assert codec.stats.packets_lost == 2     # the corrupt frame's and the NaN's sequence
+    # The corrupt frame's sequence is a gap; the NaN arrived whole (refused, not lost).
+    assert codec.stats.packets_lost == 1
 
 
 @pytest.fixture(params=["c", "python"])
@@ -468,5 +472,132 @@ def test_table_positions_reach_subscribers_waiters_and_readers(walk: str) -> Non
             assert v.stats().messages == 1 + 7 and int(table.count[0]) == 7
         finally:
             await _close([v], [link], [sock])
+
+    asyncio.run(run())
+
+
+
+def _refused_datagrams(tx) -> list[bytes]:
+    """Seven kept frames among four of an id the dialect lacks and two NaNs, in six datagrams;
+    no sequence gap."""
+
+    def frame(m: object) -> bytes:
+        b = bytes(m.pack(tx))  # type: ignore[attr-defined]
+        tx.seq = (tx.seq + 1) % 256
+        return b
+
+    def unknown() -> bytes:
+        b = bytearray(frame(tx.heartbeat_encode(2, 12, 157, 6 << 16, 4)))
+        b[7:10] = (0xB4, 0x01, 0x00)       # id 436: not in this pymavlink's dialect
+        return bytes(b)
+
+    def position(t: int, x: float = 1.0) -> bytes:
+        return frame(tx.local_position_ned_encode(t, x, 2.0, -5.0, 0.0, 0.0, 0.0))
+
+    hb = tx.heartbeat_encode(2, 12, 157, 6 << 16, 4)
+    return [
+        frame(hb) + position(1),
+        position(2) + unknown() + position(3),          # unknown in the middle
+        unknown() + unknown(),                           # a datagram of unknowns
+        position(4, math.nan) + frame(hb),               # a refused position
+        frame(tx.attitude_encode(5, math.nan, 0, 0, 0, 0, 0)) + position(6),
+        position(7) + unknown(),                         # unknown at the end
+    ]
+
+
+async def _stats_when(link: Link, ok):
+    for _ in range(300):
+        s = link.stats()
+        if ok(s):
+            return s
+        await asyncio.sleep(0.01)
+    raise AssertionError(f"the frames did not arrive: {link.stats()}")
+
+
+@pytest.mark.parametrize("sink", [True, False], ids=["table", "no-table"])
+def test_frames_refused_for_their_content_are_not_counted_lost(walk: str, sink: bool) -> None:
+    """A frame of an id this dialect lacks (PX4 streams several: CURRENT_MODE, ESC_INFO, ...)
+    or with a NaN where the station reads numbers is dropped and counted as such, but it did
+    arrive: its sender's sequence moves on, so it is not also reported as lost. (Every PX4
+    SITL flight reported ~460 "lost" packets per vehicle that were these.) A real gap still
+    counts."""
+    from gcs_formation.mavlink.batch import PositionTable
+
+    async def run() -> None:
+        sock, link, v = await _one_vehicle()
+        try:
+            if sink:
+                v.use_table(PositionTable(1), 0)
+            for d in _refused_datagrams(sock.tx):
+                sock.sock.sendto(d, link.local_address)
+                await asyncio.sleep(0.01)
+            s = await _stats_when(link, lambda s: s.unknown_frames >= 4)
+            assert (s.packets_received, s.unknown_frames, s.invalid_frames) == (7, 4, 2)
+            assert s.packets_lost == 0
+            sock.tx.seq = (sock.tx.seq + 3) % 256          # three frames lost on the way
+            sock.send(link.local_address,
+                      sock.tx.local_position_ned_encode(8, 1, 2, -5, 0, 0, 0))
+            s = await _stats_when(link, lambda s: s.packets_received >= 8)
+            assert s.packets_lost == 3
+            assert v.telemetry.local_position.time_boot_ms == 8
+            # Refused frames out of sequence (garbage, a forger) move nothing: the next real
+            # frame is no gap, and 80 of them do not make the sender look interleaved.
+            real = sock.tx.seq
+            for k in range(80):
+                sock.tx.seq = (real + 100 + k) & 0xFF
+                junk = bytearray(bytes(sock.tx.heartbeat_encode(2, 12, 157, 0, 4).pack(
+                    sock.tx)))
+                junk[7:10] = (0xB4, 0x01, 0x00)
+                nan = bytes(sock.tx.local_position_ned_encode(
+                    9, math.nan, 0, 0, 0, 0, 0).pack(sock.tx))
+                sock.tx.seq = real
+                sock.sock.sendto(bytes(junk) + nan, link.local_address)
+                sock.send(link.local_address,
+                          sock.tx.local_position_ned_encode(10 + k, 1, 2, -5, 0, 0, 0))
+                real = sock.tx.seq
+            s = await _stats_when(link, lambda s: s.packets_received >= 88)
+            assert s.packets_lost == 3 and s.unknown_frames == 84 and s.invalid_frames == 82
+            assert not next(iter(link._peers.values())).codec.interleaved
+        finally:
+            await _close([v], [link], [sock])
+
+    asyncio.run(run())
+
+
+def test_frames_refused_for_their_content_are_not_counted_lost_on_a_stream() -> None:
+    """The same over TCP (a byte stream, cut anywhere: pymavlink's parser, ``decode``)."""
+
+    async def run() -> None:
+        writers: list[asyncio.StreamWriter] = []
+
+        async def accept(_r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+            writers.append(w)
+
+        server = await asyncio.start_server(accept, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        tx = mav.MAVLink(None, 1, 1)
+        async with Link(f"tcp://127.0.0.1:{port}", heartbeat_hz=0) as link, \
+                Vehicle(link, 1, name="v1", autopilot="px4") as v:
+            for _ in range(300):
+                if writers:
+                    break
+                await asyncio.sleep(0.01)
+            stream = b"".join(_refused_datagrams(tx))
+            for k in range(0, len(stream), 37):          # cut through frames
+                writers[0].write(stream[k:k + 37])
+                await writers[0].drain()
+                await asyncio.sleep(0.002)
+            s = await _stats_when(link, lambda s: s.unknown_frames >= 4)
+            assert (s.packets_received, s.unknown_frames, s.invalid_frames) == (7, 4, 2)
+            assert s.packets_lost == 0
+            tx.seq = (tx.seq + 3) % 256
+            writers[0].write(bytes(tx.local_position_ned_encode(8, 1, 2, -5, 0, 0, 0).pack(tx)))
+            await writers[0].drain()
+            s = await _stats_when(link, lambda s: s.packets_received >= 8)
+            assert s.packets_lost == 3 and v.telemetry.local_position.time_boot_ms == 8
+        for w in writers:
+            w.close()
+        server.close()
+        await server.wait_closed()
 
     asyncio.run(run())

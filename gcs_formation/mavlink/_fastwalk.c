@@ -40,6 +40,33 @@ static float le_float(const uint8_t *p)
     return f;
 }
 
+/* PeerCodec.follow: a refused frame that is the next of a known sender's sequence moves the
+ * sequence on to it (any other number is ignored). */
+static int follow(PyObject *senders, int sysid, int compid, int seq)
+{
+    PyObject *key = PyLong_FromLong((long)(sysid << 8 | compid));
+    if (key == NULL)
+        return -1;
+    PyObject *st = PyDict_GetItemWithError(senders, key);   /* borrowed */
+    Py_DECREF(key);
+    if (st == NULL)
+        return PyErr_Occurred() ? -1 : 0;
+    if (!PyList_Check(st) || PyList_GET_SIZE(st) != 3) {
+        PyErr_SetString(PyExc_TypeError, "sender state must be a list of three ints");
+        return -1;
+    }
+    long last = PyLong_AsLong(PyList_GET_ITEM(st, 0));
+    if (last == -1 && PyErr_Occurred())
+        return -1;
+    if (seq != ((last + 1) & 0xFF))
+        return 0;
+    PyObject *v = PyLong_FromLong(seq);
+    if (v == NULL)
+        return -1;
+    PyList_SetItem(st, 0, v);
+    return 0;
+}
+
 /* PeerCodec._account: [last sequence, packets in the window, backward jumps in the window]. */
 static int account(PyObject *senders, PyObject *interleaved, int sysid, int compid, int seq,
                    long *lost)
@@ -214,6 +241,8 @@ static PyObject *walk(PyObject *self, PyObject *args)
             }
             if (!finite) {
                 invalid += 1;
+                if (follow(senders, sysid, compid, seq) < 0)
+                    goto done;
                 o = end;
                 continue;
             }

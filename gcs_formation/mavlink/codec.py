@@ -16,7 +16,7 @@ os.environ["MAVLINK20"] = "1"
 import struct
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -241,6 +241,16 @@ def _position_payload(data: bytes, o: int, plen: int) -> bytes:
     return data[o + 10:o + 10 + plen] + bytes(28 - plen)
 
 
+class RefusedFrame(NamedTuple):
+    """A whole frame dropped for its content (an id this dialect lacks, a NaN where the
+    station reads numbers), as :meth:`PeerCodec.decode` reports it with ``refused=True``: who
+    sent it and its sequence number, for :meth:`PeerCodec.follow`."""
+
+    sysid: int
+    compid: int
+    seq: int
+
+
 def position_frame(data: bytes, sample: PositionSample) -> LocalPositionFrame:
     """The message object of a :data:`PositionSample` taken from ``data``."""
     m = LocalPositionFrame(data[sample[2]:sample[3]], _LPN)
@@ -310,7 +320,8 @@ class PeerCodec:
             self._reset_parser()
             return []
 
-    def decode(self, data: bytes, *, datagram: bool = False) -> list[Any]:
+    def decode(self, data: bytes, *, datagram: bool = False, refused: bool = False
+               ) -> list[Any]:
         """Feed received bytes; return the complete, valid messages they finish (maybe none).
 
         ``datagram``: ``data`` is one whole UDP datagram. Senders put whole frames in a
@@ -319,6 +330,10 @@ class PeerCodec:
         would swallow this datagram's real frames. So when the left-over head does not make
         a valid frame with this datagram, it is dropped and the datagram parsed alone (a
         frame split over three or more datagrams is lost).
+
+        ``refused``: each whole frame dropped for its content is in the list too, in its
+        place, as a :class:`RefusedFrame` (the caller decides whether its sequence counts:
+        :meth:`follow`).
         """
         self.stats.bytes_received += len(data)
         rx = self._rx
@@ -326,10 +341,16 @@ class PeerCodec:
             # The fast path (see ``RAW_IDS``), as message objects: not counted here (the
             # link counts what it keeps, after the signature check).
             return [position_frame(data, m) if type(m) is tuple else m
-                    for m in self._walk(data, count=False)]
-        return self._decode_slow(data, datagram)
+                    for m in self._walk(data, count=False, mark=refused)]
+        return self._decode_slow(data, datagram, mark=refused)
 
-    def _decode_slow(self, data: bytes, datagram: bool) -> list[Any]:
+    def _decode_slow(self, data: bytes, datagram: bool, count: bool = False,
+                     mark: bool = False) -> list[Any]:
+        """pymavlink's parse of ``data``, the damaged, unknown and non-finite frames dropped
+        and counted. ``count``: each kept message is also counted (:meth:`account`) and each
+        whole frame dropped for its content (an id this dialect lacks, a NaN) still moves its
+        sender's sequence on, in order, so that it is not reported as lost; ``mark``: those
+        are returned in their place as :class:`RefusedFrame` instead."""
         rx = self._rx
         if datagram and len(rx.buf) - rx.buf_index > 0:
             head = bytes(rx.buf[rx.buf_index:])
@@ -350,13 +371,27 @@ class PeerCodec:
                 continue
             if isinstance(m, mavlink.MAVLink_unknown):
                 # A message id this dialect lacks: its CRC cannot be checked, so its content
-                # cannot be trusted (and a garbled frame looks just like it).
+                # cannot be trusted (and a garbled frame looks just like it). It did arrive:
+                # a known sender's sequence follows it (PX4 streams several such ids).
                 self.stats.unknown_frames += 1
+                head = m.get_msgbuf()
+                if (count or mark) and len(head) >= 7 and head[0] == 0xFD:
+                    if count:
+                        self.follow(head[5], head[6], head[4])
+                    else:
+                        good.append(RefusedFrame(head[5], head[6], head[4]))
                 continue
             names = FINITE_FIELDS.get(m.get_msgId())
             if names is not None and not all(math.isfinite(getattr(m, f)) for f in names):
                 self.stats.invalid_frames += 1
+                if count:
+                    self.follow(m.get_srcSystem(), m.get_srcComponent(), m.get_seq())
+                elif mark:
+                    good.append(RefusedFrame(m.get_srcSystem(), m.get_srcComponent(),
+                                             m.get_seq()))
                 continue
+            if count:
+                self.account(m)
             good.append(m)
         return good
 
@@ -372,7 +407,7 @@ class PeerCodec:
         self.stats.bytes_received += len(data)
         return self._walk(data, count=True)
 
-    def _walk(self, data: bytes, *, count: bool) -> list[Any]:
+    def _walk(self, data: bytes, *, count: bool, mark: bool = False) -> list[Any]:
         """The datagram's frames, split by their MAVLink 2 headers and CRC-checked, in order
         (``count``: each kept frame counted as it is met). From the first byte that does not
         start a whole, good frame on, the rest of the datagram goes to pymavlink's parser,
@@ -403,6 +438,10 @@ class PeerCodec:
                 f = x + y + z + vx + vy + vz
                 if f - f != 0.0:        # a NaN or an infinity among them
                     invalid += 1
+                    if account is not None:
+                        self.follow(data[o + 5], data[o + 6], data[o + 4])
+                    elif mark:
+                        out.append(RefusedFrame(data[o + 5], data[o + 6], data[o + 4]))
                 else:
                     if account is not None:
                         account(data[o + 5], data[o + 6], data[o + 4])
@@ -411,21 +450,20 @@ class PeerCodec:
             else:
                 m = self._frame(data, o, end)
                 if type(m) is bytes:
-                    for msg in self._decode_slow(m, False):
-                        if account is not None:
-                            self.account(msg)
-                        out.append(msg)
+                    out.extend(self._decode_slow(m, False, account is not None, mark))
                 elif m is not None:
                     if account is not None:
                         account(data[o + 5], data[o + 6], data[o + 4])
                     out.append(m)
+                elif account is not None:   # a NaN where the station reads numbers
+                    self.follow(data[o + 5], data[o + 6], data[o + 4])
+                elif mark:
+                    out.append(RefusedFrame(data[o + 5], data[o + 6], data[o + 4]))
             o = end
         self.stats.invalid_frames += invalid
         if o < n:
-            for msg in self._decode_slow(data[o:] if o else data, True):
-                if account is not None:
-                    self.account(msg)
-                out.append(msg)
+            out.extend(self._decode_slow(data[o:] if o else data, True, account is not None,
+                                         mark))
         return out
 
     def walk_into(self, data: bytes, rows: bytes, compids: bytes, table: Any, counts: Any,
@@ -461,14 +499,18 @@ class PeerCodec:
                 continue
             m = self._frame(data, o, end)   # the C walk checked ATTITUDE's numbers already
             if type(m) is bytes:
-                out.extend(self._decode_slow(m, False))
-            elif m is not None:
+                got = self._decode_slow(m, False)
+                if not got:   # refused for a NaN: C counted it received, as _walk does not
+                    stats.packets_received -= 1
+                out.extend(got)
+            elif m is None:
+                stats.packets_received -= 1
+            else:
                 out.append(m)
                 if m._msgid in REPEATABLE_IDS:
                     self._last_frames[m._sysid << 16 | m._compid << 8 | m._msgid] = m
         if stop < len(data):
-            for msg in self._decode_slow(data[stop:] if stop else data, True):
-                self.account(msg)
+            for msg in self._decode_slow(data[stop:] if stop else data, True, True):
                 if msg.get_srcSystem() << 8 | msg.get_srcComponent() != own:
                     out.append(msg)
         last = self._last_frames
@@ -523,6 +565,16 @@ class PeerCodec:
             if st[2] >= 16:
                 self.interleaved.add((sysid, compid))
             st[1] = st[2] = 0
+
+    def follow(self, sysid: int, compid: int, seq: int) -> None:
+        """A whole frame refused for its content (not counted as received): when it is the
+        next of a known sender's sequence, the sequence moves on to it, so the frame is not
+        counted as lost either. Any other sequence number is ignored: such a frame may be
+        garbage (an unknown id's CRC cannot be checked), which must neither hide a loss nor
+        look like a second sender."""
+        st = self._senders.get(sysid << 8 | compid)
+        if st is not None and seq == (st[0] + 1) & 0xFF:
+            st[0] = seq
 
     def next_seqs(self, count: int, nbytes_each: int) -> int:
         """The sequence numbers for ``count`` frames built outside pymavlink (``batch``),

@@ -35,6 +35,7 @@ from gcs_formation.errors import LinkError, VehicleError
 from gcs_formation.mavlink.codec import (
     PeerCodec,
     RawFrame,
+    RefusedFrame,
     c_walk_built,
     mav,
     position_frame,
@@ -503,7 +504,13 @@ class Link:
                 self._receive_counted(peer, data, frames, now)
                 return
         tap = self.tap
-        for msg in codec.decode(data, datagram=datagram):
+        for msg in codec.decode(data, datagram=datagram, refused=True):
+            if type(msg) is RefusedFrame:
+                # Arrived whole, dropped for its content: not lost. A signed sender's
+                # cannot be checked, so it must not move that sender's sequence.
+                if msg.sysid not in self._verifiers:
+                    codec.follow(*msg)
+                continue
             sysid = msg.get_srcSystem()
             verifier = self._verifiers.get(sysid)
             if verifier is not None:
