@@ -2,7 +2,8 @@
 
     python3 benchmarks/sitl_probe.py --autopilot px4|ardupilot
         [--profile hold|hold_pva|step|lissajous] [--form pos|pos_vel_accel|vel_accel|accel]
-        [--vehicles N] [--seconds S] [--rate 50] [--drag-ff D] [--out CSV] [--json OUT]
+        [--vehicles N] [--seconds S] [--rate 50] [--drag-ff D] [--correct KP,KI]
+        [--out CSV] [--json OUT]
         [--px4-params FILE|none] [--px4-param NAME=VALUE ...]
 
 Starts ``--vehicles`` instances (default 1) with the kit (``../shared/sitl``), arms, takes off
@@ -166,6 +167,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=50.0)
     ap.add_argument("--drag-ff", type=float, default=0.0, metavar="D",
                     help="add D * velocity to the acceleration sent (1/s; PX4 SIH: 1)")
+    ap.add_argument("--correct", default=None, metavar="KP,KI",
+                    help="station-side horizontal correction on the measured position: the "
+                         "position sent is the profile's + KP*(ref - meas) + KI*integral(ref - "
+                         "meas) dt (1, 1/s; capped at 0.5 m); the statistics stay against "
+                         "the profile")
     ap.add_argument("--nice", type=int, default=-10)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
@@ -183,6 +189,12 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--px4-param: expected NAME=VALUE (got {item!r})")
         params[name.upper()] = value
     form = a.form or ("pos" if a.profile == "hold" else "pos_vel_accel")
+    corr_p, corr_i = 0.0, 0.0
+    if a.correct is not None:
+        try:
+            corr_p, corr_i = (float(x) for x in a.correct.split(","))
+        except ValueError:
+            ap.error(f"--correct: expected KP,KI (got {a.correct!r})")
     if (why := sitl_missing({a.autopilot})) is not None:
         print(f"sitl_probe: {why}", file=sys.stderr)
         return 2
@@ -243,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
         for v in vs:
             v.in_mode = loiter
         sp = [(v.start, np.zeros(3), np.zeros(3)) for v in vs]
+        integ = [np.zeros(2) for _ in vs]
+        last_meas = [None for _ in vs]
         cpu_from = None
         checked = t0
         while time.monotonic() - t0 < a.seconds + lead:
@@ -254,10 +268,17 @@ def main(argv: list[str] | None = None) -> int:
                 p, vel, acc = profile(a.profile, t)
                 for k, v in enumerate(vs):
                     sp[k] = (v.start + p, vel, acc + a.drag_ff * vel)
+                    send = sp[k][0].copy()
+                    if (corr_p or corr_i) and last_meas[k] is not None and v.in_mode:
+                        e = sp[k][0][:2] - last_meas[k]
+                        integ[k] += e * period
+                        c = corr_p * e + corr_i * integ[k]
+                        c *= min(1.0, 0.5 / max(float(np.hypot(*c)), 1e-9))
+                        send[:2] += c
                     if not loiter:
                         v.m.mav.set_position_target_local_ned_send(
                             0, v.slot.sysid, 1, mavutil.mavlink.MAV_FRAME_LOCAL_NED,
-                            MASKS[form], *sp[k][0], *sp[k][1], *sp[k][2], 0, 0)
+                            MASKS[form], *send, *sp[k][1], *sp[k][2], 0, 0)
                 next_t += period
                 if not switched and now - t0 > 1.5:
                     for v in vs:
@@ -278,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
             for k, v in enumerate(vs):
                 while (msg := v.m.recv_match(type="LOCAL_POSITION_NED",
                                              blocking=False)) is not None:
+                    last_meas[k] = np.array([msg.x, msg.y])
                     if now - t0 > lead:
                         v.rows.append([time.monotonic() - t0, msg.x, msg.y, msg.z, msg.vx,
                                        msg.vy, msg.vz, *sp[k][0], *sp[k][1],
@@ -351,10 +373,14 @@ def vehicle_stats(profile_name: str, r: np.ndarray) -> dict[str, Any]:
         "samples": len(r), "error_mean_m": float(err[settled].mean()),
         "error_p95_m": float(np.percentile(err[settled], 95)),
         "hold_std_m": float(np.sqrt(rs[:, 1:3].var(axis=0).sum())),
+        "height_std_m": float(rs[:, 3].std()),
+        "height_error_mean_m": float(np.abs(rs[:, 3] - rs[:, 9]).mean()),
         "speed_rms_mps": float(np.sqrt((rs[:, 4:6] ** 2).sum(axis=1).mean())),
         "sim_over_wall": float(rtf), "max_gap_s": gap, "settled": settled}
     print(f"[{len(r)} samples] horizontal error mean {st['error_mean_m']:.3f} m, p95 "
-          f"{st['error_p95_m']:.3f} m; position std {st['hold_std_m']:.3f} m; speed rms "
+          f"{st['error_p95_m']:.3f} m; position std {st['hold_std_m']:.3f} m (height "
+          f"{st['height_std_m']:.3f} m, mean |error| {st['height_error_mean_m']:.3f} m); "
+          "speed rms "
           f"{st['speed_rms_mps']:.3f} m/s; vehicle clock / wall clock {rtf:.3f}, longest "
           f"telemetry gap {gap * 1e3:.0f} ms")
     if profile_name == "lissajous":
