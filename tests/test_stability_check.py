@@ -1,4 +1,4 @@
-"""The one stability check (control/tuning.check_stability) and the law under saturation.
+"""The one stability check (control/stability.check_stability) and the law under saturation.
 
 Issue 8's cases: Table 1 gains on a realistic vehicle response (the PX4 and ArduPilot plants'
 delay and lag stages) are refused before they run, with the reason and gains that pass; the
@@ -17,14 +17,14 @@ import pytest
 from gcs_formation.cli import main
 from gcs_formation.config import load_config, parse_config
 from gcs_formation.control.law import prioritised_sum
-from gcs_formation.control.tuning import (
-    check_stability,
+from gcs_formation.control.sampled_loop import (
     continuous_loop_matrix,
-    flight_gains,
     follower_loop_gains,
     saturated_recovery,
     spectral_radius,
 )
+from gcs_formation.control.stability import check_stability
+from gcs_formation.control.tuning import flight_gains
 from gcs_formation.errors import SafetyError
 from gcs_formation.simulate import run_simulation
 from gcs_formation.simulate.plant import PLANTS, Plant, PlantModel

@@ -17,11 +17,11 @@ import pytest
 from gcs_formation.config import load_config
 from gcs_formation.control import PAPER_GAINS, FormationLaw, Obstacles, Switches
 from gcs_formation.control.controller import FormationController, LoopSettings
+from gcs_formation.control.stability import check_stability
 from gcs_formation.control.tuning import (
     DEFAULT_SETPOINT_FORM,
     KV_T_PRODUCT,
     LOOP_PROFILES,
-    check_stability,
     flight_gains,
     follower_loop_gains,
     gains_for_config,

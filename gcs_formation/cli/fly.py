@@ -145,7 +145,7 @@ def check_numbers(args: argparse.Namespace) -> None:
 
 def preflight(config: FlightConfig, *, force: bool, out: TextIO) -> Any:
     """The stability check of the sampled loop the station will run; prints the verdict."""
-    from gcs_formation.control.tuning import check_stability
+    from gcs_formation.control.stability import check_stability
 
     report = check_stability(flight_config(config), force=force,
                              settings=station_settings(config))

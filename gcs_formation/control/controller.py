@@ -34,7 +34,7 @@ the same numbers (docs/contracts.md "Sampled loop", docs/loop-design.md):
 
 7. **What the law sees** (``law_input``). ``measured`` (default): the predicted measurements;
    the ground station closes the formation loop through the link, so its gains must be
-   stable at T, L and the vehicle's lag (``tuning.check_stability``). ``model``: the law runs
+   stable at T, L and the vehicle's lag (``stability.check_stability``). ``model``: the law runs
    on the per-vehicle ideal models above (no latency, no lag: the loop the offline continuous
    simulator integrates, sampled at T), and the vehicles' autopilots close the loop onboard
    by tracking the models' position and velocity. Use it with ``pos_vel_accel`` for an
@@ -225,7 +225,7 @@ class FormationController:
     """The sampled formation loop: call ``tick`` once per period with the latest telemetry.
 
     ``law``: the formation (its gains should be stable at ``settings.period_s``: see
-    ``tuning.check_stability``). ``leader_start_m`` (3,): the leader reference's start.
+    ``stability.check_stability``). ``leader_start_m`` (3,): the leader reference's start.
     ``seed``: the loop-closure generator. Not thread-safe; one instance per flight.
     """
 

@@ -1,4 +1,4 @@
-"""Gains for closing the loop at the link rate, and the stability check of the sampled loop.
+"""Gains for closing the loop at the link rate: the flight profile and the loop per autopilot.
 
 Why this module exists (ERRATA.md §1, DESIGN.md "Closing the loop at the link rate"): in sal's
 linear zone the paper's gains give each follower a position gain of ≈ 1131 s⁻² and a velocity
@@ -8,25 +8,8 @@ therefore uses its own gain set, derived here from the loop period T, the teleme
 and the vehicle's lag τ (never hand-picked), and the operator is told the spectral radius of
 the linearised sampled loop before take-off.
 
-**The follower's linearised error loop.** Per axis, for one follower in sal's linear zone
-(|E_x| ≤ δ, |E_v| ≤ δ) and one Laplacian mode λ (λ = 0 is the whole formation moving together,
-the common mode)::
-
-    ë = −k_p·e − k_v·ė        k_p = pinning·α/δ^(1−a) + k1·α2 + λ
-                              k_v = pinning·α·γ/δ^(1−a) + k4·α5 + γ·λ
-
-(sal's slope p/δ^(1−a); F_b = α2·d·n toward the slot is −α2·e outside its d_bmin dead zone;
-the damping k4·F_k is −k4·α5·ė with relative damping and a loop gain of k4·α5 either way;
-the consensus sum is L ⊗ (e + γė)). ``follower_loop_gains`` returns (k_p, k_v) for a gain set.
-
-**The sampled loop** (``spectral_radius``): the plant is a double integrator behind one or more
-first-order lags (the vehicle's acceleration response, τ); every T the controller reads a state
-that is L old, optionally predicts it forward by its age with the last command
-(x + v·L + ½·u_prev·L², v + u_prev·L, exactly what ``FormationController`` does), computes
-u = −k_p·ê − k_v·ê̇ and holds it (ZOH) until the next tick. With L = m·T + r the state is the
-plant as it was L ago and the last m + 1 commands, and the map over one period is exact (ZOH
-discretisation by matrix exponential over r and T − r) for any L. ρ < 1 means the error
-decays, ρ ≥ 1 that it does not.
+The loop math (the follower's linearised error loop, the sampled loop and its spectral
+radius) is in :mod:`.sampled_loop`; the pre-flight check built on it in :mod:`.stability`.
 
 **The flight profile** (``flight_gains``): the targets for the common mode are
 
@@ -56,12 +39,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from gcs_formation.errors import SafetyError
 
 from .controller import LoopSettings
 from .gains import PAPER_GAINS, Gains
+from .sampled_loop import (
+    DAMPING_RATIO,
+    follower_loop_gains,
+    laplacian_modes,
+    max_stable_kv,
+    max_stable_latency,
+    sampled_loop_matrix,
+    spectral_radius,
+    spectral_radius_kpkv,
+)
 
 __all__ = [
     "DAMPING_RATIO",
@@ -77,9 +68,6 @@ __all__ = [
     "REPULSION_RATIO",
     "SAL_SHARE",
     "FlightProfile",
-    "StabilityReport",
-    "check_stability",
-    "continuous_loop_matrix",
     "flight_gains",
     "follower_loop_gains",
     "gains_for_config",
@@ -87,9 +75,7 @@ __all__ = [
     "loop_settings",
     "max_stable_kv",
     "max_stable_latency",
-    "plant_lags",
     "sampled_loop_matrix",
-    "saturated_recovery",
     "spectral_radius",
     "spectral_radius_kpkv",
 ]
@@ -98,8 +84,6 @@ __all__ = [
 KV_T_PRODUCT = 0.24
 #: The flight velocity gain is at most the stability limit divided by this (≈ 8 dB).
 GAIN_MARGIN = 2.5
-#: Damping ratio of ë + k_v ė + k_p e = 0 that fixes k_p from k_v (k_p = k_v²/(4ζ²)).
-DAMPING_RATIO = 2.0
 #: Share of k_p and k_v carried by the (bounded) sal terms; the rest is linear (F_b, damping).
 SAL_SHARE = 0.5
 #: k2·α3 = this × k_p: the inter-vehicle repulsion's scale (m/s²) in units of the position gain.
@@ -163,205 +147,6 @@ GUIDANCE_ACCEL_SHARE = 0.9
 #: Setpoint form per autopilot (the station's ``FLIGHT_SETPOINT_FORMS`` lookup).
 DEFAULT_SETPOINT_FORM: dict[str, str] = {k: v["setpoint_form"] for k, v in LOOP_PROFILES.items()}
 FLIGHT_SETPOINT_FORMS = DEFAULT_SETPOINT_FORM
-
-
-# ---------------------------------------------------------------------------------------------
-# Linearisation of the law
-# ---------------------------------------------------------------------------------------------
-
-def follower_loop_gains(gains: Gains, *, pinning: float = 1.0, laplacian_eig: float = 0.0
-                        ) -> tuple[float, float]:
-    """(k_p s⁻², k_v s⁻¹) of one follower's linearised error loop in sal's linear zone.
-
-    ``pinning`` is the vehicle's link weight to the leader reference, ``laplacian_eig`` the
-    Laplacian mode (0 = the common mode). See the module docstring for the formula.
-    """
-    slope = gains.delta ** (gains.a - 1.0)
-    kp = pinning * gains.alpha * slope + gains.k1 * gains.alpha2 + laplacian_eig
-    kv = pinning * gains.alpha * gains.gamma * slope + gains.k4 * gains.alpha5 \
-        + gains.gamma * laplacian_eig
-    return float(kp), float(kv)
-
-
-def laplacian_modes(adjacency: np.ndarray | None) -> tuple[float, ...]:
-    """Distinct real parts of the Laplacian's eigenvalues (0 always included), ascending.
-
-    With every vehicle pinned equally the error dynamics decouple into these modes; the largest
-    one is the stiffest.
-    """
-    if adjacency is None:
-        return (0.0,)
-    a = np.array(adjacency, dtype=np.float64)
-    np.fill_diagonal(a, 0.0)
-    lap = np.diag(a.sum(axis=1)) - a
-    eig = np.linalg.eigvals(lap).real if lap.size else np.zeros(0)
-    vals = sorted({0.0, *(round(float(e), 9) for e in eig)})
-    return tuple(vals)
-
-
-# ---------------------------------------------------------------------------------------------
-# The sampled loop
-# ---------------------------------------------------------------------------------------------
-
-def _expm(m: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring a Taylor series (small matrices only)."""
-    norm = float(np.abs(m).sum(axis=1).max()) if m.size else 0.0
-    s = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
-    a = m / (2.0**s)
-    term = np.eye(m.shape[0])
-    out = term.copy()
-    for k in range(1, 20):
-        term = term @ a / k
-        out = out + term
-    for _ in range(s):
-        out = out @ out
-    return out
-
-
-def _plant(lags_s: Sequence[float], h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact ZOH discretisation over h of e'' = a_n, a_k' = (a_{k-1} − a_k)/τ_k, a_0 = u."""
-    lags = [float(t) for t in lags_s if t > 0]
-    ns = 2 + len(lags)
-    a = np.zeros((ns, ns))
-    b = np.zeros(ns)
-    a[0, 1] = 1.0
-    if not lags:
-        b[1] = 1.0
-    else:
-        a[1, 2] = 1.0
-        for k, tau in enumerate(lags):
-            row = 2 + k
-            a[row, row] = -1.0 / tau
-            if k == len(lags) - 1:
-                b[row] = 1.0 / tau
-            else:
-                a[row, row + 1] = 1.0 / tau
-    # The lag chain is ordered output-first: a[2] drives ė, a[last] receives u.
-    aug = np.zeros((ns + 1, ns + 1))
-    aug[:ns, :ns] = a * h
-    aug[:ns, ns] = b * h
-    e = _expm(aug)
-    return e[:ns, :ns], e[:ns, ns]
-
-
-def _lags(lag_s: float | Sequence[float]) -> tuple[float, ...]:
-    if isinstance(lag_s, (int, float)):
-        return (float(lag_s),)
-    return tuple(float(t) for t in lag_s)
-
-
-def sampled_loop_matrix(kp: float, kv: float, period_s: float, latency_s: float,
-                        lag_s: float | Sequence[float], *, predict: bool = True) -> np.ndarray:
-    """The one-period transition matrix of the linearised sampled error loop (per axis).
-
-    Latency L = m·T + r (0 <= r < T). State at tick k: the plant (e, ė, lag states) as it
-    was at t_k − L (what the tick measures) and the last m + 1 commands u_{k−1} … u_{k−m−1}.
-    The tick predicts the measurement forward by L when ``predict`` (with u_prev = u_{k−1}),
-    sets u_k = −kp·ê − kv·ê̇; the measured state then moves on by one period: r seconds under
-    u_{k−m−1} and T − r under u_{k−m} (commands are held between ticks). Exact for any L.
-    """
-    if not period_s > 0:
-        raise ValueError(f"period_s: expected > 0, got {period_s}")
-    if latency_s < 0:
-        raise ValueError(f"latency_s: expected >= 0, got {latency_s}")
-    T = float(period_s)
-    m = math.floor(latency_s / T + 1e-9)
-    r = max(0.0, latency_s - m * T)
-    lags = _lags(lag_s)
-    phi_r, gam_r = _plant(lags, r)
-    phi_q, gam_q = _plant(lags, T - r)
-    ns = phi_r.shape[0]
-    nu = m + 1
-    dim = ns + nu
-    age = float(latency_s) if predict else 0.0
-    # u_k as a row over z = [p, u_{k-1}, ..., u_{k-m-1}].
-    k_row = np.zeros(dim)
-    k_row[0] = -kp
-    k_row[1] = -kp * age - kv
-    k_row[ns] += -0.5 * kp * age * age - kv * age
-    out = np.zeros((dim, dim))
-    # Commands shift: new u_{k} on top.
-    out[ns, :] = k_row
-    for j in range(1, nu):
-        out[ns + j, ns + j - 1] = 1.0
-    # Measured plant state one period on.
-    u_old = np.zeros(dim)
-    u_old[ns + m] = 1.0                      # u_{k-m-1}
-    u_new = k_row if m == 0 else np.eye(dim)[ns + m - 1]   # u_{k-m}
-    out[:ns, :ns] = phi_q @ phi_r
-    out[:ns, :] += np.outer(phi_q @ gam_r, u_old) + np.outer(gam_q, u_new)
-    return out
-
-
-def spectral_radius_kpkv(kp: float, kv: float, period_s: float, latency_s: float,
-                         lag_s: float | Sequence[float], *, predict: bool = True) -> float:
-    """Spectral radius of the sampled loop for explicit loop gains (k_p s⁻², k_v s⁻¹)."""
-    m = sampled_loop_matrix(kp, kv, period_s, latency_s, lag_s, predict=predict)
-    return float(np.max(np.abs(np.linalg.eigvals(m))))
-
-
-def spectral_radius(gains: Gains, period_s: float, latency_s: float,
-                    lag_s: float | Sequence[float], *, predict: bool = True,
-                    pinning: float = 1.0, adjacency: np.ndarray | None = None) -> float:
-    """Spectral radius of the linearised sampled error dynamics of ``gains`` (< 1 is stable).
-
-    ``period_s`` T, ``latency_s`` L (the telemetry age at use), ``lag_s`` the vehicle's
-    acceleration lag τ (or several cascaded lags, s). The worst of the Laplacian modes of
-    ``adjacency`` (default: the common mode only) is returned.
-    """
-    worst = 0.0
-    for lam in laplacian_modes(adjacency):
-        kp, kv = follower_loop_gains(gains, pinning=pinning, laplacian_eig=lam)
-        worst = max(worst, spectral_radius_kpkv(kp, kv, period_s, latency_s, lag_s,
-                                                predict=predict))
-    return worst
-
-
-def max_stable_kv(period_s: float, latency_s: float, lag_s: float | Sequence[float], *,
-                  predict: bool = True, damping_ratio: float = DAMPING_RATIO,
-                  kv_hi: float = 2000.0) -> float:
-    """Largest k_v (with k_p = k_v²/(4ζ²)) for which the sampled loop is stable (bisection)."""
-    def rho(kv: float) -> float:
-        return spectral_radius_kpkv(kv * kv / (4 * damping_ratio**2), kv, period_s, latency_s,
-                                    lag_s, predict=predict)
-
-    lo, hi = 0.0, 1.0
-    while rho(hi) < 1.0 and hi < kv_hi:
-        lo, hi = hi, hi * 2.0
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if rho(mid) < 1.0:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-3 * max(hi, 1.0):
-            break
-    return lo
-
-
-def max_stable_latency(kp: float, kv: float, period_s: float,
-                       lag_s: float | Sequence[float], *, predict: bool = True,
-                       limit_s: float = 1.0) -> float:
-    """Largest telemetry age (s, up to ``limit_s``) at which these loop gains stay stable.
-
-    Bisection on ρ (the loop is assumed to lose stability once as the latency grows, which
-    holds for these second-order loops); 0 if even a fresh sample is unstable.
-    """
-    def stable(lat: float) -> bool:
-        return spectral_radius_kpkv(kp, kv, period_s, lat, lag_s, predict=predict) < 1.0
-
-    if not stable(0.0):
-        return 0.0
-    if stable(limit_s):
-        return limit_s
-    lo, hi = 0.0, limit_s
-    while hi - lo > 1e-4:
-        mid = 0.5 * (lo + hi)
-        if stable(mid):
-            lo = mid
-        else:
-            hi = mid
-    return lo
 
 
 # ---------------------------------------------------------------------------------------------
@@ -527,286 +312,3 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
                         speed_limit_mps=getattr(limits, "speed_mps", None),
                         integral_gain_s3=ki, drag_ff_per_s=drag,
                         geofence=getattr(config, "geofence", None))
-
-
-# ---------------------------------------------------------------------------------------------
-# The pre-flight check
-# ---------------------------------------------------------------------------------------------
-
-def continuous_loop_matrix(kp: float, kv: float, dt_s: float,
-                           lag_s: float | Sequence[float]) -> np.ndarray:
-    """The one-step map of the offline continuous loop (per axis), exactly as
-    ``simulate.engine`` integrates it: u = −k_p·e − k_v·ė from the state at the step's start,
-    each lag stage y += (u − y)·(1 − e^(−dt/τ)) (cascaded, in order), then the semi-implicit
-    Euler v += a·dt, x += v·dt. State z = [e, ė, stages...]."""
-    lags = [float(t) for t in _lags(lag_s) if t > 0]
-    g = [-math.expm1(-dt_s / t) for t in lags]
-    ns = 2 + len(lags)
-    m = np.zeros((ns, ns))
-    u_row = np.zeros(ns)
-    u_row[0], u_row[1] = -kp, -kv
-    prev = u_row
-    for k, gk in enumerate(g):
-        row = np.zeros(ns)
-        row[2 + k] = 1.0 - gk
-        row += gk * prev
-        m[2 + k] = row
-        prev = row
-    a_row = prev                       # what reaches the airframe this step
-    m[1] = np.eye(ns)[1] + dt_s * a_row
-    m[0] = np.eye(ns)[0] + dt_s * m[1]
-    return m
-
-
-def _law_1d(gains: Gains, e: float, de: float, lam: float = 0.0) -> float:
-    """The follower's common-mode law on one axis (plus Laplacian mode ``lam``), no repulsion."""
-    def sal1(x: float, p: float) -> float:
-        return p * x * max(abs(x), gains.delta) ** (gains.a - 1.0)
-
-    return -(sal1(e, gains.alpha) + sal1(de, gains.alpha * gains.gamma)
-             + gains.k1 * gains.alpha2 * e * (abs(e) >= gains.d_bmin)
-             + gains.k4 * gains.alpha5 * de + lam * (e + gains.gamma * de))
-
-
-def saturated_recovery(gains: Gains, *, period_s: float | None, dt_s: float, latency_s: float,
-                       lag_s: float | Sequence[float], accel_limit_mps2: float | None,
-                       predict: bool = True, error_m: float = 1.0,
-                       duration_s: float = 30.0) -> tuple[bool, float]:
-    """Fly the follower's own law (sal, F_b, damping; one axis, no repulsion) from a slot
-    error of ``error_m`` through the plant's lags, the loop's sampling and latency and the
-    acceleration cap; return (recovered, the largest |e| over the last quarter of the run).
-
-    This is the large-signal half of the check: the linear analysis holds in sal's linear
-    zone only, and a saturated loop behind a lag can limit-cycle although it is linearly
-    stable. Recovered: the error ends below 1 % of the start (or 1 mm) and stays there.
-    """
-    h = min(dt_s, 0.001) if period_s is None else min(0.001, period_s)
-    every = 1 if period_s is None else max(1, round(period_s / h))
-    delay = round(latency_s / h)
-    lags = [float(t) for t in _lags(lag_s) if t > 0]
-    gs = [-math.expm1(-h / t) for t in lags]
-    stages = [0.0] * len(lags)
-    e, de = float(error_m), 0.0
-    hist = [(e, de)] * (delay + 1)
-    u = u_prev = 0.0
-    n = max(1, round(duration_s / h))
-    tail = 0.0
-    cap = math.inf if accel_limit_mps2 is None else float(accel_limit_mps2)
-    for k in range(n):
-        hist.append((e, de))
-        if k % every == 0:
-            me, mde = hist[-1 - delay]
-            if predict and latency_s > 0:
-                me, mde = me + mde * latency_s + 0.5 * u_prev * latency_s ** 2, \
-                    mde + u_prev * latency_s
-            u_prev = u
-            u = max(-cap, min(cap, _law_1d(gains, me, mde)))
-        if len(hist) > delay + 2:
-            hist.pop(0)
-        a = u
-        for i, gk in enumerate(gs):
-            stages[i] += (a - stages[i]) * gk
-            a = stages[i]
-        de += a * h
-        e += de * h
-        if not (math.isfinite(e) and abs(e) < 1e6):
-            return False, math.inf
-        if k >= 0.75 * n:
-            tail = max(tail, abs(e))
-    return tail <= max(0.01 * abs(error_m), 1e-3), tail
-
-
-@dataclass(frozen=True)
-class StabilityReport:
-    """What the station prints before take-off, and ``simulate`` before it runs.
-
-    ``spectral_radius`` of the worst Laplacian mode; ``kp``/``kv`` the common-mode loop gains;
-    ``kv_max`` the largest stable velocity gain at this T, L, τ (same k_p/k_v law);
-    ``gain_margin`` = kv_max / kv (> 1 stable); ``stable`` ρ < 1 and the saturated recovery;
-    ``verdict`` one line; ``max_latency_s`` the largest telemetry age these gains survive
-    (common mode, up to 1 s); ``loop`` "sampled" or "continuous"; ``recovered`` whether the
-    large-signal run under the cap came back (``recovery_tail_m`` its residual);
-    ``suggestion`` the gains that would be stable for this loop (when it is not).
-    """
-
-    spectral_radius: float
-    kp: float
-    kv: float
-    kv_max: float
-    gain_margin: float
-    period_s: float
-    latency_s: float
-    lag_s: float
-    predict: bool
-    stable: bool
-    verdict: str
-    max_latency_s: float = math.inf
-    loop: str = "sampled"
-    lags_s: tuple[float, ...] = ()
-    recovered: bool = True
-    recovery_tail_m: float = 0.0
-    suggestion: str = ""
-
-
-def plant_lags(config: object, plant: object = None) -> tuple[float, ...]:
-    """The vehicle's acceleration lags (s) for the check: ``plant``'s first-order stages
-    (any object with ``delay_s`` and ``lag_s``, e.g. a ``simulate.plant.PlantModel``; ``lag_s``
-    None means the file's ``control.plant_lag_s``), or the file's ``control.plant_lag_s``."""
-    lag = float(config.control.plant_lag_s)  # type: ignore[attr-defined]
-    if plant is None:
-        return (lag,)
-    own = getattr(plant, "lag_s", None)
-    return tuple(t for t in (float(getattr(plant, "delay_s", 0.0)),
-                             lag if own is None else float(own)) if t > 0) or (0.0,)
-
-
-def _mode_radius(gains: Gains, lam: float, *, continuous: bool, step: float, latency: float,
-                 lags: tuple[float, ...], predict: bool) -> float:
-    """Spectral radius of one Laplacian mode's loop: the continuous engine's step at ``step``
-    (= dt), or the sampled loop at period ``step`` with its latency."""
-    kp, kv = follower_loop_gains(gains, laplacian_eig=lam)
-    if continuous:
-        return float(np.max(np.abs(np.linalg.eigvals(
-            continuous_loop_matrix(kp, kv, step, lags)))))
-    return spectral_radius_kpkv(kp, kv, step, latency, lags, predict=predict)
-
-
-def _suggest(config: object, *, step: float, continuous: bool, latency: float,
-             lags: tuple[float, ...], predict: bool, cap: float | None, dt_s: float,
-             period: float | None, adjacency: Any) -> str:
-    """The flight profile's gains for this loop, written as the file's keys, checked to pass.
-
-    The file describes the vehicle by one lag (``control.plant_lag_s``); the profile derived
-    for the sum of the real lags may still fail on the real chain, so the lag given to it
-    grows until the gains pass both parts of the check on the real chain."""
-    lag_eq = max(sum(lags), 1e-3)
-    modes = laplacian_modes(adjacency)
-    common_ok: float | None = None
-    worst_mode = 0.0
-
-    def rho_of(fg: Gains, lam: float) -> float:
-        return _mode_radius(fg, lam, continuous=continuous, step=step, latency=latency,
-                            lags=lags, predict=predict)
-
-    for _ in range(12):
-        try:
-            fg = flight_gains(step, latency, lag_eq, predict=predict, accel_limit_mps2=cap,
-                              relative_damping=bool(config.switches.relative_damping),  # type: ignore[attr-defined]
-                              base=config.gains)  # type: ignore[attr-defined]
-        except (SafetyError, ValueError):
-            break
-        recovers = all(
-            saturated_recovery(fg, period_s=period, dt_s=dt_s, latency_s=latency, lag_s=lags,
-                               accel_limit_mps2=cap, predict=predict, error_m=e0)[0]
-            for e0 in (1.0, 5.0))
-        if recovers and rho_of(fg, 0.0) < 1.0:
-            bad = [lam for lam in modes if rho_of(fg, lam) >= 1.0]
-            if not bad:
-                fkp, fkv = follower_loop_gains(fg)
-                keys = f"gain_profile: flight, plant_lag_s: {lag_eq:.3g}"
-                if continuous:
-                    keys += f", loop_period_s: {step:g}"
-                return (f"gains that are stable for this loop: control: {{{keys}}} "
-                        f"(k_p={fkp:.3g} s^-2, k_v={fkv:.3g} s^-1: alpha={fg.alpha:.4g}, "
-                        f"gamma={fg.gamma:.4g}, sal_delta={fg.delta:.4g}, k1={fg.k1:.4g}, "
-                        f"k4={fg.k4:.4g})")
-            common_ok = common_ok or lag_eq
-            worst_mode = max(worst_mode, max(bad))
-        lag_eq *= 1.5
-    if common_ok is not None:
-        return (f"the flight profile stabilises the formation's common mode here "
-                f"(control.gain_profile: flight, plant_lag_s: {common_ok:.3g}) but not the "
-                f"consensus term's Laplacian mode {worst_mode:g} of this topology through these "
-                "lags: fly the law on the ideal model (the station's autopilot profiles, "
-                "simulate --autopilot) or use a sparser topology")
-    return "no stable flight profile found for this loop"
-
-
-def check_stability(config: object, *, gains: Gains | None = None, force: bool = False,
-                    settings: LoopSettings | None = None, plant: object = None,
-                    dt_s: float = 0.001, period_s: float | Any | None = ...,
-                    latency_s: float | None = None,
-                    accel_limit_mps2: float | Any | None = ...) -> StabilityReport:
-    """The one stability check of every loop the product runs; raises SafetyError if the loop
-    cannot be stable (``force`` returns the report instead, for an operator who insists).
-
-    The loop: sampled at ``settings.period_s`` (the station's), else at ``period_s`` (``...``:
-    the file's ``control.loop_period_s``), else continuous at ``dt_s`` (the offline
-    simulator's step). The vehicle: ``plant`` (a ``simulate.plant`` model: its delay and lag
-    stages, see ``plant_lags``) or the file's ``control.plant_lag_s``; ``latency_s`` (default
-    the file's) for a sampled loop. With ``settings.law_input == "model"`` the law's loop is the
-    ideal model sampled at T (no latency, no lag: the autopilot closes the vehicle's loop
-    onboard). Two parts, both must pass: the linearised loop in sal's linear zone (spectral
-    radius of the exact one-period map, every Laplacian mode) and a large-signal run of the
-    follower's own law from 1 m and 5 m errors through the lags and the acceleration cap
-    (``accel_limit_mps2``; ``...``: the settings' or the file's). When it fails the verdict
-    names the flight profile's gains for the same loop, which pass.
-    """
-    control = config.control  # type: ignore[attr-defined]
-    g = gains_for_config(config, settings) if gains is None else gains
-    if settings is not None:
-        period = settings.period_s
-    elif period_s is ...:
-        period = control.loop_period_s
-    else:
-        period = period_s
-    latency = float(control.latency_s if latency_s is None else latency_s)
-    lags = plant_lags(config, plant)
-    predict = bool(getattr(control, "predict", True)) if settings is None else settings.predict
-    on_model = settings is not None and settings.law_input == "model"
-    if on_model:
-        latency, lags = 0.0, (0.0,)
-    if accel_limit_mps2 is ...:
-        limits = getattr(config, "limits", None)
-        cap = (settings.accel_limit_mps2 if settings is not None
-               else getattr(limits, "accel_mps2", None))
-    else:
-        cap = accel_limit_mps2
-    kp, kv = follower_loop_gains(g)
-    adjacency = getattr(config, "adjacency", None)
-    continuous = period is None
-    if continuous:
-        latency = 0.0
-    step = float(dt_s if period is None else period)
-    rho = max(_mode_radius(g, lam, continuous=continuous, step=step, latency=latency,
-                           lags=lags, predict=predict) for lam in laplacian_modes(adjacency))
-    ratio = kp / kv**2 if kv > 0 else 0.0
-    zeta = 1.0 / math.sqrt(4 * ratio) if ratio > 0 else DAMPING_RATIO
-    kv_max = max_stable_kv(step, latency, lags, predict=predict, damping_ratio=zeta)
-    margin = kv_max / kv if kv > 0 else math.inf
-    recovered, tail = True, 0.0
-    if rho < 1.0:
-        for e0 in (1.0, 5.0):
-            ok, res = saturated_recovery(g, period_s=period, dt_s=dt_s, latency_s=latency,
-                                         lag_s=lags, accel_limit_mps2=cap, predict=predict,
-                                         error_m=e0)
-            tail = max(tail, res)
-            recovered = recovered and ok
-    stable = rho < 1.0 and recovered
-    max_lat = math.inf if (on_model or continuous) else max_stable_latency(
-        kp, kv, period, lags, predict=predict)
-    word = "stable" if stable else "UNSTABLE"
-    kind = "continuous loop" if continuous else "sampled loop"
-    where = " (law on the ideal model)" if on_model else ""
-    lag_txt = "+".join(f"{t:g}" for t in lags)
-    at = f"dt={dt_s:g} s" if continuous else f"T={period:g} s, L={latency:g} s"
-    cap_txt = "no cap" if cap is None else f"cap {cap:g} m/s^2"
-    tail_txt = "" if (on_model or continuous) else f", stable up to L={max_lat:.3g} s"
-    sat = "" if rho >= 1.0 else (
-        f"; from 1 m and 5 m errors under {cap_txt}: "
-        + ("recovers" if recovered else f"does NOT recover (residual {tail:.3g} m)"))
-    verdict = (f"{kind} {word}{where}: spectral radius {rho:.3f} at {at}, lag={lag_txt} s "
-               f"(k_p={kp:.3g} s^-2, k_v={kv:.3g} s^-1, gain margin {margin:.2f}x{tail_txt})"
-               f"{sat}")
-    suggestion = ""
-    if not stable:
-        suggestion = _suggest(config, step=step, continuous=continuous, latency=latency,
-                              lags=lags, predict=predict, cap=cap, dt_s=dt_s,
-                              period=period, adjacency=adjacency)
-    report = StabilityReport(rho, kp, kv, kv_max, margin, float(step), latency,
-                             float(sum(lags)), predict, stable, verdict, max_lat,
-                             loop="continuous" if continuous else "sampled", lags_s=lags,
-                             recovered=recovered, recovery_tail_m=tail, suggestion=suggestion)
-    if not stable and not force:
-        raise SafetyError(f"{verdict}; refusing to run it; {suggestion} (or --force)")
-    return report

@@ -271,7 +271,7 @@ def run_simulation(
     is called as ``progress(simulated_s, duration_s)`` about 200 times per run.
 
     Before it runs, the loop goes through the product's one stability check
-    (``control.tuning.check_stability``: this loop, this plant's lags, this cap): a loop that
+    (``control.stability.check_stability``: this loop, this plant's lags, this cap): a loop that
     cannot be stable raises ``SafetyError`` with the reason and the gains that would be
     stable, unless ``force`` (then the verdict is in ``report()["settings"]["stability"]``).
     A ``controller_factory``'s controller is the caller's, not the law's loop: not refused.
@@ -401,7 +401,7 @@ def _check(echo: dict[str, Any], config: FlightConfig, law: FormationLaw, *, for
            settings: Any, plant: PlantModel, dt_s: float, loop: SampledLoop | None,
            accel_limit: float | None) -> None:
     """The product's one stability check for the loop about to run (raises unless force)."""
-    from gcs_formation.control.tuning import check_stability
+    from gcs_formation.control.stability import check_stability
 
     report = check_stability(
         config, gains=law.gains, force=force, settings=settings, plant=plant, dt_s=dt_s,
