@@ -372,7 +372,8 @@ class PeerCodec:
             if isinstance(m, mavlink.MAVLink_unknown):
                 # A message id this dialect lacks: its CRC cannot be checked, so its content
                 # cannot be trusted (and a garbled frame looks just like it). It did arrive:
-                # a known sender's sequence follows it (PX4 streams several such ids).
+                # when it is the next of a known sender's sequence, the sequence moves on to
+                # it (PX4 streams several such ids; ``follow``).
                 self.stats.unknown_frames += 1
                 head = m.get_msgbuf()
                 if (count or mark) and len(head) >= 7 and head[0] == 0xFD:
