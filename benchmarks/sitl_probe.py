@@ -195,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
             corr_p, corr_i = (float(x) for x in a.correct.split(","))
         except ValueError:
             ap.error(f"--correct: expected KP,KI (got {a.correct!r})")
+        if not all(math.isfinite(k) and k >= 0 for k in (corr_p, corr_i)):
+            ap.error(f"--correct: KP and KI must be finite and >= 0 (got {a.correct!r})")
     if (why := sitl_missing({a.autopilot})) is not None:
         print(f"sitl_probe: {why}", file=sys.stderr)
         return 2
