@@ -24,7 +24,9 @@ CPU time (``time.process_time``, all threads) counts all of it; the worker also 
 has no child process.
 
 Usage: ``python3 benchmarks/scale.py [--sizes 5,50,200,500] [--seconds S] [--json OUT]
-[--mavsdk-max N] [--no-mavsdk] [--pin] [--supervise]``. ``--pin``: the client (station or
+[--mavsdk-max N] [--no-mavsdk] [--pin] [--supervise] [--tlog] [--python-walk]``. ``--tlog``:
+the station records a flight log, as ``fly`` and ``demo`` do; ``--python-walk``: it receives
+through the Python walk, as where no C compiler built the C one. ``--pin``: the client (station or
 MAVSDK, with all its threads) on one core and the emulator on another, as on two machines
 (unpinned, the OS often runs both on one core for a while: the station's tick waits for the
 emulator, and MAVSDK's threads hop cores). ``--supervise``: the station runs its safety
@@ -99,13 +101,18 @@ def station_yaml(n: int, urls: list[str]) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------- station worker
 
-async def _station(cfg_path: str, seconds: float, supervise: bool = False) -> dict[str, Any]:
+async def _station(cfg_path: str, seconds: float, supervise: bool = False,
+                   tlog: str | None = None, python_walk: bool = False) -> dict[str, Any]:
     from gcs_formation.config import load_config
+    from gcs_formation.mavlink import codec
     from gcs_formation.station.clock import StationClock
     from gcs_formation.station.core import Station
 
+    if python_walk:   # as on a machine where no C compiler built the walk
+        codec._fastwalk = None
     cfg = load_config(cfg_path)
-    async with Station(cfg, clock=StationClock(), live_table=False, out=io.StringIO()) as st:
+    async with Station(cfg, clock=StationClock(), live_table=False, out=io.StringIO(),
+                       tlog=tlog) as st:
         loop = st.loop
         assert loop is not None
         loop.streaming[:] = True
@@ -312,7 +319,8 @@ class _Emulator:
         self.proc.__exit__(*exc)
 
 
-def measure(n: int, seconds: float, mavsdk_n: int, supervise: bool = False) -> dict[str, Any]:
+def measure(n: int, seconds: float, mavsdk_n: int, supervise: bool = False,
+            tlog: bool = False, python_walk: bool = False) -> dict[str, Any]:
     """The station against ``n`` emulated vehicles, then MAVSDK against ``mavsdk_n`` (its own
     emulator process, the same fleet settings: a client must not pay for the telemetry of
     vehicles it does not fly)."""
@@ -323,7 +331,9 @@ def measure(n: int, seconds: float, mavsdk_n: int, supervise: bool = False) -> d
             cfg.write_text(yaml.safe_dump(station_yaml(n, urls)))
             out["station"] = _run_worker(
                 ["--worker", "station", "--config", str(cfg), "--seconds", str(seconds),
-                 *(["--supervise"] if supervise else [])], pid, 600)
+                 *(["--supervise"] if supervise else []),
+                 *(["--tlog", str(Path(tmp) / "station.tlog")] if tlog else []),
+                 *(["--python-walk"] if python_walk else [])], pid, 600)
         if mavsdk_n:
             with _Emulator(mavsdk_n, Path(tmp) / "emu-mavsdk") as (pid, urls):
                 out["mavsdk"] = _run_worker(
@@ -345,13 +355,19 @@ def main() -> int:
                          "first two cores, client first; e.g. --pin 1,0 swaps them)")
     ap.add_argument("--supervise", action="store_true",
                     help="run the station's safety supervisor every tick, as in flight")
+    ap.add_argument("--tlog", nargs="?", const="", default=None, metavar="",
+                    help="the station records a .tlog, as fly and demo do by default")
+    ap.add_argument("--python-walk", action="store_true",
+                    help="the station receives through the Python walk (as without a C "
+                         "compiler)")
     ap.add_argument("--worker", choices=("station", "mavsdk"), help=argparse.SUPPRESS)
     ap.add_argument("--config", help=argparse.SUPPRESS)
     ap.add_argument("--urls", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker == "station":
         print("RESULT " + json.dumps(asyncio.run(_station(args.config, args.seconds,
-                                                          args.supervise))),
+                                                          args.supervise, args.tlog or None,
+                                                          args.python_walk))),
               flush=True)
         return 0
     if args.worker == "mavsdk":
@@ -389,7 +405,8 @@ def main() -> int:
     results: dict[str, Any] = {}
     for n in sizes:
         mn = 0 if args.no_mavsdk else min(n, args.mavsdk_max, SHARE)
-        r = measure(n, args.seconds, mn, args.supervise)
+        r = measure(n, args.seconds, mn, args.supervise, args.tlog is not None,
+                    args.python_walk)
         s = r["station"]
         s_ups = s["updates"] / s["cpu_s"]
         row = {"rate_hz": s["rate_hz"], "tick_p50_ms": s["tick_p50_ms"],

@@ -378,8 +378,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hold", type=float, default=20.0,
                    help="hold at the target this long (s) before landing (default 20)")
     p.add_argument("--no-tlog", action="store_true",
-                   help="fly without a .tlog (the station's receive path is then the walk in "
-                        "C, as in the scale runs; with one, every frame goes through the tap)")
+                   help="fly without a .tlog (as the scale runs do; with one, the walk in C "
+                        "also hands every kept frame to the log)")
     p.add_argument("--sitl-nice", type=int, default=-10,
                    help="nice level of the SITL processes (default -10: a real vehicle has its "
                         "own CPU; measured, PX4 SIH keeps real time on a saturated machine "

@@ -601,3 +601,62 @@ def test_frames_refused_for_their_content_are_not_counted_lost_on_a_stream() -> 
         await server.wait_closed()
 
     asyncio.run(run())
+
+
+def test_the_flight_log_gets_every_kept_frame_in_order_through_either_walk(walk: str) -> None:
+    """A link with a tap (the .tlog) receives through the C walk too: the tap gets every
+    frame the link kept, in order, byte for byte (positions written straight into the table,
+    a repeated HEARTBEAT, frames past damage), and nothing it refused or echoed."""
+    from gcs_formation.mavlink.batch import PositionTable
+
+    async def run() -> None:
+        sock = _FakeVehicleSocket(1)
+        tapped: list[bytes] = []
+        link = Link(f"udpout://127.0.0.1:{sock.port}", heartbeat_hz=0,
+                    tap=lambda frame, outgoing: None if outgoing else tapped.append(bytes(frame)))
+        await link.__aenter__()
+        v = Vehicle(link, 1, name="v1", autopilot="px4")
+        await v.__aenter__()
+        try:
+            v.use_table(PositionTable(1), 0)
+            tx, own = sock.tx, mav.MAVLink(None, 255, 190)
+            want: list[bytes] = []
+
+            def frame(m: object, keep: bool = True, sender: object = None) -> bytes:
+                t = sender or tx
+                b = bytes(m.pack(t))  # type: ignore[attr-defined]
+                t.seq = (t.seq + 1) % 256  # type: ignore[attr-defined]
+                if keep:
+                    want.append(b)
+                return b
+
+            hb = tx.heartbeat_encode(2, 12, 157, 6 << 16, 4)
+            unknown = bytearray(frame(hb, keep=False))
+            unknown[7:10] = (0xB4, 0x01, 0x00)
+            damaged = bytearray(frame(tx.gps_raw_int_encode(1, 3, 1, 2, 3, 4, 5, 6, 7, 8),
+                                      keep=False))
+            damaged[12] ^= 0xFF
+            datagrams = [
+                frame(hb) + frame(tx.local_position_ned_encode(1, 1, 2, -5, 0, 0, 0)),
+                frame(hb) + bytes(unknown)                                # repeated; unknown
+                + frame(tx.local_position_ned_encode(2, math.nan, 0, 0, 0, 0, 0), keep=False)
+                + frame(own.heartbeat_encode(6, 8, 0, 0, 4), keep=False, sender=own),  # echo
+                frame(tx.attitude_encode(3, 0.1, 0, 0, 0, 0, 0)) + bytes(damaged)
+                + frame(tx.local_position_ned_encode(4, 3, 2, -5, 0, 0, 0))   # past damage
+                + frame(tx.sys_status_encode(0, 0, 0, 500, 12000, -1, -1, 0, 0, 0, 0, 0, 0)),
+            ]
+            for d in datagrams:
+                sock.sock.sendto(d, link.local_address)
+                await asyncio.sleep(0.02)
+            for _ in range(200):
+                if len(tapped) >= len(want):
+                    break
+                await asyncio.sleep(0.01)
+            assert tapped == want
+            peer = next(iter(link._peers.values()))
+            assert (peer.plan is not None and peer.plan.data is not None) == (walk == "c")
+            assert v.telemetry.local_position.time_boot_ms == 4
+        finally:
+            await _close([v], [link], [sock])
+
+    asyncio.run(run())

@@ -155,7 +155,7 @@ static int append_int(PyObject *list, long v)
 
 PyDoc_STRVAR(walk_doc,
 "walk(data, crc_extra, senders, interleaved, rows, compids, table, counts, own, now,\n"
-"     repeatable, last)\n"
+"     repeatable, last[, kept])\n"
 "-> (stop, others, written, repeats, same, received, lost, invalid)\n\n"
 "data: one datagram. crc_extra: 65536 little-endian uint16, CRC extra + 1 per message id\n"
 "(0: unknown). senders, interleaved: the codec's sequence state (dict, set), updated.\n"
@@ -168,20 +168,26 @@ PyDoc_STRVAR(walk_doc,
 "Returns where the walk stopped (len(data) when every byte was a good frame), the other\n"
 "frames as (start, end) in order, the sysids whose rows were written, the sysids whose\n"
 "earlier sample of this datagram a later one replaced, the keys of the repeated frames, and\n"
-"the counts of frames accepted, packets lost and frames dropped for a NaN/inf.");
+"the counts of frames accepted, packets lost and frames dropped for a NaN/inf. kept (a list,\n"
+"optional): (start, end) of every accepted frame not the station's own is appended, in order\n"
+"(what a flight log records).");
 
 static PyObject *walk(PyObject *self, PyObject *args)
 {
     Py_buffer data, extra, rows_b, comp_b, table_b, counts_b, same_b;
-    PyObject *senders, *interleaved, *last;
+    PyObject *senders, *interleaved, *last, *kept = Py_None;
     long own;
     double now;
     (void)self;
-    if (!PyArg_ParseTuple(args, "y*y*O!O!y*y*w*w*ldy*O!", &data, &extra, &PyDict_Type,
+    if (!PyArg_ParseTuple(args, "y*y*O!O!y*y*w*w*ldy*O!|O", &data, &extra, &PyDict_Type,
                           &senders, &PySet_Type, &interleaved, &rows_b, &comp_b, &table_b,
-                          &counts_b, &own, &now, &same_b, &PyDict_Type, &last))
+                          &counts_b, &own, &now, &same_b, &PyDict_Type, &last, &kept))
         return NULL;
     PyObject *result = NULL, *others = NULL, *written = NULL, *repeats = NULL, *same = NULL;
+    if (kept != Py_None && !PyList_Check(kept)) {
+        PyErr_SetString(PyExc_TypeError, "walk: kept must be a list");
+        goto done;
+    }
     if (extra.len != 65536 * 2 || rows_b.len != 256 * 4 || comp_b.len != 256 ||
         same_b.len != 256 ||
         table_b.len % (TABLE_COLS * 8) != 0 ||
@@ -253,6 +259,8 @@ static PyObject *walk(PyObject *self, PyObject *args)
                 o = end;
                 continue;   /* our own packets echoed by a broadcast or a router */
             }
+            if (kept != Py_None && append_pair(kept, o, end) < 0)
+                goto done;
             const int32_t row = rows[sysid];
             if (msgid == MSG_LOCAL_POSITION_NED && row >= 0 && compids[sysid] == compid) {
                 if (row >= nrows) {
@@ -286,6 +294,8 @@ static PyObject *walk(PyObject *self, PyObject *args)
                 o = end;
                 continue;
             }
+            if (kept != Py_None && append_pair(kept, o, end) < 0)
+                goto done;
             if (msgid < 256 && repeatable[msgid]) {
                 /* the same payload as this sender's last of this message: only its time
                  * is news (Python hands on the message it decoded last time) */

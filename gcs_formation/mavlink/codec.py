@@ -468,7 +468,7 @@ class PeerCodec:
         return out
 
     def walk_into(self, data: bytes, rows: bytes, compids: bytes, table: Any, counts: Any,
-                  own: int, now: float
+                  own: int, now: float, kept: list[Any] | None = None
                   ) -> tuple[list[Any], list[Any], list[int], list[int]] | None:
         """:meth:`decode_datagram` with the positions of some systems written straight into
         a ``batch.PositionTable`` (``table``: its ``data``, ``counts``: its ``count``), by the
@@ -479,7 +479,9 @@ class PeerCodec:
         equal to their sender's last (the message decoded then; counted), the sysids whose
         rows were written and those whose earlier sample of this datagram a later one
         replaced; None when the C walk is not built or the parser holds a partial frame (then
-        use :meth:`decode_datagram`)."""
+        use :meth:`decode_datagram`). ``kept``: every accepted frame not the station's own is
+        appended to it in order, as its (start, end) in ``data`` or (past damage) its bytes:
+        what a flight log records."""
         rx = self._rx
         if _fastwalk is None or len(rx.buf) != rx.buf_index:
             return None
@@ -487,7 +489,7 @@ class PeerCodec:
         stats.bytes_received += len(data)
         stop, spans, written, repeats, same, received, lost, invalid = _fastwalk.walk(
             data, _EXTRA_BYTES, self._senders, self.interleaved, rows, compids, table, counts,
-            own, now, _REPEATABLE, self._last_payloads)
+            own, now, _REPEATABLE, self._last_payloads, kept)
         stats.packets_received += received
         stats.packets_lost += lost
         stats.invalid_frames += invalid
@@ -514,6 +516,8 @@ class PeerCodec:
             for msg in self._decode_slow(data[stop:] if stop else data, True, True):
                 if msg.get_srcSystem() << 8 | msg.get_srcComponent() != own:
                     out.append(msg)
+                    if kept is not None:
+                        kept.append(msg.get_msgbuf())
         last = self._last_frames
         return out, [last[k] for k in same if k in last], written, repeats
 

@@ -255,15 +255,21 @@ class Link(Transports):
         peer.last_rx_s = now
         codec = peer.codec
         if datagram and not self._verifiers:
-            if self.tap is None and self._position_sinks and c_walk_built():
+            if self._position_sinks and c_walk_built():
                 plan = peer.plan
                 key = (self.route_epoch, self._sinks_epoch)
                 if plan is None or plan.key != key:
                     plan = peer.plan = SinkPlan(key, self._position_sinks, self._routes, peer)
                 if plan.data is not None:
+                    tap = self.tap
+                    kept: list[Any] | None = [] if tap is not None else None
                     got = codec.walk_into(data, plan.rows, plan.compids, plan.data,
-                                          plan.counts, self.sysid << 8 | self.compid, now)
+                                          plan.counts, self.sysid << 8 | self.compid, now,
+                                          kept)
                     if got is not None:
+                        if kept:   # the flight log: every kept frame, in order
+                            for k in kept:
+                                tap(data[k[0]:k[1]] if type(k) is tuple else k, False)
                         self._receive_walked(peer, plan, *got, now)
                         return
             frames = codec.decode_datagram(data)
