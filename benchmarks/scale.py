@@ -332,7 +332,7 @@ def measure(n: int, seconds: float, mavsdk_n: int, supervise: bool = False,
             out["station"] = _run_worker(
                 ["--worker", "station", "--config", str(cfg), "--seconds", str(seconds),
                  *(["--supervise"] if supervise else []),
-                 *(["--tlog", str(Path(tmp) / "station.tlog")] if tlog else []),
+                 *(["--tlog-path", str(Path(tmp) / "station.tlog")] if tlog else []),
                  *(["--python-walk"] if python_walk else [])], pid, 600)
         if mavsdk_n:
             with _Emulator(mavsdk_n, Path(tmp) / "emu-mavsdk") as (pid, urls):
@@ -355,7 +355,7 @@ def main() -> int:
                          "first two cores, client first; e.g. --pin 1,0 swaps them)")
     ap.add_argument("--supervise", action="store_true",
                     help="run the station's safety supervisor every tick, as in flight")
-    ap.add_argument("--tlog", nargs="?", const="", default=None, metavar="",
+    ap.add_argument("--tlog", action="store_true",
                     help="the station records a .tlog, as fly and demo do by default")
     ap.add_argument("--python-walk", action="store_true",
                     help="the station receives through the Python walk (as without a C "
@@ -363,10 +363,11 @@ def main() -> int:
     ap.add_argument("--worker", choices=("station", "mavsdk"), help=argparse.SUPPRESS)
     ap.add_argument("--config", help=argparse.SUPPRESS)
     ap.add_argument("--urls", help=argparse.SUPPRESS)
+    ap.add_argument("--tlog-path", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker == "station":
         print("RESULT " + json.dumps(asyncio.run(_station(args.config, args.seconds,
-                                                          args.supervise, args.tlog or None,
+                                                          args.supervise, args.tlog_path,
                                                           args.python_walk))),
               flush=True)
         return 0
@@ -405,7 +406,7 @@ def main() -> int:
     results: dict[str, Any] = {}
     for n in sizes:
         mn = 0 if args.no_mavsdk else min(n, args.mavsdk_max, SHARE)
-        r = measure(n, args.seconds, mn, args.supervise, args.tlog is not None,
+        r = measure(n, args.seconds, mn, args.supervise, args.tlog,
                     args.python_walk)
         s = r["station"]
         s_ups = s["updates"] / s["cpu_s"]

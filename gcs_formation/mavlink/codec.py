@@ -376,25 +376,28 @@ class PeerCodec:
                 # it (PX4 streams several such ids; ``follow``).
                 self.stats.unknown_frames += 1
                 head = m.get_msgbuf()
-                if (count or mark) and len(head) >= 7 and head[0] == 0xFD:
-                    if count:
-                        self.follow(head[5], head[6], head[4])
-                    else:
-                        good.append(RefusedFrame(head[5], head[6], head[4]))
+                if len(head) >= 7 and head[0] == 0xFD:
+                    self._refuse(good, count, mark, head[5], head[6], head[4])
                 continue
             names = FINITE_FIELDS.get(m.get_msgId())
             if names is not None and not all(math.isfinite(getattr(m, f)) for f in names):
                 self.stats.invalid_frames += 1
-                if count:
-                    self.follow(m.get_srcSystem(), m.get_srcComponent(), m.get_seq())
-                elif mark:
-                    good.append(RefusedFrame(m.get_srcSystem(), m.get_srcComponent(),
-                                             m.get_seq()))
+                self._refuse(good, count, mark, m.get_srcSystem(), m.get_srcComponent(),
+                             m.get_seq())
                 continue
             if count:
                 self.account(m)
             good.append(m)
         return good
+
+    def _refuse(self, out: list[Any], count: bool, mark: bool, sysid: int, compid: int,
+                seq: int) -> None:
+        """A whole frame dropped for its content: with ``count`` its sequence is followed
+        (:meth:`follow`), with ``mark`` it goes into ``out`` as a :class:`RefusedFrame`."""
+        if count:
+            self.follow(sysid, compid, seq)
+        elif mark:
+            out.append(RefusedFrame(sysid, compid, seq))
 
     def decode_datagram(self, data: bytes) -> list[Any] | None:
         """:meth:`decode` + :meth:`account` of one whole UDP datagram, for a link that checks
@@ -439,10 +442,7 @@ class PeerCodec:
                 f = x + y + z + vx + vy + vz
                 if f - f != 0.0:        # a NaN or an infinity among them
                     invalid += 1
-                    if account is not None:
-                        self.follow(data[o + 5], data[o + 6], data[o + 4])
-                    elif mark:
-                        out.append(RefusedFrame(data[o + 5], data[o + 6], data[o + 4]))
+                    self._refuse(out, count, mark, data[o + 5], data[o + 6], data[o + 4])
                 else:
                     if account is not None:
                         account(data[o + 5], data[o + 6], data[o + 4])
@@ -451,20 +451,17 @@ class PeerCodec:
             else:
                 m = self._frame(data, o, end)
                 if type(m) is bytes:
-                    out.extend(self._decode_slow(m, False, account is not None, mark))
+                    out.extend(self._decode_slow(m, False, count, mark))
                 elif m is not None:
                     if account is not None:
                         account(data[o + 5], data[o + 6], data[o + 4])
                     out.append(m)
-                elif account is not None:   # a NaN where the station reads numbers
-                    self.follow(data[o + 5], data[o + 6], data[o + 4])
-                elif mark:
-                    out.append(RefusedFrame(data[o + 5], data[o + 6], data[o + 4]))
+                else:   # a NaN where the station reads numbers
+                    self._refuse(out, count, mark, data[o + 5], data[o + 6], data[o + 4])
             o = end
         self.stats.invalid_frames += invalid
         if o < n:
-            out.extend(self._decode_slow(data[o:] if o else data, True, account is not None,
-                                         mark))
+            out.extend(self._decode_slow(data[o:] if o else data, True, count, mark))
         return out
 
     def walk_into(self, data: bytes, rows: bytes, compids: bytes, table: Any, counts: Any,
@@ -502,13 +499,8 @@ class PeerCodec:
                 continue
             m = self._frame(data, o, end)   # the C walk checked ATTITUDE's numbers already
             if type(m) is bytes:
-                got = self._decode_slow(m, False)
-                if not got:   # refused for a NaN: C counted it received, as _walk does not
-                    stats.packets_received -= 1
-                out.extend(got)
-            elif m is None:
-                stats.packets_received -= 1
-            else:
+                out.extend(self._decode_slow(m, False))
+            elif m is not None:
                 out.append(m)
                 if m._msgid in REPEATABLE_IDS:
                     self._last_frames[m._sysid << 16 | m._compid << 8 | m._msgid] = m
