@@ -24,15 +24,41 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from typing import TYPE_CHECKING, Any, ClassVar
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 from gcs_formation.errors import SafetyError, VehicleError
 from gcs_formation.mavlink.codec import mav
 
 if TYPE_CHECKING:
-    from gcs_formation.mavlink.vehicle import Vehicle
+    from gcs_formation.mavlink.commands import CommandAck
+    from gcs_formation.mavlink.telemetry import Telemetry, Vec3
 
 log = logging.getLogger(__name__)
+
+
+class FlownVehicle(Protocol):
+    """What the flight procedures below need of the vehicle they fly: a
+    :class:`gcs_formation.mavlink.vehicle.Vehicle` supplies it (defined here, so that this
+    module does not depend on the vehicle that depends on it)."""
+
+    name: str
+
+    @property
+    def telemetry(self) -> Telemetry: ...
+    def altitude_above_home_m(self) -> float | None: ...
+    def hold_setpoint_ned(self) -> Vec3: ...
+    def send_setpoint(self, pos_ned_m: Any = None, vel_ned_mps: Any = None,
+                      acc_ned_mps2: Any = None) -> bool: ...
+    async def wait_for(self, predicate: Callable[[Telemetry], bool], timeout_s: float,
+                       what: str) -> Telemetry: ...
+    async def command(self, command: int, *params: float, timeout_s: float | None = None,
+                      retries: int | None = None) -> CommandAck: ...
+    async def arm(self, *, force: bool = False) -> CommandAck: ...
+    async def set_mode(self, name: str, *, wait_s: float | None = 3.0) -> CommandAck: ...
+    async def request_message(self, msg_id: int) -> CommandAck: ...
+    async def set_param(self, name: str, value: float | int, *, timeout_s: float = 1.0,
+                        retries: int = 3) -> float | int: ...
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK).
 IGNORE_POS = 0x0007
@@ -106,14 +132,16 @@ class Autopilot:
                               "acceleration")
 
     # ---- flight procedures (Vehicle calls these; they call back into the Vehicle)
-    async def takeoff(self, v: Vehicle, alt_m: float, *, wait: bool, timeout_s: float) -> None:
+    async def takeoff(self, v: FlownVehicle, alt_m: float, *, wait: bool,
+                      timeout_s: float) -> None:
         raise VehicleError(f"takeoff is not supported for autopilot {self.name}", vehicle=v.name)
 
-    async def start_offboard(self, v: Vehicle, timeout_s: float, prime: bool = True) -> None:
+    async def start_offboard(self, v: FlownVehicle, timeout_s: float,
+                             prime: bool = True) -> None:
         raise VehicleError(f"offboard control is not supported for autopilot {self.name}",
                            vehicle=v.name)
 
-    async def hold(self, v: Vehicle) -> None:
+    async def hold(self, v: FlownVehicle) -> None:
         raise VehicleError(f"hold is not supported for autopilot {self.name}", vehicle=v.name)
 
     def is_offboard(self, mode: str | None) -> bool:
@@ -121,7 +149,7 @@ class Autopilot:
         return mode is not None and mode == self.offboard_mode
 
 
-async def _wait_climb(v: Vehicle, alt_m: float, timeout_s: float) -> None:
+async def _wait_climb(v: FlownVehicle, alt_m: float, timeout_s: float) -> None:
     """Wait until the vehicle is within 5 % (min 0.2 m) of ``alt_m`` above home and, where it
     reports EXTENDED_SYS_STATE, its landed state is IN_AIR (the takeoff phase is over: a
     setpoint sent earlier would abort ArduPilot's takeoff)."""
@@ -173,7 +201,8 @@ class PX4(Autopilot):
             sub = 0
         return self._names.get((main, sub), f"PX4({main}.{sub})")
 
-    async def takeoff(self, v: Vehicle, alt_m: float, *, wait: bool, timeout_s: float) -> None:
+    async def takeoff(self, v: FlownVehicle, alt_m: float, *, wait: bool,
+                      timeout_s: float) -> None:
         # PX4 climbs to max(param7 (AMSL), home + MIS_TAKEOFF_ALT): set the parameter too
         # (as MAVSDK does), or a takeoff lower than its default (2.5 m) would overshoot.
         try:
@@ -193,7 +222,8 @@ class PX4(Autopilot):
         if wait:
             await _wait_climb(v, alt_m, timeout_s)
 
-    async def start_offboard(self, v: Vehicle, timeout_s: float, prime: bool = True) -> None:
+    async def start_offboard(self, v: FlownVehicle, timeout_s: float,
+                             prime: bool = True) -> None:
         # Setpoints first (PX4 refuses OFFBOARD without a recent stream), and keep them
         # coming while the mode command is in flight; a caller already streaming says so.
         if not prime:
@@ -214,7 +244,7 @@ class PX4(Autopilot):
             task.cancel()
             await asyncio.gather(task, return_exceptions=True)
 
-    async def hold(self, v: Vehicle) -> None:
+    async def hold(self, v: FlownVehicle) -> None:
         await v.set_mode("AUTO.LOITER")
 
 
@@ -254,7 +284,8 @@ class ArduPilot(Autopilot):
             raise SafetyError(f"{vehicle}: ArduPilot stops on position + acceleration without "
                               "velocity; send velocity too")
 
-    async def takeoff(self, v: Vehicle, alt_m: float, *, wait: bool, timeout_s: float) -> None:
+    async def takeoff(self, v: FlownVehicle, alt_m: float, *, wait: bool,
+                      timeout_s: float) -> None:
         # Copter takes off only from NAV_TAKEOFF in GUIDED (param7 = altitude above home), and
         # any setpoint during the climb aborts it: wait for the climb before streaming.
         if v.telemetry.mode != "GUIDED":
@@ -265,10 +296,11 @@ class ArduPilot(Autopilot):
         if wait:
             await _wait_climb(v, alt_m, timeout_s)
 
-    async def start_offboard(self, v: Vehicle, timeout_s: float, prime: bool = True) -> None:
+    async def start_offboard(self, v: FlownVehicle, timeout_s: float,
+                             prime: bool = True) -> None:
         await v.set_mode("GUIDED", wait_s=timeout_s)
 
-    async def hold(self, v: Vehicle) -> None:
+    async def hold(self, v: FlownVehicle) -> None:
         # Stay in GUIDED with a position target where the vehicle is: it holds there
         # indefinitely (GUID_TIMEOUT applies to velocity/acceleration targets only), and the
         # formation can resume without a mode change.

@@ -27,8 +27,8 @@ import numpy as np
 
 from gcs_formation.errors import SafetyError
 from gcs_formation.mavlink import autopilots
-from gcs_formation.mavlink import vehicle as _vehicle
 from gcs_formation.mavlink.codec import _CRC_EXTRA, POSITION_PAYLOAD, mav, stamp_crcs
+from gcs_formation.mavlink.vehicle_commands import _T0
 
 _SPT = mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 _SPT_LEN = 53
@@ -174,7 +174,7 @@ class SetpointBatch:
         # Indexing a structured array by a list of rows costs microseconds; all rows in
         # order (the usual tick) is the buffer itself.
         fr = self._frames if full else self._frames[rows]
-        fr["time_boot_ms"] = int((time.monotonic() - _vehicle._T0) * 1000) & 0xFFFFFFFF
+        fr["time_boot_ms"] = int((time.monotonic() - _T0) * 1000) & 0xFFFFFFFF
         fl = fr["f"]
         fl[:] = 0.0
         if pos_ned_m is not None:

@@ -9,6 +9,11 @@
             uav.send_setpoint(acc_ned_mps2=(0.0, 0.5, 0.0))
             await uav.hold()                         # before the setpoint stream stops
 
+This module is the telemetry half: what the vehicle sends, kept as its latest snapshot and
+streamed; its commands, parameters and setpoints are the other half,
+:class:`~gcs_formation.mavlink.vehicle_commands.VehicleCommands`, which ``Vehicle`` is built
+from (the queues and the liveness timer are in :mod:`gcs_formation.mavlink.streams`).
+
 ``Vehicle`` is an async context manager owning its liveness task. Telemetry iterators
 (:meth:`Vehicle.stream`) are bounded (the oldest item is dropped and counted) and raise when the
 link dies (``LinkError``), when the vehicle is lost (``VehicleTimeout``, heartbeat older than
@@ -22,27 +27,18 @@ import contextlib
 import dataclasses
 import logging
 import math
-import struct
 import time
-import weakref
-from collections import deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from gcs_formation.errors import (
-    CommandRejected,
-    CommandTimeout,
-    SafetyError,
-    VehicleError,
-    VehicleTimeout,
-)
+from gcs_formation.errors import VehicleError, VehicleTimeout
 from gcs_formation.mavlink import autopilots
 from gcs_formation.mavlink.autopilots import Autopilot
 from gcs_formation.mavlink.codec import mav
-from gcs_formation.mavlink.commands import CommandAck, CommandChannel
 from gcs_formation.mavlink.link import Link
 from gcs_formation.mavlink.sinks import PositionSink
+from gcs_formation.mavlink.streams import LivenessWatch, StreamQueue
 from gcs_formation.mavlink.telemetry import (
     HANDLERS,
     PARTS,
@@ -51,13 +47,10 @@ from gcs_formation.mavlink.telemetry import (
     Telemetry,
     Vec3,
 )
-
-if TYPE_CHECKING:
-    import numpy as np
+from gcs_formation.mavlink.vehicle_commands import VehicleCommands
 
 log = logging.getLogger(__name__)
 
-_T0 = time.monotonic()
 _LPN = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 
@@ -79,81 +72,7 @@ class VehicleStats:
     heartbeat_age_s: float | None
 
 
-class _Queue:
-    """A bounded queue that drops its oldest item (counted) and can be failed."""
-
-    def __init__(self, maxsize: int):
-        self.items: deque[Any] = deque(maxlen=maxsize)
-        self.dropped = 0
-        self.error: BaseException | None = None
-        self._waiter: asyncio.Future[None] | None = None
-
-    def push(self, item: Any) -> None:
-        if len(self.items) == self.items.maxlen:
-            self.dropped += 1
-        self.items.append(item)
-        self._wake()
-
-    def fail(self, exc: BaseException) -> None:
-        self.error = exc
-        self._wake()
-
-    def _wake(self) -> None:
-        if self._waiter is not None and not self._waiter.done():
-            self._waiter.set_result(None)
-
-    async def get(self) -> Any:
-        while not self.items:
-            if self.error is not None:
-                raise self.error
-            self._waiter = asyncio.get_running_loop().create_future()
-            await self._waiter
-        return self.items.popleft()
-
-
-class _LivenessWatch:
-    """Every open vehicle's HEARTBEAT age, checked by one task per event loop: hundreds of
-    vehicles need one timer, not hundreds of tasks waking four times a second."""
-
-    @classmethod
-    def of_running_loop(cls) -> _LivenessWatch:
-        loop = asyncio.get_running_loop()
-        watch = _WATCHES.get(loop)
-        if watch is None:
-            _WATCHES[loop] = watch = cls()
-        return watch
-
-    def __init__(self) -> None:
-        self.vehicles: dict[Vehicle, None] = {}
-        self._task: asyncio.Task[None] | None = None
-
-    def add(self, v: Vehicle) -> None:
-        self.vehicles[v] = None
-        if self._task is None or self._task.done():
-            self._task = asyncio.get_running_loop().create_task(self._run(),
-                                                                name="vehicle liveness")
-
-    def discard(self, v: Vehicle) -> None:
-        self.vehicles.pop(v, None)
-        if not self.vehicles and self._task is not None:
-            self._task.cancel()
-            self._task = None
-
-    async def _run(self) -> None:
-        while self.vehicles:
-            await asyncio.sleep(min(v.liveness_period_s for v in self.vehicles))
-            for v in list(self.vehicles):
-                try:
-                    v.check_liveness()
-                except Exception:
-                    log.exception("%s: liveness check failed", v.name)
-
-
-_WATCHES: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _LivenessWatch] = \
-    weakref.WeakKeyDictionary()
-
-
-class Vehicle:
+class Vehicle(VehicleCommands):
     """A vehicle on a :class:`Link` by sysid. See the module docstring.
 
     ``autopilot``: ``"px4"``, ``"ardupilot"`` or ``None`` (from the HEARTBEAT). ``compid``: the
@@ -186,19 +105,13 @@ class Vehicle:
         self._snapshot: Telemetry | None = Telemetry(sysid=sysid, compid=compid)
         self._last_heartbeat_s: float | None = None
         self._messages = 0
-        self._setpoints_sent = 0
-        self._setpoints_dropped = 0
-        self._setpoint_counts: list[tuple[np.ndarray, np.ndarray, int]] = []
         self._heartbeat_key: tuple[int, ...] | None = None   # the last HEARTBEAT's fields
         self._dropped_closed = 0
-        self._subs: dict[str | None, list[_Queue]] = {}
+        self._subs: dict[str | None, list[StreamQueue]] = {}
         self._update_waiters: list[asyncio.Future[None]] = []
         self._fatal: BaseException | None = None     # link died / sysid conflict
         self._lost: VehicleTimeout | None = None      # heartbeat too old (may come back)
         self._entered = False
-        self.warnings: list[str] = []
-        self._param_waiters: dict[str, list[asyncio.Future[tuple[float, int]]]] = {}
-        self._timesync: dict[int, asyncio.Future[float]] = {}   # ts1 (ns) -> answer time
         self._table: Any = None      # batch.PositionTable, when the station uses one
         self._row = -1
         self._lp_count = 0            # the table row's count when last read
@@ -208,10 +121,8 @@ class Vehicle:
         self._pending: dict[int, tuple[Any, Any, float]] = {}
         self._status_table: Any = None   # batch.StatusTable, when the station uses one
         self._status_row = -1
-        self.commands = CommandChannel(
-            self._send, vehicle=self.name, target_system=sysid, target_component=compid,
-            station_sysid=link.sysid, station_compid=link.compid,
-            timeout_s=command_timeout_s, retries=command_retries)
+        # The commands, parameters and setpoints half (vehicle_commands.py).
+        self._init_commands(command_timeout_s, command_retries)
 
     # ----------------------------------------------------------------- lifecycle
     async def __aenter__(self) -> Vehicle:
@@ -219,11 +130,11 @@ class Vehicle:
             raise RuntimeError(f"vehicle {self.name} is not re-entrant")
         self._entered = True
         self.link.attach(self.sysid, self.name, self)
-        _LivenessWatch.of_running_loop().add(self)
+        LivenessWatch.of_running_loop().add(self)
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
-        _LivenessWatch.of_running_loop().discard(self)
+        LivenessWatch.of_running_loop().discard(self)
         self.link.detach(self.sysid, self)
         closed = VehicleError("vehicle closed", vehicle=self.name)
         for queues in self._subs.values():
@@ -432,7 +343,7 @@ class Vehicle:
 
     def check_liveness(self) -> None:
         """Declare the vehicle lost (``VehicleTimeout`` to every waiter) when its last
-        HEARTBEAT is older than ``lost_after_s``; called by :class:`_LivenessWatch`."""
+        HEARTBEAT is older than ``lost_after_s``; called by :class:`LivenessWatch`."""
         age = self.heartbeat_age_s()
         if age is not None and age > self.lost_after_s and self._lost is None:
             self._lost = VehicleTimeout(
@@ -440,9 +351,6 @@ class Vehicle:
                 vehicle=self.name)
             log.warning("%s", self._lost)
             self._fail_all(self._lost)
-
-    def _send(self, msg: Any) -> bool:
-        return self.link.send(self.sysid, msg)
 
     # ----------------------------------------------------------------- telemetry
     @property
@@ -512,21 +420,6 @@ class Vehicle:
             await self.request_streams()
         return self.telemetry
 
-    async def request_streams(self) -> None:
-        """Ask for the adapter's message intervals and one-shot messages (refusals logged)."""
-        for msg_id, rate in self.autopilot.intervals:
-            try:
-                await self.set_message_interval(msg_id, rate or self.telemetry_rate_hz)
-            except (CommandRejected, CommandTimeout) as exc:
-                self.warnings.append(str(exc))
-                log.warning("%s", exc)
-        for msg_id in self.autopilot.one_shot:
-            try:
-                await self.request_message(msg_id)
-            except (CommandRejected, CommandTimeout) as exc:
-                self.warnings.append(str(exc))
-                log.info("%s", exc)
-
     async def wait_origin(self, timeout_s: float = 10.0) -> Telemetry:
         """Wait until the EKF origin is known (GPS_GLOBAL_ORIGIN or HOME_POSITION)."""
         return await self.wait_for(lambda t: t.origin is not None, timeout_s,
@@ -541,7 +434,7 @@ class Vehicle:
         self._raise_if_failed()
         if self._lost is not None:
             raise self._lost
-        q = _Queue(maxsize or self.queue_size)
+        q = StreamQueue(maxsize or self.queue_size)
         self._subs.setdefault(part, []).append(q)
         self._watch()
         try:
@@ -583,222 +476,3 @@ class Vehicle:
             raise VehicleError("no LOCAL_POSITION_NED yet: cannot hold in place",
                                vehicle=self.name)
         return lp.pos_ned_m
-
-    # ----------------------------------------------------------------- commands
-    async def command(self, command: int, *params: float, timeout_s: float | None = None,
-                      retries: int | None = None) -> CommandAck:
-        """COMMAND_LONG to (sysid, compid 1) awaited on its COMMAND_ACK (with retries)."""
-        self._raise_if_failed()
-        return await self.commands.send(command, tuple(params), timeout_s=timeout_s,
-                                        retries=retries)
-
-    async def arm(self, *, force: bool = False) -> CommandAck:
-        """Arm (MAV_CMD_COMPONENT_ARM_DISARM 1; ``force`` adds the 21196 magic)."""
-        return await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0)
-
-    async def disarm(self, *, force: bool = False) -> CommandAck:
-        """Disarm (``force`` also in the air: the vehicle falls)."""
-        return await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196 if force else 0)
-
-    async def set_mode(self, name: str, *, wait_s: float | None = 3.0) -> CommandAck:
-        """DO_SET_MODE by the autopilot's mode name; waits for the HEARTBEAT to show it."""
-        params = self.autopilot.set_mode_params(name, self.name)
-        ack = await self.command(mav.MAV_CMD_DO_SET_MODE, *params)
-        if wait_s:
-            target = self.autopilot.canonical(name)
-            await self.wait_for(lambda t: t.mode == target, wait_s, f"mode {target}")
-        return ack
-
-    async def takeoff(self, alt_m: float, *, wait: bool = True, timeout_s: float = 60.0) -> None:
-        """Take off to ``alt_m`` above home, the adapter's way; with ``wait``, until there."""
-        if not (math.isfinite(alt_m) and alt_m > 0):
-            raise SafetyError(f"{self.name}: takeoff altitude must be a positive number "
-                              f"(got {alt_m})")
-        await self.autopilot.takeoff(self, alt_m, wait=wait, timeout_s=timeout_s)
-
-    async def land(self) -> CommandAck:
-        """MAV_CMD_NAV_LAND where the vehicle is."""
-        nan = float("nan")
-        return await self.command(mav.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan)
-
-    async def rtl(self) -> CommandAck:
-        """MAV_CMD_NAV_RETURN_TO_LAUNCH."""
-        return await self.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
-
-    async def hold(self) -> None:
-        """Hold position; call this *before* stopping a setpoint stream (PX4: AUTO.LOITER;
-        ArduPilot: a GUIDED position target at the current position)."""
-        await self.autopilot.hold(self)
-
-    async def start_offboard(self, *, timeout_s: float = 3.0, prime: bool = True) -> None:
-        """Enter the mode in which setpoints are obeyed (PX4 OFFBOARD; ArduPilot GUIDED).
-
-        PX4 refuses OFFBOARD without a setpoint stream: with ``prime`` this streams a hold
-        setpoint (current position, zero velocity) at 20 Hz for 0.5 s and during the mode
-        command; pass ``prime=False`` when the caller is already streaming its own. Either way
-        the caller must stream at ≥ 2 Hz once this returns."""
-        await self.autopilot.start_offboard(self, timeout_s, prime)
-
-    start_guided = start_offboard
-
-    @property
-    def in_offboard(self) -> bool:
-        """True when the last HEARTBEAT shows the mode in which setpoints are obeyed."""
-        return self.autopilot.is_offboard(self.telemetry.mode)
-
-    async def set_message_interval(self, msg_id: int, rate_hz: float) -> CommandAck:
-        """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0, 0 = default, < 0 = stop."""
-        interval_us = 1e6 / rate_hz if rate_hz > 0 else (0 if rate_hz == 0 else -1)
-        return await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
-
-    async def round_trip_s(self, *, count: int = 5, timeout_s: float = 0.5) -> float | None:
-        """The link's round trip (monotonic s): the fastest of ``count`` TIMESYNC exchanges
-        (PX4 and ArduPilot answer a TIMESYNC whose ``tc1`` is 0, echoing ``ts1``); None when
-        none was answered. Half of it is the one-way latency the setpoints travel with."""
-        best: float | None = None
-        loop = asyncio.get_running_loop()
-        for _ in range(count):
-            ts1 = time.monotonic_ns()
-            fut: asyncio.Future[float] = loop.create_future()
-            self._timesync[ts1] = fut   # before sending
-            sent = time.monotonic()
-            self._send(mav.MAVLink_timesync_message(0, ts1))
-            try:
-                got = await asyncio.wait_for(fut, timeout_s)
-            except TimeoutError:
-                continue
-            finally:
-                self._timesync.pop(ts1, None)
-            rtt = got - sent
-            best = rtt if best is None else min(best, rtt)
-        return best
-
-    async def request_message(self, msg_id: int) -> CommandAck:
-        """MAV_CMD_REQUEST_MESSAGE: ask for one message now."""
-        return await self.command(mav.MAV_CMD_REQUEST_MESSAGE, msg_id)
-
-    # ----------------------------------------------------------------- parameters
-    def _on_param(self, msg: Any) -> None:
-        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-        name = name.rstrip("\x00")
-        for fut in self._param_waiters.pop(name, []):
-            if not fut.done():
-                fut.set_result((msg.param_value, msg.param_type))
-
-    def _decode_param(self, value: float, ptype: int) -> float | int:
-        if ptype == mav.MAV_PARAM_TYPE_REAL32:
-            return float(value)
-        if self.autopilot.name == "px4":  # PX4 sends integer bits inside the float field
-            return int(struct.unpack("<i", struct.pack("<f", value))[0])
-        return int(value)
-
-    async def _param_exchange(self, name: str, build: Callable[[], Any], timeout_s: float,
-                              retries: int) -> tuple[float, int]:
-        if len(name) > 16:
-            raise VehicleError(f"parameter name {name!r} is longer than 16 characters",
-                               vehicle=self.name)
-        for _ in range(retries + 1):
-            self._raise_if_failed()
-            fut: asyncio.Future[tuple[float, int]] = asyncio.get_running_loop().create_future()
-            self._param_waiters.setdefault(name, []).append(fut)  # before sending
-            self._send(build())
-            try:
-                return await asyncio.wait_for(fut, timeout_s)
-            except TimeoutError:
-                continue
-        raise VehicleTimeout(f"parameter {name}: no PARAM_VALUE after {retries + 1} attempts",
-                             vehicle=self.name)
-
-    async def get_param(self, name: str, *, timeout_s: float = 1.0,
-                        retries: int = 3) -> float | int:
-        """Read one parameter (PARAM_REQUEST_READ → PARAM_VALUE)."""
-        value, ptype = await self._param_exchange(
-            name, lambda: mav.MAVLink_param_request_read_message(
-                self.sysid, self.compid, name.encode(), -1), timeout_s, retries)
-        return self._decode_param(value, ptype)
-
-    async def set_param(self, name: str, value: float | int, *, timeout_s: float = 1.0,
-                        retries: int = 3) -> float | int:
-        """Write one parameter (PARAM_SET, REAL32 for a float, INT32 for an int) and return
-        the value the vehicle echoes; ``VehicleError`` if the echo differs."""
-        if isinstance(value, float):
-            ptype, wire = mav.MAV_PARAM_TYPE_REAL32, value
-            if not math.isfinite(value):
-                raise SafetyError(f"{self.name}: parameter {name} = {value} is not finite")
-        else:
-            ptype = mav.MAV_PARAM_TYPE_INT32
-            wire = (struct.unpack("<f", struct.pack("<i", int(value)))[0]
-                    if self.autopilot.name == "px4" else float(value))
-        got, gtype = await self._param_exchange(
-            name, lambda: mav.MAVLink_param_set_message(
-                self.sysid, self.compid, name.encode(), wire, ptype), timeout_s, retries)
-        echoed = self._decode_param(got, gtype)
-        if (abs(float(echoed) - float(value)) > 1e-6 * max(1.0, abs(float(value)))):
-            raise VehicleError(f"parameter {name}: set {value}, vehicle kept {echoed}",
-                               vehicle=self.name)
-        return echoed
-
-    # ----------------------------------------------------------------- setpoints
-    def send_setpoint(self, pos_ned_m: Vec3 | Any = None, vel_ned_mps: Vec3 | Any = None,
-                      acc_ned_mps2: Vec3 | Any = None) -> bool:
-        """Send one SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED, to compid 1).
-
-        Each argument is a 3-sequence in NED SI units or ``None`` (that group is ignored by the
-        type_mask; yaw is never commanded). Raises ``SafetyError`` and sends nothing on NaN/inf,
-        on a combination the autopilot mishandles, or beyond ``max_speed_mps``/``max_accel_mps2``.
-        Returns False if the link dropped it (no route yet, buffer full).
-        """
-        groups = []
-        for label, value in (("position", pos_ned_m), ("velocity", vel_ned_mps),
-                             ("acceleration", acc_ned_mps2)):
-            if value is None:
-                groups.append(None)
-                continue
-            try:
-                vec = tuple(float(x) for x in value)
-            except (TypeError, ValueError):
-                raise SafetyError(f"{self.name}: setpoint {label} {value!r} is not 3 numbers") \
-                    from None
-            if len(vec) != 3 or not all(math.isfinite(x) for x in vec):
-                raise SafetyError(f"{self.name}: refusing setpoint with {label} {vec} "
-                                  "(not 3 finite numbers)")
-            groups.append(vec)
-        pos, vel, acc = groups
-        self.autopilot.check_setpoint(pos is not None, vel is not None, acc is not None,
-                                      self.name)
-        self.check_limits(vel, acc)
-        mask = autopilots.type_mask(pos is not None, vel is not None, acc is not None)
-        z = (0.0, 0.0, 0.0)
-        msg = mav.MAVLink_set_position_target_local_ned_message(
-            int((time.monotonic() - _T0) * 1000) & 0xFFFFFFFF, self.sysid, self.compid,
-            mav.MAV_FRAME_LOCAL_NED, mask, *(pos or z), *(vel or z), *(acc or z), 0.0, 0.0)
-        ok = self.link.send(self.sysid, msg)
-        self.count_setpoint(ok)
-        return ok
-
-    def check_limits(self, vel: Any, acc: Any) -> None:
-        """``SafetyError`` when a setpoint's speed or acceleration passes this vehicle's hard
-        limits (``max_speed_mps`` / ``max_accel_mps2``)."""
-        if vel is not None and self.max_speed_mps is not None:
-            speed = math.hypot(*vel)
-            if speed > self.max_speed_mps * (1 + 1e-9):
-                raise SafetyError(f"{self.name}: refusing setpoint speed {speed:.3f} m/s "
-                                  f"> limit {self.max_speed_mps:g} m/s")
-        if acc is not None and self.max_accel_mps2 is not None:
-            norm = math.hypot(*acc)
-            if norm > self.max_accel_mps2 * (1 + 1e-9):
-                raise SafetyError(f"{self.name}: refusing setpoint acceleration {norm:.3f} "
-                                  f"m/s² > limit {self.max_accel_mps2:g} m/s²")
-
-    def add_setpoint_counts(self, sent: np.ndarray, dropped: np.ndarray, row: int) -> None:
-        """Count the setpoints another sender (``batch.SetpointBatch``) keeps at ``row`` of
-        its ``sent`` and ``dropped`` arrays as this vehicle's too (in :meth:`stats`)."""
-        self._setpoint_counts.append((sent, dropped, row))
-
-    def count_setpoint(self, sent: bool) -> None:
-        """Count one setpoint sent (or dropped by the link), whoever built its frame."""
-        if sent:
-            self._setpoints_sent += 1
-        else:
-            self._setpoints_dropped += 1
-
