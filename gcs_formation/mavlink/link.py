@@ -12,102 +12,40 @@ the peer it was last heard on. One peer may carry several systems (a router, a r
 peers both sending HEARTBEATs as the same sysid is a conflict that is reported to that sysid's
 listener as a ``VehicleError`` (two vehicles cannot share a sysid on one link).
 
-The transports themselves (UDP, TCP, serial: bytes on the wire to ``_receive`` calls) are in
-:mod:`gcs_formation.mavlink.transports`; this module is what the bytes mean (peers, systems,
-routing, signing, counting).
+A link is built from three parts: the transports (UDP, TCP, serial: bytes on the wire to
+``_receive`` calls) in :mod:`gcs_formation.mavlink.transports`; the receive path (what the
+bytes mean: decoding, the signature check, dispatch by sysid, routes and conflicts) in
+:mod:`gcs_formation.mavlink.receive`; and this module, which holds the state and opens, routes,
+signs, sends and counts. The records they share (peers, systems, counters) are in
+:mod:`gcs_formation.mavlink.peers`.
 """
 
 from __future__ import annotations
 
 import asyncio
-import dataclasses
-import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 from gcs_formation.errors import LinkError, VehicleError
-from gcs_formation.mavlink.codec import (
-    PeerCodec,
-    RawFrame,
-    RefusedFrame,
-    c_walk_built,
-    mav,
-    position_frame,
-)
+from gcs_formation.mavlink.codec import PeerCodec, mav
+from gcs_formation.mavlink.peers import LinkListener, LinkStats, Peer, SystemInfo
+from gcs_formation.mavlink.receive import CONFLICT_WINDOW_S, Receiver
 from gcs_formation.mavlink.signing import REJECT_REASONS, SigningKey, Verifier
-from gcs_formation.mavlink.sinks import PositionSink, SinkPlan
+from gcs_formation.mavlink.sinks import PositionSink
 from gcs_formation.mavlink.tasks import TaskSet
 from gcs_formation.mavlink.transports import Transports
 from gcs_formation.mavlink.url import LinkSpec, parse_url
 
-log = logging.getLogger(__name__)
+# The records and the conflict window were defined here first: still importable from here.
+__all__ = ["CONFLICT_WINDOW_S", "UDP_PEER_IDLE_S", "Link", "LinkListener", "LinkStats",
+           "SystemInfo"]
 
-#: Two peers claiming one sysid within this many seconds of each other is a conflict.
-CONFLICT_WINDOW_S = 3.0
 #: A UDP peer not heard for this long stops receiving our heartbeats.
 UDP_PEER_IDLE_S = 10.0
 
 
-class LinkListener(Protocol):
-    """What a link calls for the system attached to a sysid (a :class:`Vehicle`)."""
-
-    def on_message(self, msg: Any, received_s: float) -> None: ...
-    def on_link_error(self, exc: BaseException) -> None: ...
-
-
-@dataclass(frozen=True)
-class LinkStats:
-    """Counters of a link, summed over every peer it has had."""
-
-    url: str
-    peers: int
-    packets_received: int
-    bytes_received: int
-    corrupt_frames: int
-    packets_lost: int
-    packets_sent: int
-    bytes_sent: int
-    send_dropped: int
-    reconnects: int
-    #: Well-formed frames with NaN/inf where the station reads numbers (dropped).
-    invalid_frames: int = 0
-    #: Frames of a message id the dialect lacks (their CRC cannot be checked; dropped).
-    unknown_frames: int = 0
-
-
-@dataclass(frozen=True)
-class SystemInfo:
-    """A sysid heard on the link (from its HEARTBEATs)."""
-
-    sysid: int
-    compid: int
-    peer: str
-    mav_type: int
-    autopilot: int
-    first_seen_s: float
-    last_heartbeat_s: float
-
-
-class _Peer:
-    """One remote endpoint with its codec and a way to write bytes to it."""
-
-    def __init__(self, label: str, codec: PeerCodec, write: Callable[[bytes], bool]):
-        self.label = label
-        self.codec = codec
-        self._write = write
-        self.last_rx_s = time.monotonic()
-        self.closed = False
-        self.plan: SinkPlan | None = None   # the C walk's sinks for this peer
-
-    def write(self, data: bytes) -> bool:
-        if self.closed:
-            return False
-        return self._write(data)
-
-
-class Link(Transports):
+class Link(Receiver, Transports):
     """A MAVLink transport by URL. See the module docstring; not re-entrant.
 
     ``sysid``/``compid`` are the station's own ids (default 255/190, what ArduPilot's GCS
@@ -133,12 +71,12 @@ class Link(Transports):
         self.heartbeat_hz = heartbeat_hz
         self.signing_key = signing_key
         self.reconnect_max_s = reconnect_max_s
-        self._peers: dict[Any, _Peer] = {}
+        self._peers: dict[Any, Peer] = {}
         self._retired = PeerCodec(sysid, compid).stats  # counters of peers that went away
         self._retired_peers = 0
         self._send_dropped = 0
         self._reconnects = 0
-        self._routes: dict[int, _Peer] = {}
+        self._routes: dict[int, Peer] = {}
         #: Changes whenever where a message for some sysid would go may have changed (a route,
         #: a peer, a signing key, the link closing): a sender may cache routes meanwhile.
         self.route_epoch = 0
@@ -222,14 +160,14 @@ class Link(Transports):
         """The bound (host, port) of a ``udpin``/``tcpin``/``udpout`` link (port 0 resolved)."""
         return self._local_address
 
-    def _new_peer(self, key: Any, label: str, write: Callable[[bytes], bool]) -> _Peer:
+    def _new_peer(self, key: Any, label: str, write: Callable[[bytes], bool]) -> Peer:
         link_id = len(self._peers) + self._retired_peers
-        peer = _Peer(label, PeerCodec(self.sysid, self.compid, self.signing_key, link_id), write)
+        peer = Peer(label, PeerCodec(self.sysid, self.compid, self.signing_key, link_id), write)
         self._peers[key] = peer
         self.route_epoch += 1
         return peer
 
-    def _retire(self, peer: _Peer) -> None:
+    def _retire(self, peer: Peer) -> None:
         peer.closed = True
         self.route_epoch += 1
         for key, p in list(self._peers.items()):
@@ -248,219 +186,6 @@ class Link(Transports):
         r.packets_sent += s.packets_sent
         r.bytes_sent += s.bytes_sent
         self._retired_peers += 1
-
-    # ----------------------------------------------------------------- receive path
-    def _receive(self, peer: _Peer, data: bytes, datagram: bool = False) -> None:
-        now = time.monotonic()
-        peer.last_rx_s = now
-        codec = peer.codec
-        if datagram and not self._verifiers:
-            if self._position_sinks and c_walk_built():
-                plan = peer.plan
-                key = (self.route_epoch, self._sinks_epoch)
-                if plan is None or plan.key != key:
-                    plan = peer.plan = SinkPlan(key, self._position_sinks, self._routes, peer)
-                if plan.data is not None:
-                    tap = self.tap
-                    kept: list[Any] | None = [] if tap is not None else None
-                    got = codec.walk_into(data, plan.rows, plan.compids, plan.data,
-                                          plan.counts, self.sysid << 8 | self.compid, now,
-                                          kept)
-                    if got is not None:
-                        if kept:   # the flight log: every kept frame, in order
-                            for k in kept:
-                                tap(data[k[0]:k[1]] if type(k) is tuple else k, False)
-                        self._receive_walked(peer, plan, *got, now)
-                        return
-            frames = codec.decode_datagram(data)
-            if frames is not None:
-                self._receive_counted(peer, data, frames, now)
-                return
-        tap = self.tap
-        for msg in codec.decode(data, datagram=datagram, refused=True):
-            if type(msg) is RefusedFrame:
-                # Arrived whole, dropped for its content: not lost. A signed sender's
-                # cannot be checked, so it must not move that sender's sequence.
-                if msg.sysid not in self._verifiers:
-                    codec.follow(*msg)
-                continue
-            sysid = msg.get_srcSystem()
-            verifier = self._verifiers.get(sysid)
-            if verifier is not None:
-                # Before anything else looks at it: an unsigned HEARTBEAT must not even
-                # count as a second peer claiming the sysid, a replay not as a second sender.
-                reason = verifier.check(msg.get_msgbuf())
-                if reason is not None:
-                    self._reject(sysid, reason, peer, msg)
-                    continue
-            codec.account(msg)
-            if codec.interleaved:
-                self._interleaved(peer)
-            if sysid == self.sysid and msg.get_srcComponent() == self.compid:
-                continue  # our own packets echoed by a broadcast or a router
-            if tap is not None:
-                tap(msg.get_msgbuf(), False)
-            self._dispatch(peer, msg, sysid, now)
-
-    def _receive_counted(self, peer: _Peer, data: bytes, frames: list[Any],
-                         now: float) -> None:
-        """What :meth:`_receive` does with a datagram ``PeerCodec.decode_datagram`` took
-        apart (every frame already counted): a position for a vehicle with a position sink
-        (``add_position_sink``) goes into its table, one write per table and datagram, with
-        no message object; everything else as one by one."""
-        codec = peer.codec
-        if codec.interleaved:
-            self._interleaved(peer)
-        tap = self.tap
-        own_sysid, own_compid = self.sysid, self.compid
-        routes = self._routes
-        sinks = self._position_sinks
-        batches: dict[int, tuple[Any, dict[int, Any], dict[int, PositionSink]]] = {}
-        repeats: list[Any] = []
-        for f in frames:
-            if type(f) is not tuple:
-                sysid = f.get_srcSystem()
-                if sysid == own_sysid and f.get_srcComponent() == own_compid:
-                    continue  # our own packets echoed by a broadcast or a router
-                if tap is not None:
-                    tap(f.get_msgbuf(), False)
-                self._dispatch(peer, f, sysid, now)
-                continue
-            sysid, compid = f[0], f[1]
-            if sysid == own_sysid and compid == own_compid:
-                continue
-            if tap is not None:
-                tap(data[f[2]:f[3]], False)
-            route = routes.get(sysid)
-            if route is None:
-                routes[sysid] = route = peer
-                self.route_epoch += 1
-            sink = sinks.get(sysid)
-            if sink is None or sink.compid != compid:
-                if sysid in self._listeners:
-                    self._dispatch(peer, position_frame(data, f), sysid, now)
-                continue
-            if route is not peer:
-                continue  # a conflicting duplicate: never mix two vehicles' data
-            batch = batches.get(id(sink.table))
-            if batch is None:
-                batches[id(sink.table)] = batch = (sink.table, {}, {})
-            if sink.row in batch[1]:
-                repeats.append(sink)   # an older sample of this datagram: superseded
-            batch[1][sink.row] = f
-            batch[2][sink.row] = sink
-        for table, samples, _ in batches.values():
-            table.write_samples(samples, now)
-        for _, _, by_row in batches.values():
-            for sink in by_row.values():
-                sink.written(now)
-        for sink in repeats:
-            sink.superseded()
-
-    def _receive_walked(self, peer: _Peer, plan: SinkPlan, frames: list[Any],
-                        same: list[Any], written: list[int], repeats: list[int],
-                        now: float) -> None:
-        """What :meth:`_receive` does after the C walk (``PeerCodec.walk_into``) wrote the
-        positions of ``plan``'s systems into their table: tell those systems, dispatch the
-        other frames (counted already) one by one, and the repeated ones (equal to their
-        sender's last) as that last message, received now."""
-        if peer.codec.interleaved:
-            self._interleaved(peer)
-        for f in (*frames, *same):   # our own echoes are not among them
-            self._dispatch(peer, f, f.get_srcSystem(), now)
-        sinks = plan.by_sysid
-        watched = self._watched
-        if watched:   # the others read their row when asked (``Vehicle._materialise``)
-            for sysid in written:
-                if sysid in watched:
-                    sinks[sysid].written(now)
-        for sysid in repeats:
-            sinks[sysid].superseded()
-
-    def _dispatch(self, peer: _Peer, msg: Any, sysid: int, now: float) -> None:
-        if msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT:
-            self._heartbeat_seen(peer, msg, now)
-        elif sysid not in self._routes:
-            self._routes[sysid] = peer
-            self.route_epoch += 1
-        if type(msg) is RawFrame:
-            return  # recorded and counted; no listener reads a field of it
-        entry = self._listeners.get(sysid)
-        if entry is None:
-            return
-        if self._routes.get(sysid) is not peer:
-            return  # a conflicting duplicate: never mix two vehicles' data
-        try:
-            entry[1].on_message(msg, now)
-        except Exception:
-            log.exception("%s: handler for sysid %d failed on %s", self.spec.url, sysid,
-                          msg.get_type())
-
-    def _interleaved(self, peer: _Peer) -> None:
-        codec = peer.codec
-        for sid, _ in list(codec.interleaved):
-            self._conflict(sid, [f"{peer.label} (two interleaved packet sequences)"])
-        codec.interleaved.clear()
-
-    def _reject(self, sysid: int, reason: str, peer: _Peer, msg: Any) -> None:
-        counts = self._rejected.setdefault(sysid, dict.fromkeys(REJECT_REASONS, 0))
-        counts[reason] += 1
-        n = counts[reason]
-        # The first few, then every power of ten: a flood must not flood the log too.
-        if n <= 3 or (n >= 10 and 10 ** (len(str(n)) - 1) == n):
-            name = self._listeners.get(sysid, (f"sysid {sysid}", None))[0]
-            log.warning("%s: dropped %s %s from %s on %s (%d so far)", name, reason,
-                        msg.get_type(), peer.label, self.spec.url, n)
-
-    def _heartbeat_seen(self, peer: _Peer, msg: Any, now: float) -> None:
-        if msg.type == mav.MAV_TYPE_GCS:
-            return  # another ground station, not a vehicle
-        sysid = msg.get_srcSystem()
-        label = peer.label
-        seen = self._hb_peers.get(sysid)
-        if seen is None:
-            self._hb_peers[sysid] = seen = {}
-        seen[label] = now
-        if len(seen) > 1:
-            recent = [lb for lb, t in seen.items() if now - t <= CONFLICT_WINDOW_S]
-            if len(recent) > 1:
-                self._conflict(sysid, recent)
-        else:
-            recent = [label]
-        route = self._routes.get(sysid)
-        if route is not peer and (route is None or route.closed or route.label not in recent):
-            self._routes[sysid] = peer
-            self.route_epoch += 1
-        info = self._systems.get(sysid)
-        compid = msg.get_srcComponent()
-        if (info is None or info.peer != label or info.compid != compid
-                or info.mav_type != msg.type or info.autopilot != msg.autopilot):
-            self._systems[sysid] = SystemInfo(
-                sysid=sysid, compid=compid, peer=label, mav_type=msg.type,
-                autopilot=msg.autopilot, first_seen_s=info.first_seen_s if info else now,
-                last_heartbeat_s=now)
-            if info is None:
-                self._wake()
-
-    def _system_info(self, info: SystemInfo) -> SystemInfo:
-        """``info`` with the time of its last HEARTBEAT (kept apart: rebuilding the record
-        for every HEARTBEAT of hundreds of vehicles costs more than reading it)."""
-        last = max(self._hb_peers.get(info.sysid, {}).values(), default=info.last_heartbeat_s)
-        return dataclasses.replace(info, last_heartbeat_s=last)
-
-    def _wake(self) -> None:
-        self._system_event.set()
-        self._system_event = asyncio.Event()
-
-    def _conflict(self, sysid: int, labels: list[str]) -> None:
-        entry = self._listeners.get(sysid)
-        if entry is None:
-            return
-        name, listener = entry
-        listener.on_link_error(VehicleError(
-            f"two vehicles send as sysid {sysid} on {self.spec.url} "
-            f"(from {' and '.join(sorted(labels))}); give each vehicle its own sysid",
-            vehicle=name))
 
     # ----------------------------------------------------------------- public API
     def attach(self, sysid: int, name: str, listener: LinkListener) -> None:
@@ -533,7 +258,7 @@ class Link(Transports):
             return self._keys[sysid]
         return self.signing_key
 
-    def _write(self, peer: _Peer, msg: Any, key: bytes | None) -> bool:
+    def _write(self, peer: Peer, msg: Any, key: bytes | None) -> bool:
         data = peer.codec.encode(msg, key)
         ok = peer.write(data)
         if ok and self.tap is not None:
@@ -595,7 +320,7 @@ class Link(Transports):
             return False
         return True
 
-    def route(self, sysid: int) -> _Peer | None:
+    def route(self, sysid: int) -> Peer | None:
         """The peer a message for ``sysid`` goes to now (None: nowhere yet, or closed)."""
         if self.closed:
             return None
@@ -629,7 +354,7 @@ class Link(Transports):
         return mav.MAVLink_heartbeat_message(
             mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3)
 
-    def _heartbeat_keys(self, peer: _Peer) -> list[bytes | None]:
+    def _heartbeat_keys(self, peer: Peer) -> list[bytes | None]:
         """One HEARTBEAT per key the systems behind ``peer`` expect (a signed vehicle drops
         one signed with another vehicle's key); all the link's keys before any is routed."""
         routed = [s for s, p in self._routes.items() if p is peer]

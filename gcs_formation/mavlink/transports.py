@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 from gcs_formation.errors import LinkError
 
 if TYPE_CHECKING:
-    from gcs_formation.mavlink.link import _Peer
+    from gcs_formation.mavlink.peers import Peer
     from gcs_formation.mavlink.tasks import TaskSet
     from gcs_formation.mavlink.url import LinkSpec
 
@@ -39,7 +39,7 @@ class Transports:
     spec: LinkSpec
     reconnect_max_s: float
     _tasks: TaskSet
-    _peers: dict[Any, _Peer]
+    _peers: dict[Any, Peer]
     _transport: asyncio.DatagramTransport | None
     _server: asyncio.Server | None
     _serial_fd: int | None
@@ -49,13 +49,13 @@ class Transports:
     _reconnects: int
 
     # Provided by the link.
-    def _new_peer(self, key: Any, label: str, write: Callable[[bytes], bool]) -> _Peer:
+    def _new_peer(self, key: Any, label: str, write: Callable[[bytes], bool]) -> Peer:
         raise NotImplementedError
 
-    def _retire(self, peer: _Peer) -> None:
+    def _retire(self, peer: Peer) -> None:
         raise NotImplementedError
 
-    def _receive(self, peer: _Peer, data: bytes, datagram: bool = False) -> None:
+    def _receive(self, peer: Peer, data: bytes, datagram: bool = False) -> None:
         raise NotImplementedError
 
     def _fail(self, exc: BaseException) -> None:
@@ -142,7 +142,7 @@ class Transports:
         peer = self._new_peer(key, label, lambda d: self._tcp_write(writer, d))
         await self._tcp_session(peer, reader, writer)
 
-    async def _tcp_session(self, peer: _Peer, reader: asyncio.StreamReader,
+    async def _tcp_session(self, peer: Peer, reader: asyncio.StreamReader,
                            writer: asyncio.StreamWriter) -> None:
         """Read ``peer``'s connection until it ends, then retire the peer and close it."""
         try:
@@ -153,7 +153,7 @@ class Transports:
             with contextlib.suppress(Exception):
                 await writer.wait_closed()
 
-    async def _tcp_read(self, peer: _Peer, reader: asyncio.StreamReader) -> None:
+    async def _tcp_read(self, peer: Peer, reader: asyncio.StreamReader) -> None:
         while True:
             try:
                 data = await reader.read(65536)
