@@ -28,7 +28,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 from gcs_formation.errors import SafetyError, VehicleError
-from gcs_formation.mavlink.codec import mav
+from gcs_formation.mavlink.dialect import mav
 
 if TYPE_CHECKING:
     from gcs_formation.mavlink.commands import CommandAck

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from gcs_formation.errors import CommandRejected, CommandTimeout
-from gcs_formation.mavlink.codec import command_name, mav, result_name
+from gcs_formation.mavlink.dialect import command_name, mav, result_name
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from gcs_formation.mavlink.codec import mav
+from gcs_formation.mavlink.dialect import mav
 
 Vec3 = tuple[float, float, float]
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gcs_formation.mavlink.codec import mav
+from gcs_formation.mavlink.dialect import mav
 
 _TS = struct.Struct(">Q")
 BLOB_MAGIC = b"GCSF"

@@ -35,7 +35,7 @@ from typing import Any
 from gcs_formation.errors import VehicleError, VehicleTimeout
 from gcs_formation.mavlink import autopilots
 from gcs_formation.mavlink.autopilots import Autopilot
-from gcs_formation.mavlink.codec import mav
+from gcs_formation.mavlink.dialect import mav
 from gcs_formation.mavlink.link import Link
 from gcs_formation.mavlink.sinks import PositionSink
 from gcs_formation.mavlink.streams import LivenessWatch, StreamQueue

@@ -27,8 +27,8 @@ from gcs_formation.errors import (
     VehicleTimeout,
 )
 from gcs_formation.mavlink import autopilots
-from gcs_formation.mavlink.codec import mav
 from gcs_formation.mavlink.commands import CommandAck, CommandChannel
+from gcs_formation.mavlink.dialect import mav
 from gcs_formation.mavlink.telemetry import Vec3
 
 if TYPE_CHECKING:
