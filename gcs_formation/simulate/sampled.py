@@ -1,4 +1,5 @@
-"""Which controller runs the simulator's sampled loop.
+"""The simulator's sampled loop: what it is (:class:`SampledLoop`: period, latency,
+prediction, setpoint form) and which controller runs it (:func:`make_controller`).
 
 The sampled loop must be the station's own tick (``gcs_formation.control.controller.
 FormationController``, owned by loop-design) so that the offline and MAVLink paths can be
@@ -14,7 +15,7 @@ import importlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -23,12 +24,27 @@ from gcs_formation.errors import ConfigError
 
 if TYPE_CHECKING:
     from gcs_formation.config import FlightConfig
-    from gcs_formation.simulate.engine import SampledLoop
 
-__all__ = ["ReferenceController", "ReferenceSetpoints", "make_controller"]
+__all__ = ["ReferenceController", "ReferenceSetpoints", "SampledLoop", "make_controller"]
 
 #: The reference controller integrates the leader reference at this step between ticks (s).
 DEFAULT_INTERNAL_STEP_S = 0.001
+
+
+@dataclass(frozen=True, kw_only=True)
+class SampledLoop:
+    """A discrete control loop: tick every ``period_s``, measurements ``latency_s`` old,
+    zero-order hold. ``predict``: the controller moves each measurement forward by its age.
+    ``setpoint_form``: what is sent (acceleration only, or with velocity / position); None:
+    the autopilot profile's (``run_simulation(autopilot=...)``), else the file's
+    ``control.setpoint_form``. ``internal_step_s``: the controller's integration step of the
+    leader reference between ticks (None: the controller's default)."""
+
+    period_s: float
+    latency_s: float = 0.0
+    predict: bool = True
+    setpoint_form: Literal["accel", "vel_accel", "pos_vel_accel"] | None = None
+    internal_step_s: float | None = None
 
 
 @dataclass(frozen=True)
