@@ -48,7 +48,7 @@ class Transports:
     _connect_error: str | None
     _reconnects: int
 
-    # Provided by the link.
+    # Provided by the link (``_receive`` by its receive path, receive.py).
     def _new_peer(self, key: Any, label: str, write: Callable[[bytes], bool]) -> Peer:
         raise NotImplementedError
 
