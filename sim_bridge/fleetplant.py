@@ -22,11 +22,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from sim_bridge import fleetstep as fs
-from sim_bridge.physics import COMMAND_KINDS, PhysicsError, VehicleState
+from sim_bridge.state import COMMAND_KINDS, PhysicsError, VehicleState
 
 if TYPE_CHECKING:
-    from sim_bridge.physics import Command
     from sim_bridge.plant import Plant
+    from sim_bridge.state import Command
 
 log = logging.getLogger(__name__)
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim_bridge.models import ResponseModel
-from sim_bridge.physics import COMMAND_KINDS, TOUCHDOWN_HEIGHT_M, Command
+from sim_bridge.state import COMMAND_KINDS, TOUCHDOWN_HEIGHT_M, Command
 
 VEC_FIELDS = ("pos", "vel", "acc", "thrust", "delay", "lag", "integ", "kin_pos", "kin_vel",
               "kin_acc")
@@ -104,7 +104,7 @@ def _xyz(xy: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 
 def _sqrt_controller(e: np.ndarray, p: np.ndarray, a: np.ndarray, dt: float) -> np.ndarray:
-    """physics.sqrt_controller per element (p, a broadcast against e)."""
+    """control_loops.sqrt_controller per element (p, a broadcast against e)."""
     p = np.broadcast_to(p, e.shape)
     a = np.broadcast_to(a, e.shape)
     safe_p = np.where(p > 0, p, 1.0)
@@ -230,7 +230,7 @@ _FAMILY_CTL = (_ctl_ideal, _ctl_px4, _ctl_ardupilot)
 def _controllers(s: dict, c: Commands, h: float, mp: np.ndarray
                  ) -> tuple[np.ndarray, ...]:
     """a_des, integ, kin_valid, kin_pos, kin_vel, kin_acc for every row, each row by its
-    family (physics._ctl_ideal / _ctl_px4 / _ctl_ardupilot); a family absent from the rows
+    family (control_loops._ctl_ideal / _ctl_px4 / _ctl_ardupilot); a family absent from the rows
     costs nothing."""
     kind = c.kind
     pos_kind = (kind == POS) | (kind == PVA)
