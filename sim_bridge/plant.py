@@ -16,22 +16,33 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from sim_bridge import models, physics
 from sim_bridge.physics import IDLE, Command
 
-if TYPE_CHECKING:
-    from sim_bridge.fleetplant import FleetPhysics
-
-__all__ = ["GRAVITY_MPS2", "HAVE_PHYSICS", "IDLE", "Command", "Plant"]
+__all__ = ["GRAVITY_MPS2", "HAVE_PHYSICS", "IDLE", "Command", "FleetRows", "Plant"]
 
 log = logging.getLogger(__name__)
 
 GRAVITY_MPS2 = physics.GRAVITY_MPS2
 HAVE_PHYSICS = True   # kept for callers written while physics.py did not exist yet
+
+
+class FleetRows(Protocol):
+    """What holds a plant's state while it is stepped with the fleet (the vectorised
+    ``sim_bridge.fleetplant.FleetPhysics``, which binds plants, so this module names only
+    what it asks of it): the state arrays, one row per plant, and row access."""
+
+    s: dict[str, np.ndarray]
+
+    def state_of(self, i: int) -> physics.VehicleState: ...
+
+    def set_state(self, i: int, st: physics.VehicleState) -> None: ...
+
+    def set_command(self, i: int, cmd: Command) -> None: ...
 
 
 class Plant:
@@ -88,7 +99,7 @@ class Plant:
         self._state = physics.initial_state((0.0, 0.0, 0.0), model=self.model)
         # Set by sim_bridge.fleetplant when this plant is stepped with the fleet: the state
         # then lives in row _row of the fleet's arrays.
-        self._fleet: FleetPhysics | None = None
+        self._fleet: FleetRows | None = None
         self._row = 0
         n = self.noise
         self._exact = n.pos_std_m == 0 and n.vel_std_mps == 0 and n._walk is None
