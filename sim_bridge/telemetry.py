@@ -14,12 +14,43 @@ changed a message would change them here too.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import Protocol
 
+from sim_bridge.clock import SimClock
 from sim_bridge.codec import mavlink as M
 
-if TYPE_CHECKING:
-    from sim_bridge.vehicle import Vehicle
+
+class Modes(Protocol):
+    """The personality's side of these frames (``sim_bridge.autopilot.base.Autopilot``)."""
+
+    mav_autopilot: int
+
+    def custom_mode(self) -> int: ...
+
+    def base_mode(self) -> int: ...
+
+    def system_status(self) -> int: ...
+
+    def landed_state(self) -> int: ...
+
+
+class Source(Protocol):
+    """What the frames are built from: ``sim_bridge.vehicle.Vehicle`` satisfies it (this module
+    names only these values, so the vehicle imports it without a loop)."""
+
+    clock: SimClock
+    autopilot: Modes
+    battery_pct: float
+
+    @property
+    def est_pos(self) -> list[float]: ...
+
+    @property
+    def est_vel(self) -> list[float]: ...
+
+    def sensor_bits(self) -> tuple[int, int]: ...
+
+    def battery_mv(self) -> int: ...
 
 _LPN = M.MAVLink_local_position_ned_message
 _HB = M.MAVLink_heartbeat_message
@@ -41,30 +72,30 @@ _SYS_TAIL = (0,) * (len(_SYS.ordered_fieldnames) - 13)   # the MAVLink 2 extensi
 assert _EXT.ordered_fieldnames == ["vtol_state", "landed_state"]
 
 
-def local_position_ned(v: Vehicle) -> bytes:
+def local_position_ned(v: Source) -> bytes:
     p, vel = v.est_pos, v.est_vel
     return _lpn_pack(int(v.clock.now() * 1000) & 0xFFFFFFFF, p[0], p[1], p[2],
                      vel[0], vel[1], vel[2])
 
 
-def heartbeat(v: Vehicle) -> bytes:
+def heartbeat(v: Source) -> bytes:
     ap = v.autopilot
     return _hb_pack(ap.custom_mode(), M.MAV_TYPE_QUADROTOR, ap.mav_autopilot, ap.base_mode(),
                     ap.system_status(), 3)
 
 
-def sys_status(v: Vehicle) -> bytes:
+def sys_status(v: Source) -> bytes:
     present, health = v.sensor_bits()
-    return _sys_pack(present, present, health, 200, v._battery_mv(), 500, 0, 0, 0, 0, 0, 0,
+    return _sys_pack(present, present, health, 200, v.battery_mv(), 500, 0, 0, 0, 0, 0, 0,
                      round(v.battery_pct), *_SYS_TAIL)
 
 
-def extended_sys_state(v: Vehicle) -> bytes:
+def extended_sys_state(v: Source) -> bytes:
     return _ext_pack(M.MAV_VTOL_STATE_UNDEFINED, v.autopilot.landed_state())
 
 
 #: msgid -> (crc_extra, payload builder): the messages sent without a pymavlink object.
-FAST: dict[int, tuple[int, Callable[[Vehicle], bytes]]] = {
+FAST: dict[int, tuple[int, Callable[[Source], bytes]]] = {
     _LPN.id: (_LPN.crc_extra, local_position_ned),
     _HB.id: (_HB.crc_extra, heartbeat),
     _SYS.id: (_SYS.crc_extra, sys_status),

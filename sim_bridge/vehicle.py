@@ -15,7 +15,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from sim_bridge import signing
-from sim_bridge.autopilot.base import Autopilot, Sender
+from sim_bridge.autopilot.ardupilot import ArduPilot
+from sim_bridge.autopilot.base import Autopilot
+from sim_bridge.autopilot.host import Sender
+from sim_bridge.autopilot.px4 import PX4
 from sim_bridge.clock import SimClock
 from sim_bridge.codec import encode, encode_payload, make_sender, mavlink, reject_reason
 from sim_bridge.faults import FaultInjector, FaultSpec
@@ -300,10 +303,10 @@ class Vehicle:
     def _sys_status(self) -> Any:
         present, health = self.sensor_bits()
         return M.MAVLink_sys_status_message(present, present, health, 200,
-                                            self._battery_mv(), 500,
+                                            self.battery_mv(), 500,
                                             round(self.battery_pct), 0, 0, 0, 0, 0, 0)
 
-    def _battery_mv(self) -> int:
+    def battery_mv(self) -> int:
         """A 4S pack's voltage for the charge left: 3.5 V per cell empty, 4.2 V full."""
         return int(4 * (3500 + 7 * self.battery_pct))
 
@@ -366,7 +369,7 @@ class Vehicle:
             int(math.degrees(math.atan2(v[1], v[0])) % 360 * 100), 12 if ready else 0)
 
     def _battery_status(self) -> Any:
-        cell = self._battery_mv() // 4
+        cell = self.battery_mv() // 4
         voltages = [cell] * 4 + [65535] * 6
         return M.MAVLink_battery_status_message(
             0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, voltages, 500, 100,
@@ -445,7 +448,5 @@ def _i16(x: float) -> int:
 
 def _make_autopilot(spec: VehicleSpec, vehicle: Vehicle) -> Autopilot:
     if spec.autopilot == "px4":
-        from sim_bridge.autopilot.px4 import PX4
         return PX4(vehicle, ready_after_s=spec.ready_after_s)
-    from sim_bridge.autopilot.ardupilot import ArduPilot
     return ArduPilot(vehicle, ready_after_s=spec.ready_after_s)

@@ -26,13 +26,13 @@ from typing import Any
 
 import numpy as np
 
-from sim_bridge.autopilot.base import (
+from sim_bridge.autopilot.base import Autopilot
+from sim_bridge.autopilot.host import Host, Sender
+from sim_bridge.autopilot.messages import (
     ACCEPTED,
     FAILED,
     FORCE_BIT,
     UNSUPPORTED,
-    Autopilot,
-    Sender,
     Setpoint,
     firmware_version,
     pint,
@@ -86,7 +86,7 @@ class ArduPilot(Autopilot):
                     | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
                     | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
 
-    def __init__(self, vehicle: Any, *, ready_after_s: float) -> None:
+    def __init__(self, vehicle: Host, *, ready_after_s: float) -> None:
         super().__init__(vehicle, ready_after_s=ready_after_s)
         self.mode = STABILIZE
         self.gcs_seen = False

@@ -1,13 +1,9 @@
-"""What PX4 and ArduPilot personalities share: arming, flight behaviours, services, streams.
+"""What PX4 and ArduPilot personalities share: arming, commands, parameters, services, streams.
 
-A personality decides *what* the vehicle does (mode rules, result codes, setpoint rules); this
-base class decides *how* it flies each behaviour, by turning it into a physics ``Command``:
-
-* ``hold``: a position target at the point where the behaviour started (on the ground: idle).
-* ``takeoff``: climb to a target height above home at the takeoff speed, then ``on_takeoff_done``.
-* ``land``: descend at the landing speed over the current horizontal point until on the ground.
-* ``rtl``: climb to the return height, fly home at the cruise speed, then ``land``.
-* ``setpoint``: the latest accepted external setpoint (OFFBOARD / GUIDED).
+A personality decides *what* the vehicle does (mode rules, result codes, setpoint rules); how
+it flies each behaviour (hold, takeoff, land, RTL, setpoint) is ``flying.Flying``, the base of
+:class:`Autopilot`. The vehicle it runs on is seen through ``host.Host``; the shared MAVLink
+vocabulary (result codes, type_mask bits, ``Setpoint``) is in ``messages``.
 
 All times are sim seconds; positions NED metres around the vehicle's own EKF origin (= home).
 """
@@ -17,96 +13,35 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
+from sim_bridge.autopilot.flying import Flying
+from sim_bridge.autopilot.host import Host, Sender
+from sim_bridge.autopilot.messages import (
+    ACC_BITS,
+    ACCEPTED,
+    LANDED_IN_AIR,
+    LANDED_LANDING,
+    LANDED_ON_GROUND,
+    LANDED_TAKEOFF,
+    POS_BITS,
+    TEMP_REJECTED,
+    UNSUPPORTED,
+    VEL_BITS,
+    Setpoint,
+    param_name,
+    pint,
+)
 from sim_bridge.codec import mavlink
 from sim_bridge.params import ParamStore
-from sim_bridge.plant import IDLE, Command
-
-if TYPE_CHECKING:
-    from sim_bridge.vehicle import Vehicle
+from sim_bridge.plant import IDLE
 
 log = logging.getLogger(__name__)
 
-ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
-TEMP_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-DENIED = mavlink.MAV_RESULT_DENIED
-UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
-FAILED = mavlink.MAV_RESULT_FAILED
 
-# type_mask bits of SET_POSITION_TARGET_LOCAL_NED
-POS_BITS = 0x007
-VEL_BITS = 0x038
-ACC_BITS = 0x1C0
-FORCE_BIT = 0x200
-YAW_BIT = 0x400
-
-LANDED_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
-LANDED_IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
-LANDED_TAKEOFF = mavlink.MAV_LANDED_STATE_TAKEOFF
-LANDED_LANDING = mavlink.MAV_LANDED_STATE_LANDING
-
-
-@dataclass(frozen=True)
-class Sender:
-    """Who sent a message: for acks (target the sender) and GCS-heartbeat accounting."""
-
-    sysid: int
-    compid: int
-
-
-@dataclass
-class Setpoint:
-    """An accepted external setpoint, NED; None for a group that was not given."""
-
-    pos: np.ndarray | None
-    vel: np.ndarray | None
-    acc: np.ndarray | None
-    type_mask: int
-    received_s: float
-    yaw_rad: float | None = None      # heading target when the yaw-ignore bit is clear
-    _cmd: Any = None
-
-    def command(self) -> Any:
-        """The physics Command, built once per setpoint (construction validates it)."""
-        if self._cmd is None:
-            self._cmd = self._build()
-        return self._cmd
-
-    def _build(self) -> Any:
-        p, v, a = self.pos, self.vel, self.acc
-        kw = {"yaw_rad": self.yaw_rad} if self.yaw_rad is not None else {}
-        if p is not None and (v is not None or a is not None):
-            return Command(kind="pos_vel_accel", pos_ned_m=p,
-                           vel_ned_mps=v if v is not None else np.zeros(3),
-                           acc_ned_mps2=a if a is not None else np.zeros(3), **kw)
-        if p is not None:
-            return Command(kind="pos", pos_ned_m=p, **kw)
-        if v is not None and a is not None:
-            return Command(kind="vel_accel", vel_ned_mps=v, acc_ned_mps2=a, **kw)
-        if v is not None:
-            return Command(kind="vel", vel_ned_mps=v, **kw)
-        if a is not None:
-            return Command(kind="accel", acc_ned_mps2=a, **kw)
-        return None
-
-
-def firmware_version(major: int, minor: int, patch: int) -> int:
-    """AUTOPILOT_VERSION.flight_sw_version: major.minor.patch and an official release type."""
-    return (major << 24) | (minor << 16) | (patch << 8) | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
-
-
-def setpoint_yaw(msg: Any) -> float | None:
-    """The yaw target of a SET_POSITION_TARGET_LOCAL_NED, or None (ignored or not finite)."""
-    if msg.type_mask & YAW_BIT or not math.isfinite(msg.yaw):
-        return None
-    return float(msg.yaw)
-
-
-class Autopilot:
+class Autopilot(Flying):
     """Base personality. Subclasses set the class attributes and the ``pers_*`` hooks."""
 
     name = "base"
@@ -119,7 +54,7 @@ class Autopilot:
     flight_sw_version = 0
     capabilities = 0
 
-    def __init__(self, vehicle: Vehicle, *, ready_after_s: float) -> None:
+    def __init__(self, vehicle: Host, *, ready_after_s: float) -> None:
         self.v = vehicle
         self.params = ParamStore(self.param_defaults, bytewise=self.bytewise_params)
         self.params.set(self.sysid_param, vehicle.sysid)
@@ -178,12 +113,6 @@ class Autopilot:
     def is_ready(self) -> bool:
         """Boot and GPS/EKF warm-up done: armable, position valid."""
         return self.now() >= self.ready_after_s
-
-    def height_m(self) -> float:
-        return -float(self.v.plant.pos_ned_m[2])
-
-    def on_ground(self) -> bool:
-        return bool(self.v.plant.on_ground)
 
     def landed_state(self) -> int:
         if self.on_ground():
@@ -409,14 +338,14 @@ class Autopilot:
         if msg.param_index >= 0:
             p = self.params.by_index(msg.param_index)
         else:
-            p = self.params.lookup(_param_name(msg.param_id))
+            p = self.params.lookup(param_name(msg.param_id))
         if p is not None:
             self.v.send(self.params.value_message(p))
 
     def on_param_set(self, msg: Any, src: Sender) -> None:
         if not self.param_target_ok(msg):
             return
-        name = _param_name(msg.param_id)
+        name = param_name(msg.param_id)
         p = self.params.lookup(name)
         if p is None:
             self.statustext(mavlink.MAV_SEVERITY_WARNING, f"Unknown parameter {name}")
@@ -441,44 +370,8 @@ class Autopilot:
             self.v.send(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, src.sysid,
                                                      src.compid))
 
-    # ---------------------------------------------------------------- flying
-    def start_hold(self) -> None:
-        self.behaviour = "hold"
-        self.hold_pos = self.v.plant.believed_pos_ned_m()
-
-    def start_land(self) -> None:
-        self.behaviour = "land"
-        self.hold_pos = self.v.plant.believed_pos_ned_m()
-
-    def start_rtl(self) -> None:
-        self.behaviour = "rtl"
-        self.rtl_phase = "climb"
-        self.hold_pos = self.v.plant.believed_pos_ned_m()
-
-    def start_takeoff(self, height_m: float) -> None:
-        self.behaviour = "takeoff"
-        self.takeoff_alt_m = height_m
-        self.hold_pos = self.v.plant.believed_pos_ned_m()
-
-    # speeds (m/s), from parameters in the personality
-    def takeoff_speed(self) -> float:
-        return 1.5
-
-    def land_speed(self, height_m: float) -> float:
-        return 0.7
-
-    def cruise_speed(self) -> float:
-        return 5.0
-
-    def rtl_height(self) -> float:
-        return 15.0
-
-    def on_takeoff_done(self) -> None:
-        self.start_hold()
-
-    def on_landed(self) -> None:
-        """Touchdown in land/rtl: the personality decides when to disarm."""
-
+    # ---------------------------------------------------------------- the control step
+    # (how each behaviour flies: flying.Flying)
     def update(self) -> Any:
         """One control step: run the rules (failsafes, timers), return the physics Command."""
         now = self.now()
@@ -518,69 +411,3 @@ class Autopilot:
 
     def auto_disarm(self, now: float) -> None:
         pass
-
-    def behaviour_command(self) -> Any:
-        b = self.behaviour
-        pos = self.v.plant.pos_ned_m
-        if b == "setpoint":
-            return self.setpoint_command()
-        if b == "takeoff":
-            target = np.array([self.hold_pos[0], self.hold_pos[1], -self.takeoff_alt_m])
-            if abs(pos[2] - target[2]) < 0.1 and abs(self.v.plant.vel_ned_mps[2]) < 0.3:
-                self.on_takeoff_done()
-                return self.behaviour_command()
-            return Command(kind="pos", pos_ned_m=target, max_speed_mps=self.takeoff_speed())
-        if b == "land":
-            return self._descend_over(self.hold_pos)
-        if b == "rtl":
-            return self._rtl_command(pos)
-        if b == "hold":
-            if self.on_ground():
-                return IDLE
-            return Command(kind="pos", pos_ned_m=self.hold_pos, max_speed_mps=self.cruise_speed())
-        return IDLE
-
-    def setpoint_command(self) -> Any:
-        if self.setpoint is None:
-            return Command(kind="pos", pos_ned_m=self.hold_pos) if not self.on_ground() else IDLE
-        return self.setpoint.command()
-
-    def _descend_over(self, xy: np.ndarray) -> Any:
-        if self.on_ground():
-            self.on_landed()
-            return IDLE
-        # Aim 1 m below the ground at the landing speed; physics detects the touchdown.
-        h = self.height_m()
-        return Command(kind="pos", pos_ned_m=np.array([xy[0], xy[1], 1.0]),
-                       max_speed_mps=self.land_speed(h))
-
-    def _rtl_command(self, pos: np.ndarray) -> Any:
-        ret_h = max(self.rtl_height(), self.hold_pos_height())
-        if self.rtl_phase == "climb":
-            if -pos[2] >= ret_h - 0.2 or (self.on_ground() and not self.airborne_since_arm):
-                self.rtl_phase = "return"
-            else:
-                return Command(kind="pos", pos_ned_m=np.array([self.hold_pos[0],
-                               self.hold_pos[1], -ret_h]), max_speed_mps=self.takeoff_speed()
-                               * 2)
-        if self.rtl_phase == "return":
-            home = np.array([0.0, 0.0, -ret_h])
-            if math.hypot(pos[0], pos[1]) < 0.3:
-                self.rtl_phase = "land"
-            else:
-                return Command(kind="pos", pos_ned_m=home, max_speed_mps=self.cruise_speed())
-        return self._descend_over(np.zeros(3))
-
-    def hold_pos_height(self) -> float:
-        return -float(self.hold_pos[2])
-
-
-def pint(x: float) -> int:
-    """A command parameter as an int; NaN/inf (MAVSDK's "unused") become 0."""
-    return int(x) if isinstance(x, (int, float)) and math.isfinite(x) else 0
-
-
-def _param_name(raw: Any) -> str:
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
-    return str(raw).rstrip("\x00")

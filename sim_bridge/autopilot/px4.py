@@ -23,13 +23,13 @@ import dataclasses
 import math
 from typing import Any
 
-from sim_bridge.autopilot.base import (
+from sim_bridge.autopilot.base import Autopilot
+from sim_bridge.autopilot.host import Host, Sender
+from sim_bridge.autopilot.messages import (
     ACCEPTED,
     FORCE_BIT,
     TEMP_REJECTED,
     UNSUPPORTED,
-    Autopilot,
-    Sender,
     Setpoint,
     firmware_version,
     pint,
@@ -81,7 +81,7 @@ class PX4(Autopilot):
                     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
                     | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
 
-    def __init__(self, vehicle: Any, *, ready_after_s: float) -> None:
+    def __init__(self, vehicle: Host, *, ready_after_s: float) -> None:
         super().__init__(vehicle, ready_after_s=ready_after_s)
         self.main_mode = AUTO
         self.sub_mode = LOITER
