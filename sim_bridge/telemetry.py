@@ -39,8 +39,10 @@ class Source(Protocol):
     names only these values, so the vehicle imports it without a loop)."""
 
     clock: SimClock
-    autopilot: Modes
     battery_pct: float
+
+    @property
+    def autopilot(self) -> Modes: ...
 
     @property
     def est_pos(self) -> list[float]: ...
@@ -51,6 +53,7 @@ class Source(Protocol):
     def sensor_bits(self) -> tuple[int, int]: ...
 
     def battery_mv(self) -> int: ...
+
 
 _LPN = M.MAVLink_local_position_ned_message
 _HB = M.MAVLink_heartbeat_message

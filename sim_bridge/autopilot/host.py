@@ -26,9 +26,11 @@ class Sender:
 
 
 class BootSpec(Protocol):
-    """The part of a vehicle's spec a personality reads: parameter values at boot."""
+    """The part of a vehicle's spec a personality reads: parameter values at boot (a
+    read-only property here, as the frozen ``VehicleSpec`` field is)."""
 
-    params: tuple[tuple[str, float], ...]
+    @property
+    def params(self) -> tuple[tuple[str, float], ...]: ...
 
 
 class Host(Protocol):
@@ -37,11 +39,15 @@ class Host(Protocol):
 
     sysid: int
     home: Geodetic
-    spec: BootSpec
     clock: SimClock
     plant: Plant
     stats: VehicleStats
     faults: FaultInjector
+
+    @property
+    def spec(self) -> BootSpec:
+        """The vehicle's spec (a ``VehicleSpec``), read-only."""
+        ...
 
     def send(self, msg: Any) -> None:
         """Pack and send one pymavlink message."""
