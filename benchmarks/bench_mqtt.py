@@ -42,14 +42,14 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_station import HOME, fleet_yaml  # noqa: E402
 
 from gcs_formation.config import MqttConfig, load_config  # noqa: E402
-from gcs_formation.station.broker import LocalBroker  # noqa: E402
+from gcs_formation.emulator import EmulatorProcess, fleet_for, free_udp_ports  # noqa: E402
+from gcs_formation.mqtt.auth import read_key_file, write_key_file  # noqa: E402
+from gcs_formation.mqtt.bridge import MqttBridge  # noqa: E402
+from gcs_formation.mqtt.broker import LocalBroker  # noqa: E402
+from gcs_formation.mqtt.client import send_command  # noqa: E402
+from gcs_formation.operator.commands import Operator  # noqa: E402
 from gcs_formation.station.clock import StationClock  # noqa: E402
-from gcs_formation.station.commands import Operator  # noqa: E402
 from gcs_formation.station.core import Station  # noqa: E402
-from gcs_formation.station.emulator import EmulatorProcess, fleet_for, free_udp_ports  # noqa: E402
-from gcs_formation.station.mqtt import MqttBridge  # noqa: E402
-from gcs_formation.station.mqtt_auth import read_key_file, write_key_file  # noqa: E402
-from gcs_formation.station.mqtt_client import send_command  # noqa: E402
 
 
 class Counter:

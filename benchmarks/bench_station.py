@@ -38,13 +38,13 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from gcs_formation.config import load_config  # noqa: E402
-from gcs_formation.station.clock import StationClock  # noqa: E402
-from gcs_formation.station.core import Station  # noqa: E402
-from gcs_formation.station.emulator import (  # noqa: E402
+from gcs_formation.emulator import (  # noqa: E402
     EmulatorProcess,
     fleet_for,
     served_urls,
 )
+from gcs_formation.station.clock import StationClock  # noqa: E402
+from gcs_formation.station.core import Station  # noqa: E402
 
 HOME = (47.397742, 8.545594, 488.0)
 

@@ -94,8 +94,8 @@ def nav_latency(delay_ms: float, *, clients: int = 5, seconds: float = 8.0) -> s
     import numpy as np
 
     from gcs_formation.cli.demo_distributed import start_proxy
-    from gcs_formation.station.broker import LocalBroker
-    from gcs_formation.station.mqtt import NODELAY
+    from gcs_formation.mqtt.bridge import NODELAY
+    from gcs_formation.mqtt.broker import LocalBroker
 
     names = [f"a{i}" for i in range(clients)]
 

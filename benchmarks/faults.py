@@ -57,7 +57,7 @@ sys.path.insert(0, str(ROOT))
 from gcs_formation.cli.demo import demo_flight_yaml, truth_report  # noqa: E402
 from gcs_formation.cli.fly import fly  # noqa: E402
 from gcs_formation.config import load_config  # noqa: E402
-from gcs_formation.station.emulator import (  # noqa: E402
+from gcs_formation.emulator import (  # noqa: E402
     EmulatorProcess,
     fleet_for,
     free_tcp_base,

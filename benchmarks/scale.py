@@ -294,7 +294,7 @@ class _Emulator:
     """``sim-bridge`` with ``n`` vehicles on shared, self-bound UDP ports (see ``SHARE``)."""
 
     def __init__(self, n: int, tmp: Path):
-        from gcs_formation.station.emulator import EmulatorProcess, fleet_for
+        from gcs_formation.emulator import EmulatorProcess, fleet_for
 
         names = [f"v{i + 1}" for i in range(n)]
         fleet = fleet_for(names, np.array(grid(n)), autopilot="px4", home=HOME, model="ideal",
@@ -307,7 +307,7 @@ class _Emulator:
         self.proc = EmulatorProcess(fleet, workdir=tmp, ready_timeout_s=300)
 
     def __enter__(self) -> tuple[int, list[str]]:
-        from gcs_formation.station.emulator import served_urls
+        from gcs_formation.emulator import served_urls
 
         emu = self.proc.__enter__()
         assert emu.proc is not None

@@ -290,7 +290,7 @@ def emulator_flight(src: Path, slots: list[Slot], spacing: float, out: Path,
     """The same file through sim-bridge: one emulated vehicle per slot, same home, same
     personality, on free ports. PX4 vehicles boot with those of ``px4_params`` the emulator
     has (its gains, MPC_XY_*); the EKF2 ones are what ``noise: sitl`` stands for."""
-    from gcs_formation.station.emulator import EmulatorProcess, free_tcp_base, free_udp_ports
+    from gcs_formation.emulator import EmulatorProcess, free_tcp_base, free_udp_ports
     from sim_bridge.params import PX4_DEFAULTS
 
     known = {name for name, _, _ in PX4_DEFAULTS}

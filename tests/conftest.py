@@ -7,7 +7,7 @@ The station's default flight logs go to a temporary folder: ``fly`` and ``run`` 
 ``broker``: a real mosquitto (installed by .ci/run from Debian's packages) on a free 127.0.0.1
 port, with a password file and an ACL: operators ``alice`` and ``bob`` may publish commands on
 their own topic, ``dashboard`` only reads, ``station`` writes its own topics
-(gcs_formation/station/broker.py). Never a public broker.
+(gcs_formation/mqtt/broker.py). Never a public broker.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs_formation.station.broker import LocalBroker
+from gcs_formation.mqtt.broker import LocalBroker
 
 
 @pytest.fixture(autouse=True, scope="session")

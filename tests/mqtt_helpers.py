@@ -14,11 +14,11 @@ from typing import Any
 import jsonschema
 import paho.mqtt.client as paho
 
-from gcs_formation.station.broker import LocalBroker
-from gcs_formation.station.mqtt_client import send_command
+from gcs_formation.mqtt.broker import LocalBroker
+from gcs_formation.mqtt.client import send_command
 
-SCHEMA_PATH = (Path(__file__).resolve().parent.parent / "gcs_formation" / "station"
-               / "mqtt_schema.json")
+SCHEMA_PATH = (Path(__file__).resolve().parent.parent / "gcs_formation" / "mqtt"
+               / "schema.json")
 
 
 @cache

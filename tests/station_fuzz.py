@@ -202,7 +202,7 @@ def fly_fuzzed(tmp: Path, *, frames: int, duration_s: float, seed: int = 1,
 
     import yaml
 
-    from gcs_formation.station.emulator import (
+    from gcs_formation.emulator import (
         EmulatorProcess,
         fleet_for,
         free_tcp_base,

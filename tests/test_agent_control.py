@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 from test_controller import ALL, OFFSETS, make_law
 
+from gcs_formation.agent.control import AgentController, Sample, brake
 from gcs_formation.control.controller import FormationController, LoopSettings
-from gcs_formation.station.agent_control import AgentController, Sample, brake
 
 SETTINGS = LoopSettings(period_s=0.02, setpoint_form="pos_vel_accel", law_input="model",
                         accel_limit_mps2=5.0, hold_decel_mps2=1.0)

@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 import yaml
 
-from gcs_formation.station.broker import LocalBroker
-from gcs_formation.station.emulator import EmulatorProcess
-from gcs_formation.station.fleet_operator import FleetOperator
-from gcs_formation.station.mqtt_auth import read_key_file, write_key_file
+from gcs_formation.emulator import EmulatorProcess
+from gcs_formation.mqtt.auth import read_key_file, write_key_file
+from gcs_formation.mqtt.broker import LocalBroker
+from gcs_formation.mqtt.fleet_operator import FleetOperator
 from tests.mqtt_helpers import validate
 from tests.test_station_flight import scenario
 

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs_formation.station.agent import RemoteMember
-from gcs_formation.station.broker import LocalBroker
+from gcs_formation.agent.station import RemoteMember
+from gcs_formation.mqtt.broker import LocalBroker
 from tests.mqtt_helpers import publish_as
 
 ROOT = "gcs-formation/f"
@@ -91,7 +91,7 @@ def test_the_delay_relay_carries_both_ways_in_order(tmp_path: Path):
 
     t = threading.Thread(target=echo, daemon=True)
     t.start()
-    p = subprocess.Popen([sys.executable, "-m", "gcs_formation.station.delay_proxy", "--target",
+    p = subprocess.Popen([sys.executable, "-m", "gcs_formation.mqtt.delay_proxy", "--target",
                           f"127.0.0.1:{port}", "--delay-ms", "20"], stdout=subprocess.PIPE,
                          text=True)
     try:
@@ -115,7 +115,7 @@ def test_the_delay_relay_carries_both_ways_in_order(tmp_path: Path):
 
 
 def test_the_delay_relay_refuses_a_bad_target():
-    r = subprocess.run([sys.executable, "-m", "gcs_formation.station.delay_proxy", "--target",
+    r = subprocess.run([sys.executable, "-m", "gcs_formation.mqtt.delay_proxy", "--target",
                         "nowhere", "--delay-ms", "5"], capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 2 and "--target HOST:PORT" in r.stderr
@@ -206,8 +206,8 @@ def test_demo_distributed_refuses_what_it_cannot_fly(tmp_path: Path, args: list[
 def _station(vehicle: str, **kw: object):
     import io
 
+    from gcs_formation.agent.station import AgentStation
     from gcs_formation.config import load_config
-    from gcs_formation.station.agent import AgentStation
 
     five = Path(__file__).resolve().parent.parent / "vehicles" / "paper-five.yaml"
     return AgentStation(load_config(five), vehicle, out=io.StringIO(), **kw)

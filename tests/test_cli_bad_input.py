@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from gcs_formation.station.emulator import free_udp_ports
+from gcs_formation.emulator import free_udp_ports
 
 DATA = Path(__file__).parent / "data" / "station-three.yaml"
 

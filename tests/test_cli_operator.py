@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs_formation.station.emulator import EmulatorProcess
+from gcs_formation.emulator import EmulatorProcess
 from tests.test_station_flight import scenario
 
 

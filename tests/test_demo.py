@@ -138,8 +138,8 @@ def _slipped_flight(tmp_path: Path, *, with_vehicle_times: bool):
 
     from gcs_formation.config import load_config
     from gcs_formation.control.controller import Setpoints
+    from gcs_formation.flightlog.trajectories import FlightLog
     from gcs_formation.frames import CommonFrame
-    from gcs_formation.station.flightlog import FlightLog
 
     cfg = load_config(DATA)
     n = len(cfg.names)

@@ -15,7 +15,7 @@ os.environ["MAVLINK20"] = "1"
 
 from pymavlink import mavutil
 
-from gcs_formation.station.emulator import EmulatorProcess, served_urls
+from gcs_formation.emulator import EmulatorProcess, served_urls
 from sim_bridge.errors import FleetError
 from sim_bridge.fleet import build_fleet
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from gcs_formation.errors import ConfigError
-from gcs_formation.station.mqtt_auth import (
+from gcs_formation.mqtt.auth import (
     AuthError,
     Verifier,
     read_key_file,

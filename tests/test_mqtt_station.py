@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 import yaml
 
-from gcs_formation.station.broker import LocalBroker
-from gcs_formation.station.emulator import EmulatorProcess
-from gcs_formation.station.mqtt_auth import read_key_file, sign_command, write_key_file
+from gcs_formation.emulator import EmulatorProcess
+from gcs_formation.mqtt.auth import read_key_file, sign_command, write_key_file
+from gcs_formation.mqtt.broker import LocalBroker
 from tests.mqtt_helpers import Dashboard, command, definition_for, publish_as, validate
 from tests.test_station_flight import scenario
 

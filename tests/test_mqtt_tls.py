@@ -17,11 +17,11 @@ from pathlib import Path
 import pytest
 import yaml
 
+from gcs_formation.emulator import EmulatorProcess
 from gcs_formation.errors import LinkError
-from gcs_formation.station.broker import LocalBroker
-from gcs_formation.station.emulator import EmulatorProcess
-from gcs_formation.station.mqtt_auth import read_key_file, write_key_file
-from gcs_formation.station.mqtt_client import send_command
+from gcs_formation.mqtt.auth import read_key_file, write_key_file
+from gcs_formation.mqtt.broker import LocalBroker
+from gcs_formation.mqtt.client import send_command
 from tests.test_station_flight import scenario
 
 

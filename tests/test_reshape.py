@@ -10,7 +10,7 @@ from gcs_formation.control import FormationLaw, Obstacles, Switches, adjacency
 from gcs_formation.control.controller import FormationController, LoopSettings
 from gcs_formation.control.tuning import flight_gains
 from gcs_formation.errors import GcsError, SafetyError
-from gcs_formation.station import reshape
+from gcs_formation.safety import reshape
 
 NAMES = ["a", "b", "c"]
 OFFSETS = np.array([[0, 0, 0], [1.5, 0, 0.5], [0, 1.5, 0]], float)

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import yaml
 
-from gcs_formation.station.emulator import (
+from gcs_formation.emulator import (
     EmulatorProcess,
     fleet_for,
     free_tcp_base,

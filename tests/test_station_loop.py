@@ -18,9 +18,9 @@ import pytest
 
 from gcs_formation.config import load_config
 from gcs_formation.errors import SafetyError
+from gcs_formation.flightlog.trajectories import FlightLog
 from gcs_formation.station.clock import StationClock
 from gcs_formation.station.core import flight_config, loop_settings, shifted_law
-from gcs_formation.station.flightlog import FlightLog
 from gcs_formation.station.loop import FormationLoop, MemberState
 
 DATA = Path(__file__).parent / "data" / "station-three.yaml"

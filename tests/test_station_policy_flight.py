@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs_formation.station.emulator import EmulatorProcess
+from gcs_formation.emulator import EmulatorProcess
 from tests.test_station_safety_flight import all_landed, flight, fly, safety_events
 
 os.environ["MAVLINK20"] = "1"

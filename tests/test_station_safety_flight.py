@@ -32,7 +32,7 @@ from typing import Any
 import pytest
 import yaml
 
-from gcs_formation.station.emulator import (
+from gcs_formation.emulator import (
     EmulatorProcess,
     fleet_for,
     free_tcp_base,

@@ -25,9 +25,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from gcs_formation.emulator import EmulatorProcess, fleet_for, free_udp_ports
 from gcs_formation.mavlink.codec import mav
 from gcs_formation.mavlink.signing import now_timestamp, write_key_file
-from gcs_formation.station.emulator import EmulatorProcess, fleet_for, free_udp_ports
 from tests.test_station_flight import HOME, finish, gcs, scenario
 from tests.udp_relay import UdpRelay
 

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from gcs_formation.errors import GcsError, LinkError
-from gcs_formation.station.control_socket import ControlClient, ControlServer
+from gcs_formation.operator.control_socket import ControlClient, ControlServer
 
 
 async def _handler(req: dict[str, Any]) -> dict[str, Any]:

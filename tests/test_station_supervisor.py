@@ -1,6 +1,6 @@
 """The safety supervisor's checks (pure), its config section, and its wiring in the loop.
 
-Unit tests of ``gcs_formation.station.supervisor``: every breach kind with its figures, the
+Unit tests of ``gcs_formation.safety.supervisor``: every breach kind with its figures, the
 debounce (one noisy sample never fires), an ongoing breach reported once and again only after
 it cleared, the speed margin, the escalation (hold, then land), and no false positive on a
 nominal paper-demo-like flight. Then the ``safety:`` section of the flight file, and the
@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 from gcs_formation.config import SafetyConfig, load_config
-from gcs_formation.station.supervisor import Supervisor
+from gcs_formation.safety.supervisor import Supervisor
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "vehicles" / "paper-five.yaml"

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from gcs_formation.emulator import EmulatorProcess
 from gcs_formation.mavlink.tlog import TlogScan, TlogWriter, read_tlog
-from gcs_formation.station.emulator import EmulatorProcess
 from tests.test_station_flight import gcs, scenario
 
 

@@ -1,4 +1,4 @@
-"""The safety policy's flight-wide checks (gcs_formation.station.watch), pure: each fires on
+"""The safety policy's flight-wide checks (gcs_formation.safety.watch), pure: each fires on
 its condition with its figures, and not on the nominal case next to it."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from gcs_formation.config import Geofence, SafetyConfig
-from gcs_formation.station.supervisor import Supervisor
-from gcs_formation.station.watch import FlightWatch
+from gcs_formation.safety.supervisor import Supervisor
+from gcs_formation.safety.watch import FlightWatch
 
 NAMES = ("a", "b")
 FLOWN = np.array([True, True])

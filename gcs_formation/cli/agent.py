@@ -75,7 +75,7 @@ def agent_config(args: argparse.Namespace) -> Any:
 
 
 def run_agent_cli(args: argparse.Namespace) -> int:
-    from gcs_formation.station.agent_mqtt import run_agent
+    from gcs_formation.agent.bridge import run_agent
 
     check_numbers(args)
     config = agent_config(args)

@@ -30,21 +30,22 @@ from gcs_formation.cli.fly import (
     add_mqtt_argument,
     check_numbers,
     fly,
+    print_table,
     tlog_path,
     with_mqtt,
     write_outputs,
 )
 from gcs_formation.config import load_config
-from gcs_formation.errors import GcsError
-from gcs_formation.live.attach import live_options
-from gcs_formation.station.emulator import (
+from gcs_formation.emulator import (
     EmulatorProcess,
     fleet_for,
     free_tcp_base,
     free_udp_ports,
     station_urls,
 )
-from gcs_formation.station.flightlog import write_json
+from gcs_formation.errors import GcsError
+from gcs_formation.flightlog.trajectories import write_json
+from gcs_formation.live.attach import live_options
 from gcs_formation.station.mission import FlyOptions
 
 #: What the demo flies: the station's loop (DESIGN.md "Closing the loop at the link rate").
@@ -237,8 +238,8 @@ def demo_mqtt(config: Any, url: str, out: Path, stack: contextlib.ExitStack) -> 
     if url:
         return with_mqtt(config, url)
     from gcs_formation.config import MqttConfig
-    from gcs_formation.station.broker import LocalBroker
-    from gcs_formation.station.mqtt_auth import write_key_file
+    from gcs_formation.mqtt.auth import write_key_file
+    from gcs_formation.mqtt.broker import LocalBroker
 
     broker = stack.enter_context(LocalBroker(out / "mqtt", operators=["operator"],
                                              dashboards=["dashboard"], verbose=False))
@@ -415,29 +416,3 @@ def truth_report(path: Path, st: Any) -> dict[str, Any] | None:
     out.update(extra)
     out["leader_track_misfit_m"] = float(np.mean(np.linalg.norm(pos[:, 0, :] - tel0, axis=1)))
     return out
-
-
-def print_table(report: dict[str, Any], columns: list[tuple[str, dict[str, Any]]]) -> None:
-    """The metrics: the MAVLink report (from telemetry) and the other columns, with each
-    column's difference to the offline run when there is one."""
-    from gcs_formation.cli.fly import _fmt, _rel, link_summary
-    from gcs_formation.report import METRIC_KEYS
-
-    offline = dict(columns).get("offline")
-    cols = [("mavlink", report), *columns]
-    width = max(len(k) for k in METRIC_KEYS)
-    head = f"{'metric':<{width}}" + "".join(f"  {name:>10}" for name, _ in cols)
-    if offline is not None:
-        head += "".join(f"  {name + ' vs off':>14}" for name, _ in cols if name != "offline")
-    print(head)
-    for k in METRIC_KEYS:
-        line = f"{k:<{width}}" + "".join(f"  {_fmt(c.get(k)):>10}" for _, c in cols)
-        if offline is not None:
-            line += "".join(f"  {_rel(c.get(k), offline.get(k)):>14}" for name, c in cols
-                            if name != "offline")
-        print(line)
-    print("(mavlink: from telemetry; truth: the emulator's true states at the same samples; "
-          "offline: gcs-formation's simulator with the same loop)")
-    link = report.get("link")
-    if link:
-        print(link_summary(link))

@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 
 from gcs_formation.errors import GcsError
-from gcs_formation.station.flightlog import write_json
+from gcs_formation.flightlog.trajectories import write_json
 
 OPERATOR = "operator"
 ARRIVE_TOL_M = 0.1
@@ -47,7 +47,7 @@ def mqtt_section(url: str, key: Path) -> dict[str, Any]:
 
 def start_proxy(target_port: int, delay_ms: float, log: Path) -> tuple[subprocess.Popen[str], int]:
     """The delay relay (``station.delay_proxy``) in front of 127.0.0.1:``target_port``."""
-    proc = subprocess.Popen([sys.executable, "-m", "gcs_formation.station.delay_proxy",
+    proc = subprocess.Popen([sys.executable, "-m", "gcs_formation.mqtt.delay_proxy",
                              "--target", f"127.0.0.1:{target_port}", "--delay-ms",
                              f"{delay_ms:g}"], stdout=subprocess.PIPE,
                             stderr=log.open("w"), text=True)
@@ -77,9 +77,9 @@ def agent_command(flight: Path, name: str, port: int, password_file: Path, out: 
 def run_distributed(args: argparse.Namespace, raw: dict[str, Any], out: Path, n: int,
                     udp_ports: list[int], tcp_base: int) -> int:
     from gcs_formation.config import load_config
-    from gcs_formation.station.broker import LocalBroker
-    from gcs_formation.station.emulator import EmulatorProcess, fleet_for
-    from gcs_formation.station.mqtt_auth import read_key_file, write_key_file
+    from gcs_formation.emulator import EmulatorProcess, fleet_for
+    from gcs_formation.mqtt.auth import read_key_file, write_key_file
+    from gcs_formation.mqtt.broker import LocalBroker
 
     names = [str(v["name"]) for v in raw["vehicles"]]
     agents_dir = out / "agents"
@@ -162,7 +162,7 @@ def run_distributed(args: argparse.Namespace, raw: dict[str, Any], out: Path, n:
     if traj is not None:
         _plot(config, traj, out / "plot.png")
         write_json(out / "report.json", report)
-    from gcs_formation.cli.demo import print_table
+    from gcs_formation.cli.fly import print_table
 
     print_table(report, [])
     d = report["distributed"]
@@ -208,7 +208,7 @@ async def operate(config: Any, broker: Any, key: bytes, names: list[str],
                   procs: dict[str, subprocess.Popen[Any]], args: argparse.Namespace
                   ) -> dict[str, Any]:
     """The operator's mission over MQTT: arm, takeoff, start, arrival + hold, land."""
-    from gcs_formation.station.fleet_operator import FleetOperator, failed
+    from gcs_formation.mqtt.fleet_operator import FleetOperator, failed
 
     shift = np.array([0.0, 0.0, float(args.start_alt)])
     target = np.asarray(config.leader_target_m, dtype=float) + shift

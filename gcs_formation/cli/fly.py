@@ -18,6 +18,7 @@ from typing import Any, TextIO
 
 from gcs_formation.config import FlightConfig, load_config
 from gcs_formation.errors import GcsError, SafetyError
+from gcs_formation.flightlog.trajectories import write_json
 from gcs_formation.live.attach import LiveOptions, add_live_arguments, live_options, live_views
 from gcs_formation.station.clock import StationClock
 from gcs_formation.station.core import (
@@ -27,7 +28,6 @@ from gcs_formation.station.core import (
     signing_keys,
     station_settings,
 )
-from gcs_formation.station.flightlog import write_json
 from gcs_formation.station.mission import FlyOptions, abort, fly_mission, safe_end, wait_landed
 
 
@@ -102,7 +102,7 @@ def mqtt_bridge(st: Station, operator: Any) -> contextlib.AbstractAsyncContextMa
     mq = st.config.station.mqtt
     if mq is None:
         return contextlib.nullcontext()
-    from gcs_formation.station.mqtt import MqttBridge
+    from gcs_formation.mqtt.bridge import MqttBridge
 
     bridge = MqttBridge(st, mq, operator)
     st.mqtt = bridge  # type: ignore[attr-defined]
@@ -199,7 +199,7 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
     loop = asyncio.get_running_loop()
     signals = _Signals(loop, me)
     outcome: dict[str, Any] = {"interrupted": False}
-    from gcs_formation.station.commands import DURING_MISSION, Operator
+    from gcs_formation.operator.commands import DURING_MISSION, Operator
 
     st = Station(config, clock=StationClock(speedup), start_alt_m=start_alt_m, out=out,
                  live_table=live_table and term is None, tlog=tlog)
@@ -423,3 +423,28 @@ def link_summary(link: dict[str, Any]) -> str:
             f"{1000 * link.get('jitter_p99_s', 0):.1f} ms, telemetry age p99 "
             f"{1000 * link.get('telemetry_age_p99_s', 0):.1f} ms, packets lost "
             f"{link.get('packets_lost', 0)} (station time)")
+
+
+def print_table(report: dict[str, Any], columns: list[tuple[str, dict[str, Any]]]) -> None:
+    """The metrics: the MAVLink report (from telemetry) and the other columns, with each
+    column's difference to the offline run when there is one."""
+    from gcs_formation.report import METRIC_KEYS
+
+    offline = dict(columns).get("offline")
+    cols = [("mavlink", report), *columns]
+    width = max(len(k) for k in METRIC_KEYS)
+    head = f"{'metric':<{width}}" + "".join(f"  {name:>10}" for name, _ in cols)
+    if offline is not None:
+        head += "".join(f"  {name + ' vs off':>14}" for name, _ in cols if name != "offline")
+    print(head)
+    for k in METRIC_KEYS:
+        line = f"{k:<{width}}" + "".join(f"  {_fmt(c.get(k)):>10}" for _, c in cols)
+        if offline is not None:
+            line += "".join(f"  {_rel(c.get(k), offline.get(k)):>14}" for name, c in cols
+                            if name != "offline")
+        print(line)
+    print("(mavlink: from telemetry; truth: the emulator's true states at the same samples; "
+          "offline: gcs-formation's simulator with the same loop)")
+    link = report.get("link")
+    if link:
+        print(link_summary(link))

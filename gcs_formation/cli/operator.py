@@ -17,7 +17,7 @@ import math
 import sys
 from typing import Any
 
-from gcs_formation.station.control_socket import ControlClient, default_socket_path
+from gcs_formation.operator.control_socket import ControlClient, default_socket_path
 from gcs_formation.station.status import format_table
 
 HELP = {
@@ -172,9 +172,9 @@ def _over_mqtt(args: argparse.Namespace, extra: dict[str, Any], vehicle: str | N
 
     from gcs_formation.config import mqtt_config
     from gcs_formation.errors import GcsError
-    from gcs_formation.station.mqtt import tls_context
-    from gcs_formation.station.mqtt_auth import read_key_file, read_secret_file
-    from gcs_formation.station.mqtt_client import send_command
+    from gcs_formation.mqtt.auth import read_key_file, read_secret_file
+    from gcs_formation.mqtt.bridge import tls_context
+    from gcs_formation.mqtt.client import send_command
 
     if not args.operator or not args.key_file:
         raise GcsError("--mqtt needs --operator ID and --key-file FILE (commands are signed)")

@@ -29,8 +29,8 @@ def run_report(args: argparse.Namespace) -> int:
     import sys
 
     from gcs_formation.cli.fly import print_metrics
-    from gcs_formation.station.flightlog import write_json
-    from gcs_formation.station.tlog import rebuild, report_from
+    from gcs_formation.flightlog.tlog import rebuild, report_from
+    from gcs_formation.flightlog.trajectories import write_json
 
     log = Path(args.log)
     rb = rebuild(log)

@@ -29,10 +29,10 @@ from gcs_formation.cli.fly import (
 from gcs_formation.config import FlightConfig, load_config
 from gcs_formation.errors import GcsError
 from gcs_formation.live.attach import LiveOptions, live_options, live_views, term_view
+from gcs_formation.operator.commands import Operator
+from gcs_formation.operator.control_socket import ControlServer, default_socket_path
 from gcs_formation.station import mission
 from gcs_formation.station.clock import StationClock
-from gcs_formation.station.commands import Operator
-from gcs_formation.station.control_socket import ControlServer, default_socket_path
 from gcs_formation.station.core import Station
 
 

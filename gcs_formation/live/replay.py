@@ -77,7 +77,7 @@ class ReplaySource:
     mode = "replay"
 
     def __init__(self, path: str | Path, *, speed: float = 1.0, paused: bool = False):
-        from gcs_formation.station.tlog import rebuild
+        from gcs_formation.flightlog.tlog import rebuild
 
         check_speed(speed)
         self.path = Path(path)

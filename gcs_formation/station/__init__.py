@@ -1,12 +1,12 @@
-"""The ground station: the fixed-rate formation loop, mission steps, control socket, flight log.
+"""The station proper: one process flying the formation through its vehicles' MAVLink links.
 
-Modules: ``clock`` (station clock, scaled by the emulator's speedup; fixed-rate scheduler),
-``loop`` (one tick: snapshot → controller → safety → send), ``fleet`` (MAVLink vehicles as loop
-members, in the common frame), ``mission`` (connect / arm / takeoff / start / hold / land /
-abort per autopilot), ``control_socket`` (JSON lines over a Unix socket), ``status`` (the
-status table), ``flightlog`` (telemetry → trajectories for the report), ``commands`` (the one
-command handler behind the control socket and MQTT; ``reshape``: the checks of a retarget or
-reshape), ``state`` (the state stream), ``mqtt`` / ``mqtt_auth`` / ``mqtt_client`` /
-``broker`` (the MQTT bridge, signed commands, an operator's client, a local mosquitto). See
-docs/station.md and docs/mqtt.md.
+Owns ``Station`` (``core``: links, vehicles, the common frame, the loop task, events), the
+connection steps (``connect``), the fleet members as the loop sees them (``fleet``), the
+fixed-rate formation loop (``loop``: snapshot → controller → safety → send), the mission steps
+(``mission``: arm / takeoff / start / stop / ``fly``) and the end of a flight with its landing
+footprint (``landing``: land / rtl / abort / Ctrl-C), the station clock (``clock``), the flight
+file as flown (``settings``, with the signing keys), the state stream every watcher reads
+(``state``) and the status table (``status``). It may import ``config``, ``control``,
+``safety``, ``mavlink``, ``frames``, ``flightlog``, ``report`` and ``errors``; never ``mqtt``,
+``operator``, ``agent``, ``live`` or ``cli``, which build on it. See docs/station.md.
 """

@@ -130,6 +130,40 @@ class TickStats:
         }
 
 
+@dataclass
+class AgeStats:
+    """Telemetry age at use (station seconds), over active members and ticks."""
+
+    keep: int = 500_000
+    _chunks: list[np.ndarray] = field(default_factory=list)
+    _count: int = 0
+
+    def add(self, ages: np.ndarray) -> None:
+        # One array per tick, not a float per vehicle (200 vehicles: 10,000 a second).
+        a = np.array(ages, dtype=float)
+        self._chunks.append(a)
+        self._count += a.size
+        while self._chunks and self._count - self._chunks[0].size >= self.keep:
+            self._count -= self._chunks.pop(0).size
+
+    @property
+    def samples(self) -> list[float]:
+        return self._all().tolist()
+
+    def _all(self) -> np.ndarray:
+        a = np.concatenate(self._chunks) if self._chunks else np.zeros(0)
+        return a[-self.keep:]
+
+    def summary(self) -> dict[str, float]:
+        a = self._all()
+        if not a.size:
+            return {"telemetry_age_mean_s": 0.0, "telemetry_age_p99_s": 0.0,
+                    "telemetry_age_max_s": 0.0}
+        return {"telemetry_age_mean_s": float(a.mean()),
+                "telemetry_age_p99_s": float(np.percentile(a, 99)),
+                "telemetry_age_max_s": float(a.max())}
+
+
 @dataclass(frozen=True)
 class Tick:
     """One tick of the fixed-rate loop: its index, its slot and when it actually started."""

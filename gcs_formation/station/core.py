@@ -11,17 +11,16 @@ Operator steps (``arm``, ``takeoff``, ``start``, ``stop``, ``land``, ``rtl``, ``
 return one :class:`Result` per vehicle; a refusal carries its reason (``str`` of the
 ``CommandRejected`` / ``CommandTimeout``). They are what both ``fly`` (in sequence) and ``run``
 (on request over the control socket) call. The per-autopilot sequencing lives in
-``mission.py``; this module owns the state.
+``mission.py`` and ``landing.py``, the connection steps in ``connect.py``, the answer to a
+safety event in ``gcs_formation.safety.policy``; this module owns the state.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import sys
 from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -29,11 +28,14 @@ import numpy as np
 
 from gcs_formation.config import FlightConfig
 from gcs_formation.errors import GcsError, SafetyError, VehicleError, VehicleTimeout
+from gcs_formation.flightlog.trajectories import FlightLog
+from gcs_formation.safety.policy import OperatorWatch
+from gcs_formation.station import connect
+from gcs_formation.station import settings as signing
 from gcs_formation.station.clock import StationClock
-from gcs_formation.station.fleet import Member
-from gcs_formation.station.flightlog import FlightLog
+from gcs_formation.station.connect import COMMAND_RETRIES
+from gcs_formation.station.fleet import Member, Result, results_ok
 from gcs_formation.station.loop import FormationLoop
-from gcs_formation.station.policy import GCS_HEARTBEAT_HZ, OperatorWatch
 from gcs_formation.station.settings import (  # noqa: F401  (their historical home)
     build_supervisor,
     check_fleet,
@@ -44,30 +46,10 @@ from gcs_formation.station.settings import (  # noqa: F401  (their historical ho
     richest_form,
     setpoint_forms,
     shifted_law,
+    signing_keys,
     station_settings,
 )
-from gcs_formation.station.signing import signing_keys
-from gcs_formation.station.status import LiveTable
-
-
-@dataclass
-class Result:
-    """One vehicle's outcome of an operator step."""
-
-    vehicle: str
-    ok: bool
-    detail: str = ""
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"vehicle": self.vehicle, "ok": self.ok, "detail": self.detail}
-
-
-def results_ok(results: Sequence[Result]) -> bool:
-    return all(r.ok for r in results)
-
-
-#: Retries of every command the station sends (0.5 s each; see ``_open``).
-COMMAND_RETRIES = 8
+from gcs_formation.station.status import LiveTable, link_stats, status_rows
 
 DEFAULT_START_ALT_M = 5.0
 """Start altitude: how far above the ground the scenario is flown (see ``scenario_shift``)."""
@@ -89,7 +71,7 @@ class Station:
     ``config``: the validated flight file. ``clock``: the station clock (speedup for the
     emulator). ``start_alt_m``: the start altitude. ``out``: where the live table and the
     progress lines go (stderr by default). ``tlog``: write every MAVLink frame in and out, the
-    events and the formation's reference to this ``.tlog`` (``gcs_formation.station.tlog``).
+    events and the formation's reference to this ``.tlog`` (``gcs_formation.flightlog.tlog``).
     """
 
     def __init__(self, config: FlightConfig, *, clock: StationClock | None = None,
@@ -161,157 +143,49 @@ class Station:
             await self._stack.aclose()
 
     async def _open(self) -> None:
-        from gcs_formation.mavlink import Link, Vehicle
-
         assert self._stack is not None
         st = self.config.station
         self.state = "connecting"
         tap = None
         if self.tlog_path is not None:
-            from gcs_formation.station.tlog import FlightRecorder
+            from gcs_formation.flightlog.tlog import FlightRecorder
 
             self._recorder = FlightRecorder(self, self.tlog_path)
             self.tlog = await self._stack.enter_async_context(self._recorder.writer)
             self._recorder.write_header()
             print(f"gcs-formation: flight log: {self.tlog_path}", file=self.out, flush=True)
             tap = self.tlog.record
-        for v in self.config.vehicles:
-            assert v.url is not None
-            if v.url not in self.links:
-                self.links[v.url] = await self._stack.enter_async_context(
-                    Link(v.url, sysid=st.sysid, compid=st.compid, tap=tap,
-                         heartbeat_hz=GCS_HEARTBEAT_HZ))
-        require = st.signing.mode == "require"
-        for v, key in zip(self.config.vehicles, self.keys, strict=True):
-            if key is not None:
-                assert v.url is not None and v.sysid is not None
-                self.links[v.url].set_signing(v.sysid, key, require=require)
+        self.links.update(await connect.open_links(self._stack, self.config, self.keys, tap=tap))
         self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         if st.signing.mode == "require":
             self._signing_task = self._tg.create_task(self._watch_signing(),
                                                       name="signing watch")
-        forms = setpoint_forms(self.config)
-        for i, v in enumerate(self.config.vehicles):
-            assert v.url is not None and v.sysid is not None
-            autopilot = v.autopilot or "px4"
-            vehicle = await self._stack.enter_async_context(
-                Vehicle(self.links[v.url], v.sysid, name=v.name, compid=v.compid,
-                        autopilot=autopilot, telemetry_rate_hz=st.rate_hz))
-            # A lossy link (20 % each way) loses a third of the command/ack exchanges: 9
-            # attempts fail 1e-4 of the time where the layer's 4 fail 2 %.
-            vehicle.commands.retries = max(vehicle.commands.retries, COMMAND_RETRIES)
-            self.members.append(Member(i, v.name, vehicle, autopilot, forms[autopilot]))
+        self.members += await connect.open_vehicles(self._stack, self.config, self.links,
+                                                    setpoint_forms(self.config))
         await self._wait_connected(st.connect_timeout_s)
         await self._after_connect()
 
     async def _after_connect(self) -> None:
         """Every member heard from: its mode watch and failsafes, its place in the frame, its
         limits and latency, then the controller (the agent runs the same)."""
-        from gcs_formation.station.policy import set_lost_link_failsafes, watch_modes
+        from gcs_formation.safety.policy import set_lost_link_failsafes, watch_modes
 
         # From now on: a mode change shows within 0.1 s, and a lossy link never goes 3 s
         # without a HEARTBEAT (the MAVLink layer's "lost"; 20 % loss at 1 Hz does, often).
         await watch_modes(self, self.members)
-        self._place_in_frame()
-        await self._read_guidance_limits()
+        self.frame = connect.place_in_frame(self.members, self.config.origin)
+        await connect.read_guidance_limits(self.members, self.note)
         await set_lost_link_failsafes(self)
-        await self._measure_latencies()
+        await connect.read_latencies(self.members, self.clock.speedup, self.note)
         self._build_controller()
         self.state = "connected"
 
     async def _wait_connected(self, timeout_s: float) -> None:
-        """Connect every vehicle at once (HEARTBEAT, streams, EKF origin, first position),
-        showing the live status table meanwhile. ``timeout_s`` is real (wall) seconds."""
-        table = LiveTable(self.out) if self.live_table else None
-
-        async def one(m: Member) -> None:
-            url = self.config.vehicles[m.index].url
-            v = m.vehicle
-            await v.connect(timeout_s)
-            m.state = "streams"
-            try:
-                await v.wait_for(lambda t: t.local_position is not None, timeout_s,
-                                 "LOCAL_POSITION_NED")
-                await v.wait_origin(timeout_s)
-            except VehicleTimeout as exc:
-                raise VehicleTimeout(f"{str(exc).removeprefix(m.name + ': ')} on {url}",
-                                     vehicle=m.name) from None
-            m.state = "ready"
-
-        tasks = [asyncio.ensure_future(one(m)) for m in self.members]
-        try:
-            while True:
-                if table is not None:
-                    table.update(self.status_rows())
-                done = [t for t in tasks if t.done()]
-                for t in done:
-                    if t.exception() is not None:
-                        raise t.exception()  # type: ignore[misc]
-                if len(done) == len(tasks):
-                    break
-                await asyncio.wait(tasks, timeout=0.25, return_when=asyncio.FIRST_EXCEPTION)
-            if table is not None:
-                table.update(self.status_rows())
-        finally:
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-            if table is not None:
-                table.finish()
-
-    @staticmethod
-    def _ready(m: Member) -> bool:
-        tel = m.telemetry
-        return (tel.status is not None and tel.local_position is not None
-                and tel.origin is not None)
-
-    def _place_in_frame(self) -> None:
-        """The common frame: the config's origin, else the first vehicle's EKF origin."""
-        from gcs_formation.frames import CommonFrame
-
-        origin = self.config.origin or self.members[0].telemetry.origin
-        self.frame = CommonFrame(origin)
-        for m in self.members:
-            m.placement = self.frame.place(m.telemetry.origin)
-            m.origin_offset_m = np.asarray(m.placement.offset_m, dtype=float)
-            m.state = "connected"
-
-    async def _read_guidance_limits(self) -> None:
-        """Each ArduPilot vehicle's WPNAV_ACCEL (its GUIDED shaper's acceleration limit): its
-        model is capped below it (``tuning.LOOP_PROFILES``, docs/sitl.md). Read, not assumed:
-        a vehicle tuned softer than the default would otherwise be asked for more than it
-        follows. A failed read keeps the default, and says so."""
-        async def one(m: Member) -> None:
-            if m.autopilot != "ardupilot":
-                return
-            try:
-                value = float(await m.vehicle.get_param("WPNAV_ACCEL", timeout_s=1.0,
-                                                        retries=2))
-            except GcsError as exc:
-                self.note(f"{m.name}: WPNAV_ACCEL not read ({exc}); assuming ArduPilot's "
-                          "default 250 cm/s^2")
-                return
-            if not (value > 0 and value < 1e4):
-                self.note(f"{m.name}: WPNAV_ACCEL = {value:g} cm/s^2 is not usable; assuming "
-                          "ArduPilot's default 250 cm/s^2")
-                return
-            m.guidance_accel_mps2 = value / 100.0
-
-        await asyncio.gather(*(one(m) for m in self.members))
-
-    async def _measure_latencies(self) -> None:
-        """The links' one-way latency (TIMESYNC): a late setpoint is followed late, and a late
-        sample is older than its receive time says (docs/station.md, "Latency")."""
-        from gcs_formation.station.fleet import measure_latencies
-
-        lat = await measure_latencies(self.members, self.clock.speedup)
-        known = [x for x in lat if x is not None]
-        missing = [m.name for m, x in zip(self.members, lat, strict=True) if x is None]
-        if known:
-            self.note("link latency (half the TIMESYNC round trip): " + ", ".join(
-                f"{m.name} {1000 * x:.0f} ms" for m, x in zip(self.members, lat, strict=True)
-                if x is not None) + (f"; {', '.join(missing)} did not answer" if missing
-                                     else ""))
+        """Connect every vehicle at once, the live status table meanwhile (``connect``);
+        ``timeout_s`` is real (wall) seconds."""
+        await connect.wait_connected(
+            self.members, [v.url for v in self.config.vehicles], timeout_s,
+            table=LiveTable(self.out) if self.live_table else None, rows=self.status_rows)
 
     def _build_controller(self) -> None:
         from gcs_formation.control.controller import FormationController
@@ -349,20 +223,11 @@ class Station:
     # ------------------------------------------------------------------ safety hooks
 
     def _safety(self, i: int, p: Any, v: Any, a: Any) -> tuple[Any, Any, Any]:
+        """One vehicle's setpoint through the safety clamps (``safety.limit_setpoint``)."""
         from gcs_formation import safety
 
-        cfg = self.config
-        safety.refuse_non_finite(f"{self.names[i]} acceleration", a)
-        safety.refuse_non_finite(f"{self.names[i]} velocity", v)
-        safety.refuse_non_finite(f"{self.names[i]} position", p)
-        a = safety.clamp_accel_norm(np.asarray(a)[None, :], cfg.limits.accel_mps2)[0]
-        if v is not None and cfg.limits.speed_mps is not None:
-            sp = float(np.linalg.norm(v))
-            if sp > cfg.limits.speed_mps:
-                v = np.asarray(v) * (cfg.limits.speed_mps / sp)
-        if p is not None and cfg.geofence is not None:
-            p = safety.clip_to_fence(np.asarray(p)[None, :], cfg.geofence)[0]
-        return p, v, a
+        return safety.limit_setpoint(self.names[i], p, v, a, limits=self.config.limits,
+                                     fence=self.config.geofence)
 
     def _safety_batch(self, p: Any, v: Any, a: np.ndarray
                       ) -> tuple[Any, Any, np.ndarray, np.ndarray]:
@@ -370,23 +235,8 @@ class Station:
         those rows are left as they came and must not be sent)."""
         from gcs_formation import safety
 
-        cfg = self.config
-        refused = ~np.isfinite(a).all(axis=1)
-        for arr in (v, p):
-            if arr is not None:
-                refused |= ~np.isfinite(arr).all(axis=1)
-        ok = ~refused
-        a = np.array(a, dtype=float)
-        a[ok] = safety.clamp_accel_norm(a[ok], cfg.limits.accel_mps2)
-        if v is not None and cfg.limits.speed_mps is not None:
-            v = np.array(v, dtype=float)
-            sp = np.linalg.norm(v, axis=1)
-            over = ok & (sp > cfg.limits.speed_mps)
-            v[over] *= (cfg.limits.speed_mps / sp[over])[:, None]
-        if p is not None and cfg.geofence is not None:
-            p = np.array(p, dtype=float)
-            p[ok] = safety.clip_to_fence(p[ok], cfg.geofence)
-        return p, v, a, refused
+        return safety.limit_setpoints(p, v, a, limits=self.config.limits,
+                                      fence=self.config.geofence)
 
     def _on_stale(self, i: int) -> None:
         m = self.members[i]
@@ -399,54 +249,11 @@ class Station:
             self._tg.create_task(self._quiet(m, "hold", m.vehicle.hold()), name=f"hold {m.name}")
 
     def _on_safety(self, breach: Any, action: str) -> None:
-        """The supervisor's event: log it (names, figures, action) and command the vehicles
-        without blocking the loop (the loop itself takes them out and holds the formation)."""
-        self.safety_event.set()
-        who = ",".join(breach.vehicles)
-        safety_kw: dict[str, Any] = {"kind": "safety", "vehicle": who, "breach": breach.kind,
-                                     "action": action}
-        if action == "land_vehicle":
-            m = self.members[breach.indices[0]]
-            m.state = "landing"
-            self.note(f"safety: {breach.kind}: {breach.text}; out of the formation, landing it",
-                      **safety_kw)
-            if self._tg is not None:
-                self.expect_mode_change(m)
-                self._tg.create_task(self._quiet(m, "land", m.vehicle.land()),
-                                     name=f"land {m.name}")
-            return
-        if action == "hold_formation":
-            self.note(f"safety: {breach.kind}: {breach.text}; the formation holds", **safety_kw)
-            return
-        if action == "out":
-            m = self.members[breach.indices[0]]
-            m.state = "out"
-            if breach.kind == "mode":
-                # Someone (a pilot, another GCS, its own failsafe) put it in another mode:
-                # that mode is in charge now; commanding hold would override it.
-                self.note(f"safety: {breach.text}; out of the formation, no longer streamed",
-                          **safety_kw)
-            else:
-                self.note(f"safety: {breach.text}; out of the formation, commanding hold",
-                          **safety_kw)
-                self._command_hold(m)
-            return
-        if action == "hold":
-            who = ", ".join(breach.vehicles)
-            self.note(f"safety: {breach.kind}: {breach.text}; the formation holds, {who} out "
-                      "of it, commanding hold", **safety_kw)
-            for i in breach.indices:
-                m = self.members[i]
-                if self.loop is None or self.loop.active[i]:
-                    m.state = "held"
-                    self._command_hold(m)
-        elif action == "land":
-            self.note(f"safety: {breach.kind}: {breach.text}; landing every vehicle",
-                      **safety_kw)
-            self._land_all()
-        else:
-            self.note(f"safety: {breach.kind}: {breach.text}; no action (safety.action none)",
-                      **safety_kw)
+        """The supervisor's event: logged and answered by ``safety.policy.respond``, without
+        blocking the loop (the loop itself takes the vehicles out and holds the formation)."""
+        from gcs_formation.safety.policy import respond
+
+        respond(self, breach, action)
 
     def watch_operator(self) -> None:
         """Watch the operator's heartbeat (``run``: the control socket carries it) when
@@ -454,19 +261,25 @@ class Station:
         if self.config.safety.operator_timeout_s is not None and self.loop is not None:
             self.loop.operator_age = lambda: self.operator.age_s(self.clock.now_s())
 
-    def _command_hold(self, m: Member) -> None:
+    def command_hold(self, m: Member) -> None:
+        """Command ``m`` to hold, in the background (a failure is a progress line)."""
         if self._tg is not None:
             self.expect_mode_change(m)
             self._tg.create_task(self._quiet(m, "hold", m.vehicle.hold()), name=f"hold {m.name}")
 
-    def _land_all(self) -> None:
+    def command_land(self, m: Member) -> None:
+        """Command ``m`` to land, in the background (a failure is a progress line)."""
+        if self._tg is not None:
+            self.expect_mode_change(m)
+            self._tg.create_task(self._quiet(m, "land", m.vehicle.land()), name=f"land {m.name}")
+
+    def land_all(self) -> None:
+        """Land every vehicle in the background (the supervisor's ``land``), once."""
         if self.safety_land_task is not None or self._tg is None:
             return
-        from gcs_formation.station import mission
-
         async def land_all() -> None:
             try:
-                await mission.land(self)
+                await self.leave(None, "land")
             except GcsError as exc:
                 self.note(f"safety: landing failed: {exc}")
 
@@ -479,17 +292,9 @@ class Station:
 
     def safety_summary(self) -> dict[str, Any]:
         """The report's ``safety`` key: the supervisor's settings and every event."""
-        cfg = self.config.safety
-        sup = self.supervisor
-        return {"action": cfg.action, "second_action": cfg.second_action,
-                "debounce_s": cfg.debounce_s, "clear_s": cfg.clear_s,
-                "speed_margin": cfg.speed_margin,
-                "speed_bound_mps": sup.speed_bound_mps if sup is not None else None,
-                "formation_error_max_m": cfg.formation_error_max_m,
-                "tracking_error_max_m": cfg.tracking_error_max_m,
-                "tracking_timeout_s": cfg.tracking_timeout_s,
-                "incidents": sup.incidents if sup is not None else 0,
-                "events": [b.as_dict() for b in sup.history] if sup is not None else []}
+        from gcs_formation.safety.supervisor import safety_summary
+
+        return safety_summary(self.config.safety, self.supervisor)
 
     def _on_escape(self, kind: str, detail: str) -> None:
         self.note(f"leader reference: {detail}")
@@ -539,14 +344,10 @@ class Station:
 
     def signing_rejected(self) -> dict[str, dict[str, int]]:
         """Per vehicle: telemetry dropped by the signing check, per reason (require mode)."""
-        from gcs_formation.station.signing import rejected
-
-        return rejected(self)
+        return signing.rejected(self)
 
     async def _watch_signing(self) -> None:
-        from gcs_formation.station.signing import watch
-
-        await watch(self)
+        await signing.watch(self)
 
     # ------------------------------------------------------------------ the loop task
 
@@ -572,6 +373,37 @@ class Station:
         return self._loop_task is not None and not self._loop_task.done()
 
     # ------------------------------------------------------------------ helpers for steps
+
+    async def leave(self, vehicle: str | None, what: str) -> list[Result]:
+        """``land`` or ``rtl`` (``what``) the selected vehicles: the mode command first, then
+        each leaves the formation and stops receiving setpoints (stopping the stream first
+        would trigger PX4's offboard-loss failsafe); the mission's ``land``/``rtl`` steps and
+        the supervisor's ``land`` both come here."""
+        members = self.select(vehicle)
+        loop = self.loop
+
+        async def one(m: Member) -> str:
+            self.expect_mode_change(m)
+            try:
+                await (m.vehicle.land() if what == "land" else m.vehicle.rtl())
+            except GcsError:
+                if loop is not None and loop.supervisor is not None:
+                    loop.supervisor.mode_change_done(m.index)   # still ours: watch it again
+                raise
+            # Only once the vehicle is out of OFFBOARD/GUIDED may its stream stop.
+            if loop is not None:
+                loop.streaming[m.index] = False
+                loop.active[m.index] = False
+            m.state = "landing" if what == "land" else "returning"
+            return "landing" if what == "land" else "returning to launch"
+        results = await self.each(members, one)
+        if loop is not None and not loop.active.any():
+            await self.stop_loop()
+        elif loop is not None and self.loop_running and any(r.ok for r in results):
+            loop.hold_formation(f"{what}: {', '.join(r.vehicle for r in results if r.ok)}")
+        if all(m.state in ("landing", "returning", "landed") for m in self.members):
+            self.state = "landing"
+        return results
 
     def select(self, vehicle: str | None) -> list[Member]:
         if vehicle is None:
@@ -647,31 +479,9 @@ class Station:
     # ------------------------------------------------------------------ status
 
     def status_rows(self) -> list[dict[str, Any]]:
-        rows = []
-        for i, m in enumerate(self.members):
-            tel = m.telemetry
-            age = self.age_s(m)
-            hb_age = (None if tel.status is None else
-                      self.clock.now_s() - self.clock.from_monotonic(tel.status.received_s))
-            link = ("waiting" if tel.status is None else
-                    "lost" if hb_age is not None and hb_age > 3.0 else "ok")
-            gps = None
-            if tel.health is not None and tel.health.gps_ok is not None:
-                gps = "ok" if tel.health.gps_ok else "bad"
-            ekf = "origin" if tel.origin is not None else ("no-origin" if tel.status else None)
-            batt = tel.battery.remaining_pct if tel.battery is not None else None
-            active = bool(self.loop.active[i]) if self.loop is not None else None
-            row = {"vehicle": m.name, "link": link, "mode": tel.mode, "armed": tel.armed,
-                   "gps": gps, "ekf": ekf, "battery": batt, "age_s": age,
-                   "in_formation": active, "state": m.state,
-                   "landed": tel.landed.state if tel.landed is not None else None}
-            if self.config.station.signing.mode == "require":
-                v = self.config.vehicles[m.index]
-                lk = self.links.get(v.url)
-                row["signing_rejected"] = (sum(lk.signing_rejected(v.sysid).values())
-                                           if lk is not None else 0)
-            rows.append(row)
-        return rows
+        """One row per vehicle for the status table (``status.status_rows``)."""
+        return status_rows(self.members, config=self.config, clock=self.clock, loop=self.loop,
+                           links=self.links, age_s=self.age_s)
 
     def status(self) -> dict[str, Any]:
         out: dict[str, Any] = {"state": self.state, "vehicles": self.status_rows(),
@@ -682,12 +492,8 @@ class Station:
 
     def link_stats(self) -> dict[str, Any]:
         """Packets received / lost / dropped per link, for the report."""
-        out = {}
-        for url, link in self.links.items():
-            s = link.stats()
-            out[url] = dataclasses.asdict(s) if dataclasses.is_dataclass(s) else dict(s)
-        return out
+        return link_stats(self.links)
 
 
-__all__ = ["DEFAULT_START_ALT_M", "Result", "SafetyError", "Station", "VehicleError",
-           "check_fleet", "results_ok", "scenario_shift", "signing_keys"]
+__all__ = ["COMMAND_RETRIES", "DEFAULT_START_ALT_M", "Result", "SafetyError", "Station",
+           "VehicleError", "check_fleet", "results_ok", "scenario_shift", "signing_keys"]

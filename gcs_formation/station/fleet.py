@@ -7,15 +7,72 @@ Frames: a vehicle reports ``LOCAL_POSITION_NED`` relative to its own EKF origin
 (``GPS_GLOBAL_ORIGIN``). ``frames.CommonFrame.place(origin)`` gives its ``Placement``:
 common ENU = R·enu(local) + offset. Setpoints go back the other way (``from_common``);
 velocities and accelerations only rotate (translation invariance).
+
+Also what the formation loop sees of a member (:class:`LoopMember`, :class:`MemberState`;
+the loop imports them from here and knows nothing of MAVLink) and an operator step's
+per-vehicle :class:`Result`.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
-from gcs_formation.station.loop import MemberState
+SetpointForm = str  # "accel" | "vel_accel" | "pos_vel_accel"
+
+FORM_FIELDS: dict[str, tuple[bool, bool]] = {
+    # form: (carries position, carries velocity)
+    "accel": (False, False),
+    "vel_accel": (False, True),
+    "pos_vel_accel": (True, True),
+}
+
+
+@dataclass(frozen=True)
+class MemberState:
+    """A member's latest state in the common ENU frame: (3,) arrays, ``stamp_mono`` in
+    ``time.monotonic()`` seconds (the receive time of the position message) and, when the
+    message carries one, ``sample_time_s``: the vehicle's own clock when it took the sample
+    (``LOCAL_POSITION_NED.time_boot_ms``; the emulator's simulated time)."""
+
+    pos_m: np.ndarray
+    vel_mps: np.ndarray
+    stamp_mono: float
+    sample_time_s: float | None = None
+
+
+class LoopMember(Protocol):
+    """What the loop needs from one vehicle."""
+
+    name: str
+    setpoint_form: SetpointForm
+
+    def latest_state(self) -> MemberState | None: ...
+
+    def send_setpoint_enu(self, *, pos_m: np.ndarray | None, vel_mps: np.ndarray | None,
+                          accel_mps2: np.ndarray) -> None: ...
+
+    # Optional: ``setpoint_mode() -> (in the setpoint mode: bool | None, mode name)``; a member
+    # without it is never checked for leaving OFFBOARD/GUIDED.
+
+
+@dataclass
+class Result:
+    """One vehicle's outcome of an operator step."""
+
+    vehicle: str
+    ok: bool
+    detail: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"vehicle": self.vehicle, "ok": self.ok, "detail": self.detail}
+
+
+def results_ok(results: Sequence[Result]) -> bool:
+    return all(r.ok for r in results)
 
 
 class Member:

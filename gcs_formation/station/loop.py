@@ -21,7 +21,8 @@ One tick (DESIGN.md "The station's loop"):
 6. send to every active member that is streaming, in the setpoint form of its autopilot.
 
 The loop knows nothing of MAVLink: a member is anything with :class:`LoopMember`'s methods
-(``gcs_formation.station.fleet`` wraps a MAVLink ``Vehicle``), so the benchmark and the tests
+(defined beside ``gcs_formation.station.fleet.Member``, which wraps a MAVLink
+``Vehicle``), so the benchmark and the tests
 exercise the very same tick.
 """
 
@@ -30,50 +31,14 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from gcs_formation.errors import GcsError, SafetyError
-from gcs_formation.station.clock import FixedRate, StationClock
-
-SetpointForm = str  # "accel" | "vel_accel" | "pos_vel_accel"
-
-FORM_FIELDS: dict[str, tuple[bool, bool]] = {
-    # form: (carries position, carries velocity)
-    "accel": (False, False),
-    "vel_accel": (False, True),
-    "pos_vel_accel": (True, True),
-}
-
-
-@dataclass(frozen=True)
-class MemberState:
-    """A member's latest state in the common ENU frame: (3,) arrays, ``stamp_mono`` in
-    ``time.monotonic()`` seconds (the receive time of the position message) and, when the
-    message carries one, ``sample_time_s``: the vehicle's own clock when it took the sample
-    (``LOCAL_POSITION_NED.time_boot_ms``; the emulator's simulated time)."""
-
-    pos_m: np.ndarray
-    vel_mps: np.ndarray
-    stamp_mono: float
-    sample_time_s: float | None = None
-
-
-class LoopMember(Protocol):
-    """What the loop needs from one vehicle."""
-
-    name: str
-    setpoint_form: SetpointForm
-
-    def latest_state(self) -> MemberState | None: ...
-
-    def send_setpoint_enu(self, *, pos_m: np.ndarray | None, vel_mps: np.ndarray | None,
-                          accel_mps2: np.ndarray) -> None: ...
-
-    # Optional: ``setpoint_mode() -> (in the setpoint mode: bool | None, mode name)``; a member
-    # without it is never checked for leaving OFFBOARD/GUIDED.
+from gcs_formation.station.clock import AgeStats, FixedRate, StationClock
+from gcs_formation.station.fleet import FORM_FIELDS, LoopMember, MemberState, SetpointForm
 
 
 @dataclass
@@ -88,40 +53,6 @@ class LoopEvent:
     kind: str
     detail: str
     age_s: float | None = None  # for "stale": the telemetry's age when the vehicle was taken out
-
-
-@dataclass
-class AgeStats:
-    """Telemetry age at use (station seconds), over active members and ticks."""
-
-    keep: int = 500_000
-    _chunks: list[np.ndarray] = field(default_factory=list)
-    _count: int = 0
-
-    def add(self, ages: np.ndarray) -> None:
-        # One array per tick, not a float per vehicle (200 vehicles: 10,000 a second).
-        a = np.array(ages, dtype=float)
-        self._chunks.append(a)
-        self._count += a.size
-        while self._chunks and self._count - self._chunks[0].size >= self.keep:
-            self._count -= self._chunks.pop(0).size
-
-    @property
-    def samples(self) -> list[float]:
-        return self._all().tolist()
-
-    def _all(self) -> np.ndarray:
-        a = np.concatenate(self._chunks) if self._chunks else np.zeros(0)
-        return a[-self.keep:]
-
-    def summary(self) -> dict[str, float]:
-        a = self._all()
-        if not a.size:
-            return {"telemetry_age_mean_s": 0.0, "telemetry_age_p99_s": 0.0,
-                    "telemetry_age_max_s": 0.0}
-        return {"telemetry_age_mean_s": float(a.mean()),
-                "telemetry_age_p99_s": float(np.percentile(a, 99)),
-                "telemetry_age_max_s": float(a.max())}
 
 
 class FormationLoop:
@@ -512,3 +443,7 @@ def _refuse_nan(name: str, *arrays: np.ndarray | None) -> None:
     for a in arrays:
         if a is not None and not np.isfinite(np.asarray(a, dtype=float)).all():
             raise SafetyError(f"{name}: non-finite setpoint refused")
+
+
+__all__ = ["FORM_FIELDS", "AgeStats", "FormationLoop", "LoopEvent", "LoopMember", "MemberState",
+           "SetpointForm"]

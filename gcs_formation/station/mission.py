@@ -18,19 +18,12 @@ operator's request):
     only releases the reference.
 ``stop``
     the reference stops: the formation holds in place, setpoints keep streaming.
-``land`` / ``rtl``
-    the mode command first, then that vehicle leaves the formation and stops receiving
-    setpoints (stopping the stream first would trigger PX4's offboard-loss failsafe).
-``abort``
-    ``land`` for everything at once, then the loop stops; a vehicle that refuses LAND is
-    sent to hold so that no vehicle is left in OFFBOARD/GUIDED without a stream.
+``land`` / ``rtl`` / ``abort``, and ``wait_landed``, ``safe_end`` (Ctrl-C)
+    in ``landing.py`` (imported here: ``mission.land`` is the operator's step as before).
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
-import signal
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -40,7 +33,15 @@ import numpy as np
 from gcs_formation.errors import CommandRejected, GcsError, SafetyError
 from gcs_formation.station.core import Result, Station, results_ok
 from gcs_formation.station.fleet import Member
-from gcs_formation.station.landing import spread_for_landing
+from gcs_formation.station.landing import (
+    abort,
+    install_sigint,
+    land,
+    rtl,
+    safe_end,
+    spread_for_landing,
+    wait_landed,
+)
 
 CLIMB_TOL_M = 0.3
 """A takeoff is done when the vehicle is this close to its takeoff altitude..."""
@@ -260,128 +261,6 @@ async def stop(st: Station, vehicle: str | None = None) -> list[Result]:
             if st.loop.active[m.index]]
 
 
-async def _leave(st: Station, vehicle: str | None, what: str) -> list[Result]:
-    members = st.select(vehicle)
-    loop = st.loop
-
-    async def one(m: Member) -> str:
-        st.expect_mode_change(m)
-        try:
-            await (m.vehicle.land() if what == "land" else m.vehicle.rtl())
-        except GcsError:
-            if loop is not None and loop.supervisor is not None:
-                loop.supervisor.mode_change_done(m.index)   # still ours: watch it again
-            raise
-        # Only once the vehicle is out of OFFBOARD/GUIDED may its stream stop.
-        if loop is not None:
-            loop.streaming[m.index] = False
-            loop.active[m.index] = False
-        m.state = "landing" if what == "land" else "returning"
-        return "landing" if what == "land" else "returning to launch"
-    results = await st.each(members, one)
-    if loop is not None and not loop.active.any():
-        await st.stop_loop()
-    elif loop is not None and st.loop_running and any(r.ok for r in results):
-        loop.hold_formation(f"{what}: {', '.join(r.vehicle for r in results if r.ok)}")
-    if all(m.state in ("landing", "returning", "landed") for m in st.members):
-        st.state = "landing"
-    return results
-
-
-async def land(st: Station, vehicle: str | None = None) -> list[Result]:
-    return await _leave(st, vehicle, "land")
-
-
-async def rtl(st: Station, vehicle: str | None = None) -> list[Result]:
-    return await _leave(st, vehicle, "rtl")
-
-
-async def abort(st: Station, vehicle: str | None = None) -> list[Result]:
-    if vehicle is not None:
-        return await land(st, vehicle)
-    st.note("abort: landing every vehicle, then stopping the setpoint stream")
-    results = await st.each(st.members, _land_or_hold(st))
-    if st.loop is not None:
-        st.loop.streaming[:] = False
-        st.loop.active[:] = False
-    await st.stop_loop()
-    st.state = "aborted"
-    return results
-
-
-def _land_or_hold(st: Station) -> Any:
-    async def one(m: Member) -> str:
-        st.expect_mode_change(m)
-        try:
-            await m.vehicle.land()
-            m.state = "landing"
-            return "landing"
-        except GcsError as exc:
-            # No vehicle may be left in OFFBOARD/GUIDED without its stream: try hold.
-            st.expect_mode_change(m)
-            await m.vehicle.hold()
-            m.state = "holding"
-            return f"LAND refused ({exc}); holding instead"
-    return one
-
-
-async def wait_landed(st: Station, *, timeout_s: float = 120.0) -> list[Result]:
-    """Wait until every vehicle reports on the ground and disarmed (disarm if it lingers)."""
-    async def one(m: Member) -> str:
-        if m.state == "lost" and not await _link_back(st, m):
-            # Its link is gone: nothing to wait for; its own failsafe (PX4 offboard loss,
-            # ArduPilot GCS failsafe) brings it down.
-            raise GcsError("lost (no telemetry): left to its own failsafe")
-        await st.wait_for("land", lambda: _on_ground(m), timeout_s, [m])
-        # Autopilots disarm by themselves a moment after touchdown; nudge if they do not.
-        with contextlib.suppress(GcsError):
-            await st.wait_for("auto-disarm", lambda: not m.telemetry.armed, 5.0, [m])
-        if m.telemetry.armed:
-            await m.vehicle.disarm()
-            await st.wait_for("disarm", lambda: not m.telemetry.armed, 5.0, [m])
-        m.state = "landed"
-        return "landed and disarmed"
-    results = await st.each(st.members, one)
-    if results_ok(results):
-        st.state = "landed"
-    return results
-
-
-LOST_WAIT_S = 15.0
-"""How long (station s) the landing waits for a lost vehicle's link to come back."""
-
-
-async def _link_back(st: Station, m: Member) -> bool:
-    """Wait up to ``LOST_WAIT_S`` for a lost vehicle's telemetry; if it comes back, land it
-    (it does not rejoin the formation: the formation is landing) and return True."""
-    stale = st.config.station.stale_after_s
-
-    def fresh() -> bool:
-        age = st.age_s(m)
-        return age is not None and age < stale
-
-    try:
-        await st.wait_for("link back", fresh, LOST_WAIT_S, [m])
-    except GcsError:
-        return False
-    st.note(f"{m.name}: link back; landing it (a lost vehicle does not rejoin the formation)")
-    if _on_ground(m):
-        return True
-    st.expect_mode_change(m)
-    try:
-        await m.vehicle.land()
-    except GcsError as exc:
-        st.note(f"{m.name}: land failed: {exc}")
-        return False
-    m.state = "landing"
-    return True
-
-
-def _on_ground(m: Member) -> bool:
-    landed = m.telemetry.landed
-    return landed is not None and landed.state == "on_ground"
-
-
 # ---------------------------------------------------------------------------- fly
 
 
@@ -527,57 +406,5 @@ def _check(results: list[Result], step: str) -> None:
         raise GcsError(f"{step} refused: " + "; ".join(f"{r.vehicle}: {r.detail}" for r in bad))
 
 
-async def safe_end(st: Station, *, hold_s: float = 1.0) -> None:
-    """What Ctrl-C (or any failure in flight) does: every vehicle holds, then lands.
-
-    Vehicles on the ground are left alone (disarmed if armed). Bounded in time; errors are
-    reported, not raised (this runs while unwinding).
-    """
-    airborne = [m for m in st.members if not _on_ground(m) and m.telemetry.armed]
-    if not airborne:
-        for m in st.members:
-            if m.telemetry.armed:
-                with contextlib.suppress(GcsError, TimeoutError):
-                    await asyncio.wait_for(m.vehicle.disarm(), timeout=10)
-        return
-    if st.loop is not None and st.loop_running:
-        st.loop.hold_formation("interrupted: holding, then landing")
-        await st.clock.sleep(hold_s)
-    else:
-        st.note("interrupted: vehicles hold, then land")
-        for m in airborne:
-            st.expect_mode_change(m)
-        await st.each(airborne, _hold_one)
-        await st.clock.sleep(hold_s)
-    results = await st.each(airborne, _land_or_hold(st))
-    if st.loop is not None:
-        for m in airborne:
-            st.loop.streaming[m.index] = False
-            st.loop.active[m.index] = False
-    await st.stop_loop()
-    for r in results:
-        st.note(f"{r.vehicle}: {r.detail}")
-    st.state = "landing"
-
-
-async def _hold_one(m: Member) -> str:
-    await m.vehicle.hold()
-    return "holding"
-
-
-def install_sigint(loop: asyncio.AbstractEventLoop, task: asyncio.Task[Any],
-                   second: Any = None) -> None:
-    """First Ctrl-C cancels ``task`` (whose cleanup holds and lands); a second one calls
-    ``second`` (land now, do not wait)."""
-    count = {"n": 0}
-
-    def handler() -> None:
-        count["n"] += 1
-        if count["n"] == 1:
-            task.cancel()
-        elif second is not None:
-            second()
-
-    with contextlib.suppress(NotImplementedError, RuntimeError):
-        loop.add_signal_handler(signal.SIGINT, handler)
-        loop.add_signal_handler(signal.SIGTERM, handler)
+__all__ = ["FlyOptions", "abort", "arm", "assembled", "fly_mission", "install_sigint", "land",
+           "rtl", "safe_end", "start", "stop", "takeoff", "takeoff_altitudes", "wait_landed"]

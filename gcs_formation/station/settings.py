@@ -1,18 +1,27 @@
-"""The flight file as the station flies it: fleet checks, loop settings, the supervisor and the
-law in the flight frame. Pure functions of the ``FlightConfig`` (no I/O), shared by the
-station (``core.Station``), ``fly``'s pre-flight check and ``demo --compare``.
+"""The flight file as the station flies it: fleet checks, loop settings, the supervisor, the
+law in the flight frame, and the signing keys.
+
+Pure functions of the ``FlightConfig`` (no I/O but reading the key files the flight file names),
+shared by the station (``core.Station``), ``fly``'s pre-flight check and ``demo --compare``.
+
+Signing: the MAVLink side (signing, verifying, counting) is ``gcs_formation.mavlink``'s; this
+module reads the keys the flight file names (``station.signing``,
+``vehicles[i].signing_key_file``; docs/signing.md) and turns the links' counts into the
+operator's progress lines and the report's ``link.signing``.
 """
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gcs_formation.config import FlightConfig
-from gcs_formation.errors import GcsError
+from gcs_formation.errors import ConfigError, GcsError
 
 
 def check_fleet(config: FlightConfig) -> None:
@@ -106,7 +115,7 @@ def loop_settings(config: FlightConfig, form: str | None = None, shift_m: Any = 
 def build_supervisor(config: FlightConfig, law: Any) -> Any:
     """The safety supervisor for ``config``, with ``law``'s obstacles (the flight frame: moved
     up by the start altitude, like the positions it checks)."""
-    from gcs_formation.station.supervisor import Supervisor
+    from gcs_formation.safety.supervisor import Supervisor
 
     return Supervisor(config.names, offsets_m=config.offsets_m,
                       collision_distance_m=config.limits.collision_distance_m,
@@ -129,3 +138,55 @@ def shifted_law(config: FlightConfig, shift_m: np.ndarray, settings: Any = None)
     moved = Obstacles(centers_m=np.asarray(obs.centers_m, dtype=float).reshape(-1, 3) + shift_m,
                       radii_m=np.asarray(obs.radii_m, dtype=float))
     return dataclasses.replace(law, obstacles=moved, target_m=np.asarray(law.target_m) + shift_m)
+
+
+# ---------------------------------------------------------------------------- signing
+
+def signing_keys(config: FlightConfig) -> list[Any]:
+    """Each vehicle's signing key (``SigningKey``; None with signing off), read from its key
+    file; a missing, unsafe (group/other access) or malformed file is a one-line
+    ``ConfigError`` naming the flight file, the key and the problem (never the key)."""
+    from gcs_formation.mavlink.signing import KeyFileError, load_key_file
+
+    sig = config.station.signing
+    if sig.mode == "off":
+        return [None] * len(config.vehicles)
+    cache: dict[Path, Any] = {}
+    keys = []
+    for i, v in enumerate(config.vehicles):
+        path = v.signing_key_file or sig.key_file
+        where = (f"vehicles[{i}].signing_key_file" if v.signing_key_file is not None
+                 else "station.signing.key_file")
+        if path is None:  # the loader refuses this already; keep the message if not
+            raise ConfigError("expected a key file", file=str(config.source), key_path=where)
+        if path not in cache:
+            try:
+                cache[path] = load_key_file(path)
+            except KeyFileError as exc:
+                raise ConfigError(str(exc), file=str(config.source), key_path=where) from None
+        keys.append(cache[path])
+    return keys
+
+
+def rejected(station: Any) -> dict[str, dict[str, int]]:
+    """Per vehicle name: telemetry dropped by the signing check, per reason."""
+    out: dict[str, dict[str, int]] = {}
+    for v in station.config.vehicles:
+        link = station.links.get(v.url) if v.url is not None else None
+        if link is not None and v.sysid is not None:
+            out[v.name] = link.signing_rejected(v.sysid)
+    return out
+
+
+async def watch(station: Any) -> None:
+    """Once a second (wall time), a progress line per vehicle whose dropped count grew: the
+    operator must know that someone is injecting, or that a key is wrong."""
+    seen: dict[str, int] = {}
+    while True:
+        await asyncio.sleep(1.0)
+        for name, counts in rejected(station).items():
+            total = sum(counts.values())
+            if total > seen.get(name, 0):
+                seen[name] = total
+                detail = ", ".join(f"{n} {k}" for k, n in counts.items() if n)
+                station.note(f"{name}: signing: dropped {detail} so far")

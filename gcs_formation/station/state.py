@@ -8,7 +8,7 @@ Frames: every ``*_enu_m`` is the common (flight) frame: ENU metres from the form
 (``origin``), with the scenario moved up by the start altitude (``scenario_shift_m``: the
 flight file's coordinates are ``enu - scenario_shift_m``). ``t_s`` is station time (the
 station clock, scaled by ``--speedup``), ``t_unix_s`` the wall clock. Payload layouts and
-their JSON schemas: docs/mqtt.md, ``gcs_formation/station/mqtt_schema.json``.
+their JSON schemas: docs/mqtt.md, ``gcs_formation/mqtt/schema.json``.
 """
 
 from __future__ import annotations

@@ -3,13 +3,15 @@
 Shared by the live table that ``fly`` / ``run`` show while connecting and by the ``status``
 operator command, so both read the same. Rows are plain dicts (they travel as JSON over the
 control socket): keys ``vehicle, link, mode, armed, gps, ekf, battery, age_s, in_formation,
-state``; a missing key prints as ``-``.
+state``; a missing key prints as ``-``. :func:`status_rows` builds them from the station's
+members, :func:`link_stats` the report's per-link counts.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, TextIO
 
 COLUMNS: tuple[tuple[str, str], ...] = (
@@ -99,3 +101,47 @@ class LiveTable:
     def finish(self) -> None:
         """Stop redrawing: later output goes below the table."""
         self._drawn_lines = 0
+
+
+def status_rows(members: Sequence[Any], *, config: Any, clock: Any, loop: Any,
+                links: dict[str, Any], age_s: Callable[[Any], float | None]
+                ) -> list[dict[str, Any]]:
+    """One row per member (``fleet.Member``): its link (``lost`` after 3 s without a
+    HEARTBEAT), mode, armed, GPS, EKF origin, battery, telemetry age (``age_s(m)``, station s),
+    whether ``loop`` has it in the formation, its state, and with ``station.signing.mode:
+    require`` the telemetry its link (``links[url]``) dropped for its signature."""
+    rows = []
+    for i, m in enumerate(members):
+        tel = m.telemetry
+        age = age_s(m)
+        hb_age = (None if tel.status is None else
+                  clock.now_s() - clock.from_monotonic(tel.status.received_s))
+        link = ("waiting" if tel.status is None else
+                "lost" if hb_age is not None and hb_age > 3.0 else "ok")
+        gps = None
+        if tel.health is not None and tel.health.gps_ok is not None:
+            gps = "ok" if tel.health.gps_ok else "bad"
+        ekf = "origin" if tel.origin is not None else ("no-origin" if tel.status else None)
+        batt = tel.battery.remaining_pct if tel.battery is not None else None
+        active = bool(loop.active[i]) if loop is not None else None
+        row = {"vehicle": m.name, "link": link, "mode": tel.mode, "armed": tel.armed,
+               "gps": gps, "ekf": ekf, "battery": batt, "age_s": age,
+               "in_formation": active, "state": m.state,
+               "landed": tel.landed.state if tel.landed is not None else None}
+        if config.station.signing.mode == "require":
+            v = config.vehicles[m.index]
+            lk = links.get(v.url)
+            row["signing_rejected"] = (sum(lk.signing_rejected(v.sysid).values())
+                                       if lk is not None else 0)
+        rows.append(row)
+    return rows
+
+
+def link_stats(links: dict[str, Any]) -> dict[str, Any]:
+    """Packets received / lost / dropped per link (``links``: URL → ``Link``), for the
+    report."""
+    out = {}
+    for url, link in links.items():
+        s = link.stats()
+        out[url] = dataclasses.asdict(s) if dataclasses.is_dataclass(s) else dict(s)
+    return out

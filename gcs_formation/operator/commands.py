@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 
 from gcs_formation.errors import GcsError
-from gcs_formation.station import mission, reshape
+from gcs_formation.safety import reshape
+from gcs_formation.station import mission
 from gcs_formation.station.core import Result, Station
 
 #: Every command, in the order help texts list them.

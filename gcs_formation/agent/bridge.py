@@ -24,10 +24,10 @@ from typing import Any
 
 import aiomqtt
 
+from gcs_formation.agent.station import AgentOperator, AgentStation
 from gcs_formation.errors import GcsError
-from gcs_formation.station.agent import AgentOperator, AgentStation
+from gcs_formation.mqtt.bridge import MqttBridge, _dumps, _still_running, topic_root
 from gcs_formation.station.clock import StationClock
-from gcs_formation.station.mqtt import MqttBridge, _dumps, _still_running, topic_root
 
 
 class AgentBridge(MqttBridge):
@@ -137,7 +137,7 @@ def write_agent_output(st: AgentStation, folder: Path) -> None:
     of ``demo --distributed``."""
     import numpy as np
 
-    from gcs_formation.station.flightlog import write_json
+    from gcs_formation.flightlog.trajectories import write_json
 
     folder.mkdir(parents=True, exist_ok=True)
     name = st.vehicle_name

@@ -14,8 +14,8 @@ from typing import Any
 import aiomqtt
 
 from gcs_formation.errors import LinkError
-from gcs_formation.station.mqtt import NODELAY
-from gcs_formation.station.mqtt_auth import sign_command
+from gcs_formation.mqtt.auth import sign_command
+from gcs_formation.mqtt.bridge import NODELAY
 
 
 async def send_command(host: str, port: int, *, username: str | None, password: str | None,

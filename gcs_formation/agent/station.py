@@ -32,13 +32,13 @@ from typing import Any
 
 import numpy as np
 
+from gcs_formation.agent.control import AgentController, Sample
 from gcs_formation.errors import GcsError
-from gcs_formation.station.agent_control import AgentController, Sample
-from gcs_formation.station.commands import Operator
+from gcs_formation.operator.commands import Operator
+from gcs_formation.safety.policy import GCS_HEARTBEAT_HZ
 from gcs_formation.station.core import COMMAND_RETRIES, Station
 from gcs_formation.station.fleet import Member
 from gcs_formation.station.loop import FormationLoop, MemberState
-from gcs_formation.station.policy import GCS_HEARTBEAT_HZ
 from gcs_formation.station.settings import (
     build_supervisor,
     setpoint_forms,
@@ -378,7 +378,7 @@ class AgentStation(Station):
                       f"{self.config.station.stale_after_s:g} s); commanding hold",
                       kind="vehicle_lost", vehicle=m.name)
             self.lost.set()
-            self._command_hold(m)
+            self.command_hold(m)
             return
         name = self.names[i]
         self.note(f"neighbour {name}: state from the broker older than "
@@ -404,19 +404,16 @@ class AgentStation(Station):
         if action == "land_vehicle" and mine:
             self.me.state = "landing"
             self.note(f"safety: {breach.kind}: {breach.text}; landing {self.me.name}", **kw)
-            if self._tg is not None:
-                self.expect_mode_change(self.me)
-                self._tg.create_task(self._quiet(self.me, "land", self.me.vehicle.land()),
-                                     name=f"land {self.me.name}")
+            self.command_land(self.me)
         elif action in ("out", "hold") and mine:
             self.me.state = "held"
             self.note(f"safety: {breach.kind}: {breach.text}; {self.me.name} out of the "
                       "formation, commanding hold", **kw)
             if breach.kind != "mode":
-                self._command_hold(self.me)
+                self.command_hold(self.me)
         elif action == "land":
             self.note(f"safety: {breach.kind}: {breach.text}; landing", **kw)
-            self._land_all()
+            self.land_all()
         else:
             self.note(f"safety: {breach.kind}: {breach.text}; the formation holds", **kw)
 

@@ -64,7 +64,7 @@ def _write_private(path: Path, text: str) -> None:
 def acl_text(prefix: str, *, station: str, operators: list[str], dashboards: list[str],
              agents: list[str], bridges: list[str] | None = None) -> str:
     root = f"{prefix}/+"
-    lines = ["# written by gcs_formation.station.broker: one block per user", ""]
+    lines = ["# written by gcs_formation.mqtt.broker: one block per user", ""]
     lines += [f"user {station}"]
     lines += [f"topic write {root}/{t}" for t in ("online", "state/#", "formation", "events",
                                                   "ack/#")]

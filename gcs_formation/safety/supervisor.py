@@ -67,10 +67,10 @@ import numpy as np
 
 from gcs_formation.config import SafetyConfig
 from gcs_formation.control.forces import pairs_within
-from gcs_formation.station.breach import BREACH_KINDS, EPS, OUT_KINDS, RESPONSES, Breach
-from gcs_formation.station.breach import Debounce as _Debounce
-from gcs_formation.station.breach import norm as _norm
-from gcs_formation.station.watch import FlightWatch
+from gcs_formation.safety.breach import BREACH_KINDS, EPS, OUT_KINDS, RESPONSES, Breach
+from gcs_formation.safety.breach import Debounce as _Debounce
+from gcs_formation.safety.breach import norm as _norm
+from gcs_formation.safety.watch import FlightWatch
 
 __all__ = ["BREACH_KINDS", "OUT_KINDS", "RESPONSES", "Breach", "Supervisor"]
 
@@ -345,3 +345,17 @@ class Supervisor:
         self.incidents += 1
         cfg = self.config
         return cfg.action if self.incidents == 1 else cfg.second_action
+
+
+def safety_summary(cfg: SafetyConfig, sup: Supervisor | None) -> dict[str, Any]:
+    """The report's ``safety`` key: the supervisor's settings (``cfg``, the flight file's
+    ``safety``) and every event of ``sup`` (None: no supervisor was built)."""
+    return {"action": cfg.action, "second_action": cfg.second_action,
+            "debounce_s": cfg.debounce_s, "clear_s": cfg.clear_s,
+            "speed_margin": cfg.speed_margin,
+            "speed_bound_mps": sup.speed_bound_mps if sup is not None else None,
+            "formation_error_max_m": cfg.formation_error_max_m,
+            "tracking_error_max_m": cfg.tracking_error_max_m,
+            "tracking_timeout_s": cfg.tracking_timeout_s,
+            "incidents": sup.incidents if sup is not None else 0,
+            "events": [b.as_dict() for b in sup.history] if sup is not None else []}

@@ -1,6 +1,6 @@
 """A TCP relay that delays every byte by a fixed time each way: broker latency on one machine.
 
-``python3 -m gcs_formation.station.delay_proxy --listen-port P --target HOST:PORT --delay-ms D``
+``python3 -m gcs_formation.mqtt.delay_proxy --listen-port P --target HOST:PORT --delay-ms D``
 listens on 127.0.0.1:P (0: a free port) and relays each connection to HOST:PORT, holding
 every chunk D ms in each direction (order kept, no batching: each chunk leaves D ms after it
 arrived). It prints ``delay-proxy: ready PORT`` once it listens. ``demo --distributed

@@ -4,7 +4,7 @@ One consumer of ``station.state.StateStream``. Topics under ``<root>`` (``statio
 topic_root``, default ``gcs-formation/<flight name>``):
 
 =====================  =====  ======  ===================================================
-topic                  QoS    retain  payload (schema in ``mqtt_schema.json``)
+topic                  QoS    retain  payload (schema in ``schema.json``)
 =====================  =====  ======  ===================================================
 ``online``             1      yes     ``online/1``; the broker publishes ``online: false``
                                       as the station's last will if it vanishes
@@ -41,8 +41,8 @@ import aiomqtt
 
 from gcs_formation.config import MqttConfig
 from gcs_formation.errors import ConfigError, GcsError
+from gcs_formation.mqtt.auth import AuthError, Verifier, read_key_file, read_secret_file
 from gcs_formation.station.core import Station
-from gcs_formation.station.mqtt_auth import AuthError, Verifier, read_key_file, read_secret_file
 from gcs_formation.station.state import (
     SCHEMA_PREFIX,
     WATCH_PERIOD_S,

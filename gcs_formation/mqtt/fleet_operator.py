@@ -20,8 +20,8 @@ from typing import Any
 import aiomqtt
 
 from gcs_formation.errors import LinkError
-from gcs_formation.station.mqtt import NODELAY
-from gcs_formation.station.mqtt_auth import sign_command
+from gcs_formation.mqtt.auth import sign_command
+from gcs_formation.mqtt.bridge import NODELAY
 
 
 class FleetOperator:

@@ -2,7 +2,7 @@
 
 Pure (numpy; no I/O, no clock): :meth:`FlightWatch.check` is called by
 ``supervisor.Supervisor.check`` once per tick with what the loop measured and returns the
-:class:`~gcs_formation.station.breach.Breach` es that start on that tick:
+:class:`~gcs_formation.safety.breach.Breach` es that start on that tick:
 
 ``geofence``
     a flown vehicle's measured position outside ``geofence:`` for ``debounce_s`` (a breach:
@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from gcs_formation.config import SafetyConfig
-from gcs_formation.station.breach import EPS, Breach, Debounce, norm
+from gcs_formation.safety.breach import EPS, Breach, Debounce, norm
 
 #: ``leader_stall``: the reference must come at least this much closer to its target (m).
 STALL_PROGRESS_M = 0.1
@@ -106,7 +106,7 @@ class FlightWatch:
         return out
 
     def _check_fence(self, now_s: float, pos: np.ndarray, flown: np.ndarray) -> list[Breach]:
-        from gcs_formation.safety import fence_distance
+        from gcs_formation.safety.clamps import fence_distance
 
         finite = np.isfinite(pos).all(axis=1)
         depth = np.full(len(pos), -np.inf)

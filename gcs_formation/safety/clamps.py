@@ -20,6 +20,10 @@ Geofences: a ``box`` (``min_m``/``max_m`` corners, ENU) or a ``cylinder`` (verti
 ``center_m`` (x, y), default the formation origin, ``radius_m``, ``min_alt_m``..``max_alt_m`` on
 z). Any object with those attributes works (e.g. ``gcs_formation.config.Geofence``);
 ``Fence`` below is the local spelling for code that has no config.
+
+``limit_setpoint`` / ``limit_setpoints``: the station's second line of defence after the
+controller's tick (NaN refusal, the acceleration and speed caps, the fence on every position
+setpoint), one vehicle or (k, 3) rows at once.
 """
 
 from __future__ import annotations
@@ -34,11 +38,14 @@ from gcs_formation.errors import SafetyError
 __all__ = [
     "Fence",
     "FenceLike",
+    "LimitsLike",
     "clamp_accel_norm",
     "clip_reference",
     "clip_to_fence",
     "fence_distance",
     "fence_push",
+    "limit_setpoint",
+    "limit_setpoints",
     "limit_speed",
     "refuse_non_finite",
 ]
@@ -308,3 +315,52 @@ def clip_reference(x_d: np.ndarray, v_d: np.ndarray, offsets_m: np.ndarray,
         raise SafetyError(f"geofence.kind: expected 'box' or 'cylinder', got {fence.kind!r}")
     clipped = bool(np.any(np.abs(xc - x) > 0))
     return xc, v, clipped
+
+
+class LimitsLike(Protocol):
+    """What :func:`limit_setpoint` reads of ``config.limits`` (m/s^2, m/s; None: no cap)."""
+
+    accel_mps2: float | None
+    speed_mps: float | None
+
+
+def limit_setpoint(name: str, p: np.ndarray | None, v: np.ndarray | None, a: np.ndarray, *,
+                   limits: LimitsLike, fence: FenceLike | None
+                   ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+    """The station's last line on one vehicle's setpoint, (3,) arrays: refuse a non-finite
+    value (``SafetyError`` naming ``name``), cap the acceleration's norm and the speed, clip
+    the position into the fence. Returns ``(p, v, a)``."""
+    refuse_non_finite(f"{name} acceleration", a)
+    refuse_non_finite(f"{name} velocity", v)
+    refuse_non_finite(f"{name} position", p)
+    a = clamp_accel_norm(np.asarray(a)[None, :], limits.accel_mps2)[0]
+    if v is not None and limits.speed_mps is not None:
+        sp = float(np.linalg.norm(v))
+        if sp > limits.speed_mps:
+            v = np.asarray(v) * (limits.speed_mps / sp)
+    if p is not None and fence is not None:
+        p = clip_to_fence(np.asarray(p)[None, :], fence)[0]
+    return p, v, a
+
+
+def limit_setpoints(p: np.ndarray | None, v: np.ndarray | None, a: np.ndarray, *,
+                    limits: LimitsLike, fence: FenceLike | None
+                    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray, np.ndarray]:
+    """:func:`limit_setpoint` on (k, 3) arrays: clamped copies and the rows refused (non-finite;
+    those rows are left as they came and must not be sent)."""
+    refused = ~np.isfinite(a).all(axis=1)
+    for arr in (v, p):
+        if arr is not None:
+            refused |= ~np.isfinite(arr).all(axis=1)
+    ok = ~refused
+    a = np.array(a, dtype=float)
+    a[ok] = clamp_accel_norm(a[ok], limits.accel_mps2)
+    if v is not None and limits.speed_mps is not None:
+        v = np.array(v, dtype=float)
+        sp = np.linalg.norm(v, axis=1)
+        over = ok & (sp > limits.speed_mps)
+        v[over] *= (limits.speed_mps / sp[over])[:, None]
+    if p is not None and fence is not None:
+        p = np.array(p, dtype=float)
+        p[ok] = clip_to_fence(p[ok], fence)
+    return p, v, a, refused

@@ -15,17 +15,55 @@ station does around them:
   ArduPilot SITL it is not checked yet: a refusal is a progress line, and the mode check then
   sees a change within 1 s);
 * :class:`OperatorWatch`: the operator's heartbeat over the control socket
-  (``safety.operator_timeout_s``).
+  (``safety.operator_timeout_s``);
+* :func:`respond`: what the station does on a supervisor's event (log it with its figures,
+  hold or land the vehicles named, or every vehicle).
+
+The station is seen through two small interfaces defined here (:class:`PolicyStation`,
+:class:`Responder`), which ``station.core.Station`` supplies; nothing here imports the station.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+import asyncio
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any, Protocol
 
 from gcs_formation.errors import GcsError
 
-if TYPE_CHECKING:
-    from gcs_formation.station.core import Station
+
+class PolicyStation(Protocol):
+    """What the failsafe and mode-watch steps need of the station: the flight file, the
+    members, ``each`` (run a step on every member at once, one result per member with
+    ``vehicle``, ``ok``, ``detail``) and the progress line."""
+
+    config: Any
+    members: Sequence[Any]
+
+    def each(self, members: Sequence[Any],
+             fn: Callable[[Any], Awaitable[str | None]]) -> Awaitable[Sequence[Any]]: ...
+
+    def note(self, text: str, *, kind: str = ..., vehicle: str | None = ...,
+             **data: Any) -> None: ...
+
+
+class Responder(Protocol):
+    """What :func:`respond` needs of the station: its members and loop, the event that tells
+    ``fly`` to hold and land, the progress line, and vehicle commands that run in the
+    background (a failure is a progress line, the loop never waits)."""
+
+    members: Sequence[Any]
+    loop: Any
+    safety_event: asyncio.Event
+
+    def note(self, text: str, *, kind: str = ..., vehicle: str | None = ...,
+             **data: Any) -> None: ...
+
+    def command_hold(self, m: Any) -> None: ...
+
+    def command_land(self, m: Any) -> None: ...
+
+    def land_all(self) -> None: ...
 
 #: The station's own HEARTBEAT rate (Hz). A vehicle's GCS-loss failsafe fires after 5 s
 #: (ArduPilot FS_GCS_TIMEOUT) of silence: at 1 Hz a link losing 20 % each way drops five in a
@@ -41,7 +79,7 @@ PX4_DLL_ACT = {"land": 4, "rtl": 3}          # NAV_DLL_ACT: 3 Return, 4 Land
 APM_FS_GCS = {"land": 5, "rtl": 1}           # FS_GCS_ENABLE: 1 RTL, 5 Land
 
 
-async def set_lost_link_failsafes(st: Station) -> None:
+async def set_lost_link_failsafes(st: PolicyStation) -> None:
     """Set every vehicle's GCS-loss failsafe as ``safety.lost_link_failsafe`` says (``keep``:
     leave it). A vehicle that refuses the setting refuses the flight (``GcsError``): flying
     with a failsafe the operator believes is set is worse than not flying."""
@@ -73,7 +111,7 @@ async def set_lost_link_failsafes(st: Station) -> None:
         f"{r.vehicle} {r.detail}" for r in results))
 
 
-async def watch_modes(st: Station, members: Any) -> None:
+async def watch_modes(st: PolicyStation, members: Any) -> None:
     """Ask ``members`` for HEARTBEAT at :data:`MODE_WATCH_HZ`; a refusal is reported (the
     mode check then sees a change within 1 s, the default rate), not fatal."""
     async def one(m: Any) -> str:
@@ -107,3 +145,52 @@ class OperatorWatch:
         if ref == -float("inf"):
             return None
         return now_s - ref
+
+
+def respond(st: Responder, breach: Any, action: str) -> None:
+    """The supervisor's event (``breach``: a ``breach.Breach``; ``action``: what the
+    supervisor decided): log it (names, figures, action) and command the vehicles without
+    blocking the loop (the loop itself takes them out and holds the formation)."""
+    st.safety_event.set()
+    who = ",".join(breach.vehicles)
+    safety_kw: dict[str, Any] = {"kind": "safety", "vehicle": who, "breach": breach.kind,
+                                 "action": action}
+    if action == "land_vehicle":
+        m = st.members[breach.indices[0]]
+        m.state = "landing"
+        st.note(f"safety: {breach.kind}: {breach.text}; out of the formation, landing it",
+                **safety_kw)
+        st.command_land(m)
+        return
+    if action == "hold_formation":
+        st.note(f"safety: {breach.kind}: {breach.text}; the formation holds", **safety_kw)
+        return
+    if action == "out":
+        m = st.members[breach.indices[0]]
+        m.state = "out"
+        if breach.kind == "mode":
+            # Someone (a pilot, another GCS, its own failsafe) put it in another mode:
+            # that mode is in charge now; commanding hold would override it.
+            st.note(f"safety: {breach.text}; out of the formation, no longer streamed",
+                    **safety_kw)
+        else:
+            st.note(f"safety: {breach.text}; out of the formation, commanding hold",
+                    **safety_kw)
+            st.command_hold(m)
+        return
+    if action == "hold":
+        who = ", ".join(breach.vehicles)
+        st.note(f"safety: {breach.kind}: {breach.text}; the formation holds, {who} out "
+                "of it, commanding hold", **safety_kw)
+        for i in breach.indices:
+            m = st.members[i]
+            if st.loop is None or st.loop.active[i]:
+                m.state = "held"
+                st.command_hold(m)
+    elif action == "land":
+        st.note(f"safety: {breach.kind}: {breach.text}; landing every vehicle",
+                **safety_kw)
+        st.land_all()
+    else:
+        st.note(f"safety: {breach.kind}: {breach.text}; no action (safety.action none)",
+                **safety_kw)
