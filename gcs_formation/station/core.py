@@ -31,12 +31,12 @@ from gcs_formation.errors import GcsError, SafetyError, VehicleError, VehicleTim
 from gcs_formation.flightlog.trajectories import FlightLog
 from gcs_formation.safety.policy import OperatorWatch
 from gcs_formation.station import connect
-from gcs_formation.station import settings as signing
 from gcs_formation.station.clock import StationClock
 from gcs_formation.station.connect import COMMAND_RETRIES
 from gcs_formation.station.fleet import Member, Result, results_ok
 from gcs_formation.station.loop import FormationLoop
 from gcs_formation.station.settings import (  # noqa: F401  (their historical home)
+    DEFAULT_START_ALT_M,
     build_supervisor,
     check_fleet,
     fleet_autopilots,
@@ -44,25 +44,15 @@ from gcs_formation.station.settings import (  # noqa: F401  (their historical ho
     loop_profile,
     loop_settings,
     richest_form,
+    scenario_shift,
     setpoint_forms,
     shifted_law,
     signing_keys,
+    signing_rejected,
     station_settings,
+    watch_signing,
 )
 from gcs_formation.station.status import LiveTable, link_stats, status_rows
-
-DEFAULT_START_ALT_M = 5.0
-"""Start altitude: how far above the ground the scenario is flown (see ``scenario_shift``)."""
-
-
-def scenario_shift(start_alt_m: float) -> np.ndarray:
-    """The ENU vector the whole scenario is moved by for flight: ``(0, 0, start_alt_m)``.
-
-    The paper's scenario starts on the ground (z = 0). Vehicles, leader reference, target and
-    obstacles all move up by the same vector, so the relative geometry — and every metric —
-    is unchanged (the law is translation invariant); the report shifts back down.
-    """
-    return np.array([0.0, 0.0, float(start_alt_m)])
 
 
 class Station:
@@ -344,10 +334,10 @@ class Station:
 
     def signing_rejected(self) -> dict[str, dict[str, int]]:
         """Per vehicle: telemetry dropped by the signing check, per reason (require mode)."""
-        return signing.rejected(self)
+        return signing_rejected(self)
 
     async def _watch_signing(self) -> None:
-        await signing.watch(self)
+        await watch_signing(self)
 
     # ------------------------------------------------------------------ the loop task
 

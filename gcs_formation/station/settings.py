@@ -1,5 +1,5 @@
-"""The flight file as the station flies it: fleet checks, loop settings, the supervisor, the
-law in the flight frame, and the signing keys.
+"""The flight file as the station flies it: fleet checks, the start altitude's shift, loop
+settings, the supervisor, the law in the flight frame, and the signing keys.
 
 Pure functions of the ``FlightConfig`` (no I/O but reading the key files the flight file names),
 shared by the station (``core.Station``), ``fly``'s pre-flight check and ``demo --compare``.
@@ -22,6 +22,19 @@ import numpy as np
 
 from gcs_formation.config import FlightConfig
 from gcs_formation.errors import ConfigError, GcsError
+
+DEFAULT_START_ALT_M = 5.0
+"""Start altitude: how far above the ground the scenario is flown (see ``scenario_shift``)."""
+
+
+def scenario_shift(start_alt_m: float) -> np.ndarray:
+    """The ENU vector the whole scenario is moved by for flight: ``(0, 0, start_alt_m)``.
+
+    The paper's scenario starts on the ground (z = 0). Vehicles, leader reference, target and
+    obstacles all move up by the same vector, so the relative geometry — and every metric —
+    is unchanged (the law is translation invariant); the report shifts back down.
+    """
+    return np.array([0.0, 0.0, float(start_alt_m)])
 
 
 def check_fleet(config: FlightConfig) -> None:
@@ -168,7 +181,7 @@ def signing_keys(config: FlightConfig) -> list[Any]:
     return keys
 
 
-def rejected(station: Any) -> dict[str, dict[str, int]]:
+def signing_rejected(station: Any) -> dict[str, dict[str, int]]:
     """Per vehicle name: telemetry dropped by the signing check, per reason."""
     out: dict[str, dict[str, int]] = {}
     for v in station.config.vehicles:
@@ -178,13 +191,13 @@ def rejected(station: Any) -> dict[str, dict[str, int]]:
     return out
 
 
-async def watch(station: Any) -> None:
+async def watch_signing(station: Any) -> None:
     """Once a second (wall time), a progress line per vehicle whose dropped count grew: the
     operator must know that someone is injecting, or that a key is wrong."""
     seen: dict[str, int] = {}
     while True:
         await asyncio.sleep(1.0)
-        for name, counts in rejected(station).items():
+        for name, counts in signing_rejected(station).items():
             total = sum(counts.values())
             if total > seen.get(name, 0):
                 seen[name] = total
