@@ -25,7 +25,7 @@ the lock is shared (``--json`` each, then ``--table A.json B.json ...`` prints t
 
 ``--nav-latency``: fly nothing; five MQTT clients publish a nav-sized message at 50 Hz each and
 every client hears every other, through a local mosquitto directly and through the 50 ms
-relay (``station.delay_proxy``): the broker's share of a neighbour's state age (8 s each).
+relay (``mqtt.delay_proxy``): the broker's share of a neighbour's state age (8 s each).
 """
 
 from __future__ import annotations

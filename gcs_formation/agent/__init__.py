@@ -4,5 +4,6 @@ Owns the agent's station (``station``: ``AgentStation``, one vehicle's station w
 neighbours as remote members heard over MQTT, and ``AgentOperator``), its pure control
 (``control``: the follower's reference and the neighbours' models) and its bridge and process
 (``bridge``: ``AgentBridge``, ``run_agent``). It may import ``station``, ``operator``, ``mqtt``,
-``control``, ``flightlog``, ``config`` and ``errors``; only ``cli`` imports it.
+``safety``, ``control``, ``mavlink``, ``flightlog``, ``config`` and ``errors``; only ``cli``
+imports it.
 """

@@ -8,7 +8,7 @@ goes stale is taken out of the formation and the formation holds exactly as the 
 with a stale vehicle, and the same safety supervisor checks the own vehicle against every
 neighbour it hears (separation) and against the obstacles and its speed. The mission steps
 (``station.mission``) run unchanged on the one own member; operator commands arrive signed on
-the flight's command topics (``station.agent_mqtt``).
+the flight's command topics (``agent.bridge``).
 
 Coordination without a centre, each piece one message field:
 

@@ -46,7 +46,7 @@ def mqtt_section(url: str, key: Path) -> dict[str, Any]:
 
 
 def start_proxy(target_port: int, delay_ms: float, log: Path) -> tuple[subprocess.Popen[str], int]:
-    """The delay relay (``station.delay_proxy``) in front of 127.0.0.1:``target_port``."""
+    """The delay relay (``mqtt.delay_proxy``) in front of 127.0.0.1:``target_port``."""
     proc = subprocess.Popen([sys.executable, "-m", "gcs_formation.mqtt.delay_proxy",
                              "--target", f"127.0.0.1:{target_port}", "--delay-ms",
                              f"{delay_ms:g}"], stdout=subprocess.PIPE,

@@ -97,7 +97,7 @@ def with_mqtt(config: FlightConfig, url: str | None) -> FlightConfig:
 
 def mqtt_bridge(st: Station, operator: Any) -> contextlib.AbstractAsyncContextManager[Any]:
     """The MQTT bridge for ``st`` when its config has ``station.mqtt``, else a no-op.
-    ``operator``: the command handler (``station.commands.Operator``; ``run`` shares its own
+    ``operator``: the command handler (``operator.commands.Operator``; ``run`` shares its own
     with the control socket, so that one step runs at a time whichever way it came)."""
     mq = st.config.station.mqtt
     if mq is None:

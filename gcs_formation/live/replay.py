@@ -1,6 +1,6 @@
 """A recorded flight (``.tlog``) as a source of live-view frames, with pause, speed and seek.
 
-The log is read once (``station.tlog.rebuild`` for the flight file, the header and the
+The log is read once (``flightlog.tlog.rebuild`` for the flight file, the header and the
 formation's ticks; one more pass here for what a viewer sees between ticks): every vehicle's
 LOCAL_POSITION_NED placed in the common frame through its own GPS_GLOBAL_ORIGIN (else
 HOME_POSITION), as the station did; its HEARTBEAT (mode, armed) and SYS_STATUS (battery); the

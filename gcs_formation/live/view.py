@@ -149,7 +149,7 @@ class History:
 
 class LiveSource:
     """Frames of a station in flight. ``operator``: the command handler
-    (``station.commands.Operator``) the page's commands go to once a token is given."""
+    (``operator.commands.Operator``) the page's commands go to once a token is given."""
 
     mode = "live"
 

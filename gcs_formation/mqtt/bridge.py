@@ -11,7 +11,7 @@ topic                  QoS    retain  payload (schema in ``schema.json``)
 ``state/<vehicle>``    0      no      ``vehicle-state/1`` at ``rate_hz`` (station time)
 ``formation``          0      no      ``formation-state/1`` at ``rate_hz``
 ``events``             1      no      ``event/1``: modes, refusals, failsafes, safety, ...
-``cmd/<operator>``     1      no      signed commands in (``station.mqtt_auth``)
+``cmd/<operator>``     1      no      signed commands in (``mqtt.auth``)
 ``ack/<operator>``     1      no      ``ack/1``: one per command, per-vehicle results
 =====================  =====  ======  ===================================================
 
@@ -101,7 +101,7 @@ class MqttBridge:
     file raises ``ConfigError`` before anything connects) and starts its tasks in its own
     TaskGroup; on exit it publishes ``online: false`` and cancels them. Not re-entrant.
 
-    ``operator``: the command handler (``station.commands.Operator``).
+    ``operator``: the command handler (``operator.commands.Operator``).
     """
 
     def __init__(self, st: Station, cfg: MqttConfig, operator: Any):

@@ -1,7 +1,7 @@
 """An operator's client for a distributed flight: one signed command, every agent's ack.
 
 ``FleetOperator`` (async context manager) keeps one MQTT connection: it publishes signed
-commands on ``<root>/cmd/<operator>`` (``station.mqtt_auth``), collects the acks each agent
+commands on ``<root>/cmd/<operator>`` (``mqtt.auth``), collects the acks each agent
 publishes on ``<root>/agent/<vehicle>/ack/<operator>``, and keeps every agent's latest ``nav``
 (what ``demo --distributed`` watches for arrival and landing). What ``demo --distributed``,
 ``benchmarks/distributed.py`` and the tests drive.

@@ -2,7 +2,7 @@
 operator CLI) and MQTT (``station.mqtt``). Each answer carries one result per vehicle.
 
 ``retarget`` and ``reshape`` change a flight mid-air: they are checked first
-(``station.reshape``: slots above the ground, outside obstacles and the fence; a reshape's
+(``safety.reshape``: slots above the ground, outside obstacles and the fence; a reshape's
 separation during the whole blend) and a refused change leaves the flight as it was.
 """
 

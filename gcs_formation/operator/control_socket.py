@@ -38,7 +38,7 @@ from gcs_formation.errors import GcsError, LinkError
 MAX_LINE = 64 * 1024
 
 #: Commands the station understands, in the order ``--help`` shows them (the same list as
-#: ``station.commands.COMMANDS``, kept here so that the client imports nothing of the station).
+#: ``operator.commands.COMMANDS``, kept here so that the client imports nothing of the station).
 COMMANDS = ("status", "arm", "takeoff", "start", "stop", "land", "rtl", "abort", "heartbeat",
             "retarget", "reshape")
 

@@ -7,6 +7,6 @@ fixed-rate formation loop (``loop``: snapshot → controller → safety → send
 footprint (``landing``: land / rtl / abort / Ctrl-C), the station clock (``clock``), the flight
 file as flown (``settings``, with the signing keys), the state stream every watcher reads
 (``state``) and the status table (``status``). It may import ``config``, ``control``,
-``safety``, ``mavlink``, ``frames``, ``flightlog``, ``report`` and ``errors``; never ``mqtt``,
+``safety``, ``mavlink``, ``frames``, ``flightlog`` and ``errors``; never ``mqtt``,
 ``operator``, ``agent``, ``live`` or ``cli``, which build on it. See docs/station.md.
 """

@@ -4,10 +4,10 @@ Every vehicle lands straight down from where it is, so a formation whose slots a
 plan view (the paper's: 0.25 m between two slots 0.5 m apart in altitude) touches down that
 close, and a wind or an estimate's drift during the descent closes the gap further (the fault
 matrix's gust cell: 0.17 m at touchdown with a 0.2 m collision distance). So the station first
-spreads the footprint to ``safety.landing_spacing_m`` (``reshape.landing_spread``, checked like
-an operator's reshape: separation along the blend, obstacles, fence), waits for the vehicles
-to reach their new slots, then lands. A spread that the checks refuse is said, and the
-formation lands where it is. Emergencies (the supervisor's land, an abort) never wait for it.
+spreads the footprint to ``safety.landing_spacing_m`` (``safety.reshape.landing_spreads``,
+checked like an operator's reshape: separation along the blend, obstacles, fence), waits for
+the vehicles to reach their new slots, then lands. A spread that the checks refuse is said,
+and the formation lands where it is. Emergencies (the supervisor's land, an abort) never wait for it.
 
 Also the steps that end a flight (``mission`` re-exports them):
 

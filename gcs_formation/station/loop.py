@@ -8,7 +8,7 @@ One tick (DESIGN.md "The station's loop"):
    ``stale_after_s`` (or never arrived) is taken **out of the formation** (the controller's
    ``active`` mask), commanded to hold (``on_stale``) and the whole formation holds (the leader
    reference stops, ``controller.hold()``); it does not come back by itself;
-3. the safety supervisor (``supervisor.Supervisor``, once ``supervising`` is set: from the
+3. the safety supervisor (``safety.supervisor.Supervisor``, once ``supervising`` is set: from the
    moment the vehicles were switched to OFFBOARD/GUIDED) checks the measurements against the
    limits — separation, obstacles, speed, formation error, the position setpoints sent on the
    previous tick, the vehicles' modes — and applies the action it decides: ``hold`` takes the
@@ -65,8 +65,8 @@ class FormationLoop:
     state's ``sample_time_s`` (NaN where unknown). ``on_stale(index)`` is called once when a member
     is taken out (the station commands it to hold, without blocking the loop).
     ``safety_fn(i, pos, vel, acc) -> (pos, vel, acc)`` checks one member's setpoint (raises
-    ``SafetyError`` on a non-finite value) — the station passes ``gcs_formation.safety``'s.
-    ``supervisor``: a ``supervisor.Supervisor`` (checks run once ``supervising`` is set);
+    ``SafetyError`` on a non-finite value) — the station passes ``safety.limit_setpoint``.
+    ``supervisor``: a ``safety.supervisor.Supervisor`` (checks run once ``supervising`` is set);
     ``on_safety(breach, action)`` is called for each breach or out-of-formation event it
     reports, before the loop applies the action (``action``: ``hold``, ``land``, ``none`` for a
     breach; ``out`` for a tracking / mode event), so that the station logs it and commands
