@@ -7,7 +7,8 @@ matrix's gust cell: 0.17 m at touchdown with a 0.2 m collision distance). So the
 spreads the footprint to ``safety.landing_spacing_m`` (``safety.reshape.landing_spreads``,
 checked like an operator's reshape: separation along the blend, obstacles, fence), waits for
 the vehicles to reach their new slots, then lands. A spread that the checks refuse is said,
-and the formation lands where it is. Emergencies (the supervisor's land, an abort) never wait for it.
+and the formation lands where it is. Emergencies (the supervisor's land, an abort) never wait
+for it.
 
 Also the steps that end a flight (``mission`` re-exports them):
 
