@@ -25,7 +25,7 @@ the lock is shared (``--json`` each, then ``--table A.json B.json ...`` prints t
 
 ``--nav-latency``: fly nothing; five MQTT clients publish a nav-sized message at 50 Hz each and
 every client hears every other, through a local mosquitto directly and through the 50 ms
-relay (``station.delay_proxy``): the broker's share of a neighbour's state age (8 s each).
+relay (``mqtt.delay_proxy``): the broker's share of a neighbour's state age (8 s each).
 """
 
 from __future__ import annotations
@@ -94,8 +94,8 @@ def nav_latency(delay_ms: float, *, clients: int = 5, seconds: float = 8.0) -> s
     import numpy as np
 
     from gcs_formation.cli.demo_distributed import start_proxy
-    from gcs_formation.station.broker import LocalBroker
-    from gcs_formation.station.mqtt import NODELAY
+    from gcs_formation.mqtt.bridge import NODELAY
+    from gcs_formation.mqtt.broker import LocalBroker
 
     names = [f"a{i}" for i in range(clients)]
 

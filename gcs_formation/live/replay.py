@@ -1,6 +1,6 @@
 """A recorded flight (``.tlog``) as a source of live-view frames, with pause, speed and seek.
 
-The log is read once (``station.tlog.rebuild`` for the flight file, the header and the
+The log is read once (``flightlog.tlog.rebuild`` for the flight file, the header and the
 formation's ticks; one more pass here for what a viewer sees between ticks): every vehicle's
 LOCAL_POSITION_NED placed in the common frame through its own GPS_GLOBAL_ORIGIN (else
 HOME_POSITION), as the station did; its HEARTBEAT (mode, armed) and SYS_STATUS (battery); the
@@ -77,7 +77,7 @@ class ReplaySource:
     mode = "replay"
 
     def __init__(self, path: str | Path, *, speed: float = 1.0, paused: bool = False):
-        from gcs_formation.station.tlog import rebuild
+        from gcs_formation.flightlog.tlog import rebuild
 
         check_speed(speed)
         self.path = Path(path)

@@ -4,14 +4,14 @@ One consumer of ``station.state.StateStream``. Topics under ``<root>`` (``statio
 topic_root``, default ``gcs-formation/<flight name>``):
 
 =====================  =====  ======  ===================================================
-topic                  QoS    retain  payload (schema in ``mqtt_schema.json``)
+topic                  QoS    retain  payload (schema in ``schema.json``)
 =====================  =====  ======  ===================================================
 ``online``             1      yes     ``online/1``; the broker publishes ``online: false``
                                       as the station's last will if it vanishes
 ``state/<vehicle>``    0      no      ``vehicle-state/1`` at ``rate_hz`` (station time)
 ``formation``          0      no      ``formation-state/1`` at ``rate_hz``
 ``events``             1      no      ``event/1``: modes, refusals, failsafes, safety, ...
-``cmd/<operator>``     1      no      signed commands in (``station.mqtt_auth``)
+``cmd/<operator>``     1      no      signed commands in (``mqtt.auth``)
 ``ack/<operator>``     1      no      ``ack/1``: one per command, per-vehicle results
 =====================  =====  ======  ===================================================
 
@@ -41,8 +41,8 @@ import aiomqtt
 
 from gcs_formation.config import MqttConfig
 from gcs_formation.errors import ConfigError, GcsError
+from gcs_formation.mqtt.auth import AuthError, Verifier, read_key_file, read_secret_file
 from gcs_formation.station.core import Station
-from gcs_formation.station.mqtt_auth import AuthError, Verifier, read_key_file, read_secret_file
 from gcs_formation.station.state import (
     SCHEMA_PREFIX,
     WATCH_PERIOD_S,
@@ -101,7 +101,7 @@ class MqttBridge:
     file raises ``ConfigError`` before anything connects) and starts its tasks in its own
     TaskGroup; on exit it publishes ``online: false`` and cancels them. Not re-entrant.
 
-    ``operator``: the command handler (``station.commands.Operator``).
+    ``operator``: the command handler (``operator.commands.Operator``).
     """
 
     def __init__(self, st: Station, cfg: MqttConfig, operator: Any):

@@ -1,7 +1,7 @@
 """An operator's client for a distributed flight: one signed command, every agent's ack.
 
 ``FleetOperator`` (async context manager) keeps one MQTT connection: it publishes signed
-commands on ``<root>/cmd/<operator>`` (``station.mqtt_auth``), collects the acks each agent
+commands on ``<root>/cmd/<operator>`` (``mqtt.auth``), collects the acks each agent
 publishes on ``<root>/agent/<vehicle>/ack/<operator>``, and keeps every agent's latest ``nav``
 (what ``demo --distributed`` watches for arrival and landing). What ``demo --distributed``,
 ``benchmarks/distributed.py`` and the tests drive.
@@ -20,8 +20,8 @@ from typing import Any
 import aiomqtt
 
 from gcs_formation.errors import LinkError
-from gcs_formation.station.mqtt import NODELAY
-from gcs_formation.station.mqtt_auth import sign_command
+from gcs_formation.mqtt.auth import sign_command
+from gcs_formation.mqtt.bridge import NODELAY
 
 
 class FleetOperator:
