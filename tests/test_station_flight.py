@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import yaml
 
+from gcs_formation.cli.fly import EXIT_LOST
 from gcs_formation.emulator import (
     EmulatorProcess,
     fleet_for,
@@ -112,7 +113,7 @@ def test_link_cut_takes_the_vehicle_out_and_the_others_hold(tmp_path: Path) -> N
         rc, _, err = finish(gcs("fly", str(path), "--start-alt", "2", "--no-table",
                                 "--report", str(report), "--duration", "15",
                                 "--hold-on-loss", "2"), 240)
-    assert rc == 0, err[-3000:]
+    assert rc == EXIT_LOST, err[-3000:]
     rep = json.loads(report.read_text())
     events = rep["link"]["stale_events"]
     assert [e["vehicle"] for e in events] == ["b"], rep["run"]["events"]

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from gcs_formation.cli.fly import EXIT_LOST, EXIT_SAFETY
 from gcs_formation.emulator import EmulatorProcess
 from tests.test_station_safety_flight import all_landed, flight, fly, safety_events
 
@@ -65,7 +66,7 @@ def test_geofence_breach_holds_the_vehicle_outside_then_all_land(tmp_path: Path)
         raw["geofence"] = {"kind": "box", "min_m": [-3.0, -3.0, 0.5], "max_m": [0.9, 5.0, 8.0]}
 
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=fence)
-    rep, err = fly(tmp_path, path, fleet, "--duration", "5")
+    rep, err = fly(tmp_path, path, fleet, "--duration", "5", expect_rc=EXIT_SAFETY)
     assert safety_events(rep)[:1] == [("geofence", ("b",))], err[-3000:]
     ev = rep["safety"]["events"][0]
     assert ev["value"] > 0.0
@@ -84,7 +85,7 @@ def test_leader_stall_holds_the_formation(tmp_path: Path) -> None:
         raw["safety"] = {"leader_stall_s": 3.0}
 
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=unreachable_target)
-    rep, err = fly(tmp_path, path, fleet, "--duration", "30")
+    rep, err = fly(tmp_path, path, fleet, "--duration", "30", expect_rc=EXIT_SAFETY)
     assert safety_events(rep) == [("leader_stall", ())], err[-3000:]
     ev = rep["safety"]["events"][0]
     assert ev["value"] < 0.1 and ev["bound"] == 0.1
@@ -102,7 +103,8 @@ def test_position_jump_takes_the_vehicle_out_where_it_is(tmp_path: Path) -> None
     truth = tmp_path / "truth.csv"
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=lambda raw: None,
                             faults={1: {"jump_at_s": 11.0, "jump_north_m": 2.0}})
-    rep, err = fly(tmp_path, path, fleet, "--duration", "8", truth=truth)
+    rep, err = fly(tmp_path, path, fleet, "--duration", "8", truth=truth,
+                   expect_rc=EXIT_SAFETY)
     assert safety_events(rep)[:1] == [("jump", ("b",))], err[-3000:]
     ev = rep["safety"]["events"][0]
     assert 1.8 < ev["value"] < 2.2 and ev["bound"] == 1.0
@@ -121,7 +123,7 @@ def test_position_jump_takes_the_vehicle_out_where_it_is(tmp_path: Path) -> None
 def test_battery_low_lands_the_vehicle(tmp_path: Path) -> None:
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=lambda raw: None,
                             faults={2: {"battery_at_s": 11.0, "battery_pct": 12.0}})
-    rep, err = fly(tmp_path, path, fleet, "--duration", "8")
+    rep, err = fly(tmp_path, path, fleet, "--duration", "8", expect_rc=EXIT_SAFETY)
     assert safety_events(rep)[:1] == [("battery_low", ("c",))], err[-3000:]
     ev = rep["safety"]["events"][0]
     assert ev["value"] == 12.0 and ev["bound"] == 20.0
@@ -146,7 +148,7 @@ def test_lost_vehicle_is_out_within_half_a_second_and_lands_by_its_failsafe(
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=fast_stale,
                             faults={1: {"cut_at_s": 9.0}}, speedup=1.0)
     rep, err = fly(tmp_path, path, fleet, "--duration", "6", "--log", str(log), truth=truth,
-                   speedup=1.0)
+                   speedup=1.0, expect_rc=EXIT_LOST)
     text = "\n".join(rep["run"]["events"])
     assert "lost-link failsafe set to land: a FS_GCS_ENABLE 5 after FS_GCS_TIMEOUT 5 s" in text
     stale = rep["link"]["stale_events"]
@@ -167,7 +169,8 @@ def test_vehicle_leaving_offboard_is_out_within_half_a_second(tmp_path: Path) ->
     log = tmp_path / "log.npz"
     path, fleet, _ = flight(tmp_path, autopilot="px4", mutate=lambda raw: None,
                             faults={1: {"leave_mode_at_s": 11.0}})
-    rep, err = fly(tmp_path, path, fleet, "--duration", "8", "--log", str(log))
+    rep, err = fly(tmp_path, path, fleet, "--duration", "8", "--log", str(log),
+                   expect_rc=EXIT_SAFETY)
     assert safety_events(rep)[:1] == [("mode", ("b",))], err[-3000:]
     ev = rep["safety"]["events"][0]
     assert ev["mode"] == "AUTO.LOITER"

@@ -32,6 +32,7 @@ from typing import Any
 import pytest
 import yaml
 
+from gcs_formation.cli.fly import EXIT_SAFETY
 from gcs_formation.emulator import (
     EmulatorProcess,
     fleet_for,
@@ -71,9 +72,11 @@ def flight(tmp: Path, *, autopilot: str, mutate: Callable[[dict[str, Any]], None
 def fly(tmp: Path, path: Path, fleet: dict[str, Any], *args: str,
         on_line: Callable[[str, EmulatorProcess], None] | None = None,
         timeout_s: float = 240.0, truth: Path | None = None,
-        speedup: float = SPEEDUP) -> tuple[dict[str, Any], str]:
+        speedup: float = SPEEDUP, expect_rc: int = 0) -> tuple[dict[str, Any], str]:
     """Fly ``path`` against the fleet; ``on_line(line, emu)`` sees each stderr line as it
-    comes; ``truth``: the emulator's truth file. Returns the report and the whole stderr."""
+    comes; ``truth``: the emulator's truth file; ``expect_rc``: the exit status the mission
+    must end with (``cli.fly.EXIT_*``), its reason on the last line. Returns the report and
+    the whole stderr."""
     report = tmp / "report.json"
     lines: list[str] = []
     with EmulatorProcess(fleet, workdir=tmp, truth=truth) as emu:
@@ -96,7 +99,8 @@ def fly(tmp: Path, path: Path, fleet: dict[str, Any], *args: str,
                 p.kill()
                 p.communicate()
     err = "".join(lines)
-    assert p.returncode == 0, err[-4000:]
+    assert p.returncode == expect_rc, f"exit {p.returncode}, expected {expect_rc}\n{err[-4000:]}"
+    assert lines and lines[-1].rstrip().endswith(f"(exit {expect_rc})"), lines[-1:]
     return json.loads(report.read_text()), err
 
 
@@ -174,7 +178,7 @@ def test_separation_breach_holds_the_pair_then_everything_lands(tmp_path: Path) 
         raw["limits"]["collision_distance_m"] = 0.6
 
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=close_slots)
-    rep, err = fly(tmp_path, path, fleet, "--duration", "5")
+    rep, err = fly(tmp_path, path, fleet, "--duration", "5", expect_rc=EXIT_SAFETY)
     assert safety_events(rep) == [("separation", ("a", "b"))], err[-3000:]
     ev = rep["safety"]["events"][0]
     assert ev["value"] < 0.6 and ev["bound"] == 0.6
@@ -199,7 +203,8 @@ def test_obstacle_then_separation_lands_every_vehicle(tmp_path: Path) -> None:
 
     path, fleet, _ = flight(tmp_path, autopilot="px4", mutate=obstacle_and_close_slots)
     # The first breach holds the formation; b still closes on a during the hold.
-    rep, err = fly(tmp_path, path, fleet, "--duration", "5", "--hold-on-loss", "6")
+    rep, err = fly(tmp_path, path, fleet, "--duration", "5", "--hold-on-loss", "6",
+                   expect_rc=EXIT_SAFETY)
     assert safety_events(rep) == [("obstacle", ("c",)), ("separation", ("a", "b"))], \
         err[-3000:]
     assert rep["safety"]["incidents"] == 2
@@ -228,7 +233,8 @@ def test_speed_breach_when_another_station_speeds_a_vehicle_up(tmp_path: Path) -
             intruder[0].close()
 
     try:
-        rep, err = fly(tmp_path, path, fleet, "--duration", "8", on_line=on_line)
+        rep, err = fly(tmp_path, path, fleet, "--duration", "8", on_line=on_line,
+                       expect_rc=EXIT_SAFETY)
     finally:
         for i in intruder:
             i.close()
@@ -248,7 +254,7 @@ def test_formation_error_breach(tmp_path: Path) -> None:
         raw["safety"] = {"formation_error_max_m": 0.3}
 
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=far_start)
-    rep, err = fly(tmp_path, path, fleet, "--duration", "5")
+    rep, err = fly(tmp_path, path, fleet, "--duration", "5", expect_rc=EXIT_SAFETY)
     assert safety_events(rep) == [("formation_error", ("b",))], err[-3000:]
     ev = rep["safety"]["events"][0]
     assert ev["value"] > 0.3 and ev["bound"] == 0.3
@@ -272,7 +278,8 @@ def test_vehicle_switched_out_of_its_setpoint_mode_leaves_at_once(tmp_path: Path
             intruder[0].set_mode(autopilot)
 
     try:
-        rep, err = fly(tmp_path, path, fleet, "--duration", "6", on_line=on_line)
+        rep, err = fly(tmp_path, path, fleet, "--duration", "6", on_line=on_line,
+                       expect_rc=EXIT_SAFETY)
     finally:
         for i in intruder:
             i.close()
@@ -302,7 +309,7 @@ def test_vehicle_whose_position_stops_following_leaves(tmp_path: Path) -> None:
     # ~19 s of station time; the two clocks differ by the start-up) for 6 s, then comes back.
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=long_leg,
                             faults={1: {"freeze_at_s": 14.0, "freeze_for_s": 6.0}})
-    rep, err = fly(tmp_path, path, fleet, "--duration", "14")
+    rep, err = fly(tmp_path, path, fleet, "--duration", "14", expect_rc=EXIT_SAFETY)
     assert safety_events(rep) == [("tracking", ("b",))], err[-3000:]
     ev = rep["safety"]["events"][0]
     assert ev["value"] > 0.3 and ev["bound"] == 0.3

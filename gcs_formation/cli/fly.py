@@ -171,11 +171,59 @@ def run_fly(args: argparse.Namespace) -> int:
         print("gcs-formation: interrupted before take-off", file=sys.stderr)
         return 130
     write_outputs(outcome, report=args.report, plot=args.plot, log=args.log)
+    if not outcome.get("interrupted"):
+        print_metrics(outcome.get("report", {}))
+    code, reason = mission_exit(outcome)
+    # The last line says why, whatever came before it (docs/cli.md "Exit status of fly").
+    print(f"gcs-formation: {reason} (exit {code})", file=sys.stderr)
+    return code
+
+
+#: ``fly``'s exit status by how the mission ended (docs/cli.md). 2 is also bad input, as for
+#: every command; a mission that never connected exits 2 with ``gcs-formation: error: ...``.
+EXIT_COMPLETED = 0
+EXIT_REFUSED = 2
+EXIT_SAFETY = 3
+EXIT_LOST = 4
+EXIT_NOT_ARRIVED = 5
+EXIT_NOT_LANDED = 6
+EXIT_INTERRUPTED = 130
+
+
+def mission_exit(outcome: dict[str, Any]) -> tuple[int, str]:
+    """(exit status, one-line reason) of a ``fly`` outcome.
+
+    The first cause wins, in this order: Ctrl-C, a refusal, a safety event, a lost vehicle,
+    the target never reached, then a vehicle not landed and disarmed at the end (which
+    also turns a completed mission into a failure: the flight is not over while one flies).
+    """
+    rep = outcome.get("report") or {}
+    run = rep.get("run", {})
+    end = (outcome.get("summary") or {}).get("end")
+    # Disarmed with no landed state reported counts as down: a disarmed multicopter is.
+    airborne = [v.get("vehicle", "?") for v in run.get("vehicles", [])
+                if v.get("armed") or v.get("landed") not in ("on_ground", None)]
     if outcome.get("interrupted"):
-        print("gcs-formation: interrupted: vehicles held, then landed", file=sys.stderr)
-        return 130
-    print_metrics(outcome.get("report", {}))
-    return 0
+        return EXIT_INTERRUPTED, "interrupted: vehicles held, then landed"
+    if outcome.get("error"):
+        return EXIT_REFUSED, f"mission failed: {outcome['error']}"
+    if end == "safety":
+        events = rep.get("safety", {}).get("events", [])
+        first = events[0]["text"] if events else "see the report's events"
+        return EXIT_SAFETY, f"mission ended by a safety event: {first}"
+    if end == "lost":
+        lost = ", ".join(run.get("lost") or []) or "a vehicle"
+        return EXIT_LOST, f"mission ended: vehicle lost ({lost})"
+    if end == "not_arrived":
+        t = run.get("formation_time_s")
+        when = f" after {t:.0f} s" if isinstance(t, (int, float)) else ""
+        return EXIT_NOT_ARRIVED, f"mission ended: the formation did not reach the target{when}"
+    if airborne:
+        return EXIT_NOT_LANDED, ("mission ended with vehicles not landed and disarmed: "
+                                 + ", ".join(airborne))
+    if end == "operator":
+        return EXIT_COMPLETED, f"mission ended by the operator ({run.get('final_state')})"
+    return EXIT_COMPLETED, "mission completed: arrived, held and landed"
 
 
 async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, speedup: float,
@@ -224,10 +272,11 @@ async def fly(config: FlightConfig, opts: FlyOptions, *, start_alt_m: float, spe
                         outcome["interrupted"] = True
                         st.note("interrupted: every vehicle holds, then lands")
                     else:
+                        # Not re-raised: the report, the --log and the .tlog of a failed
+                        # mission are written like any other; the exit status says it failed.
+                        outcome["error"] = str(exc)
                         st.note(f"mission failed: {exc}; holding, then landing")
                     await _cleanup(st, signals)
-                    if not interrupted:
-                        raise
                 finally:
                     st.log.stop()
             outcome["report"] = build_report(st, outcome.get("summary", {}))
@@ -354,7 +403,7 @@ def write_outputs(outcome: dict[str, Any], *, report: str | None, plot: str | No
     if plot and traj is not None and st is not None:
         if plot_flight(st, traj, Path(plot)):
             print(f"gcs-formation: plot written to {plot}", file=sys.stderr)
-    if log and st is not None and len(st.log):
+    if log and st is not None:
         Path(log).parent.mkdir(parents=True, exist_ok=True)
         st.log.save_npz(log)
 

@@ -114,7 +114,19 @@ class FlightLog:
         return np.stack(self.age_s)
 
     def save_npz(self, path: str | Path) -> None:
-        """Raw arrays (scenario frame) for later analysis."""
+        """Raw arrays (scenario frame) for later analysis; a flight that never formed (a
+        refusal or a safety stop before the formation phase) writes the same keys, empty."""
+        if not self.t:
+            n = len(self.names)
+            empty = np.zeros((0, n, 3))
+            np.savez_compressed(path, names=np.array(self.names), times_s=np.zeros(0),
+                                positions_m=empty, leader_pos_m=np.zeros((0, 3)),
+                                velocities_mps=empty, accels_mps2=empty,
+                                active=np.zeros((0, n), dtype=bool),
+                                loop_closure=np.zeros(0, dtype=bool), setpoint_pos_m=empty,
+                                setpoint_vel_mps=empty, vehicle_time_s=self.vehicle_times_s(),
+                                age_s=self.ages_s(), t0_s=np.nan)
+            return
         tr = self.trajectory()
         np.savez_compressed(path, names=np.array(self.names), times_s=tr.times_s,
                             positions_m=tr.positions_m, leader_pos_m=tr.leader_pos_m,

@@ -279,7 +279,11 @@ class FlyOptions:
 async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
     """Arm, take off, start, fly to the target, hold, land. Returns the mission summary.
 
-    Raises the first refusal as ``GcsError`` (the caller lands whatever flies).
+    ``summary["end"]`` says why the formation phase ended: ``completed`` (arrived and held,
+    or ``duration_s`` flown), ``safety`` (a safety event), ``lost`` (a vehicle's link),
+    ``not_arrived`` (``max_duration_s`` passed) or ``operator`` (landed or aborted over the
+    control socket or MQTT). Raises the first refusal as ``GcsError`` (the caller lands
+    whatever flies).
     """
     summary: dict[str, Any] = {"lost": [], "completed": False}
     st.note("arming")
@@ -306,23 +310,27 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
             # An operator landed or aborted the formation (MQTT or the control socket).
             st.note(f"operator ended the formation ({st.state}); waiting for the landing")
             summary["operator_ended"] = st.state
+            summary["end"] = "operator"
             break
         if now >= next_progress:
             next_progress += PROGRESS_EVERY_S
             _progress(st, now - t_start, target)
         if st.lost.is_set():
             summary["lost"] = [e.vehicle for e in st.loop.events if e.kind == "stale"]
+            summary["end"] = "lost"
             st.note(f"vehicle lost: holding {opts.hold_on_loss_s:g} s, then landing")
             await _hold_before_landing(st, opts.hold_on_loss_s)
             break
         if st.safety_event.is_set():
             st.note(f"safety event: holding {opts.hold_on_loss_s:g} s, then landing")
+            summary["end"] = "safety"
             await _hold_before_landing(st, opts.hold_on_loss_s)
             break
         elapsed = now - t_start
         if opts.duration_s is not None:
             if elapsed >= opts.duration_s:
                 summary["completed"] = True
+                summary["end"] = "completed"
                 break
         else:
             if ref_at is None and _reference_arrived(st, target, opts.arrive_tol_m):
@@ -332,6 +340,7 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
                 st.note(f"arrived at the target after {elapsed:.1f} s; holding {opts.hold_s:g} s")
             if arrived_at is not None and now - arrived_at >= opts.hold_s:
                 summary["completed"] = True
+                summary["end"] = "completed"
                 break
             if ref_at is not None and arrived_at is None and now - ref_at >= opts.settle_s:
                 # The reference is there but the vehicles do not settle within the tolerance
@@ -340,9 +349,11 @@ async def fly_mission(st: Station, opts: FlyOptions) -> dict[str, Any]:
                         f"all within {opts.arrive_tol_m:g} m of their slots; landing")
                 summary["completed"] = True
                 summary["settled"] = False
+                summary["end"] = "completed"
                 break
         if elapsed > opts.max_duration_s:
             st.note(f"not arrived after {opts.max_duration_s:g} s: holding and landing")
+            summary["end"] = "not_arrived"
             break
         await st.clock.sleep(0.1)
     summary["formation_time_s"] = st.clock.now_s() - t_start
