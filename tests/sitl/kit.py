@@ -470,3 +470,47 @@ class SimBridge:
                 self.proc.kill()
                 self.proc.wait(timeout=10)
         self._sink.close()
+
+
+def back_to_boot_modes(vehicles: list[Vehicle], timeout_s: float = 15.0) -> dict[str, str]:
+    """Put every landed vehicle back in the mode it boots in: PX4 AUTO.LOITER (Hold),
+    ArduCopter STABILIZE. Returns the mode each was in before ("main/sub" for PX4).
+
+    Why: the station arms a vehicle in whatever mode it is in, and after one of its landings
+    that mode is not armable (PX4 AUTO.LAND: "Arming denied: Resolve system health failures
+    first", TEMPORARILY_REJECTED; ArduCopter LAND: "Arm: LAND mode not armable", FAILED), so
+    a second flight on the same instances is refused at arming (docs/sitl.md, "The SITL test
+    tier"). A fresh boot would hide that too, at 42 s per ArduCopter; this is the same
+    starting state, reached over MAVLink by a second client while no station runs."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    before: dict[str, str] = {}
+    for v in vehicles:
+        url = (f"udpin:0.0.0.0:{v.port}" if v.autopilot == "px4" else f"tcp:127.0.0.1:{v.port}")
+        conn = mavutil.mavlink_connection(url, source_system=254, source_component=191)
+        try:
+            deadline = time.monotonic() + timeout_s
+            want = (4 << 16 | 3 << 24) if v.autopilot == "px4" else 0
+            seen = None
+            while time.monotonic() < deadline:
+                hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0)
+                if hb is None or hb.get_srcComponent() != 1:
+                    continue
+                mode = int(hb.custom_mode)
+                if seen is None:
+                    seen = mode
+                    before[v.name] = (f"{mode >> 16 & 0xFF}/{mode >> 24 & 0xFF}"
+                                      if v.autopilot == "px4" else str(mode))
+                if mode == want:
+                    break
+                if v.autopilot == "px4":
+                    conn.mav.command_long_send(v.sysid, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)
+                else:
+                    conn.mav.command_long_send(v.sysid, 1, 176, 0, 1, 0, 0, 0, 0, 0, 0)
+            else:
+                raise RuntimeError(f"{v.name}: not back in its boot mode within {timeout_s} s "
+                                   f"(mode {seen})")
+        finally:
+            conn.close()
+    return before

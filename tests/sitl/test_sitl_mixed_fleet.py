@@ -106,6 +106,21 @@ def flown() -> dict[str, kit.Flight]:
     return {}
 
 
+def _leader_now(fleet: kit.SitlFleet, flown: dict[str, kit.Flight]) -> list[float]:
+    """Where the leader stands (plan view, the flight files' frame): the last sample of the
+    module's last flight, else its home (so each test also runs alone, ``-k``)."""
+    for label in ("cut", "operator", "sitl"):
+        f = flown.get(label)
+        log = None if f is None else f.out / f"{f.label}-log.npz"
+        if log is not None and log.is_file():
+            d = np.load(log)
+            k = [str(x) for x in d["names"]].index("leader")
+            x, y = d["positions_m"][-1, k, :2]
+            return [round(float(x), 2), round(float(y), 2), 0.0]
+    k = [v.name for v in fleet.vehicles].index("leader")
+    return [round(k * kit.home_spacing_m(), 2), 0.0, 0.0]
+
+
 def _metrics_ok(f: kit.Flight, label: str) -> None:
     r = f.report
     assert r, f"{label}: no report (exit {f.returncode}); last lines:\n" + "\n".join(f.lines[-30:])
@@ -160,12 +175,15 @@ def _answered_ok(p: subprocess.CompletedProcess, names: list[str], what: str) ->
             f"{what}: no 'ok' line for {n}: {p.stdout}")
 
 
-def test_operator_path_run_driven_by_every_command(fleet: kit.SitlFleet, out: Path) -> None:
+def test_operator_path_run_driven_by_every_command(fleet: kit.SitlFleet, out: Path,
+                                                   flown: dict[str, kit.Flight]) -> None:
     """``run`` against SITL; status, arm, takeoff, start, stop, land each answered."""
     fleet.wait_armable()
-    # Where the chevron left the fleet (its target); a short leg north-south, no obstacles.
+    left_in = kit.back_to_boot_modes(fleet.vehicles)   # the re-arm bug: kit.back_to_boot_modes
+    # From where the chevron left the fleet (its target), a short leg south, no obstacles.
+    here = _leader_now(fleet, flown)
     flight = kit.flight_yaml(CHEVRON, fleet.vehicles,
-                             leader={"start_m": [9.08, 45.0, 0.0], "target_m": [9.08, 42.0, 0.0]},
+                             leader={"start_m": here, "target_m": [here[0], here[1] - 3, 0.0]},
                              obstacles=[])
     d = out / "operator"
     d.mkdir(parents=True, exist_ok=True)
@@ -224,9 +242,12 @@ def test_operator_path_run_driven_by_every_command(fleet: kit.SitlFleet, out: Pa
                     run.kill()
                     run.wait()
     assert run.returncode in (0, 130), (d / "run.log").read_text()[-2000:]
+    flown["operator"] = kit.Flight("run", run.returncode, {}, [], time.monotonic() - t0, d)
     kit.FIGURES.append("SITL operator path (run + status/arm/takeoff/start/stop/land): "
                        + ", ".join(f"{k} {v:.1f} s" for k, v in steps.items())
-                       + f", all 5 landed+disarmed, wall {time.monotonic() - t0:.0f} s")
+                       + f", all 5 landed+disarmed, wall {time.monotonic() - t0:.0f} s"
+                       + ", modes left by the chevron's landing "
+                       + " ".join(f"{k}={v}" for k, v in left_in.items()))
 
 
 # -- a link cut on real SITL ---------------------------------------------------------------
@@ -267,8 +288,9 @@ class Watch(threading.Thread):
 
 
 def test_link_cut_mid_flight_fails_safe_and_nothing_collides(
-        fleet: kit.SitlFleet, out: Path) -> None:
+        fleet: kit.SitlFleet, out: Path, flown: dict[str, kit.Flight]) -> None:
     fleet.wait_armable()
+    kit.back_to_boot_modes(fleet.vehicles)   # the re-arm bug: kit.back_to_boot_modes
     cut_name = "right2"
     cut = next(v for v in fleet.vehicles if v.name == cut_name)
     d = out / "cut"
@@ -280,9 +302,11 @@ def test_link_cut_mid_flight_fails_safe_and_nothing_collides(
                 for v in fleet.vehicles]
         # Back south through both obstacles from where the operator path left the fleet;
         # the vehicles' own GCS-loss failsafe set to land before take-off.
+        here = _leader_now(fleet, flown)
+        back = -32.0 if here[1] > 20 else 32.0
         flight = kit.flight_yaml(CHEVRON, fleet.vehicles, urls=urls,
-                                 leader={"start_m": [9.08, 42.0, 0.0],
-                                         "target_m": [9.08, 10.0, 0.0]},
+                                 leader={"start_m": here,
+                                         "target_m": [here[0], here[1] + back, 0.0]},
                                  safety={"lost_link_failsafe": "land"})
 
         def on_line(line: str) -> None:
@@ -292,6 +316,7 @@ def test_link_cut_mid_flight_fails_safe_and_nothing_collides(
                 cut_at.append(time.monotonic())
 
         f = kit.fly(flight, d, "cut", hold_s=HOLD_S, on_line=on_line, timeout_s=400)
+        flown["cut"] = f
     # The cut vehicle, seen on its own port: LAND (mode 9) by FS_GCS, then disarmed.
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
@@ -339,10 +364,13 @@ def _min_sep_after_cut(f: kit.Flight, watch: Watch, t_cut: float, cut_name: str)
     log = np.load(f.out / f"{f.label}-log.npz")
     names = [str(x) for x in log["names"]]
     times, pos = log["times_s"], log["positions_m"]
-    # The station's clock of the cut: its stale event, minus the staleness it waited.
-    ev = f.report["link"]["stale_events"][0]
-    t_stale = float(ev["t_s"])
-    keep = times >= t_stale - 1.0
+    # The cut in the log's own time: the first tick the cut vehicle is out of the formation
+    # (its stale event) after it was in.
+    active = log["active"][:, names.index(cut_name)].astype(bool)
+    first_in = int(np.argmax(active))
+    out_at = first_in + int(np.argmin(active[first_in:]))
+    assert not active[out_at], "the cut vehicle never left the formation in the log"
+    keep = times >= times[out_at] - 1.0
     start_alt = float(f.report.get("settings", {}).get("start_alt_m", 5.0))
     best = np.inf
     for k, n in enumerate(names):
