@@ -15,7 +15,8 @@ Printed: the report's metrics per column, the horizontal position std of every v
 the formation holds at the target, peak speed, landed; ``--json`` writes them.
 
 Needs the SITL builds (``../shared/sitl/README.md``); exits 2 with the reason when they are
-absent. CI cannot run this (no SITL there); tests that need SITL are skipped likewise.
+absent. CI flies the ``sitl`` test tier instead (``tests/sitl/``, docs/sitl.md): the same
+mixed fleet and file, each instance on ports of its own, from the kit's prebuilt binaries.
 Environment: ``SITL_KIT`` (default ``<repo>/../shared/sitl``), ``SITL_DIR`` (``~/sitl``).
 """
 
