@@ -401,9 +401,12 @@ class Flight:
 
 
 def fly(flight: dict[str, Any], out: Path, label: str, *, hold_s: float = 5.0,
-        timeout_s: float = 600.0, on_line: Any = None, extra: tuple[str, ...] = ()) -> Flight:
+        timeout_s: float = 600.0, on_line: Any = None, extra: tuple[str, ...] = (),
+        cancel: Any = None) -> Flight:
     """``python3 -m gcs_formation fly`` on ``flight`` (written to ``out/label.yaml``); every
-    output line goes to ``out/label-fly.log`` and to ``on_line(line)`` as it comes."""
+    output line goes to ``out/label-fly.log`` and to ``on_line(line)`` as it comes. Past
+    ``timeout_s``, or once ``cancel`` (a threading.Event) is set, it gets SIGINT (the station
+    then lands what is airborne), SIGKILL 60 s later."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{label}.yaml"
     path.write_text(yaml.safe_dump(flight, sort_keys=False))
@@ -425,10 +428,10 @@ def fly(flight: dict[str, Any], out: Path, label: str, *, hold_s: float = 5.0,
                 sink.flush()
                 if on_line is not None:
                     on_line(line.rstrip("\n"))
-                if time.monotonic() > deadline:
+                if time.monotonic() > deadline or (cancel is not None and cancel.is_set()):
                     break
         finally:
-            if p.poll() is None and time.monotonic() > deadline:
+            if p.poll() is None:
                 # SIGINT first: the station then lands what is airborne.
                 p.send_signal(signal.SIGINT)
                 try:

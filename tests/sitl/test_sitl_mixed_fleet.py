@@ -42,6 +42,9 @@ SPEC = [("left2", "px4"), ("left1", "px4"), ("leader", "px4"),
         ("right1", "ardupilot"), ("right2", "ardupilot")]
 CHEVRON = kit.REPO / "vehicles" / "chevron.yaml"
 HOLD_S = 5.0
+#: The chevron arrives after 128 s of formation flight (every run so far): a loop that never
+#: gets there lands at 200 s instead of the station's default 400 s, and fails on arrival.
+MAX_DURATION = ("--max-duration", "200")
 
 #: Measured on the mixed chevron (docs/sitl.md, 2026-12-17, hold 20 s): post-avoidance
 #: 0.115-0.136 m; the bar of the SITL table is 0.10 m for ArduCopter alone, PX4 SIH's
@@ -80,6 +83,7 @@ def emulator_flight(fleet: kit.SitlFleet, out: Path
                     ) -> Iterator[concurrent.futures.Future[kit.Flight]]:
     """The emulator's chevron, started at once (it flies while SITL boots and flies)."""
     pool = concurrent.futures.ThreadPoolExecutor(1)
+    cancel = threading.Event()   # set at teardown: a module that failed early waits for nothing
 
     def run() -> kit.Flight:
         n_px4 = sum(1 for v in fleet.vehicles if v.autopilot == "px4")
@@ -90,13 +94,15 @@ def emulator_flight(fleet: kit.SitlFleet, out: Path
         try:
             flight = kit.flight_yaml(CHEVRON, fleet.vehicles, urls=urls,
                                      sysids=list(range(1, len(urls) + 1)))
-            return kit.fly(flight, out / "emulator", "emulator", hold_s=HOLD_S)
+            return kit.fly(flight, out / "emulator", "emulator", hold_s=HOLD_S,
+                           extra=MAX_DURATION, cancel=cancel)
         finally:
             sb.stop()
 
     fut = pool.submit(run)
     yield fut
-    concurrent.futures.wait([fut], timeout=400)
+    cancel.set()
+    concurrent.futures.wait([fut], timeout=120)
     pool.shutdown(wait=False, cancel_futures=True)
 
 
@@ -138,10 +144,12 @@ def test_mixed_fleet_flies_the_chevron_take_off_to_landing(
         fleet: kit.SitlFleet, emulator_flight: concurrent.futures.Future[kit.Flight],
         out: Path, flown: dict[str, kit.Flight]) -> None:
     fleet.wait_armable()
-    f = kit.fly(kit.flight_yaml(CHEVRON, fleet.vehicles), out / "sitl", "sitl", hold_s=HOLD_S)
+    f = kit.fly(kit.flight_yaml(CHEVRON, fleet.vehicles), out / "sitl", "sitl", hold_s=HOLD_S,
+                extra=MAX_DURATION)
     flown["sitl"] = f
     kit.figures_line("SITL mixed chevron (3 PX4 SIH + 2 ArduCopter)", f)
     _metrics_ok(f, "SITL")
+    assert f.report["arrival_time_s"] is not None, "the formation never arrived"
     post = f.report["post_avoidance_error_mean_m"]
     assert post is not None and post <= POST_AVOIDANCE_MAX_M, post
 
