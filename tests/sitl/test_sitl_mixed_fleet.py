@@ -226,10 +226,13 @@ def test_operator_path_run_driven_by_every_command(fleet: kit.SitlFleet, out: Pa
             st = _cli("status", "--json", socket_path=sock)
             assert st.returncode == 0 and json.loads(st.stdout)["status"]["state"] in (
                 "assembling", "formation"), st.stdout[:2000]
-            for cmd in ("stop", "land"):
+            for cmd, then in (("stop", ("holding",)), ("land", ("landing", "landed"))):
                 t = time.monotonic()
                 _answered_ok(_cli(cmd, socket_path=sock), names, cmd)
                 steps[cmd] = time.monotonic() - t
+                st = _cli("status", "--json", socket_path=sock)
+                state = json.loads(st.stdout)["status"]["state"] if st.returncode == 0 else None
+                assert state in then, f"after {cmd}: station state {state!r}, not {then}"
             deadline = time.monotonic() + 90
             while True:
                 st = _cli("status", "--json", socket_path=sock)
