@@ -25,6 +25,8 @@ from gcs_formation.cli.fly import (
     EXIT_SAFETY,
     mission_exit,
 )
+from gcs_formation.emulator import EmulatorProcess
+from tests.test_station_flight import finish, gcs, scenario
 from tests.test_station_safety_flight import all_landed, flight, fly
 
 
@@ -91,3 +93,18 @@ def test_the_codes_are_distinct() -> None:
     codes = [EXIT_COMPLETED, EXIT_REFUSED, EXIT_SAFETY, EXIT_LOST, EXIT_NOT_ARRIVED,
              EXIT_NOT_LANDED, EXIT_INTERRUPTED]
     assert len(set(codes)) == len(codes)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_a_second_flight_on_the_same_vehicles_arms_from_the_mode_they_landed_in(
+        tmp_path: Path, autopilot: str) -> None:
+    # After a landing ArduPilot stays in LAND and PX4 in its landing mode, where neither arms
+    # (seen on real SITL by the tier, tests/sitl/): the station leaves that mode first.
+    path, fleet, _ = scenario(tmp_path, autopilot=autopilot, n=2)
+    with EmulatorProcess(fleet, workdir=tmp_path):
+        for flight_no in (1, 2):
+            rc, _, err = finish(gcs("fly", str(path), "--start-alt", "2", "--no-table",
+                                    "--speedup", "2", "--duration", "2", "--hold-on-loss",
+                                    "1"), 240)
+            assert rc == EXIT_COMPLETED, f"flight {flight_no}: {err[-3000:]}"

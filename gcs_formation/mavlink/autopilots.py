@@ -97,6 +97,9 @@ class Autopilot:
 
     name: ClassVar[str] = "generic"
     offboard_mode: ClassVar[str | None] = None
+    #: Modes the autopilot refuses to arm in, and the mode ``prepare_arm`` switches to.
+    not_armable: ClassVar[frozenset[str]] = frozenset()
+    arm_mode: ClassVar[str | None] = None
     modes: ClassVar[dict[str, tuple[int, int]]] = {}   # name -> (main/number, sub)
     aliases: ClassVar[dict[str, str]] = {}
     #: (message id, rate Hz) asked for with SET_MESSAGE_INTERVAL on connect; ``None`` rate
@@ -132,6 +135,18 @@ class Autopilot:
                               "acceleration")
 
     # ---- flight procedures (Vehicle calls these; they call back into the Vehicle)
+    async def prepare_arm(self, v: FlownVehicle) -> None:
+        """Leave a mode this autopilot refuses to arm in for ``arm_mode``.
+
+        Why: after a landing the vehicle stays in the mode that landed it (PX4 OFFBOARD or
+        AUTO.LAND, ArduPilot LAND), and both refuse to arm there (measured on SITL: PX4
+        TEMPORARILY_REJECTED "Resolve system health failures first", ArduCopter FAILED "Arm:
+        LAND mode not armable"), so a second flight on the same vehicles never started.
+        """
+        mode = v.telemetry.mode
+        if self.arm_mode is not None and mode in self.not_armable:
+            await v.set_mode(self.arm_mode)
+
     async def takeoff(self, v: FlownVehicle, alt_m: float, *, wait: bool,
                       timeout_s: float) -> None:
         raise VehicleError(f"takeoff is not supported for autopilot {self.name}", vehicle=v.name)
@@ -168,6 +183,10 @@ class PX4(Autopilot):
 
     name = "px4"
     offboard_mode = "OFFBOARD"
+    # OFFBOARD without a setpoint stream fails the health check; the landing and return
+    # modes are not armable (PX4 commander's mode requirements). Hold is.
+    not_armable = frozenset({"OFFBOARD", "AUTO.LAND", "AUTO.RTL", "AUTO.PRECLAND"})
+    arm_mode = "AUTO.LOITER"
     modes: ClassVar[dict[str, tuple[int, int]]] = {
         "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0),
         "AUTO.READY": (4, 1), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3),
@@ -253,6 +272,10 @@ class ArduPilot(Autopilot):
 
     name = "ardupilot"
     offboard_mode = "GUIDED"
+    # Copter's Mode::allows_arming() is false for these; the station takes off in GUIDED.
+    not_armable = frozenset({"LAND", "RTL", "SMART_RTL", "AUTO_RTL", "AUTO", "CIRCLE",
+                             "BRAKE", "FOLLOW", "AVOID_ADSB", "AUTOROTATE"})
+    arm_mode = "GUIDED"
     modes: ClassVar[dict[str, tuple[int, int]]] = {
         "STABILIZE": (0, 0), "ACRO": (1, 0), "ALT_HOLD": (2, 0), "AUTO": (3, 0),
         "GUIDED": (4, 0), "LOITER": (5, 0), "RTL": (6, 0), "CIRCLE": (7, 0), "LAND": (9, 0),

@@ -74,6 +74,7 @@ async def arm(st: Station, vehicle: str | None = None) -> list[Result]:
             except GcsError:
                 raise GcsError(f"pre-arm checks not passing after {PREARM_WAIT_S:g} s "
                                "(GPS/EKF not ready?)") from None
+        await m.vehicle.autopilot.prepare_arm(m.vehicle)
         await m.vehicle.arm()
         m.state = "armed"
         return "armed"

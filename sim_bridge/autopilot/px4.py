@@ -219,6 +219,10 @@ class PX4(Autopilot):
             return "Arming denied: Preflight Fail: EKF not ready"
         if self.main_mode in (MANUAL, ACRO, STABILIZED, ALTCTL, POSCTL):
             return "Arming denied: manual control lost"
+        if self.main_mode == OFFBOARD and not self.offboard_signal():
+            # PX4 SIH, measured: left in OFFBOARD by a landing, with no setpoint stream, it
+            # refuses TEMPORARILY_REJECTED with this text until the mode is changed.
+            return "Arming denied: Resolve system health failures first"
         return None
 
     def armed_text(self) -> str:
