@@ -187,7 +187,8 @@ def test_operator_path_run_driven_by_every_command(fleet: kit.SitlFleet, out: Pa
                                                    flown: dict[str, kit.Flight]) -> None:
     """``run`` against SITL; status, arm, takeoff, start, stop, land each answered."""
     fleet.wait_armable()
-    left_in = kit.back_to_boot_modes(fleet.vehicles)   # the re-arm bug: kit.back_to_boot_modes
+    # No mode reset: the vehicles are where the chevron's landing left them (PX4 OFFBOARD or
+    # AUTO.LAND, ArduCopter LAND, none armable), and the station must arm them from there.
     # From where the chevron left the fleet (its target), a short leg south, no obstacles.
     here = _leader_now(fleet, flown)
     flight = kit.flight_yaml(CHEVRON, fleet.vehicles,
@@ -256,9 +257,7 @@ def test_operator_path_run_driven_by_every_command(fleet: kit.SitlFleet, out: Pa
     flown["operator"] = kit.Flight("run", run.returncode, {}, [], time.monotonic() - t0, d)
     kit.FIGURES.append("SITL operator path (run + status/arm/takeoff/start/stop/land): "
                        + ", ".join(f"{k} {v:.1f} s" for k, v in steps.items())
-                       + f", all 5 landed+disarmed, wall {time.monotonic() - t0:.0f} s"
-                       + ", modes left by the chevron's landing "
-                       + " ".join(f"{k}={v}" for k, v in left_in.items()))
+                       + f", all 5 landed+disarmed, wall {time.monotonic() - t0:.0f} s")
 
 
 # -- a link cut on real SITL ---------------------------------------------------------------
@@ -301,7 +300,6 @@ class Watch(threading.Thread):
 def test_link_cut_mid_flight_fails_safe_and_nothing_collides(
         fleet: kit.SitlFleet, out: Path, flown: dict[str, kit.Flight]) -> None:
     fleet.wait_armable()
-    kit.back_to_boot_modes(fleet.vehicles)   # the re-arm bug: kit.back_to_boot_modes
     cut_name = "right2"
     cut = next(v for v in fleet.vehicles if v.name == cut_name)
     d = out / "cut"
