@@ -75,12 +75,22 @@ class SigningConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class Limits:
-    """Hard limits: acceleration norm and speed caps (None = no cap), and what counts as a
-    collision (two vehicles closer than ``collision_distance_m`` centre to centre)."""
+    """Hard limits: acceleration norm and speed caps (None = no cap), what counts as a
+    collision (two vehicles closer than ``collision_distance_m`` centre to centre), and how
+    close to an obstacle's surface a vehicle may come (``obstacle_margin_m``; None: the
+    collision distance). The improved variant's flight loop keeps both with its safety
+    filter (docs/control.md "Safety filter")."""
 
     accel_mps2: float | None = None
     speed_mps: float | None = None
     collision_distance_m: float = 0.2
+    obstacle_margin_m: float | None = None
+
+    @property
+    def obstacle_margin(self) -> float:
+        """The margin in force (m): ``obstacle_margin_m``, else the collision distance."""
+        return (self.collision_distance_m if self.obstacle_margin_m is None
+                else float(self.obstacle_margin_m))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -219,7 +219,7 @@ def _obstacles(ctx: _Ctx, raw: Any) -> Obstacles:
 
 def _limits(ctx: _Ctx, raw: Any) -> Limits:
     m = _mapping(ctx, {} if raw is None else raw, "limits",
-                 ("accel_mps2", "speed_mps", "collision_distance_m"))
+                 ("accel_mps2", "speed_mps", "collision_distance_m", "obstacle_margin_m"))
     return Limits(
         accel_mps2=_opt_number(ctx, m.get("accel_mps2"), "limits.accel_mps2",
                                minimum=0.0, strict=True),
@@ -227,6 +227,8 @@ def _limits(ctx: _Ctx, raw: Any) -> Limits:
                               minimum=0.0, strict=True),
         collision_distance_m=_number(ctx, m.get("collision_distance_m", 0.2),
                                      "limits.collision_distance_m", minimum=0.0),
+        obstacle_margin_m=_opt_number(ctx, m.get("obstacle_margin_m"),
+                                      "limits.obstacle_margin_m", minimum=0.0),
     )
 
 

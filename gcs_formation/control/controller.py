@@ -23,6 +23,10 @@ the same numbers (docs/contracts.md "Sampled loop", docs/loop-design.md):
    wind, trim), which a proportional loop leaves at disturbance / k_p.
 5. **Safety** (gcs_formation.safety, in this order): geofence push, speed limit (the velocity
    one period ahead), acceleration norm cap, NaN/inf refusal (``SafetyError``; never emitted).
+   Then the **safety filter** (``settings.barrier``, control/barrier.py) on the state the
+   vehicles track (the models with ``law_input: model``, else the predicted measurements):
+   the command closest to the law's that keeps every pair and every obstacle margin, within
+   the cap; the vehicles it cannot serve brake and are listed in ``Setpoints.barrier``.
 6. **Setpoint form.** ``accel``: acceleration only. ``vel_accel`` / ``pos_vel_accel``: the
    velocity / position a vehicle would have if it followed the commanded accelerations
    exactly, i.e. a per-vehicle double-integrator *model* driven by the same commands, started
@@ -70,7 +74,6 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -78,8 +81,10 @@ import numpy as np
 from gcs_formation import safety
 from gcs_formation.errors import SafetyError
 
+from .barrier import safety_filter
 from .law import FormationLaw
 from .leader import leader_accel
+from .loop_settings import SETPOINT_FORMS, LoopSettings, Setpoints, clip_norm, fence_bounds
 
 if TYPE_CHECKING:
     from .escape import Escape
@@ -92,133 +97,8 @@ __all__ = [
     "Setpoints",
 ]
 
-SetpointForm = Literal["accel", "vel_accel", "pos_vel_accel"]
-SETPOINT_FORMS: tuple[str, ...] = ("accel", "vel_accel", "pos_vel_accel")
 #: Fine step of the leader reference between ticks (s): the paper reproduction's dt.
 DEFAULT_INTERNAL_STEP_S = 0.001
-
-
-@dataclass(frozen=True, kw_only=True)
-class LoopSettings:
-    """How a tick is computed (units in the names; see the module docstring).
-
-    The first six fields are the contract's. The rest are documented extensions, all with
-    defaults that leave the contract's behaviour unchanged.
-    """
-
-    period_s: float = 0.02
-    predict: bool = True
-    setpoint_form: SetpointForm = "accel"
-    accel_limit_mps2: float | None = None
-    speed_limit_mps: float | None = None
-    internal_step_s: float | None = None
-    integral_gain_s3: float = 0.0
-    integral_band_m: float = 0.3
-    integral_limit_mps2: float = 1.0
-    model_radius_m: float = 0.5
-    model_radius_mps: float = 0.5
-    law_input: Literal["measured", "model"] = "measured"
-    drag_ff_per_s: float | tuple[float, ...] = 0.0
-    setpoint_lead_s: float = 0.0
-    geofence: Any = None
-    fence_margin_m: float = 1.0
-    fence_push_mps2: float = 2.0
-    hold_decel_mps2: float = 1.0
-    #: Per vehicle: a tighter cap on the command than ``accel_limit_mps2`` (what that
-    #: vehicle's autopilot can follow; a mixed fleet has one per autopilot). None: none.
-    vehicle_accel_limit_mps2: tuple[float, ...] | None = None
-
-    def __post_init__(self) -> None:
-        def positive(name: str, value: float | None, allow_none: bool = False) -> None:
-            if value is None and allow_none:
-                return
-            if (value is None or isinstance(value, bool) or not math.isfinite(float(value))
-                    or not value > 0):
-                raise SafetyError(f"loop settings: {name}: expected a number > 0 (got {value!r})")
-
-        def non_negative(name: str, value: float) -> None:
-            if isinstance(value, bool) or not math.isfinite(float(value)) or value < 0:
-                raise SafetyError(f"loop settings: {name}: expected a number >= 0 "
-                                  f"(got {value!r})")
-
-        positive("period_s", self.period_s)
-        positive("accel_limit_mps2", self.accel_limit_mps2, allow_none=True)
-        positive("speed_limit_mps", self.speed_limit_mps, allow_none=True)
-        positive("internal_step_s", self.internal_step_s, allow_none=True)
-        for name in ("integral_gain_s3", "integral_band_m", "integral_limit_mps2",
-                     "model_radius_m", "model_radius_mps", "fence_push_mps2",
-                     "setpoint_lead_s"):
-            non_negative(name, getattr(self, name))
-        drag = self.drag_ff_per_s
-        for i, d in enumerate(drag if isinstance(drag, tuple) else (drag,)):
-            non_negative("drag_ff_per_s" if not isinstance(drag, tuple)
-                         else f"drag_ff_per_s[{i}]", d)
-        for i, cap in enumerate(self.vehicle_accel_limit_mps2 or ()):
-            # inf: no cap of its own for that vehicle (a PX4 beside ArduPilots, no file cap).
-            if isinstance(cap, bool) or not float(cap) > 0:
-                raise SafetyError(f"loop settings: vehicle_accel_limit_mps2[{i}]: expected a "
-                                  f"number > 0 (got {cap!r})")
-        positive("fence_margin_m", self.fence_margin_m)
-        positive("hold_decel_mps2", self.hold_decel_mps2)
-        if self.law_input not in ("measured", "model"):
-            raise SafetyError(f"loop settings: law_input: expected measured or model "
-                              f"(got {self.law_input!r})")
-        if self.setpoint_form not in SETPOINT_FORMS:
-            raise SafetyError(f"loop settings: setpoint_form: expected one of "
-                              f"{', '.join(SETPOINT_FORMS)} (got {self.setpoint_form!r})")
-
-    def replace(self, **changes: Any) -> LoopSettings:
-        """A copy with some fields changed (validated again)."""
-        return dataclasses.replace(self, **changes)
-
-
-@dataclass(frozen=True)
-class Setpoints:
-    """What one tick produces (ENU, per vehicle).
-
-    ``accel_mps2`` (n, 3) always finite and within the limits; ``vel_mps`` / ``pos_m`` (n, 3)
-    when the form carries them, else None; ``leader_pos_m`` / ``leader_vel_mps`` (3,) the
-    reference at ``now_s``; ``loop_closure_active`` the leader's loop-closure flag;
-    ``leader_accel_mps2`` (3,) the reference's acceleration; ``held`` the operator's hold.
-    """
-
-    accel_mps2: np.ndarray
-    vel_mps: np.ndarray | None
-    pos_m: np.ndarray | None
-    leader_pos_m: np.ndarray
-    leader_vel_mps: np.ndarray
-    loop_closure_active: bool
-    leader_accel_mps2: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    held: bool = False
-
-
-def _fence_bounds(fence: Any, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The box the leader reference may fly in so every slot stays in a box geofence."""
-    lo = getattr(fence, "min_m", None)
-    hi = getattr(fence, "max_m", None)
-    if getattr(fence, "kind", None) == "cylinder" and fence.radius_m is not None:
-        # The box inscribed in the cylinder's disc: conservative, and a box is what the
-        # planner's grid is.
-        r = float(fence.radius_m) / math.sqrt(2.0)
-        z_lo = -1e3 if fence.min_alt_m is None else float(fence.min_alt_m)
-        z_hi = 1e3 if fence.max_alt_m is None else float(fence.max_alt_m)
-        lo, hi = (-r, -r, z_lo), (r, r, z_hi)
-    if lo is None or hi is None:
-        return None
-    off = np.asarray(offsets, dtype=float)
-    return (np.asarray(lo, dtype=float) - off.min(axis=0),
-            np.asarray(hi, dtype=float) - off.max(axis=0))
-
-
-def _clip_norm(d: np.ndarray, radius: float) -> np.ndarray:
-    """Rows of d scaled down to at most ``radius`` in norm."""
-    if radius <= 0:
-        return np.zeros_like(d)
-    norm = np.linalg.norm(d, axis=1)
-    over = norm > radius
-    out = d.copy()
-    out[over] *= (radius / norm[over])[:, None]
-    return out
 
 
 class FormationController:
@@ -278,7 +158,7 @@ class FormationController:
         self._reshape: tuple[np.ndarray, np.ndarray, float | None, float] | None = None
         self.ticks = 0
         fence = self.settings.geofence
-        bounds = None if fence is None else _fence_bounds(fence, law.offsets_m)
+        bounds = None if fence is None else fence_bounds(fence, law.offsets_m)
         self._bounds = bounds
         #: The leader reference's escape of local minima (None: off or no obstacles).
         self.escape = law.escape(x0, bounds_m=bounds)
@@ -480,6 +360,14 @@ class FormationController:
             u = u - self._integral(lx - slots, act, dt)
         u[~act] = 0.0
         u = self._clamp(u, lx, lv)
+        barrier = None
+        if s.barrier is not None:
+            # Last, so nothing after it undoes what it keeps; within the same caps.
+            res = safety_filter(u, lx, lv, settings=s.barrier, period_s=s.period_s,
+                                obstacles=self.law.obstacles, cap_mps2=self._cap_each,
+                                active=act, extra_reaction_s=age,
+                                offset_m=None if s.law_input != "model" else x - lx)
+            u, barrier = res.accel_mps2.copy(), res.report
 
         vel_sp = pos_sp = None
         if s.setpoint_form != "accel":
@@ -509,7 +397,7 @@ class FormationController:
         if vel_sp is not None:
             vel_sp[~act] = 0.0
             if s.speed_limit_mps is not None:
-                vel_sp = _clip_norm(vel_sp, s.speed_limit_mps)
+                vel_sp = clip_norm(vel_sp, s.speed_limit_mps)
 
         safety.refuse_non_finite("accel setpoint", a_out)
         safety.refuse_non_finite("velocity setpoint", vel_sp)
@@ -527,7 +415,7 @@ class FormationController:
         self.ticks += 1
         return Setpoints(accel_mps2=a_out, vel_mps=vel_sp, pos_m=pos_sp, leader_pos_m=xd,
                          leader_vel_mps=vd, loop_closure_active=self._lc,
-                         leader_accel_mps2=ad, held=self._held)
+                         leader_accel_mps2=ad, held=self._held, barrier=barrier)
 
     def _integral(self, err: np.ndarray, act: np.ndarray, dt: float) -> np.ndarray:
         s = self.settings
@@ -569,6 +457,6 @@ class FormationController:
             # A vehicle that (re)joins starts its model at its measurement.
             joined = act & ~self._was_active
             mx[joined], mv[joined] = x[joined], v[joined]
-        mx = x + _clip_norm(mx - x, s.model_radius_m)
-        mv = v + _clip_norm(mv - v, s.model_radius_mps)
+        mx = x + clip_norm(mx - x, s.model_radius_m)
+        mv = v + clip_norm(mv - v, s.model_radius_mps)
         return mx, mv

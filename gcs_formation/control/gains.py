@@ -172,6 +172,9 @@ class Switches:
     closure cannot, and a target that cannot be reached is reported and held (escape.py).
     ``saturation_priority``: under the acceleration cap the obstacle repulsion gets the cap
     first and the rest of the law (inter-vehicle repulsion included) what is left (law.py).
+    ``safety_filter``: the flight loop (``FormationController``) passes the law's command
+    through the barrier filter that keeps ``limits.collision_distance_m`` between pairs and
+    ``limits.obstacle_margin_m`` from obstacles (barrier.py); the law itself is unchanged.
     """
 
     target_near_scaled: bool
@@ -183,6 +186,7 @@ class Switches:
     min_d_safe: float
     escape: bool = False
     saturation_priority: bool = False
+    safety_filter: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -224,6 +228,7 @@ class Switches:
             return cls(target_near_scaled=True, obstacle_gradient=True,
                        repulsion_corrected=True, relative_damping=True,
                        loop_trigger_excludes_damping=True, signed_loop_noise=True,
-                       min_d_safe=0.5, escape=True, saturation_priority=True)
+                       min_d_safe=0.5, escape=True, saturation_priority=True,
+                       safety_filter=True)
         raise ControlInputError(
             f"variant: expected 'paper', 'improved' or 'printed', got {variant!r}")

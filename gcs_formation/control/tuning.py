@@ -41,6 +41,7 @@ from typing import Any
 
 from gcs_formation.errors import SafetyError
 
+from .barrier import BarrierSettings
 from .controller import LoopSettings
 from .gains import PAPER_GAINS, Gains
 from .sampled_loop import (
@@ -68,6 +69,7 @@ __all__ = [
     "REPULSION_RATIO",
     "SAL_SHARE",
     "FlightProfile",
+    "barrier_settings",
     "flight_gains",
     "follower_loop_gains",
     "gains_for_config",
@@ -125,7 +127,10 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
     # drag): the ground-station loop is unstable there at k_v = 12 s^-1. Its position loop
     # tracks an ideal model well once the drag is fed forward (SIH_KDV / SIH_MASS = 1 /s).
     "px4": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
-            "drag_ff_per_s": 1.0},
+            "drag_ff_per_s": 1.0,
+            # The safety filter's budget (benchmarks/barrier_budget.py, PX4's plant model):
+            # braking at 2 m/s^2 from v it stops <= 0.047 m + 0.15 s * v past its model.
+            "brake_mps2": 2.0, "tracking_margin_m": 0.05, "reaction_s": 0.15},
     # ArduPilot jerk-limits (5 m/s^3) every acceleration it is given: a loop closed through
     # that diverges; its own kinematic target + position loop tracks the ideal model.
     # Drag feed-forward makes it worse (its target integrates the extra acceleration).
@@ -139,8 +144,13 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
     # 0.067 m (docs/sitl.md). The station reads WPNAV_ACCEL from each vehicle; this is its
     # default (AC_WPNav.cpp WPNAV_ACCELERATION, 250 cm/s^2), used when the read fails.
     "ardupilot": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
-                  "drag_ff_per_s": 0.0, "guidance_accel_mps2": 2.5},
+                  "drag_ff_per_s": 0.0, "guidance_accel_mps2": 2.5,
+                  # Safety filter budget (benchmarks/barrier_budget.py, ArduPilot's plant
+                  # model): braking at 1 m/s^2 it stops <= 0.049 m + 0.07 s * v past its model.
+                  "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.07},
 }
+#: The safety filter's braking without an autopilot profile (m/s²; capped by the vehicle's cap).
+BARRIER_BRAKE_MPS2 = 2.0
 #: Share of an autopilot's own guidance acceleration limit (``guidance_accel_mps2``,
 #: ArduPilot's WPNAV_ACCEL) that its model may ask for.
 GUIDANCE_ACCEL_SHARE = 0.9
@@ -311,4 +321,32 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
                         accel_limit_mps2=accel, vehicle_accel_limit_mps2=caps,
                         speed_limit_mps=getattr(limits, "speed_mps", None),
                         integral_gain_s3=ki, drag_ff_per_s=drag,
-                        geofence=getattr(config, "geofence", None))
+                        geofence=getattr(config, "geofence", None),
+                        barrier=barrier_settings(config, per_vehicle))
+
+
+def barrier_settings(config: object, autopilots: Sequence[str | None]) -> BarrierSettings | None:
+    """The safety filter for ``config`` (None unless its switches have ``safety_filter``): the
+    file's collision distance and obstacle margin, each autopilot's budget from
+    ``LOOP_PROFILES`` (``brake_mps2``, ``tracking_margin_m``, ``reaction_s``; one per vehicle
+    for a mixed fleet). Without an autopilot profile the vehicle is taken to track exactly
+    and to respond after ``control.plant_lag_s``."""
+    switches = getattr(config, "switches", None)
+    if switches is None or not getattr(switches, "safety_filter", False):
+        return None
+    limits = getattr(config, "limits", None)
+    collision = float(getattr(limits, "collision_distance_m", 0.2))
+    margin = getattr(limits, "obstacle_margin_m", None)
+    lag = float(getattr(config.control, "plant_lag_s", 0.0))  # type: ignore[attr-defined]
+    plain = {"brake_mps2": BARRIER_BRAKE_MPS2, "tracking_margin_m": 0.0, "reaction_s": lag}
+    profs = [LOOP_PROFILES.get(ap, plain) if ap is not None else plain for ap in autopilots]
+
+    def each(key: str) -> float | tuple[float, ...]:
+        values = tuple(float(p.get(key, plain[key])) for p in profs)
+        return values[0] if len(set(values)) == 1 else values
+
+    return BarrierSettings(collision_distance_m=collision,
+                           obstacle_margin_m=collision if margin is None else float(margin),
+                           brake_mps2=each("brake_mps2"),
+                           tracking_margin_m=each("tracking_margin_m"),
+                           reaction_s=each("reaction_s"))
