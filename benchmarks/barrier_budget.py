@@ -26,8 +26,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gcs_formation.control.tuning import LOOP_PROFILES  # noqa: E402
-from gcs_formation.simulate.plant import PLANTS, Plant  # noqa: E402
+from gcs_formation.control.tuning import LOOP_PROFILES
+from gcs_formation.simulate.plant import PLANTS, Plant
 
 DT, PERIOD = 0.002, 0.02
 SPEEDS_MPS = (0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0)

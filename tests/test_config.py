@@ -69,7 +69,8 @@ BAD = [
     ("unknown-gain", "gains.alpah", 1,
      "gains.alpah: expected a known key (got 'alpah'; did you mean 'alpha'?)"),
     ("unknown-key-no-hint", "limits.zzz", 1,
-     "limits.zzz: expected one of accel_mps2, speed_mps, collision_distance_m, obstacle_margin_m (got 'zzz')"),
+     "limits.zzz: expected one of accel_mps2, speed_mps, collision_distance_m, "
+     "obstacle_margin_m (got 'zzz')"),
     ("wrong-type", "gains.alpha", "ten", "gains.alpha: expected a number (got 'ten')"),
     ("bool-is-not-number", "gains.gamma", True, "gains.gamma: expected a number (got true)"),
     ("non-finite", "gains.alpha", float("nan"),

@@ -139,3 +139,24 @@ def test_plot_writes_a_png(tmp_path: Path) -> None:
                       obstacle_centers_m=np.array([[5.0, 3.0, 0.0]]),
                       obstacle_radii_m=np.array([0.5]), influence_m=2.0, title="line")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_time_and_vehicles_inside_the_obstacle_margin() -> None:
+    """Two vehicles along y = 0 and y = 1 pass a sphere of radius 0.5 at (5, -0.8, 0): the
+    first comes within 0.3 m of its surface (x from 5 − 0.4 to 5 + 0.4 at 1 m/s inside a
+    0.4 m margin: |(x−5, 0.8)| − 0.5 < 0.4 ⇔ |x−5| < 0.4123), the second never."""
+    t = np.arange(0.0, 20.0 + 1e-9, 0.001)
+    traj = _line(t)
+    c, r = np.array([[5.0, -0.8, 0.0]]), np.array([0.5])
+    m = compute_metrics(traj, offsets_m=OFFSETS2, target_m=TARGET, obstacle_centers_m=c,
+                        obstacle_radii_m=r, obstacle_margin_m=0.4)
+    assert m["min_obstacle_clearance_m"] == pytest.approx(0.3)
+    assert m["inside_margin_s"] == pytest.approx(2 * np.sqrt(0.9**2 - 0.8**2), abs=0.003)
+    assert m["inside_margin_vehicles"] == 1
+    # Default margin: the collision distance (0.2 m): never inside.
+    m = compute_metrics(traj, offsets_m=OFFSETS2, target_m=TARGET, obstacle_centers_m=c,
+                        obstacle_radii_m=r)
+    assert m["inside_margin_s"] == 0.0 and m["inside_margin_vehicles"] == 0
+    # No obstacles: undefined.
+    m = compute_metrics(traj, offsets_m=OFFSETS2, target_m=TARGET)
+    assert m["inside_margin_s"] is None and m["inside_margin_vehicles"] is None

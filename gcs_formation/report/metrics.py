@@ -27,6 +27,8 @@ METRIC_KEYS = (
     "min_obstacle_clearance_m",
     "min_separation_m",
     "collisions",
+    "inside_margin_s",
+    "inside_margin_vehicles",
     "peak_accel_mps2",
     "peak_accel_after_1s_mps2",
     "peak_speed_mps",
@@ -146,7 +148,8 @@ def compute_metrics(traj: Trajectory, *, offsets_m: np.ndarray, target_m: np.nda
                     obstacle_centers_m: np.ndarray | None = None,
                     obstacle_radii_m: np.ndarray | None = None,
                     influence_m: float = 2.0, collision_distance_m: float = 0.2,
-                    tolerance_m: float = 0.1) -> dict[str, float | int | None]:
+                    tolerance_m: float = 0.1, obstacle_margin_m: float | None = None
+                    ) -> dict[str, float | int | None]:
     """The report's metrics (keys :data:`METRIC_KEYS`), times relative to ``times_s[0]``.
 
     - ``arrival_time_s``: first time from which the leader reference stays within
@@ -165,6 +168,11 @@ def compute_metrics(traj: Trajectory, *, offsets_m: np.ndarray, target_m: np.nda
     - ``collisions``: number of distinct vehicle pairs ever closer than
       ``collision_distance_m`` plus distinct (vehicle, obstacle) pairs ever inside the obstacle
       (clearance < 0).
+    - ``inside_margin_s``: total time (time-weighted samples) during which some vehicle was
+      closer than ``obstacle_margin_m`` (None: the collision distance, as
+      ``limits.obstacle_margin_m`` defaults) to an obstacle's surface; None without
+      obstacles. ``inside_margin_vehicles``: how many vehicles ever were (None likewise).
+      Compare ``min_obstacle_clearance_m`` with the margin for how deep.
     - ``peak_accel_mps2`` / ``peak_accel_after_1s_mps2``: max |a_i| of the commanded
       acceleration over the record / from 1 s on (None without accelerations).
     - ``peak_speed_mps``: max |v_i| (velocities by finite differences if not given).
@@ -211,6 +219,14 @@ def compute_metrics(traj: Trajectory, *, offsets_m: np.ndarray, target_m: np.nda
                        < 0.0).any(axis=0)
         collisions += int(inside.sum())
 
+    margin = collision_distance_m if obstacle_margin_m is None else float(obstacle_margin_m)
+    inside_s: float | None = None
+    inside_n: int | None = None
+    if s.clearance_m is not None:
+        inside = s.clearance_m < margin
+        inside_s = float(np.sum(w[inside.any(axis=1)]))
+        inside_n = int(inside.any(axis=0).sum())
+
     accel_norm = None if traj.accels_mps2 is None else np.linalg.norm(traj.accels_mps2, axis=2)
     if traj.velocities_mps is not None:
         speed = np.linalg.norm(traj.velocities_mps, axis=2)
@@ -230,6 +246,8 @@ def compute_metrics(traj: Trajectory, *, offsets_m: np.ndarray, target_m: np.nda
                                      else float(s.clearance_m.min())),
         "min_separation_m": None if s.separation_m is None else float(s.separation_m.min()),
         "collisions": collisions,
+        "inside_margin_s": inside_s,
+        "inside_margin_vehicles": inside_n,
         "peak_accel_mps2": _max_or_none(accel_norm),
         "peak_accel_after_1s_mps2": (None if accel_norm is None
                                      else _max_or_none(accel_norm[after])),

@@ -118,6 +118,8 @@ class SimResult:
     #: ``unreachable``; None when the escape was off or there were no obstacles).
     escape_events: list[dict[str, Any]] = field(default_factory=list)
     escape_mode: str | None = None
+    #: ``limits.obstacle_margin_m`` (None: the collision distance) for the margin metrics.
+    obstacle_margin_m: float | None = None
     _metrics: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def trajectory(self) -> Trajectory:
@@ -133,7 +135,8 @@ class SimResult:
                 self.trajectory(), offsets_m=self.offsets_m, target_m=self.target_m,
                 obstacle_centers_m=self.obstacle_centers_m,
                 obstacle_radii_m=self.obstacle_radii_m, influence_m=self.influence_m,
-                collision_distance_m=self.collision_distance_m))
+                collision_distance_m=self.collision_distance_m,
+                obstacle_margin_m=self.obstacle_margin_m))
         return dict(self._metrics)
 
     @property
@@ -394,7 +397,8 @@ def run_simulation(
         diverged=ctx.diverged, wall_s=wall,
         escape_events=[] if ctx.escape is None else [
             {"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in ctx.escape.events],
-        escape_mode=None if ctx.escape is None else ctx.escape.mode)
+        escape_mode=None if ctx.escape is None else ctx.escape.mode,
+        obstacle_margin_m=config.limits.obstacle_margin_m)
 
 
 def _check(echo: dict[str, Any], config: FlightConfig, law: FormationLaw, *, force: bool,
