@@ -12,8 +12,12 @@ accelerates to a speed v, cruises, then brakes to rest at the filter's braking a
 recorded. The budget is the envelope overshoot <= e + tau * v over the speeds flown, with
 tau the smallest reaction time that leaves e at most ``E_CAP_M`` (what the filter adds to
 the collision distance per vehicle), and prints the numbers ``tuning.LOOP_PROFILES`` carries
-(``tracking_margin_m``, ``reaction_s``). ``tests/test_barrier_closed_loop.py`` checks that the
-profile's budget still covers what this measures.
+(``tracking_margin_m``, ``reaction_s``).
+
+``--speed``: the same plant models on a model that accelerates at the profile's cap to a
+speed v and holds it: the vehicle's peak speed over v (its overshoot), the envelope
+peak <= (1 + ratio)·v + offset that ``LOOP_PROFILES[...]["speed_overshoot"]`` carries, and the
+peak when the model is held to ``tuning.command_speed`` of a 5 m/s limit.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gcs_formation.control.tuning import LOOP_PROFILES
+from gcs_formation.control.tuning import LOOP_PROFILES, command_speed
 from gcs_formation.simulate.plant import PLANTS, Plant
 
 DT, PERIOD = 0.002, 0.02
@@ -66,6 +70,46 @@ def overshoot(autopilot: str, speed: float, brake: float, ramp_mps2: float = 1.0
     return peak - float(mx[0, 0])
 
 
+#: The model's acceleration when it speeds up (the profile's cap: the demo's 5 m/s² file cap
+#: for PX4, 90 % of WPNAV_ACCEL for ArduPilot).
+SPEED_ACCEL_MPS2 = {"px4": 5.0, "ardupilot": 2.25}
+
+
+def peak_speed(autopilot: str, v_model: float, accel: float) -> float:
+    """Peak true speed (m/s) of a vehicle whose model accelerates at ``accel`` to
+    ``v_model`` and holds it."""
+    drag_ff = float(LOOP_PROFILES[autopilot].get("drag_ff_per_s", 0.0))
+    p = Plant(PLANTS[autopilot], n=1, dt=DT, lag_s=0.05, accel_limit_mps2=None)
+    x, v = np.zeros((1, 3)), np.zeros((1, 3))
+    mx, mv = np.zeros((1, 3)), np.zeros((1, 3))
+    every = round(PERIOD / DT)
+    peak = 0.0
+    sp = None
+    for k in range(int((v_model / accel + 8.0) / DT)):
+        if k % every == 0:
+            ua = np.array([[min(accel, (v_model - mv[0, 0]) / PERIOD), 0.0, 0.0]])
+            sp = (ua + drag_ff * mv, mv.copy(), mx.copy())
+            mx = mx + mv * PERIOD + 0.5 * ua * PERIOD * PERIOD
+            mv = mv + ua * PERIOD
+        assert sp is not None
+        p.step(p.cap(p.command(sp[0], v, x, sp[1], sp[2])), x, v)
+        peak = max(peak, float(np.linalg.norm(v)))
+    return peak
+
+
+def speed_report(autopilot: str) -> None:
+    accel = SPEED_ACCEL_MPS2[autopilot]
+    peaks = {vm: peak_speed(autopilot, vm, accel) for vm in (1.0, 2.0, 3.0, 5.0, 8.0)}
+    row = ", ".join(f"{vm:g}: {pk:.3f}" for vm, pk in peaks.items())
+    ratio, offset = LOOP_PROFILES[autopilot]["speed_overshoot"]
+    covered = all(pk <= (1 + ratio) * vm + offset + 1e-9 for vm, pk in peaks.items())
+    cmd = command_speed(5.0, [autopilot])
+    assert cmd is not None
+    print(f"{autopilot}: model at {accel:g} m/s^2 to v, peak true speed {row}; envelope "
+          f"(1 + {ratio:g}) v + {offset:g} {'covers' if covered else 'DOES NOT cover'} it; "
+          f"limit 5 m/s -> command {cmd:.3f} m/s -> peak {peak_speed(autopilot, cmd, accel):.3f}")
+
+
 def fit(values: dict[float, float]) -> tuple[float, float]:
     """(e, tau): the smallest tau (0.01 s grid) with e = max(overshoot - tau v) <= E_CAP_M."""
     for tau in np.arange(0.0, 1.0, 0.01):
@@ -78,8 +122,12 @@ def fit(values: dict[float, float]) -> tuple[float, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--autopilot", default="px4,ardupilot")
+    ap.add_argument("--speed", action="store_true", help="the speed overshoot instead")
     args = ap.parse_args(argv)
     for autopilot in args.autopilot.split(","):
+        if args.speed:
+            speed_report(autopilot)
+            continue
         brake = float(LOOP_PROFILES[autopilot]["brake_mps2"])
         values = {s: overshoot(autopilot, s, brake) for s in SPEEDS_MPS}
         e, tau = fit(values)

@@ -168,7 +168,8 @@ class _Constraints:
     brake: np.ndarray
 
 
-def _pair_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None, idx: np.ndarray,
+def _pair_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None,
+               off_v: np.ndarray | None, idx: np.ndarray,
                s: BarrierSettings, e: np.ndarray, tau: np.ndarray, brake: np.ndarray,
                period: float, u_bound: float) -> _Constraints | None:
     xs, vs = x[idx], v[idx]
@@ -177,6 +178,8 @@ def _pair_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None, idx: np.nda
     # Pairs that the worst command could make binding this period (never more than that):
     # closing speeds are bounded through the spread of velocities about their mean.
     dev = float(np.sqrt(((vs - vs.mean(axis=0)) ** 2).sum(axis=1)).max())
+    if off_v is not None:
+        dev += float(np.sqrt(np.einsum("ij,ij->i", off_v[idx], off_v[idx])).max())
     c = 2.0 * dev + 2.0 * u_bound * period
     a_min = 2.0 * float(brake[idx].min())
     tp = float(tau[idx].max()) + 0.5 * period
@@ -192,6 +195,9 @@ def _pair_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None, idx: np.nda
     zero = d < 1e-9
     nrm = np.where(zero[:, None], np.array([0.0, 0.0, 1.0]), dp / np.where(zero, 1.0, d)[:, None])
     rdot = np.einsum("ij,ij->i", nrm, v[i] - v[j])
+    if off_v is not None:
+        # The vehicles closing faster than the states filtered: brake for that.
+        rdot = np.minimum(rdot, rdot + np.einsum("ij,ij->i", nrm, off_v[i] - off_v[j]))
     a = brake[i] + brake[j]
     q = d - s.collision_distance_m - e[i] - e[j] + 0.5 * period * rdot
     if off is not None:
@@ -201,7 +207,8 @@ def _pair_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None, idx: np.nda
     return _Constraints(i, j, nrm, (y - rdot) / period, d, -rdot, np.full(len(i), -1), a)
 
 
-def _obstacle_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None, idx: np.ndarray,
+def _obstacle_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None,
+                   off_v: np.ndarray | None, idx: np.ndarray,
                    obstacles: Obstacles, s: BarrierSettings, e: np.ndarray, tau: np.ndarray,
                    brake: np.ndarray, period: float, u_bound: float) -> _Constraints | None:
     centers, radii = obstacles.centers_m, obstacles.radii_m
@@ -209,6 +216,8 @@ def _obstacle_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None, idx: np
         return None
     xs = x[idx]
     speed = np.sqrt(np.einsum("ij,ij->i", v[idx], v[idx]))
+    if off_v is not None:
+        speed = speed + np.sqrt(np.einsum("ij,ij->i", off_v[idx], off_v[idx]))
     c = speed + u_bound * period
     tp = tau[idx] + 0.5 * period
     reach = (s.obstacle_margin_m + e[idx] + c * c / (2.0 * brake[idx]) + tp * c
@@ -234,6 +243,8 @@ def _obstacle_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None, idx: np
     nrm = np.where(zero[:, None], np.array([0.0, 0.0, 1.0]), dp / np.where(zero, 1.0, dc)[:, None])
     d = dc - radii[k]
     rdot = np.einsum("ij,ij->i", nrm, v[i])
+    if off_v is not None:
+        rdot = np.minimum(rdot, rdot + np.einsum("ij,ij->i", nrm, off_v[i]))
     q = d - s.obstacle_margin_m - e[i] + 0.5 * period * rdot
     if off is not None:
         q -= np.maximum(0.0, -np.einsum("ij,ij->i", nrm, off[i]))
@@ -299,7 +310,8 @@ def safety_filter(u_nom: np.ndarray, x: np.ndarray, v: np.ndarray, *, settings: 
                   period_s: float, obstacles: Obstacles | None = None,
                   cap_mps2: np.ndarray | None = None, active: np.ndarray | None = None,
                   extra_reaction_s: np.ndarray | None = None,
-                  offset_m: np.ndarray | None = None) -> FilterResult:
+                  offset_m: np.ndarray | None = None,
+                  offset_mps: np.ndarray | None = None) -> FilterResult:
     """The command closest to ``u_nom`` (n, 3) m/s² that keeps the barrier constraints for the
     state ``x`` (n, 3) m, ``v`` (n, 3) m/s held for ``period_s`` s.
 
@@ -308,7 +320,9 @@ def safety_filter(u_nom: np.ndarray, x: np.ndarray, v: np.ndarray, *, settings: 
     are and ignored); ``extra_reaction_s`` (n,) added to each ``reaction_s`` (the link's age);
     ``offset_m`` (n, 3) where each vehicle is now relative to the state filtered (its
     measured tracking error): a pair (or a vehicle and an obstacle) already closer along
-    their line than the states filtered has that much less room.
+    their line than the states filtered has that much less room; ``offset_mps`` (n, 3) the
+    same for velocities: where the vehicles close faster than the states filtered, the
+    constraint is formed with the faster closing speed.
     Raises ``ValueError`` on non-finite input of an active vehicle.
     """
     u_nom = np.asarray(u_nom, dtype=np.float64)
@@ -316,11 +330,14 @@ def safety_filter(u_nom: np.ndarray, x: np.ndarray, v: np.ndarray, *, settings: 
     x = np.asarray(x, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     act = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
-    off = None
+    off = off_v = None
     if offset_m is not None:
         off = np.where(act[:, None], np.asarray(offset_m, dtype=np.float64), 0.0)
-    for name, arr in (("u_nom", u_nom), ("x", x), ("v", v)) + (() if off is None
-                                                                 else (("offset_m", off),)):
+    if offset_mps is not None:
+        off_v = np.where(act[:, None], np.asarray(offset_mps, dtype=np.float64), 0.0)
+    checks = [("u_nom", u_nom), ("x", x), ("v", v)]
+    checks += [(k, a) for k, a in (("offset_m", off), ("offset_mps", off_v)) if a is not None]
+    for name, arr in checks:
         if arr.shape != (n, 3):
             raise ValueError(f"barrier: {name}: expected shape ({n}, 3), got {arr.shape}")
         if not np.isfinite(arr[act]).all():
@@ -340,9 +357,10 @@ def safety_filter(u_nom: np.ndarray, x: np.ndarray, v: np.ndarray, *, settings: 
     idx = np.flatnonzero(act)
     u_bound = float(np.sqrt(np.einsum("ij,ij->i", u_nom[idx], u_nom[idx])).max()) \
         if len(idx) else 0.0
-    con = _join([_pair_rows(x, v, off, idx, s, e, tau, brake, period_s, u_bound),
+    con = _join([_pair_rows(x, v, off, off_v, idx, s, e, tau, brake, period_s, u_bound),
                  None if obstacles is None else
-                 _obstacle_rows(x, v, off, idx, obstacles, s, e, tau, brake, period_s, u_bound)])
+                 _obstacle_rows(x, v, off, off_v, idx, obstacles, s, e, tau, brake, period_s,
+                                u_bound)])
     if con is None:
         return FilterResult(u_nom, BarrierReport())
     # Rows the worst command could not break are dropped; the rest stay in the problem (a

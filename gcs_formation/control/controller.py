@@ -366,7 +366,8 @@ class FormationController:
             res = safety_filter(u, lx, lv, settings=s.barrier, period_s=s.period_s,
                                 obstacles=self.law.obstacles, cap_mps2=self._cap_each,
                                 active=act, extra_reaction_s=age,
-                                offset_m=None if s.law_input != "model" else x - lx)
+                                offset_m=None if s.law_input != "model" else x - lx,
+                                offset_mps=None if s.law_input != "model" else v - lv)
             u, barrier = res.accel_mps2.copy(), res.report
 
         vel_sp = pos_sp = None
@@ -396,8 +397,8 @@ class FormationController:
             pos_sp = safety.clip_to_fence(pos_sp, s.geofence)
         if vel_sp is not None:
             vel_sp[~act] = 0.0
-            if s.speed_limit_mps is not None:
-                vel_sp = clip_norm(vel_sp, s.speed_limit_mps)
+            if s.command_speed is not None:
+                vel_sp = clip_norm(vel_sp, s.command_speed)
 
         safety.refuse_non_finite("accel setpoint", a_out)
         safety.refuse_non_finite("velocity setpoint", vel_sp)
@@ -432,7 +433,7 @@ class FormationController:
         if s.geofence is not None:
             u = safety.fence_push(u, x, v, s.geofence, margin_m=s.fence_margin_m,
                                   push_mps2=s.fence_push_mps2)
-        u = safety.limit_speed(u, v, s.period_s, s.speed_limit_mps)
+        u = safety.limit_speed(u, v, s.period_s, s.command_speed)
         u = safety.clamp_accel_norm(u, s.accel_limit_mps2)
         if self._caps is not None:
             norm = np.linalg.norm(u, axis=1)

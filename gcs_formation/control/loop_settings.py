@@ -53,6 +53,10 @@ class LoopSettings:
     #: Per vehicle: a tighter cap on the command than ``accel_limit_mps2`` (what that
     #: vehicle's autopilot can follow; a mixed fleet has one per autopilot). None: none.
     vehicle_accel_limit_mps2: tuple[float, ...] | None = None
+    #: The speed the commands (and the models the vehicles track) are held to (m/s), below
+    #: ``speed_limit_mps`` by the autopilot's measured overshoot so that the *vehicles* stay
+    #: within the limit (``tuning.command_speed``); None: ``speed_limit_mps`` itself.
+    command_speed_mps: float | None = None
     #: The safety filter between the law and the setpoint (control/barrier.py); None: off.
     #: The improved variant's flight loop has it (``tuning.loop_settings``).
     barrier: BarrierSettings | None = None
@@ -73,6 +77,7 @@ class LoopSettings:
         positive("period_s", self.period_s)
         positive("accel_limit_mps2", self.accel_limit_mps2, allow_none=True)
         positive("speed_limit_mps", self.speed_limit_mps, allow_none=True)
+        positive("command_speed_mps", self.command_speed_mps, allow_none=True)
         positive("internal_step_s", self.internal_step_s, allow_none=True)
         for name in ("integral_gain_s3", "integral_band_m", "integral_limit_mps2",
                      "model_radius_m", "model_radius_mps", "fence_push_mps2",
@@ -98,6 +103,15 @@ class LoopSettings:
         if self.setpoint_form not in SETPOINT_FORMS:
             raise SafetyError(f"loop settings: setpoint_form: expected one of "
                               f"{', '.join(SETPOINT_FORMS)} (got {self.setpoint_form!r})")
+
+    @property
+    def command_speed(self) -> float | None:
+        """The speed the commands are held to (m/s; None: no limit)."""
+        if self.speed_limit_mps is None:
+            return None
+        if self.command_speed_mps is None:
+            return self.speed_limit_mps
+        return min(self.command_speed_mps, self.speed_limit_mps)
 
     def replace(self, **changes: Any) -> LoopSettings:
         """A copy with some fields changed (validated again)."""

@@ -70,6 +70,7 @@ __all__ = [
     "SAL_SHARE",
     "FlightProfile",
     "barrier_settings",
+    "command_speed",
     "flight_gains",
     "follower_loop_gains",
     "gains_for_config",
@@ -130,7 +131,10 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
             "drag_ff_per_s": 1.0,
             # The safety filter's budget (benchmarks/barrier_budget.py, PX4's plant model):
             # braking at 2 m/s^2 from v it stops <= 0.047 m + 0.15 s * v past its model.
-            "brake_mps2": 2.0, "tracking_margin_m": 0.05, "reaction_s": 0.15},
+            "brake_mps2": 2.0, "tracking_margin_m": 0.05, "reaction_s": 0.15,
+            # Its speed overshoot over a model that reaches a speed v at 5 m/s^2 and holds it
+            # (benchmarks/barrier_budget.py --speed): peak <= (1 + 0.15) v + 0.04 m/s.
+            "speed_overshoot": (0.15, 0.04)},
     # ArduPilot jerk-limits (5 m/s^3) every acceleration it is given: a loop closed through
     # that diverges; its own kinematic target + position loop tracks the ideal model.
     # Drag feed-forward makes it worse (its target integrates the extra acceleration).
@@ -147,7 +151,9 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
                   "drag_ff_per_s": 0.0, "guidance_accel_mps2": 2.5,
                   # Safety filter budget (benchmarks/barrier_budget.py, ArduPilot's plant
                   # model): braking at 1 m/s^2 it stops <= 0.049 m + 0.07 s * v past its model.
-                  "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.07},
+                  "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.07,
+                  # Speed overshoot at its 2.25 m/s^2 model cap: peak <= v + 0.72 m/s.
+                  "speed_overshoot": (0.0, 0.72)},
 }
 #: The safety filter's braking without an autopilot profile (m/s²; capped by the vehicle's cap).
 BARRIER_BRAKE_MPS2 = 2.0
@@ -322,7 +328,24 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
                         speed_limit_mps=getattr(limits, "speed_mps", None),
                         integral_gain_s3=ki, drag_ff_per_s=drag,
                         geofence=getattr(config, "geofence", None),
+                        command_speed_mps=command_speed(getattr(limits, "speed_mps", None),
+                                                        per_vehicle),
                         barrier=barrier_settings(config, per_vehicle))
+
+
+def command_speed(limit_mps: float | None, autopilots: Sequence[str | None]) -> float | None:
+    """The speed to command so that no vehicle's true speed exceeds ``limit_mps``: each
+    autopilot overshoots a model that reaches a speed v and holds it, up to
+    (1 + ratio)·v + offset (``LOOP_PROFILES[...]["speed_overshoot"]``, measured on its plant
+    model); the fleet gets the smallest (never below half the limit). None: no limit, or no
+    autopilot profile (the command is the limit)."""
+    if limit_mps is None:
+        return None
+    speeds = []
+    for ap in autopilots:
+        ratio, offset = LOOP_PROFILES.get(ap or "", {}).get("speed_overshoot", (0.0, 0.0))
+        speeds.append(max(0.5 * limit_mps, (limit_mps - offset) / (1.0 + ratio)))
+    return min(speeds) if speeds else None
 
 
 def barrier_settings(config: object, autopilots: Sequence[str | None]) -> BarrierSettings | None:
