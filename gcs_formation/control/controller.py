@@ -366,8 +366,7 @@ class FormationController:
             res = safety_filter(u, lx, lv, settings=s.barrier, period_s=s.period_s,
                                 obstacles=self.law.obstacles, cap_mps2=self._cap_each,
                                 active=act, extra_reaction_s=age,
-                                offset_m=None if s.law_input != "model" else x - lx,
-                                offset_mps=None if s.law_input != "model" else v - lv)
+                                offset_m=None if s.law_input != "model" else x - lx)
             u, barrier = res.accel_mps2.copy(), res.report
 
         vel_sp = pos_sp = None
