@@ -61,6 +61,9 @@ __all__ = ["BarrierReport", "BarrierSettings", "BrakeEntry", "FilterResult", "sa
 #: The solver aims this far (m/s²) inside each constraint and accepts what it reaches, so a
 #: constraint is met exactly when the solver stops.
 TIGHTEN_MPS2 = 1e-3
+#: A constraint that asks for all the caps can give asks for this much less (a share), so the
+#: projection onto the balls reaches it instead of approaching it for ever.
+CAP_SHARE_SLACK = 0.01
 
 
 def _per_vehicle(name: str, value: float | tuple[float, ...], n: int, *, positive: bool
@@ -151,7 +154,7 @@ def _y_min(q: np.ndarray, a: np.ndarray, tau: np.ndarray, recovery: float) -> np
     return np.minimum(at - np.sqrt(np.maximum(0.0, at * at + 2.0 * a * q)), recovery)
 
 
-_FIELDS = ("ia", "ib", "normal", "w", "dist", "closing", "obstacle", "brake")
+_FIELDS = ("ia", "ib", "normal", "w", "dist", "closing", "obstacle", "brake", "inside")
 
 
 @dataclass
@@ -166,6 +169,7 @@ class _Constraints:
     closing: np.ndarray
     obstacle: np.ndarray
     brake: np.ndarray
+    inside: np.ndarray
 
 
 def _pair_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None,
@@ -204,7 +208,8 @@ def _pair_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None,
         # Where the vehicles are closer along the line than the states filtered.
         q -= np.maximum(0.0, -np.einsum("ij,ij->i", nrm, off[i] - off[j]))
     y = _y_min(q, a, np.maximum(tau[i], tau[j]) + 0.5 * period, s.recovery_mps)
-    return _Constraints(i, j, nrm, (y - rdot) / period, d, -rdot, np.full(len(i), -1), a)
+    return _Constraints(i, j, nrm, (y - rdot) / period, d, -rdot, np.full(len(i), -1), a,
+                        q < 0)
 
 
 def _obstacle_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None,
@@ -249,7 +254,8 @@ def _obstacle_rows(x: np.ndarray, v: np.ndarray, off: np.ndarray | None,
     if off is not None:
         q -= np.maximum(0.0, -np.einsum("ij,ij->i", nrm, off[i]))
     y = _y_min(q, brake[i], tau[i] + 0.5 * period, s.recovery_mps)
-    return _Constraints(i, np.full(len(i), -1), nrm, (y - rdot) / period, d, -rdot, k, brake[i])
+    return _Constraints(i, np.full(len(i), -1), nrm, (y - rdot) / period, d, -rdot, k, brake[i],
+                        q < 0)
 
 
 def _join(parts: list[_Constraints | None]) -> _Constraints | None:
@@ -370,21 +376,33 @@ def safety_filter(u_nom: np.ndarray, x: np.ndarray, v: np.ndarray, *, settings: 
     if not keep.any():
         return FilterResult(u_nom, BarrierReport())
     con = _Constraints(*(getattr(con, f)[keep] for f in _FIELDS))
-    # A state already past its braking point asks for more than its braking budget: it is
-    # reported, and asks for no more than the caps can give (then it gets all of it).
+    # A state past its braking point asks for more than its braking budget; it is reported.
+    # Already inside the distance, it separates at the braking budget (no jolt); still outside
+    # but closing too fast, it gets what the caps can give (a little less, which the solver
+    # reaches in finite steps).
     over = con.w - con.brake
     unsafe = over > 1e-9
+    con.w = np.where(con.inside, np.minimum(con.w, con.brake), con.w)
     if cap is not None:
         most = cap[con.ia] + np.where(con.ib >= 0, cap[np.maximum(con.ib, 0)], 0.0)
-        con.w = np.minimum(con.w, most)
+        con.w = np.minimum(con.w, most * (1.0 - CAP_SHARE_SLACK) - TIGHTEN_MPS2)
     if (con.w - _achieved(con, u_nom)).max() <= 0.0:
         return FilterResult(u_nom, BarrierReport(constraints=len(con.w)))
-    u, resid, iterations = _solve(con, u_nom, cap, int(s.max_iterations))
+    # The solve runs over the vehicles the rows touch only (renumbered), not the fleet.
+    who = np.unique(np.concatenate([con.ia, con.ib[con.ib >= 0]]))
+    local = np.full(n, -1)
+    local[who] = np.arange(len(who))
+    sub = _Constraints(local[con.ia], np.where(con.ib >= 0, local[np.maximum(con.ib, 0)], -1),
+                       con.normal, con.w, con.dist, con.closing, con.obstacle, con.brake,
+                       con.inside)
+    u_sub, resid, iterations = _solve(sub, u_nom[who], None if cap is None else cap[who],
+                                      int(s.max_iterations))
+    u = u_nom.copy()
+    u[who] = u_sub
     braked: dict[int, BrakeEntry] = {}
     unmet = resid > 0.0
     bad = np.flatnonzero(unmet | unsafe)
     if len(bad):
-        u = u.copy()
         deficit = np.where(unmet, resid, 0.0) + np.maximum(over, 0.0)
         for k in bad[np.argsort(-deficit[bad])]:
             for veh, other in ((int(con.ia[k]), int(con.ib[k])), (int(con.ib[k]), int(con.ia[k]))):
