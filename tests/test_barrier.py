@@ -114,7 +114,8 @@ def test_infeasible_squeeze_brakes_and_reports() -> None:
     assert b.obstacle == 0 and b.other is None
     assert b.distance_m == pytest.approx(1.0) and b.closing_mps == pytest.approx(4.0)
     assert b.deficit_mps2 > 0
-    assert r.accel_mps2[0] == pytest.approx([-3.0, 0.0, 0.0])
+    # All the cap gives, but for the solver's 1 % slack.
+    assert r.accel_mps2[0] == pytest.approx([-3.0 * 0.99, 0.0, 0.0], abs=2e-3)
 
 
 def test_conflicting_constraints_stop_the_vehicles_in_the_world_frame() -> None:
