@@ -80,6 +80,7 @@ from gcs_formation.errors import SafetyError
 
 from .law import FormationLaw
 from .leader import leader_accel
+from .passage import PassageSettings, make_passage
 
 if TYPE_CHECKING:
     from .escape import Escape
@@ -127,6 +128,9 @@ class LoopSettings:
     #: Per vehicle: a tighter cap on the command than ``accel_limit_mps2`` (what that
     #: vehicle's autopilot can follow; a mixed fleet has one per autopilot). None: none.
     vehicle_accel_limit_mps2: tuple[float, ...] | None = None
+    #: Narrow passages (control/passage.py): reshape where the way is narrower than the
+    #: formation; None: off. ``tuning.loop_settings`` sets it with the ``passage`` switch.
+    passage: PassageSettings | None = None
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float | None, allow_none: bool = False) -> None:
@@ -282,6 +286,8 @@ class FormationController:
         self._bounds = bounds
         #: The leader reference's escape of local minima (None: off or no obstacles).
         self.escape = law.escape(x0, bounds_m=bounds)
+        #: Narrow passages: reshapes through ``hold``/``reshape``/``resume`` (None: off).
+        self.passage = make_passage(law, self.settings.passage)
 
     # -- the operator's reference -------------------------------------------------------------
 
@@ -457,6 +463,8 @@ class FormationController:
         xd, vd = self._advance_reference(now_s)
         ad = self._ad.copy()
         self._blend_offsets(now_s)
+        if self.passage is not None:
+            self.passage.step(self, now_s, xd, vd)
         dt = s.period_s if self._last_now is None else max(now_s - self._last_now, 0.0)
 
         slots = xd + self.law.offsets_m

@@ -335,6 +335,16 @@ class Escape:
     def _reset_progress(self) -> None:
         self._best, self._best_t = math.inf, None
 
+    def reset_progress(self) -> None:
+        """Restart the stall clock: the reference was held on purpose (a passage reshape),
+        and the time it stood still is not a stall."""
+        self._reset_progress()
+
+    @property
+    def waypoint(self) -> np.ndarray | None:
+        """The sub-goal the reference flies to now while escaping, else None."""
+        return self._path[0] if self.mode == "escaping" and self._path else None
+
     def _plan(self, t: float, x_d: np.ndarray) -> None:
         path = self.field.path(x_d)
         if path is None:

@@ -172,6 +172,9 @@ class Switches:
     closure cannot, and a target that cannot be reached is reported and held (escape.py).
     ``saturation_priority``: under the acceleration cap the obstacle repulsion gets the cap
     first and the rest of the law (inter-vehicle repulsion included) what is left (law.py).
+    ``passage``: where the way ahead is narrower than the formation, the sampled loop holds
+    the reference and reshapes the formation to a template that fits (centred, turned,
+    scaled, a column), then back (passage.py).
     """
 
     target_near_scaled: bool
@@ -183,6 +186,7 @@ class Switches:
     min_d_safe: float
     escape: bool = False
     saturation_priority: bool = False
+    passage: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -224,6 +228,6 @@ class Switches:
             return cls(target_near_scaled=True, obstacle_gradient=True,
                        repulsion_corrected=True, relative_damping=True,
                        loop_trigger_excludes_damping=True, signed_loop_noise=True,
-                       min_d_safe=0.5, escape=True, saturation_priority=True)
+                       min_d_safe=0.5, escape=True, saturation_priority=True, passage=True)
         raise ControlInputError(
             f"variant: expected 'paper', 'improved' or 'printed', got {variant!r}")

@@ -43,6 +43,7 @@ from gcs_formation.errors import SafetyError
 
 from .controller import LoopSettings
 from .gains import PAPER_GAINS, Gains
+from .passage import PassageSettings
 from .sampled_loop import (
     DAMPING_RATIO,
     follower_loop_gains,
@@ -311,4 +312,16 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
                         accel_limit_mps2=accel, vehicle_accel_limit_mps2=caps,
                         speed_limit_mps=getattr(limits, "speed_mps", None),
                         integral_gain_s3=ki, drag_ff_per_s=drag,
-                        geofence=getattr(config, "geofence", None))
+                        geofence=getattr(config, "geofence", None),
+                        passage=_passage_settings(config))
+
+
+def _passage_settings(config: object) -> PassageSettings | None:
+    """The passage logic's settings when the file's switches ask for it (improved)."""
+    switches = getattr(config, "switches", None)
+    limits = getattr(config, "limits", None)
+    if not getattr(switches, "passage", False):
+        return None
+    return PassageSettings(
+        collision_distance_m=float(getattr(limits, "collision_distance_m", 0.2)),
+        obstacle_margin_m=getattr(limits, "obstacle_margin_m", None))

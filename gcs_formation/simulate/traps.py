@@ -224,7 +224,7 @@ def _wall_x(x: float, half_y: float, half_z: float, hole_y: float, hole_z: float
     return pts
 
 
-def gate(gap_m: float = 2.4, n: int = 5, spacing_m: float = 1.0, kind: str = "line",
+def gate(gap_m: float = 3.6, n: int = 5, spacing_m: float = 1.0, kind: str = "line",
          seed: int = 0, starts: str = "slots") -> dict[str, Any]:
     """A wall at x = 8 (±10 m in y, ±6 m in z) whose only opening, a square ``gap_m`` wide
     (between surfaces) on the start–target line, is narrower than the formation."""
@@ -235,7 +235,7 @@ def gate(gap_m: float = 2.4, n: int = 5, spacing_m: float = 1.0, kind: str = "li
                  collision_distance_m=0.4)
 
 
-def corridor(width_m: float = 2.2, length_m: float = 8.0, cols: int = 3, rows: int = 2,
+def corridor(width_m: float = 3.4, length_m: float = 8.0, cols: int = 3, rows: int = 2,
              spacing_m: float = 1.5, seed: int = 0, starts: str = "slots") -> dict[str, Any]:
     """Two walls of spheres (x = 6 … 6 + ``length_m``, z ±3 m) leaving a straight corridor
     ``width_m`` wide (between surfaces), narrower than a ``cols`` × ``rows`` block."""
@@ -320,12 +320,12 @@ def mixed(seed: int) -> dict[str, Any]:
         kind = ["line", "chevron", "block"][int(rng.integers(3))]
         unit = max(abs(c[1]) for c in formation(kind, n, 1.0)) * 2
         spacing = max(spacing, round(4.4 / unit, 2))      # at least 4.4 m wide
-        gap = float(np.round(rng.uniform(3.2, max(3.3, unit * spacing - 0.4)), 2))
+        gap = float(np.round(rng.uniform(3.6, max(3.7, unit * spacing - 0.4)), 2))
         raw = gate(gap_m=gap, n=n, spacing_m=spacing, kind=kind, seed=seed, starts=how)
     elif fam == "corridor":
         cols, rows = [(3, 2), (2, 3), (3, 3), (2, 2)][int(rng.integers(4))]
         spacing = max(spacing, round(4.4 / (cols - 1), 2))   # at least 4.4 m wide
-        width = float(np.round(rng.uniform(3.2, (cols - 1) * spacing - 0.4), 2))
+        width = float(np.round(rng.uniform(3.4, (cols - 1) * spacing - 0.4), 2))
         raw = corridor(width_m=width, cols=cols, rows=rows, spacing_m=spacing,
                        length_m=float(rng.uniform(5.0, 10.0)), seed=seed, starts=how)
     elif fam == "slalom":
@@ -351,15 +351,16 @@ FAMILIES: dict[str, list[dict[str, Any]]] = {
 }
 
 #: The passage families (issue 22): narrower than the formation, or starting off the slots.
-#: Openings are at least 3.2 m: narrower, the reference's own obstacle repulsion (d_o = 2 m,
-#: α4 = 400) stops it in front of the opening and the escape takes it round the wall.
+#: Openings are at least 3.6 m (gates) and 3.4 m (corridors): narrower, the reference's own
+#: obstacle repulsion (d_o = 2 m, α4 = 400) exceeds half its attraction in front of the
+#: opening, it stalls there and the escape takes it round the wall.
 PASSAGE_FAMILIES: dict[str, list[dict[str, Any]]] = {
-    "gate": [{"gap_m": 3.2, "n": 5, "spacing_m": 1.0}, {"gap_m": 3.6, "n": 3, "spacing_m": 2.5},
-             {"gap_m": 3.6, "n": 5, "spacing_m": 1.5}, {"gap_m": 4.0, "n": 6, "spacing_m": 1.6},
-             {"gap_m": 3.4, "n": 5, "spacing_m": 1.2, "kind": "chevron"}],
-    "corridor": [{"width_m": 3.2, "cols": 3, "rows": 2, "spacing_m": 2.0},
-                 {"width_m": 3.4, "cols": 3, "rows": 3, "spacing_m": 2.2},
-                 {"width_m": 3.2, "cols": 2, "rows": 3, "spacing_m": 4.0}],
+    "gate": [{"gap_m": 3.6, "n": 5, "spacing_m": 1.0}, {"gap_m": 3.6, "n": 3, "spacing_m": 2.5},
+             {"gap_m": 4.0, "n": 5, "spacing_m": 1.5}, {"gap_m": 4.4, "n": 6, "spacing_m": 1.6},
+             {"gap_m": 3.8, "n": 5, "spacing_m": 1.2, "kind": "chevron"}],
+    "corridor": [{"width_m": 3.4, "cols": 3, "rows": 2, "spacing_m": 2.0},
+                 {"width_m": 3.6, "cols": 3, "rows": 3, "spacing_m": 2.2},
+                 {"width_m": 3.4, "cols": 2, "rows": 3, "spacing_m": 4.0}],
     "slalom": [{"radius_m": 1.2, "reach_m": 0.4, "pitch_m": 5.0},
                {"radius_m": 1.5, "reach_m": 0.6, "pitch_m": 6.0, "kind": "line", "n": 3}],
     "starts": [{"how": "line"}, {"how": "random", "seed": 1}, {"how": "spread", "seed": 2},
