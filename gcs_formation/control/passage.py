@@ -19,8 +19,8 @@ optimization", IJRR 2017: choose the formation template that fits the free regio
 2. **A template that fits.** Candidates, in order of preference: the current shape centred
    on the reference's path, the same turned 90° about the direction of travel, scaled to
    0.75 and 0.5, and a column along the direction of travel, ahead of the reference. A
-   candidate's score is the smallest clearance of any of its slots to an obstacle's surface along the look-ahead; the
-   first whose score reaches ``fit_clearance_m`` is taken, else the best if it beats the
+   candidate's score is the smallest clearance of any of its slots to an obstacle's surface
+   along the look-ahead; the first whose score reaches ``fit_clearance_m`` is taken, else the best if it beats the
    current shape by ``hysteresis_m``. Slots are assigned to vehicles by the minimum sum of
    squared moves (assign.py, CAPT), and a candidate is refused unless every pair keeps
    ``station.reshape.required_separation_m(collision distance)`` on the way (the operator's
