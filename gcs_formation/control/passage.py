@@ -16,11 +16,11 @@ optimization", IJRR 2017: choose the formation template that fits the free regio
    way is narrow where a width is less than the formation's extent across it plus twice
    ``fit_clearance_m``: an obstacle on one side only leaves room (the law deforms round it)
    and never triggers.
-2. **A template that fits.** Candidates, in order of preference: the current shape centred
-   on the reference's path, the same turned 90° about the direction of travel, scaled to
-   0.75 and 0.5, and a column along the direction of travel, ahead of the reference. A
-   candidate's score is the smallest clearance of any of its slots to an obstacle's surface
-   along the look-ahead; the first whose score reaches ``fit_clearance_m`` is taken, else the best if it beats the
+2. **A template that fits.** Candidates, in order of preference: the current shape centred on
+   the reference's path, the same turned 90° about the direction of travel, scaled to 0.75 and
+   0.5, and a column along the direction of travel, ahead of the reference. A candidate's score
+   is the smallest clearance of any of its slots to an obstacle's surface along the look-ahead;
+   the first whose score reaches ``fit_clearance_m`` is taken, else the best if it beats the
    current shape by ``hysteresis_m``. Slots are assigned to vehicles by the minimum sum of
    squared moves (assign.py, CAPT), and a candidate is refused unless every pair keeps
    ``station.reshape.required_separation_m(collision distance)`` on the way (the operator's
