@@ -318,9 +318,11 @@ class Passage:
             self._done_at = t
         if t - self._done_at < self.settings.settle_s:
             return
-        ctl.resume()
+        # Before resume: resuming asks the escape for its goal, and the time held would
+        # count as a stall.
         if ctl.escape is not None:
             ctl.escape.reset_progress()
+        ctl.resume()
         self.mode = "passing" if self.mode == "to-passage" else "nominal"
         self._next = t + self.settings.check_every_s
 

@@ -225,10 +225,12 @@ def _wall_x(x: float, half_y: float, half_z: float, hole_y: float, hole_z: float
 
 
 def gate(gap_m: float = 3.6, n: int = 5, spacing_m: float = 1.0, kind: str = "line",
-         seed: int = 0, starts: str = "slots") -> dict[str, Any]:
-    """A wall at x = 8 (±10 m in y, ±6 m in z) whose only opening, a square ``gap_m`` wide
-    (between surfaces) on the start–target line, is narrower than the formation."""
-    obstacles = _spheres(_wall_x(8.0, 10.0, 6.0, gap_m / 2, gap_m / 2), _WALL_R)
+         seed: int = 0, starts: str = "slots", half_y_m: float = 10.0, half_z_m: float = 6.0
+         ) -> dict[str, Any]:
+    """A wall at x = 8 (±``half_y_m`` in y, ±``half_z_m`` in z) whose only opening, a square
+    ``gap_m`` wide (between surfaces) on the start–target line, is narrower than the
+    formation."""
+    obstacles = _spheres(_wall_x(8.0, half_y_m, half_z_m, gap_m / 2, gap_m / 2), _WALL_R)
     offs = formation(kind, n, spacing_m)
     return _base(f"gate-{kind}{n}x{spacing_m:g}-gap{gap_m:g}", [0, 0, 0], [20, 0, 0],
                  obstacles, seed, offsets=offs, starts=off_slot_starts(starts, offs, seed),
@@ -238,14 +240,15 @@ def gate(gap_m: float = 3.6, n: int = 5, spacing_m: float = 1.0, kind: str = "li
 def corridor(width_m: float = 3.4, length_m: float = 8.0, cols: int = 3, rows: int = 2,
              spacing_m: float = 1.5, seed: int = 0, starts: str = "slots") -> dict[str, Any]:
     """Two walls of spheres (x = 6 … 6 + ``length_m``, z ±3 m) leaving a straight corridor
-    ``width_m`` wide (between surfaces), narrower than a ``cols`` × ``rows`` block."""
+    ``width_m`` wide (between surfaces), narrower than a ``cols`` × ``rows`` block; the
+    target 16 m past its end, so that the last row's slots there are out of its influence."""
     r, sp = _WALL_R, _WALL_SP
     pts = [(float(x), sgn * (width_m / 2 + r), float(z))
            for x in np.arange(6.0, 6.0 + length_m + 1e-9, sp)
            for z in np.arange(-3.0, 3.0 + 1e-9, sp) for sgn in (-1.0, 1.0)]
     offs = formation("block", cols * rows, spacing_m, cols=cols)
     return _base(f"corridor-{cols}x{rows}x{spacing_m:g}-w{width_m:g}", [0, 0, 0],
-                 [length_m + 16.0, 0, 0], _spheres(pts, r), seed, offsets=offs,
+                 [6.0 + length_m + 16.0, 0, 0], _spheres(pts, r), seed, offsets=offs,
                  starts=off_slot_starts(starts, offs, seed), collision_distance_m=0.5)
 
 

@@ -1,0 +1,136 @@
+"""Narrow passages (control/passage.py), the slot assignment (control/assign.py) and the
+passage trap families (simulate/traps.py).
+
+The unit tests check the geometry and the assignment against brute force; one offline flight
+with the station's loop (PX4 plant) checks that a line abreast wider than the only gap in a
+wall passes it as a column and takes its shape back, where without the passage logic two
+followers stay pressed against the wall (issue 22).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from gcs_formation.config import parse_config
+from gcs_formation.control import Obstacles, Switches
+from gcs_formation.control.assign import assign_slots, linear_assignment, min_separation_along
+from gcs_formation.control.passage import candidates, free_width, slot_clearance
+from gcs_formation.simulate import station_run
+from gcs_formation.simulate.traps import PASSAGE_FAMILIES, formation, mixed, scene
+
+
+def _obstacles(raw: dict) -> Obstacles:
+    return Obstacles(centers_m=np.array([o["center_m"] for o in raw["obstacles"]]),
+                     radii_m=np.array([o["radius_m"] for o in raw["obstacles"]]))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_assignment_is_the_brute_force_minimum(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = 6
+    cost = rng.uniform(0.0, 10.0, (n, n))
+    if seed == 0:
+        cost = np.round(cost)                      # ties
+    perm = linear_assignment(cost)
+    assert sorted(perm.tolist()) == list(range(n))
+    best = min(sum(cost[i, p[i]] for i in range(n)) for p in itertools.permutations(range(n)))
+    assert cost[np.arange(n), perm].sum() == pytest.approx(best)
+
+
+def test_capt_assignment_uncrosses_two_vehicles() -> None:
+    starts = np.array([[0.0, 0.0, 0.0], [0.0, 4.0, 0.0]])
+    slots = np.array([[10.0, 4.0, 0.0], [10.0, 0.0, 0.0]])
+    perm = assign_slots(starts, slots)
+    assert perm.tolist() == [1, 0]
+    # Crossing paths meet; the assigned ones stay 4 m apart.
+    assert min_separation_along(starts, slots) == pytest.approx(0.0, abs=1e-9)
+    assert min_separation_along(starts, slots[perm]) == pytest.approx(4.0)
+
+
+def test_linear_assignment_refuses_bad_input() -> None:
+    with pytest.raises(ValueError, match="square"):
+        linear_assignment(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        linear_assignment(np.array([[0.0, np.inf], [1.0, 0.0]]))
+
+
+def test_free_width_across_a_gate_and_beside_one_obstacle() -> None:
+    gate = _obstacles(scene("gate", gap_m=3.6))
+    w = free_width(np.array([[8.0, 0.0, 0.0]]), np.array([0.0, 1.0, 0.0]), gate, 50.0)
+    assert w[0] == pytest.approx(3.6, abs=0.05)
+    assert slot_clearance(np.array([[8.0, 0.0, 0.0]]), gate)[0] == pytest.approx(1.8, abs=0.05)
+    one = Obstacles(centers_m=np.array([[0.0, 2.0, 0.0]]), radii_m=np.array([1.0]))
+    w = free_width(np.zeros((1, 3)), np.array([0.0, 1.0, 0.0]), one, 10.0)
+    assert w[0] == pytest.approx(1.0 + 10.0)       # one side open: capped there
+    assert free_width(np.array([[0.0, 2.0, 0.0]]), np.array([0.0, 1.0, 0.0]), one, 10.0)[0] == 0
+
+
+def test_templates_keep_the_vehicles_and_the_column_leads() -> None:
+    offs = np.array(formation("line", 5, 1.0))
+    d = np.array([1.0, 0.0, 0.0])
+    temps = dict(candidates(offs, d, spacing_m=1.0))
+    assert list(temps) == ["centred", "turned", "scaled 0.75", "scaled 0.5", "column"]
+    for t in temps.values():
+        assert t.shape == offs.shape
+    col = temps["column"]
+    assert np.allclose(col[:, 1:], 0.0) and col[:, 0].min() == 0.0 and col[:, 0].max() == 4.0
+    turned = temps["turned"]
+    assert np.allclose(turned[:, 1], 0.0) and np.ptp(turned[:, 2]) == pytest.approx(4.0)
+
+
+def test_passage_families_are_narrower_than_their_formations() -> None:
+    for params in PASSAGE_FAMILIES["gate"]:
+        raw = scene("gate", **params)
+        width = np.ptp([v["offset_m"][1] for v in raw["vehicles"]])
+        assert width > params["gap_m"]
+    for params in PASSAGE_FAMILIES["corridor"]:
+        raw = scene("corridor", **params)
+        width = np.ptp([v["offset_m"][1] for v in raw["vehicles"]])
+        assert width > params["width_m"]
+    names = [mixed(s)["name"] for s in range(100)]
+    assert len(set(names)) == 100
+    for family in ("gate", "corridor", "slalom", "starts"):
+        assert any(f"-{family}-" in n for n in names)
+    assert mixed(7) == mixed(7)                      # seeded
+
+
+def test_only_the_improved_variant_reshapes_for_a_passage() -> None:
+    assert Switches.for_variant("improved").passage
+    assert not Switches.for_variant("paper").passage
+
+
+def _fly(raw: dict, duration_s: float) -> tuple[dict, object]:
+    cfg = parse_config(raw, source="<passage>")
+    r = station_run(cfg, "px4", dt_s=0.01, record_every=4, duration_s=duration_s)
+    return r.report(), r
+
+
+#: A line abreast 6 m wide before a wall whose only opening is 4 m (issue 22's first flight).
+_GATE = {"gap_m": 4.0, "n": 5, "spacing_m": 1.5, "half_y_m": 7.0, "half_z_m": 4.0}
+
+
+def _min_separation(r: object) -> float:
+    x = r.positions_m  # type: ignore[attr-defined]
+    i, j = np.triu_indices(x.shape[1], 1)
+    return float(np.linalg.norm(x[:, i] - x[:, j], axis=2).min())
+
+
+def test_a_line_wider_than_the_gap_passes_as_a_column_and_takes_its_shape_back() -> None:
+    rep, r = _fly(scene("gate", **_GATE), 120.0)
+    assert rep["settled_time_s"] is not None                   # every vehicle at its slot
+    assert rep["final_error_max_m"] < 0.01
+    assert rep["post_avoidance_error_mean_m"] < 0.05
+    assert _min_separation(r) >= 0.4                          # the collision distance
+    assert rep["min_obstacle_clearance_m"] > 1.0
+    assert rep["escape"]["events"] == []             # through the gap, not round the wall
+
+
+def test_without_the_passage_the_line_squeezes_through_the_gap_and_collides() -> None:
+    raw = scene("gate", **_GATE)
+    raw["switches"] = {"passage": False}
+    rep, r = _fly(raw, 40.0)
+    assert _min_separation(r) < 0.4
+    assert rep["escape"]["events"] == []
