@@ -68,6 +68,19 @@ def test_free_width_across_a_gate_and_beside_one_obstacle() -> None:
     assert free_width(np.array([[0.0, 2.0, 0.0]]), np.array([0.0, 1.0, 0.0]), one, 10.0)[0] == 0
 
 
+def test_a_row_of_points_is_a_wall_to_the_probe() -> None:
+    ys = np.arange(-4.0, 4.01, 0.8)
+    points = Obstacles(centers_m=np.array([[0.0, y, 0.0] for y in ys]),
+                       radii_m=np.zeros(len(ys)))
+    across = np.array([0.0, 0.0, 1.0])
+    # A thin ray between two points sees open space; a probe of 0.75 m does not pass.
+    assert free_width(np.array([[0.0, 0.4, -2.0]]), across, points, 5.0)[0] == 10.0
+    up = 2.0 - np.sqrt(0.75 ** 2 - 0.4 ** 2)        # where the probe touches the row
+    w = free_width(np.array([[0.0, 0.4, -2.0]]), across, points, 5.0, 0.75)[0]
+    assert w == pytest.approx(up + 5.0 + 1.5)
+    assert free_width(np.array([[0.0, 0.4, 0.0]]), across, points, 5.0, 0.75)[0] == 0.0
+
+
 def test_templates_keep_the_vehicles_and_the_column_leads() -> None:
     offs = np.array(formation("line", 5, 1.0))
     d = np.array([1.0, 0.0, 0.0])

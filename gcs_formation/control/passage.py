@@ -79,6 +79,13 @@ class PassageSettings:
     scales: tuple[float, ...] = (0.75, 0.5)
 
     @property
+    def probe_m(self) -> float:
+        """Half the fit clearance: the reference's own path must keep this much (it cannot
+        push through less: its repulsion would exceed its attraction), and the free width is
+        measured with a ball of this radius."""
+        return 0.5 * self.fit_clearance_m
+
+    @property
     def margin_m(self) -> float:
         return (self.collision_distance_m if self.obstacle_margin_m is None
                 else float(self.obstacle_margin_m))
@@ -102,17 +109,20 @@ def slot_clearance(points_m: np.ndarray, obstacles: Obstacles) -> np.ndarray:
     return d.min(axis=1)
 
 
-def free_width(points_m: np.ndarray, e: np.ndarray, obstacles: Obstacles, cap_m: float
-               ) -> np.ndarray:
-    """(k,) free width across unit direction ``e`` at each point (k, 3): the distance to the
-    first surface along +e plus along −e, each capped at ``cap_m`` (0 inside an obstacle)."""
+def free_width(points_m: np.ndarray, e: np.ndarray, obstacles: Obstacles, cap_m: float,
+               probe_m: float = 0.0) -> np.ndarray:
+    """(k,) free width across unit direction ``e`` at each point (k, 3): how far a ball of
+    radius ``probe_m`` moves along +e and along −e before it touches a surface, each capped
+    at ``cap_m``, plus its diameter (0 where it touches one already). The probe makes point
+    obstacles and the holes between spheres count: a row of points 0.8 m apart is a wall to a
+    probe of radius 0.75 m, not the open space a thin ray would see between them."""
     p = np.asarray(points_m, dtype=float).reshape(-1, 3)
     if len(obstacles) == 0:
-        return np.full(len(p), 2.0 * cap_m)
+        return np.full(len(p), 2.0 * (cap_m + probe_m))
     rel = p[:, None, :] - obstacles.centers_m[None]            # (k, m, 3)
-    cc = np.einsum("kmi,kmi->km", rel, rel) - obstacles.radii_m ** 2
+    cc = np.einsum("kmi,kmi->km", rel, rel) - (obstacles.radii_m + probe_m) ** 2
     inside = (cc <= 0).any(axis=1)
-    total = np.zeros(len(p))
+    total = np.full(len(p), 2.0 * probe_m)
     for sign in (1.0, -1.0):
         b = sign * np.einsum("kmi,i->km", rel, e)
         disc = b * b - cc
@@ -176,10 +186,11 @@ class Passage:
 
     def _samples(self, x_d: np.ndarray, d: np.ndarray, length: float) -> np.ndarray:
         """Points ahead on the line, stopped before the first one the reference cannot reach
-        (inside an obstacle's margin: the reference turns there, it will not go through)."""
+        (closer than ``probe_m`` to a surface: the reference turns there, it does not go
+        through)."""
         s = np.arange(0.0, length + 1e-9, self.settings.sample_m)
         pts = x_d + np.outer(s, d)
-        bad = slot_clearance(pts, self.obstacles) < self.settings.margin_m
+        bad = slot_clearance(pts, self.obstacles) < self.settings.probe_m
         if bad.any():
             pts = pts[:max(1, int(np.argmax(bad)))]
         return pts
@@ -194,7 +205,8 @@ class Passage:
             proj = offsets @ e
             extent = float(proj.max() - proj.min())
             cap = extent + 2.0 * fit + 1.0
-            if (free_width(pts, e, self.obstacles, cap) < extent + 2.0 * fit).any():
+            width = free_width(pts, e, self.obstacles, cap, self.settings.probe_m)
+            if (width < extent + 2.0 * fit).any():
                 return True
         return False
 
@@ -268,7 +280,7 @@ class Passage:
             if best is None or score > best[0]:
                 best = (score, name, new)
         if best is None or (best[0] < s.fit_clearance_m
-                            and best[0] < max(now_score + s.hysteresis_m, s.margin_m)):
+                            and best[0] < max(now_score + s.hysteresis_m, s.probe_m)):
             if not self._no_fit_logged:
                 self._event(t, "no-fit", f"narrow ahead of {np.round(x_d, 2).tolist()}; no "
                             f"template fits better than the current shape "
