@@ -75,7 +75,8 @@ def fly(job: tuple[str, dict[str, Any], str, str]) -> dict[str, Any]:
     family, params, mode, plant = job
     raw = scene(family, **params)
     if mode == "loop-closure":
-        raw["switches"] = {"escape": False}
+        # The paper's loop closure alone: no escape, no passage reshapes.
+        raw["switches"] = {"escape": False, "passage": False}
     cfg = parse_config(raw, source=f"<{family} {params}>")
     t0 = time.perf_counter()
     r = station_run(cfg, plant, dt_s=0.01, record_every=2,  # type: ignore[arg-type]
@@ -116,10 +117,14 @@ def _fmt(x: Any, spec: str = ".2f") -> str:
 
 
 def _seeds(text: str) -> list[int]:
-    if "-" in text:
-        a, b = text.split("-", 1)
-        return list(range(int(a), int(b) + 1))
-    return list(range(int(text)))
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            a, b = part.split("-", 1)
+            out += range(int(a), int(b) + 1)
+        elif part:
+            out += range(int(part))
+    return out
 
 
 def jobs_for(args: argparse.Namespace, families: list[str], plants: list[str]
@@ -127,11 +132,12 @@ def jobs_for(args: argparse.Namespace, families: list[str], plants: list[str]
     modes = [m for m in args.modes.split(",") if m]
     jobs = []
     for plant in plants:
-        for f in families:
-            if f in FAMILIES:
-                jobs += [(f, prm, m, plant) for prm in FAMILIES[f] for m in modes]
-            else:
-                jobs += [(f, prm, "escape", plant) for prm in PASSAGE_FAMILIES[f]]
+        jobs += [(f, prm, "escape", plant) for f in families if f in PASSAGE_FAMILIES
+                 for prm in PASSAGE_FAMILIES[f]]
+    for plant in plants:
+        jobs += [(f, prm, m, plant) for f in families if f in FAMILIES for prm in FAMILIES[f]
+                 for m in modes]
+    for plant in plants:
         jobs += [("mixed", {"seed": s}, "escape", plant) for s in _seeds(args.seeds)]
     jobs += [("random_field", {"seed": s, "leader_damping_per_s": args.random_damping},
               "escape", "px4") for s in range(args.random)]
@@ -170,9 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--families", "--family", default=",".join(all_families))
     p.add_argument("--random", type=int, default=100, metavar="N",
-                   help="random dense fields (seeds 0..N-1), PX4, flown with the escape on")
+                   help="random dense fields (seeds 0..N-1), PX4 (as before), escape on")
     p.add_argument("--seeds", default="100", metavar="N|A-B",
-                   help="mixed random passage scenes: seeds 0..N-1 or A..B (0: none)")
+                   help="mixed random passage scenes: seeds 0..N-1 or A-B (0: none)")
     p.add_argument("--plants", default="px4,ardupilot")
     p.add_argument("--modes", default="escape,loop-closure",
                    help="for the local-minimum families (FAMILIES) only")
@@ -181,8 +187,12 @@ def main(argv: list[str] | None = None) -> int:
                         "0.2 m/s; 10: 1 m/s)")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--no-paper", action="store_true")
-    p.add_argument("--json", metavar="OUT")
+    p.add_argument("--json", metavar="OUT", help="results, rewritten after every flight")
+    p.add_argument("--table", metavar="JSON", help="print the table of an earlier --json run")
     args = p.parse_args(argv)
+    if args.table:
+        table(json.loads(Path(args.table).read_text(encoding="utf-8"))["flights"])
+        return 0
     families = [f for f in args.families.split(",") if f]
     plants = [x for x in args.plants.split(",") if x]
     for f in families:
@@ -197,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
         flights = pool.map(fly, jobs) if pool is not None else map(fly, jobs)
         for k, res in enumerate(flights, 1):
             results.append(res)
+            if args.json:
+                Path(args.json).write_text(json.dumps({"flights": results, "paper": None})
+                                           + "\n", encoding="utf-8")
             print(f"  [{k}/{len(jobs)}] {res['name']:<40} {res['plant']:<9} {res['mode']:<12} "
                   f"{'arrived' if res['formation_arrived'] else 'NOT ARRIVED':<11} "
                   f"err {_fmt(res['post_avoidance_error_mean_m'], '.4f')} pairs "
