@@ -17,6 +17,7 @@ import pytest
 from gcs_formation.config import parse_config
 from gcs_formation.control import Obstacles, Switches
 from gcs_formation.control.assign import assign_slots, linear_assignment, min_separation_along
+from gcs_formation.control.controller import FormationController
 from gcs_formation.control.passage import candidates, free_width, slot_clearance
 from gcs_formation.simulate import station_run
 from gcs_formation.simulate.traps import PASSAGE_FAMILIES, formation, mixed, scene
@@ -147,3 +148,27 @@ def test_without_the_passage_the_line_squeezes_through_the_gap_and_collides() ->
     rep, r = _fly(raw, 40.0)
     assert _min_separation(r) < 0.4
     assert rep["escape"]["events"] == []
+
+
+def test_followers_left_behind_the_wall_are_led_out_along_the_reference_track() -> None:
+    # The passage logic off: two followers stay pressed against the wall (issue 22) until the
+    # follower escape leads them out, one after the other, while the reference holds.
+    raw = scene("gate", gap_m=3.6, n=5, spacing_m=1.5, half_y_m=8.0, half_z_m=5.0)
+    raw["switches"] = {"passage": False}
+    made: list[FormationController] = []
+
+    def factory(law: object, **kw: object) -> FormationController:
+        made.append(FormationController(law, **kw))  # type: ignore[arg-type]
+        return made[-1]
+
+    cfg = parse_config(raw, source="<followers>")
+    r = station_run(cfg, "px4", dt_s=0.01, record_every=4, duration_s=150.0,
+                    controller_factory=factory)
+    rep = r.report()
+    assert rep["settled_time_s"] is not None
+    assert rep["final_error_max_m"] < 0.01
+    followers = made[-1].followers
+    assert followers is not None
+    kinds = [(e.kind, e.vehicle) for e in followers.events]
+    assert ("led-out", 0) in kinds and ("led-out", 4) in kinds
+    assert all(k != "left" for k, _ in kinds)

@@ -78,6 +78,7 @@ import numpy as np
 from gcs_formation import safety
 from gcs_formation.errors import SafetyError
 
+from .followers import FollowerEscapeSettings, make_follower_escape
 from .law import FormationLaw
 from .leader import leader_accel
 from .passage import PassageSettings, make_passage
@@ -131,6 +132,8 @@ class LoopSettings:
     #: Narrow passages (control/passage.py): reshape where the way is narrower than the
     #: formation; None: off. ``tuning.loop_settings`` sets it with the ``passage`` switch.
     passage: PassageSettings | None = None
+    #: Stalled followers led out along the reference's track (control/followers.py); None: off.
+    follower_escape: FollowerEscapeSettings | None = None
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float | None, allow_none: bool = False) -> None:
@@ -288,6 +291,7 @@ class FormationController:
         self.escape = law.escape(x0, bounds_m=bounds)
         #: Narrow passages: reshapes through ``hold``/``reshape``/``resume`` (None: off).
         self.passage = make_passage(law, self.settings.passage)
+        self.followers = make_follower_escape(law, self.settings.follower_escape)
 
     # -- the operator's reference -------------------------------------------------------------
 
@@ -476,6 +480,8 @@ class FormationController:
         # Rows of inactive vehicles must still be finite for the law; they are excluded anyway.
         x = np.where(act[:, None], x, slots)
         v = np.where(act[:, None], v, vd)
+        if self.followers is not None:
+            self.followers.step(self, now_s, xd, x, act)
 
         use_model = s.setpoint_form != "accel" or s.law_input == "model"
         mx = mv = None

@@ -175,6 +175,8 @@ class Switches:
     ``passage``: where the way ahead is narrower than the formation, the sampled loop holds
     the reference and reshapes the formation to a template that fits (centred, turned,
     scaled, a column), then back (passage.py).
+    ``follower_escape``: a follower stalled in its own local minimum is led out along the
+    reference's track while the reference holds (followers.py).
     """
 
     target_near_scaled: bool
@@ -187,6 +189,7 @@ class Switches:
     escape: bool = False
     saturation_priority: bool = False
     passage: bool = False
+    follower_escape: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -228,6 +231,7 @@ class Switches:
             return cls(target_near_scaled=True, obstacle_gradient=True,
                        repulsion_corrected=True, relative_damping=True,
                        loop_trigger_excludes_damping=True, signed_loop_noise=True,
-                       min_d_safe=0.5, escape=True, saturation_priority=True, passage=True)
+                       min_d_safe=0.5, escape=True, saturation_priority=True, passage=True,
+                       follower_escape=True)
         raise ControlInputError(
             f"variant: expected 'paper', 'improved' or 'printed', got {variant!r}")

@@ -42,6 +42,7 @@ from typing import Any
 from gcs_formation.errors import SafetyError
 
 from .controller import LoopSettings
+from .followers import FollowerEscapeSettings
 from .gains import PAPER_GAINS, Gains
 from .passage import PassageSettings
 from .sampled_loop import (
@@ -313,7 +314,8 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
                         speed_limit_mps=getattr(limits, "speed_mps", None),
                         integral_gain_s3=ki, drag_ff_per_s=drag,
                         geofence=getattr(config, "geofence", None),
-                        passage=_passage_settings(config))
+                        passage=_passage_settings(config),
+                        follower_escape=_follower_settings(config))
 
 
 def _passage_settings(config: object) -> PassageSettings | None:
@@ -325,3 +327,12 @@ def _passage_settings(config: object) -> PassageSettings | None:
     return PassageSettings(
         collision_distance_m=float(getattr(limits, "collision_distance_m", 0.2)),
         obstacle_margin_m=getattr(limits, "obstacle_margin_m", None))
+
+
+def _follower_settings(config: object) -> FollowerEscapeSettings | None:
+    """The follower escape's settings when the file's switches ask for it (improved)."""
+    if not getattr(getattr(config, "switches", None), "follower_escape", False):
+        return None
+    limits = getattr(config, "limits", None)
+    return FollowerEscapeSettings(
+        collision_distance_m=float(getattr(limits, "collision_distance_m", 0.2)))
