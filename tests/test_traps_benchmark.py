@@ -25,9 +25,8 @@ def test_a_block_passes_a_corridor_narrower_than_it_with_the_ardupilot_plant() -
     assert res["final_error_max_m"] < 0.01
     assert res["margin_moments"] == 0
     assert res["min_obstacle_clearance_m"] > res["obstacle_margin_m"] == 0.5
-    # Pairs: with ArduPilot's 2.25 m/s² cap the corridor exit's repulsion pushes the rear row
-    # into the front one (0.15 m measured): the safety filter's to keep (issue 22 item 1).
-    assert res["close_pairs"] >= 0
+    # Not asserted: pairs. With ArduPilot's 2.25 m/s² cap the corridor exit's repulsion pushes
+    # the rear row into the front one (0.15 m measured): the safety filter's to keep (item 1).
     assert res["escape_events"] == []                # through the corridor, not round it
 
 
