@@ -16,7 +16,12 @@ import pytest
 
 from gcs_formation.config import parse_config
 from gcs_formation.control import Obstacles, Switches
-from gcs_formation.control.assign import assign_slots, linear_assignment, min_separation_along
+from gcs_formation.control.assign import (
+    assign_offsets,
+    assign_slots,
+    linear_assignment,
+    min_separation_along,
+)
 from gcs_formation.control.controller import FormationController
 from gcs_formation.control.passage import candidates, free_width, slot_clearance
 from gcs_formation.simulate import station_run
@@ -49,6 +54,27 @@ def test_capt_assignment_uncrosses_two_vehicles() -> None:
     # Crossing paths meet; the assigned ones stay 4 m apart.
     assert min_separation_along(starts, slots) == pytest.approx(0.0, abs=1e-9)
     assert min_separation_along(starts, slots[perm]) == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_assembly_from_anywhere_keeps_the_capt_separation(seed: int) -> None:
+    # Homes random within 20 m, at least 2 m apart; a chevron at metre spacing 30 m away.
+    rng = np.random.default_rng(seed)
+    starts: list[np.ndarray] = []
+    while len(starts) < 6:
+        p = rng.uniform(-20.0, 20.0, 3) * [1.0, 1.0, 0.1]
+        if all(np.linalg.norm(p - q) >= 2.0 for q in starts):
+            starts.append(p)
+    x = np.array(starts)
+    offsets = np.array(formation("chevron", 6, 1.0))
+    reference = np.array([30.0, 0.0, 5.0])
+    new, sep = assign_offsets(x, reference, offsets)
+    assert sorted(map(tuple, new)) == sorted(map(tuple, offsets))   # the same shape
+    spacing = min(np.linalg.norm(a - b) for k, a in enumerate(x) for b in x[k + 1:])
+    slot_spacing = min(np.linalg.norm(a - b) for k, a in enumerate(offsets)
+                       for b in offsets[k + 1:])
+    assert sep >= min(spacing, slot_spacing) / np.sqrt(2.0) - 1e-9
+    assert sep == pytest.approx(min_separation_along(x, reference + new))
 
 
 def test_linear_assignment_refuses_bad_input() -> None:

@@ -20,7 +20,7 @@ import numpy as np
 # reshape module is pure numpy and imports nothing of the station's loop: no import cycle).
 from gcs_formation.station.reshape import pair_min_along
 
-__all__ = ["assign_slots", "linear_assignment", "min_separation_along"]
+__all__ = ["assign_offsets", "assign_slots", "linear_assignment", "min_separation_along"]
 
 
 def linear_assignment(cost: np.ndarray) -> np.ndarray:
@@ -91,3 +91,17 @@ def min_separation_along(starts_m: np.ndarray, goals_m: np.ndarray) -> float:
         return float("inf")
     i, j = np.triu_indices(n, 1)
     return float(pair_min_along(a[i] - a[j], b[i] - b[j]).min())
+
+
+def assign_offsets(positions_m: np.ndarray, reference_m: np.ndarray, offsets_m: np.ndarray
+                   ) -> tuple[np.ndarray, float]:
+    """Assembly from wherever the vehicles are: (offsets (n, 3) in vehicle order, the closest
+    two vehicles come on straight synchronised paths). Vehicle i gets the slot
+    ``reference_m + offsets_m[perm[i]]`` of ``assign_slots``; the formation's set of offsets
+    is unchanged, only who flies which. The caller checks the separation (CAPT guarantees at
+    least min(start spacing, slot spacing) / √2)."""
+    x = np.asarray(positions_m, dtype=np.float64)
+    off = np.asarray(offsets_m, dtype=np.float64)
+    slots = np.asarray(reference_m, dtype=np.float64).reshape(3) + off
+    perm = assign_slots(x, slots)
+    return off[perm], min_separation_along(x, slots[perm])
