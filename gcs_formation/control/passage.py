@@ -267,18 +267,21 @@ class Passage:
         now_score = self._score(pts, current)
         if now_score >= s.fit_clearance_m:
             return
+        # The score does not depend on who flies which slot: score every template first and
+        # assign (O(n³)) only those tried, best first.
+        scored = []
+        for k, (name, template) in enumerate(candidates(current, d, spacing_m=self.spacing_m,
+                                                         scales=s.scales)):
+            score = self._score(pts, template)
+            # Fitting ones in order of preference, then the rest by score.
+            key = (0, k) if score >= s.fit_clearance_m else (1, -score)
+            scored.append((key, score, name, template))
         best: tuple[float, str, np.ndarray] | None = None
-        for name, template in candidates(current, d, spacing_m=self.spacing_m,
-                                         scales=s.scales):
+        for _, score, name, template in sorted(scored, key=lambda c: c[0]):
             new = self._assigned(current, template)
-            if new is None:
-                continue
-            score = self._score(pts, new)
-            if score >= s.fit_clearance_m:
+            if new is not None:
                 best = (score, name, new)
                 break
-            if best is None or score > best[0]:
-                best = (score, name, new)
         if best is None or (best[0] < s.fit_clearance_m
                             and best[0] < max(now_score + s.hysteresis_m, s.probe_m)):
             if not self._no_fit_logged:
