@@ -13,7 +13,8 @@ look-ahead did not see, a start behind a wall). ``FollowerEscape.step`` runs in 
    (the clocks stop while the formation is held or reshaping).
 3. **Sub-goals.** From the stalled vehicle, the latest breadcrumb it can reach in a straight
    line keeping ``clearance_m`` from every surface, then line of sight along the breadcrumbs
-   to the first point from which its slot is in view, then the slot.
+   to the first point from which its slot is in view, then the slot. A vehicle whose slot is
+   in plain view is slow, not trapped: it is left to the law.
 4. **Led out at rest.** The reference holds; the vehicle's offset alone is moved, leg by leg,
    to each sub-goal (the controller's ``reshape`` at ``lead_speed_mps``, each leg refused
    unless it keeps the operator's reshape separation check to every other slot); at its slot
@@ -167,6 +168,12 @@ class FollowerEscape:
         self._leads[i] += 1
         self._best[i] = np.inf
         path = self.path(x_m[i], x_d + own)
+        if path is not None and len(path) == 1:
+            # Its slot is in plain view: slow (a cap, a neighbour), not trapped behind an
+            # obstacle; holding the formation for it would not lead it anywhere.
+            self._leads[i] -= 1
+            self._best_t[i] = t
+            return False
         if path is None:
             self._event(t, "left", i, f"vehicle {i} stalled {err[i]:.2f} m from its slot at "
                         f"{np.round(x_m[i], 2).tolist()}; no breadcrumb in reach")
