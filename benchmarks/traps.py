@@ -75,8 +75,8 @@ def fly(job: tuple[str, dict[str, Any], str, str]) -> dict[str, Any]:
     family, params, mode, plant = job
     raw = scene(family, **params)
     if mode == "loop-closure":
-        # The paper's loop closure alone: no escape, no passage reshapes.
-        raw["switches"] = {"escape": False, "passage": False}
+        # The paper's loop closure alone: no escape, no passage reshapes, no follower escape.
+        raw["switches"] = {"escape": False, "passage": False, "follower_escape": False}
     cfg = parse_config(raw, source=f"<{family} {params}>")
     t0 = time.perf_counter()
     r = station_run(cfg, plant, dt_s=0.01, record_every=2,  # type: ignore[arg-type]
