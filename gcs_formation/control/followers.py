@@ -45,7 +45,9 @@ class FollowerEscapeSettings:
     """Tuning (units in the names)."""
 
     collision_distance_m: float = 0.2
-    stall_error_m: float = 1.0
+    #: Above the deformation round an obstacle at Table 1's speed (1.06 m measured for 10 s
+    #: in the paper scenario): a stall is a vehicle held well off its slot.
+    stall_error_m: float = 2.0
     stall_window_s: float = 10.0
     stall_progress_m: float = 0.25
     crumb_m: float = 0.5
