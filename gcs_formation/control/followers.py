@@ -178,7 +178,8 @@ class FollowerEscape:
             return False
         if path is None:
             self._event(t, "left", i, f"vehicle {i} stalled {err[i]:.2f} m from its slot at "
-                        f"{np.round(x_m[i], 2).tolist()}; no breadcrumb in reach")
+                        f"{np.round(x_m[i], 2).tolist()}; no way to its slot along the "
+                        "reference's track")
             return False
         self._event(t, "stall", i, f"vehicle {i} stalled {err[i]:.2f} m from its slot at "
                     f"{np.round(x_m[i], 2).tolist()}: leading it out by {len(path)} sub-goals")
