@@ -82,9 +82,11 @@ from gcs_formation import safety
 from gcs_formation.errors import SafetyError
 
 from .barrier import safety_filter
+from .followers import make_follower_escape
 from .law import FormationLaw
 from .leader import leader_accel
 from .loop_settings import SETPOINT_FORMS, LoopSettings, Setpoints, clip_norm, fence_bounds
+from .passage import make_passage
 
 if TYPE_CHECKING:
     from .escape import Escape
@@ -162,6 +164,9 @@ class FormationController:
         self._bounds = bounds
         #: The leader reference's escape of local minima (None: off or no obstacles).
         self.escape = law.escape(x0, bounds_m=bounds)
+        #: Narrow passages: reshapes through ``hold``/``reshape``/``resume`` (None: off).
+        self.passage = make_passage(law, self.settings.passage)
+        self.followers = make_follower_escape(law, self.settings.follower_escape)
 
     # -- the operator's reference -------------------------------------------------------------
 
@@ -337,6 +342,8 @@ class FormationController:
         xd, vd = self._advance_reference(now_s)
         ad = self._ad.copy()
         self._blend_offsets(now_s)
+        if self.passage is not None:
+            self.passage.step(self, now_s, xd, vd)
         dt = s.period_s if self._last_now is None else max(now_s - self._last_now, 0.0)
 
         slots = xd + self.law.offsets_m
@@ -348,6 +355,8 @@ class FormationController:
         # Rows of inactive vehicles must still be finite for the law; they are excluded anyway.
         x = np.where(act[:, None], x, slots)
         v = np.where(act[:, None], v, vd)
+        if self.followers is not None:
+            self.followers.step(self, now_s, xd, x, act)
 
         use_model = s.setpoint_form != "accel" or s.law_input == "model"
         mx = mv = None

@@ -17,6 +17,8 @@ import numpy as np
 from gcs_formation.errors import SafetyError
 
 from .barrier import BarrierReport, BarrierSettings
+from .followers import FollowerEscapeSettings
+from .passage import PassageSettings
 
 __all__ = ["SETPOINT_FORMS", "LoopSettings", "SetpointForm", "Setpoints"]
 
@@ -57,6 +59,11 @@ class LoopSettings:
     #: ``speed_limit_mps`` by the autopilot's measured overshoot so that the *vehicles* stay
     #: within the limit (``tuning.command_speed``); None: ``speed_limit_mps`` itself.
     command_speed_mps: float | None = None
+    #: Narrow passages (control/passage.py): reshape where the way is narrower than the
+    #: formation; None: off. ``tuning.loop_settings`` sets it with the ``passage`` switch.
+    passage: PassageSettings | None = None
+    #: Stalled followers led out along the reference's track (control/followers.py); None: off.
+    follower_escape: FollowerEscapeSettings | None = None
     #: The safety filter between the law and the setpoint (control/barrier.py); None: off.
     #: The improved variant's flight loop has it (``tuning.loop_settings``).
     barrier: BarrierSettings | None = None

@@ -43,7 +43,9 @@ from gcs_formation.errors import SafetyError
 
 from .barrier import BarrierSettings
 from .controller import LoopSettings
+from .followers import FollowerEscapeSettings
 from .gains import PAPER_GAINS, Gains
+from .passage import PassageSettings
 from .sampled_loop import (
     DAMPING_RATIO,
     follower_loop_gains,
@@ -330,7 +332,9 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
                         geofence=getattr(config, "geofence", None),
                         command_speed_mps=command_speed(getattr(limits, "speed_mps", None),
                                                         per_vehicle),
-                        barrier=barrier_settings(config, per_vehicle))
+                        barrier=barrier_settings(config, per_vehicle),
+                        passage=_passage_settings(config),
+                        follower_escape=_follower_settings(config))
 
 
 def command_speed(limit_mps: float | None, autopilots: Sequence[str | None]) -> float | None:
@@ -373,3 +377,23 @@ def barrier_settings(config: object, autopilots: Sequence[str | None]) -> Barrie
                            brake_mps2=each("brake_mps2"),
                            tracking_margin_m=each("tracking_margin_m"),
                            reaction_s=each("reaction_s"))
+
+
+def _passage_settings(config: object) -> PassageSettings | None:
+    """The passage logic's settings when the file's switches ask for it (improved)."""
+    switches = getattr(config, "switches", None)
+    limits = getattr(config, "limits", None)
+    if not getattr(switches, "passage", False):
+        return None
+    return PassageSettings(
+        collision_distance_m=float(getattr(limits, "collision_distance_m", 0.2)),
+        obstacle_margin_m=getattr(limits, "obstacle_margin_m", None))
+
+
+def _follower_settings(config: object) -> FollowerEscapeSettings | None:
+    """The follower escape's settings when the file's switches ask for it (improved)."""
+    if not getattr(getattr(config, "switches", None), "follower_escape", False):
+        return None
+    limits = getattr(config, "limits", None)
+    return FollowerEscapeSettings(
+        collision_distance_m=float(getattr(limits, "collision_distance_m", 0.2)))
