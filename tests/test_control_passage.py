@@ -169,11 +169,15 @@ def test_a_line_wider_than_the_gap_passes_as_a_column_and_takes_its_shape_back()
 
 
 def test_without_the_passage_the_line_squeezes_through_the_gap_and_collides() -> None:
+    # The safety filter off too: with it the squeeze keeps the collision distance (0.408 m).
     raw = scene("gate", **_GATE)
-    raw["switches"] = {"passage": False}
+    raw["switches"] = {"passage": False, "safety_filter": False}
     rep, r = _fly(raw, 40.0)
     assert _min_separation(r) < 0.4
     assert rep["escape"]["events"] == []
+    raw["switches"] = {"passage": False}
+    _, r = _fly(raw, 40.0)
+    assert _min_separation(r) >= 0.4
 
 
 def test_followers_left_behind_the_wall_are_led_out_along_the_reference_track() -> None:
