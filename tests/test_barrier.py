@@ -118,15 +118,16 @@ def test_infeasible_squeeze_brakes_and_reports() -> None:
     assert r.accel_mps2[0] == pytest.approx([-3.0 * 0.99, 0.0, 0.0], abs=2e-3)
 
 
-def test_conflicting_constraints_stop_the_vehicles_in_the_world_frame() -> None:
+def test_conflicting_constraints_brake_as_hard_as_the_caps_let_and_report() -> None:
     """A vehicle between an obstacle and a neighbour closing on it: they cannot all be kept;
-    the vehicles of the unmet constraints decelerate to rest at their cap."""
+    both vehicles are reported, the neighbour brakes at its cap, nothing leaves the caps."""
     obs = Obstacles(centers_m=np.array([[-1.5, 0.0, 0.0]]), radii_m=np.array([1.0]))
     x = np.array([[0.0, 0.0, 0.0], [0.7, 0.0, 0.0]])
     v = np.array([[-0.5, 0.0, 0.0], [-3.0, 0.0, 0.0]])
     r = safety_filter(np.zeros((2, 3)), x, v, settings=settings(), period_s=T, obstacles=obs,
                       cap_mps2=np.full(2, 2.0))
     assert {b.vehicle for b in r.report.braked} == {0, 1}
+    assert r.accel_mps2[1, 0] == pytest.approx(2.0, abs=0.03)   # against its -3 m/s
     assert np.isfinite(r.accel_mps2).all()
     assert (np.linalg.norm(r.accel_mps2, axis=1) <= 2.0 + 1e-9).all()
 

@@ -39,10 +39,12 @@ returned as it is (u == u_nom, bit for bit). Only pairs and obstacles that the n
 could bring into play within one period are formed (a range from the fleet's relative speeds
 and the commands' size), so a spread fleet costs a pair search and a few array operations.
 
-**Infeasible.** Where constraints remain unmet after the iterations (a vehicle squeezed
-between an obstacle and a neighbour with no braking left, a state that was already unsafe),
-the vehicles of those constraints brake (decelerate to rest in the world frame, at their cap)
-and are listed in the result with the figures of their worst constraint.
+**Infeasible.** A state already past its braking point (closing too fast to stop within the
+budget, or already inside its distance) and constraints still unmet after the iterations
+(a vehicle squeezed between an obstacle and a neighbour with no braking left) are served as
+far as the caps allow: the solver's command brakes each such pair (or vehicle) along its line
+as hard as the other constraints let it. Their vehicles are listed in the result with the
+figures of their worst constraint.
 
 Pure numpy: no I/O, no clock. Arrays (n, 3) ENU SI units.
 """
@@ -61,6 +63,8 @@ __all__ = ["BarrierReport", "BarrierSettings", "BrakeEntry", "FilterResult", "sa
 #: The solver aims this far (m/s²) inside each constraint and accepts what it reaches, so a
 #: constraint is met exactly when the solver stops.
 TIGHTEN_MPS2 = 1e-3
+#: Residual (m/s²) under which a row counts as met when the solver stops.
+RESIDUAL_TOL_MPS2 = 0.05
 #: A constraint that asks for all the caps can give asks for this much less (a share), so the
 #: projection onto the balls reaches it instead of approaching it for ever.
 CAP_SHARE_SLACK = 0.01
@@ -361,6 +365,8 @@ def safety_filter(u_nom: np.ndarray, x: np.ndarray, v: np.ndarray, *, settings: 
         cap = np.asarray(cap_mps2, dtype=np.float64).reshape(n)
         brake = np.minimum(brake, cap)
     idx = np.flatnonzero(act)
+    # Rows are formed for the largest command the law gives. (Forming them for the caps,
+    # what the solver may give, cost more and flew worse: more coupled rows, more unmet.)
     u_bound = float(np.sqrt(np.einsum("ij,ij->i", u_nom[idx], u_nom[idx])).max()) \
         if len(idx) else 0.0
     con = _join([_pair_rows(x, v, off, off_v, idx, s, e, tau, brake, period_s, u_bound),
@@ -400,9 +406,14 @@ def safety_filter(u_nom: np.ndarray, x: np.ndarray, v: np.ndarray, *, settings: 
     u = u_nom.copy()
     u[who] = u_sub
     braked: dict[int, BrakeEntry] = {}
-    unmet = resid > 0.0
+    # A residual this small is a solver's, not a conflict: over one period it is well under
+    # a millimetre per second of range rate.
+    unmet = resid > RESIDUAL_TOL_MPS2
     bad = np.flatnonzero(unmet | unsafe)
     if len(bad):
+        # What the solver reached is the least-violating command within the caps: along
+        # each unmet row's line it brakes the pair (or the vehicle) as hard as the other rows
+        # and the caps let it. It stays; the vehicles are reported.
         deficit = np.where(unmet, resid, 0.0) + np.maximum(over, 0.0)
         for k in bad[np.argsort(-deficit[bad])]:
             for veh, other in ((int(con.ia[k]), int(con.ib[k])), (int(con.ib[k]), int(con.ia[k]))):
@@ -413,20 +424,8 @@ def safety_filter(u_nom: np.ndarray, x: np.ndarray, v: np.ndarray, *, settings: 
                     obstacle=None if con.obstacle[k] < 0 else int(con.obstacle[k]),
                     distance_m=float(con.dist[k]), closing_mps=float(con.closing[k]),
                     deficit_mps2=float(deficit[k]))
-        # Unmet after the solve (constraints in conflict): stop in the world frame.
-        stop = np.unique(np.concatenate([con.ia[unmet], con.ib[unmet & (con.ib >= 0)]]))
-        if len(stop):
-            u[stop] = _brake(v[stop], None if cap is None else cap[stop], brake[stop], period_s)
     changed = int((u[idx] != u_nom[idx]).any(axis=1).sum())
     return FilterResult(u, BarrierReport(braked=tuple(braked[k] for k in sorted(braked)),
                                          changed=changed, constraints=len(con.w),
                                          iterations=iterations))
 
-
-def _brake(v: np.ndarray, cap: np.ndarray | None, brake: np.ndarray, period: float
-           ) -> np.ndarray:
-    """Decelerate to rest in the world frame: at the cap (else the braking budget), never
-    past zero within one period."""
-    speed = np.sqrt(np.einsum("ij,ij->i", v, v))
-    mag = np.minimum(brake if cap is None else cap, speed / period)
-    return -v * (mag / np.where(speed > 0, speed, 1.0))[:, None]
