@@ -51,6 +51,7 @@ Pure numpy: no I/O, no clock. Arrays (n, 3) ENU SI units.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -115,6 +116,18 @@ class BarrierSettings:
             value = getattr(self, name)
             _per_vehicle(name, value, len(value) if isinstance(value, tuple) else 1,
                          positive=positive)
+
+
+@functools.lru_cache(maxsize=16)
+def _vehicle_arrays(s: BarrierSettings, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(e, τ, a) per vehicle, (n,) each, read-only: built once per settings and fleet size
+    (the settings are frozen; this is most of a quiet tick's cost otherwise)."""
+    out = (_per_vehicle("tracking_margin_m", s.tracking_margin_m, n, positive=False),
+           _per_vehicle("reaction_s", s.reaction_s, n, positive=False),
+           _per_vehicle("brake_mps2", s.brake_mps2, n, positive=True))
+    for arr in out:
+        arr.flags.writeable = False
+    return out
 
 
 @dataclass(frozen=True)
@@ -355,11 +368,9 @@ def safety_filter(u_nom: np.ndarray, x: np.ndarray, v: np.ndarray, *, settings: 
     if not (math.isfinite(period_s) and period_s > 0):
         raise ValueError(f"barrier: period_s: expected a number > 0 (got {period_s!r})")
     s = settings
-    e = _per_vehicle("tracking_margin_m", s.tracking_margin_m, n, positive=False)
-    tau = _per_vehicle("reaction_s", s.reaction_s, n, positive=False)
+    e, tau, brake = _vehicle_arrays(s, n)
     if extra_reaction_s is not None:
         tau = tau + np.where(act, np.asarray(extra_reaction_s, dtype=np.float64), 0.0)
-    brake = _per_vehicle("brake_mps2", s.brake_mps2, n, positive=True)
     cap = None
     if cap_mps2 is not None:
         cap = np.asarray(cap_mps2, dtype=np.float64).reshape(n)
