@@ -1,4 +1,4 @@
-"""Runtime reshape and retarget: the checks (station/reshape.py) and the controller's blend
+"""Runtime reshape and retarget: the checks (safety/reshape.py, control/shapes.py) and the controller's blend
 (FormationController.reshape), closed around ideal double integrators."""
 
 from __future__ import annotations

@@ -41,8 +41,11 @@ from typing import Any
 
 from gcs_formation.errors import SafetyError
 
+from .barrier import BarrierSettings
 from .controller import LoopSettings
+from .followers import FollowerEscapeSettings
 from .gains import PAPER_GAINS, Gains
+from .passage import PassageSettings
 from .sampled_loop import (
     DAMPING_RATIO,
     follower_loop_gains,
@@ -68,6 +71,8 @@ __all__ = [
     "REPULSION_RATIO",
     "SAL_SHARE",
     "FlightProfile",
+    "barrier_settings",
+    "command_speed",
     "flight_gains",
     "follower_loop_gains",
     "gains_for_config",
@@ -125,7 +130,13 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
     # drag): the ground-station loop is unstable there at k_v = 12 s^-1. Its position loop
     # tracks an ideal model well once the drag is fed forward (SIH_KDV / SIH_MASS = 1 /s).
     "px4": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
-            "drag_ff_per_s": 1.0},
+            "drag_ff_per_s": 1.0,
+            # The safety filter's budget (benchmarks/barrier_budget.py, PX4's plant model):
+            # braking at 2 m/s^2 from v it stops <= 0.047 m + 0.15 s * v past its model.
+            "brake_mps2": 2.0, "tracking_margin_m": 0.05, "reaction_s": 0.15,
+            # Its speed overshoot over a model that reaches a speed v at 5 m/s^2 and holds it
+            # (benchmarks/barrier_budget.py --speed): peak <= (1 + 0.15) v + 0.04 m/s.
+            "speed_overshoot": (0.15, 0.04)},
     # ArduPilot jerk-limits (5 m/s^3) every acceleration it is given: a loop closed through
     # that diverges; its own kinematic target + position loop tracks the ideal model.
     # Drag feed-forward makes it worse (its target integrates the extra acceleration).
@@ -139,8 +150,15 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
     # 0.067 m (docs/sitl.md). The station reads WPNAV_ACCEL from each vehicle; this is its
     # default (AC_WPNav.cpp WPNAV_ACCELERATION, 250 cm/s^2), used when the read fails.
     "ardupilot": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
-                  "drag_ff_per_s": 0.0, "guidance_accel_mps2": 2.5},
+                  "drag_ff_per_s": 0.0, "guidance_accel_mps2": 2.5,
+                  # Safety filter budget (benchmarks/barrier_budget.py, ArduPilot's plant
+                  # model): braking at 1 m/s^2 it stops <= 0.049 m + 0.07 s * v past its model.
+                  "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.07,
+                  # Speed overshoot at its 2.25 m/s^2 model cap: peak <= v + 0.72 m/s.
+                  "speed_overshoot": (0.0, 0.72)},
 }
+#: The safety filter's braking without an autopilot profile (m/s²; capped by the vehicle's cap).
+BARRIER_BRAKE_MPS2 = 2.0
 #: Share of an autopilot's own guidance acceleration limit (``guidance_accel_mps2``,
 #: ArduPilot's WPNAV_ACCEL) that its model may ask for.
 GUIDANCE_ACCEL_SHARE = 0.9
@@ -311,4 +329,71 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
                         accel_limit_mps2=accel, vehicle_accel_limit_mps2=caps,
                         speed_limit_mps=getattr(limits, "speed_mps", None),
                         integral_gain_s3=ki, drag_ff_per_s=drag,
-                        geofence=getattr(config, "geofence", None))
+                        geofence=getattr(config, "geofence", None),
+                        command_speed_mps=command_speed(getattr(limits, "speed_mps", None),
+                                                        per_vehicle),
+                        barrier=barrier_settings(config, per_vehicle),
+                        passage=_passage_settings(config),
+                        follower_escape=_follower_settings(config))
+
+
+def command_speed(limit_mps: float | None, autopilots: Sequence[str | None]) -> float | None:
+    """The speed to command so that no vehicle's true speed exceeds ``limit_mps``: each
+    autopilot overshoots a model that reaches a speed v and holds it, up to
+    (1 + ratio)·v + offset (``LOOP_PROFILES[...]["speed_overshoot"]``, measured on its plant
+    model); the fleet gets the smallest (never below half the limit). None: no limit, or no
+    autopilot profile (the command is the limit)."""
+    if limit_mps is None:
+        return None
+    speeds = []
+    for ap in autopilots:
+        ratio, offset = LOOP_PROFILES.get(ap or "", {}).get("speed_overshoot", (0.0, 0.0))
+        speeds.append(max(0.5 * limit_mps, (limit_mps - offset) / (1.0 + ratio)))
+    return min(speeds) if speeds else None
+
+
+def barrier_settings(config: object, autopilots: Sequence[str | None]) -> BarrierSettings | None:
+    """The safety filter for ``config`` (None unless its switches have ``safety_filter``): the
+    file's collision distance and obstacle margin, each autopilot's budget from
+    ``LOOP_PROFILES`` (``brake_mps2``, ``tracking_margin_m``, ``reaction_s``; one per vehicle
+    for a mixed fleet). Without an autopilot profile the vehicle is taken to track exactly
+    and to respond after ``control.plant_lag_s``."""
+    switches = getattr(config, "switches", None)
+    if switches is None or not getattr(switches, "safety_filter", False):
+        return None
+    limits = getattr(config, "limits", None)
+    collision = float(getattr(limits, "collision_distance_m", 0.2))
+    margin = getattr(limits, "obstacle_margin_m", None)
+    lag = float(getattr(config.control, "plant_lag_s", 0.0))  # type: ignore[attr-defined]
+    plain = {"brake_mps2": BARRIER_BRAKE_MPS2, "tracking_margin_m": 0.0, "reaction_s": lag}
+    profs = [LOOP_PROFILES.get(ap, plain) if ap is not None else plain for ap in autopilots]
+
+    def each(key: str) -> float | tuple[float, ...]:
+        values = tuple(float(p.get(key, plain[key])) for p in profs)
+        return values[0] if len(set(values)) == 1 else values
+
+    return BarrierSettings(collision_distance_m=collision,
+                           obstacle_margin_m=collision if margin is None else float(margin),
+                           brake_mps2=each("brake_mps2"),
+                           tracking_margin_m=each("tracking_margin_m"),
+                           reaction_s=each("reaction_s"))
+
+
+def _passage_settings(config: object) -> PassageSettings | None:
+    """The passage logic's settings when the file's switches ask for it (improved)."""
+    switches = getattr(config, "switches", None)
+    limits = getattr(config, "limits", None)
+    if not getattr(switches, "passage", False):
+        return None
+    return PassageSettings(
+        collision_distance_m=float(getattr(limits, "collision_distance_m", 0.2)),
+        obstacle_margin_m=getattr(limits, "obstacle_margin_m", None))
+
+
+def _follower_settings(config: object) -> FollowerEscapeSettings | None:
+    """The follower escape's settings when the file's switches ask for it (improved)."""
+    if not getattr(getattr(config, "switches", None), "follower_escape", False):
+        return None
+    limits = getattr(config, "limits", None)
+    return FollowerEscapeSettings(
+        collision_distance_m=float(getattr(limits, "collision_distance_m", 0.2)))

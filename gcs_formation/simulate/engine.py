@@ -260,7 +260,8 @@ def run_simulation(
         diverged=ctx.diverged, wall_s=wall,
         escape_events=[] if ctx.escape is None else [
             {"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in ctx.escape.events],
-        escape_mode=None if ctx.escape is None else ctx.escape.mode)
+        escape_mode=None if ctx.escape is None else ctx.escape.mode,
+        obstacle_margin_m=config.limits.obstacle_margin_m)
 
 
 def _check(echo: dict[str, Any], config: FlightConfig, law: FormationLaw, *, force: bool,

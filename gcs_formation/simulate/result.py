@@ -50,6 +50,8 @@ class SimResult:
     #: ``unreachable``; None when the escape was off or there were no obstacles).
     escape_events: list[dict[str, Any]] = field(default_factory=list)
     escape_mode: str | None = None
+    #: ``limits.obstacle_margin_m`` (None: the collision distance) for the margin metrics.
+    obstacle_margin_m: float | None = None
     _metrics: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def trajectory(self) -> Trajectory:
@@ -65,7 +67,8 @@ class SimResult:
                 self.trajectory(), offsets_m=self.offsets_m, target_m=self.target_m,
                 obstacle_centers_m=self.obstacle_centers_m,
                 obstacle_radii_m=self.obstacle_radii_m, influence_m=self.influence_m,
-                collision_distance_m=self.collision_distance_m))
+                collision_distance_m=self.collision_distance_m,
+                obstacle_margin_m=self.obstacle_margin_m))
         return dict(self._metrics)
 
     @property
