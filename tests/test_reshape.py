@@ -1,5 +1,5 @@
-"""Runtime reshape and retarget: the checks (safety/reshape.py, control/shapes.py) and the controller's blend
-(FormationController.reshape), closed around ideal double integrators."""
+"""Runtime reshape and retarget: the checks (safety/reshape.py, control/shapes.py) and the
+controller's blend (FormationController.reshape), closed around ideal double integrators."""
 
 from __future__ import annotations
 

@@ -78,7 +78,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from gcs_formation import safety
+from gcs_formation.control import limits as safety
 from gcs_formation.errors import SafetyError
 
 from .barrier import safety_filter

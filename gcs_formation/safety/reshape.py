@@ -101,7 +101,7 @@ def check_slots(names: list[str], offsets_m: np.ndarray, where: list[tuple[str, 
                 fence: object = None, *, what: str) -> None:
     """Every slot (reference + offset) at each of ``where``'s reference positions: above
     ``MIN_SLOT_ALT_M``, outside every obstacle, inside the fence. Raises ``GcsError``."""
-    from gcs_formation.safety import clamps as safety
+    from gcs_formation.control import limits as safety
 
     centers = np.asarray(obstacle_centers_m, dtype=float).reshape(-1, 3)
     radii = np.asarray(obstacle_radii_m, dtype=float).reshape(-1)

@@ -106,7 +106,7 @@ class FlightWatch:
         return out
 
     def _check_fence(self, now_s: float, pos: np.ndarray, flown: np.ndarray) -> list[Breach]:
-        from gcs_formation.safety.clamps import fence_distance
+        from gcs_formation.control.limits import fence_distance
 
         finite = np.isfinite(pos).all(axis=1)
         depth = np.full(len(pos), -np.inf)
