@@ -116,6 +116,30 @@ def test_silent_vehicle_leaves_the_formation_and_the_others_hold() -> None:
     assert stats["ticks"] > 50
 
 
+def test_the_safety_filter_braking_is_an_event_with_the_vehicles_and_figures() -> None:
+    # a and b 0.6 m apart closing at 4 m/s: no acceleration within the cap keeps 0.2 m plus
+    # the budget, so the filter brakes them and the loop says so once per vehicle.
+    cfg = flight_config(load_config(DATA))
+    clock = StationClock()
+    plants = [Plant(n, clock, s) for n, s in zip(cfg.names, cfg.starts_m, strict=True)]
+    plants[0].pos[:] = (0.0, 0.0, 0.5)
+    plants[1].pos[:] = (0.6, 0.0, 0.5)
+    plants[0].vel[:] = (2.0, 0.0, 0.0)
+    plants[1].vel[:] = (-2.0, 0.0, 0.0)
+    texts: list[str] = []
+    loop = _loop(cfg, clock, plants, on_filter=texts.append)
+    for p in plants:    # from here on: the setup's own time must not move them closer
+        p.t = clock.now_s()
+    for _ in range(3):
+        loop.tick(clock.now_s())
+    brakes = loop.stats()["filter_events"]
+    assert sorted(e["vehicle"] for e in brakes) == ["a", "b"], loop.events
+    assert len(texts) == 2      # once when each starts braking, not every tick
+    assert any(t.startswith("a braking: b ") and "closing at" in t and "m/s^2 short" in t
+               for t in texts), texts
+    assert loop.stats()["safety_events"] == []   # an event, not a supervisor breach
+
+
 def test_non_finite_setpoint_is_never_sent() -> None:
     cfg = flight_config(load_config(DATA))
     clock = StationClock()

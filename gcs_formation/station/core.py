@@ -208,6 +208,7 @@ class Station:
             recorder=recorder, on_stale=self._on_stale, on_hold=self._on_hold,
             supervisor=self.supervisor, on_safety=self._on_safety,
             on_escape=self._on_escape, batch=self.batch,
+            on_filter=lambda text: self.note(f"safety filter: {text}", kind="filter_brake"),
             safety_batch=self._safety_batch if self.batch is not None else None)
 
     # ------------------------------------------------------------------ safety hooks
@@ -304,8 +305,8 @@ class Station:
              **data: Any) -> None:
         """A progress line for the operator (and the report's event list), also handed to
         every event sink with its ``kind`` (``note``, ``mode``, ``armed``, ``vehicle_text``,
-        ``vehicle_lost``,
-        ``safety``, ``formation_hold``, ``refused``, ``command``, ``retarget``, ``reshape``,
+        ``vehicle_lost``, ``safety``, ``formation_hold``, ``filter_brake``, ``refused``,
+        ``command``, ``retarget``, ``reshape``,
         ``landing``, ``broker``: docs/mqtt.md#events)."""
         now = self.clock.now_s()
         self.events.append(f"t={now:.2f}s {text}")

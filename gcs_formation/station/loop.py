@@ -88,6 +88,7 @@ class FormationLoop:
         supervisor: Any = None,
         on_safety: Callable[[Any, str], None] | None = None,
         on_escape: Callable[[str, str], None] | None = None,
+        on_filter: Callable[[str], None] | None = None,
         batch: Any = None,
         safety_batch: Callable[..., tuple[Any, Any, Any, np.ndarray]] | None = None,
     ):
@@ -109,6 +110,9 @@ class FormationLoop:
         self.supervisor = supervisor
         self.on_safety = on_safety
         self.on_escape = on_escape
+        self.on_filter = on_filter
+        #: Vehicles the safety filter makes brake now (one event when each starts).
+        self._braking: set[int] = set()
         self._escape: Any = None
         self._escape_seen = 0
         self.supervising = False
@@ -292,6 +296,22 @@ class FormationLoop:
                 self.hold_formation(f"target unreachable: {ev.detail}")
         self._escape_seen = len(esc.events)
 
+    def _filter_events(self, now_s: float, report: Any) -> None:
+        """One event per vehicle when the safety filter starts making it brake (it could not
+        keep every separation and clearance with the acceleration it has), with the figures."""
+        braked = {} if report is None else {e.vehicle: e for e in report.braked}
+        names = [m.name for m in self.members]
+        for i in sorted(braked.keys() - self._braking):
+            e = braked[i]
+            what = (f"{names[e.other]} {e.distance_m:.2f} m away" if e.other is not None
+                    else f"obstacle {e.obstacle} {e.distance_m:.2f} m from its surface")
+            text = (f"{names[i]} braking: {what}, closing at {e.closing_mps:.2f} m/s, "
+                    f"{e.deficit_mps2:.2f} m/s^2 short of what the limit needs")
+            self.events.append(LoopEvent(now_s, names[i], "filter_brake", text))
+            if self.on_filter is not None:
+                self.on_filter(text)
+        self._braking = set(braked)
+
     def hold_formation(self, reason: str) -> None:
         if not self.held:
             self.held = True
@@ -318,6 +338,7 @@ class FormationLoop:
         use_age = np.where(self.active, age, 0.0)
         sp = self.controller.tick(now_s, pos, vel, use_age, self.active.copy())
         self._escape_events(now_s)
+        self._filter_events(now_s, getattr(sp, "barrier", None))
         self.ages.add(age[self.active])
         self.last_setpoints = sp
         sent_pos = np.full((len(self.members), 3), np.nan)
@@ -431,8 +452,10 @@ class FormationLoop:
         out["stale_events"] = [e.__dict__ for e in self.events if e.kind == "stale"]
         out["refused_setpoints"] = sum(1 for e in self.events if e.kind == "refused")
         out["safety_events"] = [e.__dict__ for e in self.events
-                                if e.kind not in ("stale", "refused", "tick_error")
+                                if e.kind not in ("stale", "refused", "tick_error",
+                                                  "filter_brake")
                                 and not e.kind.startswith("escape_")]
+        out["filter_events"] = [e.__dict__ for e in self.events if e.kind == "filter_brake"]
         out["escape_events"] = [e.__dict__ for e in self.events
                                 if e.kind.startswith("escape_")]
         out["tick_errors"] = self.tick_errors
