@@ -20,11 +20,12 @@ optimization", IJRR 2017: choose the formation template that fits the free regio
    the reference's path, the same turned 90° about the direction of travel, scaled to 0.75 and
    0.5, and a column along the direction of travel, ahead of the reference. A candidate's score
    is the smallest clearance of any of its slots to an obstacle's surface along the look-ahead;
-   the first whose score reaches ``fit_clearance_m`` is taken, else the best if it beats the
-   current shape by ``hysteresis_m``. Slots are assigned to vehicles by the minimum sum of
-   squared moves (assign.py, CAPT), and a candidate is refused unless every pair keeps
-   ``station.reshape.required_separation_m(collision distance)`` on the way (the operator's
-   reshape check, ``pair_min_along``) and in the new shape keeps twice that.
+   the first whose score reaches ``fit_clearance_m`` and is within ``prefer_within_m`` of the
+   best is taken, else the best if it beats the current shape by ``hysteresis_m``. Slots are
+   assigned to vehicles by the minimum sum of squared moves (assign.py, CAPT), and a candidate
+   is refused unless every pair keeps ``station.reshape.required_separation_m(collision
+   distance)`` on the way (the operator's reshape check, ``pair_min_along``) and in the new
+   shape keeps twice that.
 3. **Reshape at rest.** The reference holds (brakes to rest), the offsets blend in over
    ``station.reshape.blend_duration_s`` of the largest move (the operator's reshape speed),
    the reference resumes (the escape's stall clock restarted, so the wait is not a stall).
@@ -74,6 +75,8 @@ class PassageSettings:
     sample_m: float = 0.5
     check_every_s: float = 0.2
     hysteresis_m: float = 0.3
+    #: A template nearer the nominal shape is preferred only within this of the clearest (m).
+    prefer_within_m: float = 0.2
     #: Time the vehicles get to reach their new slots before the reference moves on (s).
     settle_s: float = 2.0
     scales: tuple[float, ...] = (0.75, 0.5)
@@ -269,12 +272,17 @@ class Passage:
             return
         # The score does not depend on who flies which slot: score every template first and
         # assign (O(n³)) only those tried, best first.
+        temps = candidates(current, d, spacing_m=self.spacing_m, scales=s.scales)
+        scores = [self._score(pts, template) for _, template in temps]
+        # A shape is kept closer to the nominal only if it is nearly as clear as the clearest:
+        # a follower's repulsion grows steeply inside d_o (≈ 30 m/s² at 1.66 m, ≈ 6 m/s² at
+        # 1.9 m), and a chevron scaled to fit at 1.66 m collided with ArduPilot's 2.25 m/s² cap
+        # where the column, at 1.9 m, did not.
+        good = max(s.fit_clearance_m, max(scores) - s.prefer_within_m)
         scored = []
-        for k, (name, template) in enumerate(candidates(current, d, spacing_m=self.spacing_m,
-                                                         scales=s.scales)):
-            score = self._score(pts, template)
+        for k, ((name, template), score) in enumerate(zip(temps, scores, strict=True)):
             # Fitting ones in order of preference, then the rest by score.
-            key = (0, k) if score >= s.fit_clearance_m else (1, -score)
+            key = (0, k) if score >= good else (1, -score)
             scored.append((key, score, name, template))
         best: tuple[float, str, np.ndarray] | None = None
         for _, score, name, template in sorted(scored, key=lambda c: c[0]):
