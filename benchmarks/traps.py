@@ -117,13 +117,16 @@ def _fmt(x: Any, spec: str = ".2f") -> str:
 
 
 def _seeds(text: str) -> list[int]:
+    """``N``: seeds 0..N-1; otherwise a comma list of seeds and ranges ``A-B`` (inclusive)."""
+    if text.isdigit():
+        return list(range(int(text)))
     out: list[int] = []
     for part in text.split(","):
         if "-" in part:
             a, b = part.split("-", 1)
             out += range(int(a), int(b) + 1)
         elif part:
-            out += range(int(part))
+            out.append(int(part))
     return out
 
 
@@ -178,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--random", type=int, default=100, metavar="N",
                    help="random dense fields (seeds 0..N-1), PX4 (as before), escape on")
     p.add_argument("--seeds", default="100", metavar="N|A-B",
-                   help="mixed random passage scenes: seeds 0..N-1 or A-B (0: none)")
+                   help="mixed random passage scenes: N (seeds 0..N-1; 0: none) or a list "
+                        "of seeds and ranges A-B")
     p.add_argument("--plants", default="px4,ardupilot")
     p.add_argument("--modes", default="escape,loop-closure",
                    help="for the local-minimum families (FAMILIES) only")
