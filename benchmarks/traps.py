@@ -154,8 +154,13 @@ def table(results: list[dict[str, Any]]) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in results:
-        groups.setdefault((r["family"], r["plant"], r["mode"]), []).append(r)
-    for (family, plant, mode), rs in groups.items():
+        family = r["family"]
+        if family == "mixed":
+            # mixed-<seed>-<family>-...: each drawn family on its own row.
+            family = f"mixed {r['name'].split('-')[2]}"
+        groups.setdefault((family, r["plant"], r["mode"]), []).append(r)
+    for (family, plant, mode), rs in sorted(groups.items(), key=lambda g: (
+            g[0][0].startswith("mixed"), g[0][1] != "px4", list(groups).index(g[0]))):
         times = [r["arrival_time_s"] for r in rs if r["arrived"]]
         errs = [r["post_avoidance_error_mean_m"] for r in rs]
         err = None if any(e is None for e in errs) else max(errs)
