@@ -172,6 +172,9 @@ class Switches:
     closure cannot, and a target that cannot be reached is reported and held (escape.py).
     ``saturation_priority``: under the acceleration cap the obstacle repulsion gets the cap
     first and the rest of the law (inter-vehicle repulsion included) what is left (law.py).
+    ``safety_filter``: the flight loop (``FormationController``) passes the law's command
+    through the barrier filter that keeps ``limits.collision_distance_m`` between pairs and
+    ``limits.obstacle_margin_m`` from obstacles (barrier.py); the law itself is unchanged.
     ``passage``: where the way ahead is narrower than the formation, the sampled loop holds
     the reference and reshapes the formation to a template that fits (centred, turned,
     scaled, a column), then back (passage.py).
@@ -188,6 +191,7 @@ class Switches:
     min_d_safe: float
     escape: bool = False
     saturation_priority: bool = False
+    safety_filter: bool = False
     passage: bool = False
     follower_escape: bool = False
 
@@ -231,7 +235,7 @@ class Switches:
             return cls(target_near_scaled=True, obstacle_gradient=True,
                        repulsion_corrected=True, relative_damping=True,
                        loop_trigger_excludes_damping=True, signed_loop_noise=True,
-                       min_d_safe=0.5, escape=True, saturation_priority=True, passage=True,
-                       follower_escape=True)
+                       min_d_safe=0.5, escape=True, saturation_priority=True,
+                       safety_filter=True, passage=True, follower_escape=True)
         raise ControlInputError(
             f"variant: expected 'paper', 'improved' or 'printed', got {variant!r}")
