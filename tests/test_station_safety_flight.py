@@ -176,6 +176,9 @@ def test_separation_breach_holds_the_pair_then_everything_lands(tmp_path: Path) 
     def close_slots(raw: dict[str, Any]) -> None:
         raw["vehicles"][1]["offset_m"] = [0.3, 0.0, 0.0]   # starts 1.5 m away, closes on a
         raw["limits"]["collision_distance_m"] = 0.6
+        # The safety filter would keep b off a: this is the supervisor's test, the second line
+        # of defence when something other than the law (a bad estimate, a gust) closes a pair.
+        raw["switches"] = {"safety_filter": False}
 
     path, fleet, _ = flight(tmp_path, autopilot="ardupilot", mutate=close_slots)
     rep, err = fly(tmp_path, path, fleet, "--duration", "5", expect_rc=EXIT_SAFETY)
@@ -195,11 +198,30 @@ def test_separation_breach_holds_the_pair_then_everything_lands(tmp_path: Path) 
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_the_safety_filter_keeps_slots_too_close_apart_so_nothing_breaches(
+        tmp_path: Path, autopilot: str) -> None:
+    # The previous test's slots (b's 0.3 m from a's, collision distance 0.6 m), filter on: the
+    # vehicles, as the emulator flies them, never come closer than the collision distance.
+    def close_slots(raw: dict[str, Any]) -> None:
+        raw["vehicles"][1]["offset_m"] = [0.3, 0.0, 0.0]
+        raw["limits"]["collision_distance_m"] = 0.6
+
+    path, fleet, _ = flight(tmp_path, autopilot=autopilot, mutate=close_slots)
+    rep, err = fly(tmp_path, path, fleet, "--duration", "5")
+    assert safety_events(rep) == [], err[-3000:]
+    assert rep["min_separation_m"] >= 0.6, rep["min_separation_m"]
+    assert rep["collisions"] == 0
+    assert all_landed(rep)
+
+
+@pytest.mark.slow
 def test_obstacle_then_separation_lands_every_vehicle(tmp_path: Path) -> None:
     def obstacle_and_close_slots(raw: dict[str, Any]) -> None:
         raw["obstacles"] = [{"center_m": [0.0, 1.5, 0.0], "radius_m": 0.5}]  # c's start slot
         raw["vehicles"][1]["offset_m"] = [0.3, 0.0, 0.0]
         raw["limits"]["collision_distance_m"] = 0.6
+        raw["switches"] = {"safety_filter": False}   # the supervisor's test, as above
 
     path, fleet, _ = flight(tmp_path, autopilot="px4", mutate=obstacle_and_close_slots)
     # The first breach holds the formation; b still closes on a during the hold.
