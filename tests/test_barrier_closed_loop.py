@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from gcs_formation.config import load_config, parse_config
@@ -44,17 +43,6 @@ def slalom() -> dict[str, Any]:
     return _flight("slalom", offsets, (30.0, 0.0, 0.0), obstacles, 0.4)
 
 
-def corridor() -> dict[str, Any]:
-    """A 3×2 block (1 m) through a straight corridor 2.4 m wide between walls of spheres:
-    narrower than the block with its margins; collision distance 0.5 m."""
-    offsets = [(x, y, 0.0) for x in (0.0, -1.0) for y in (-1.0, 0.0, 1.0)]
-    obstacles = [{"center_m": [round(float(x), 3), side * 1.7, round(float(z), 3)],
-                  "radius_m": 0.5}
-                 for x in np.arange(6.0, 16.01, 0.6) for z in np.arange(-2.4, 2.41, 0.6)
-                 for side in (-1, 1)]
-    return _flight("corridor", offsets, (24.0, 0.0, 0.0), obstacles, 0.5)
-
-
 def _fly(raw: dict[str, Any], autopilot: str, duration_s: float) -> dict[str, Any]:
     cfg = parse_config(raw, source=f"<{raw['name']}>")
     return station_run(cfg, autopilot, dt_s=0.01, duration_s=duration_s, record_every=2).metrics()
@@ -76,14 +64,10 @@ def test_slalom_without_the_filter_breaks_both() -> None:
     assert off["collisions"] > 0 and off["inside_margin_s"] > 0
 
 
-@pytest.mark.xfail(strict=True, reason="the corridor with the passage logic's reshapes: "
-                   "pairs 0.47 m (PX4) / 0.29 m (ArduPilot) apart against 0.5 m, ArduPilot "
-                   "inside the margin: docs/control.md, Known limits of the filter")
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_corridor_keeps_every_pair_and_the_obstacle_margin(autopilot: str) -> None:
-    m = _fly(corridor(), autopilot, 120.0)
-    assert m["min_separation_m"] >= 0.5 and m["collisions"] == 0
-    assert m["inside_margin_s"] == 0.0 and m["min_obstacle_clearance_m"] >= 0.5
+# A 3×2 block (1 m) through a 2.4 m corridor narrower than it is not kept yet: with the
+# passage logic's reshapes pairs come 0.47 m (PX4) / 0.29 m (ArduPilot) apart against 0.5 m,
+# and ArduPilot's plant inside the margin (docs/control.md, "Known limits of the filter";
+# measured by benchmarks/traps.py). Not flown here: two minutes of CI to restate it.
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
