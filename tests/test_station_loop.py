@@ -135,6 +135,11 @@ def test_the_safety_filter_braking_is_an_event_with_the_vehicles_and_figures() -
     brakes = loop.stats()["filter_events"]
     assert sorted(e["vehicle"] for e in brakes) == ["a", "b"], loop.events
     assert len(texts) == 2      # once when each starts braking, not every tick
+    loop._filter_events(clock.now_s() + 0.5, None)      # clear for half a second, then again:
+    loop._filter_events(clock.now_s() + 0.6, loop.last_setpoints.barrier)
+    assert len(texts) == 2      # the same episode
+    loop._filter_events(clock.now_s() + 2.0, loop.last_setpoints.barrier)
+    assert len(texts) == 4      # clear for over a second: a new episode for each
     assert any(t.startswith("a braking: b ") and "closing at" in t and "m/s^2 short" in t
                for t in texts), texts
     assert loop.stats()["safety_events"] == []   # an event, not a supervisor breach

@@ -111,8 +111,9 @@ class FormationLoop:
         self.on_safety = on_safety
         self.on_escape = on_escape
         self.on_filter = on_filter
-        #: Vehicles the safety filter makes brake now (one event when each starts).
-        self._braking: set[int] = set()
+        #: When the safety filter last made each vehicle brake (station s): one event per
+        #: episode, a new one only after FILTER_CLEAR_S without braking.
+        self._braked_at: dict[int, float] = {}
         self._escape: Any = None
         self._escape_seen = 0
         self.supervising = False
@@ -301,7 +302,11 @@ class FormationLoop:
         keep every separation and clearance with the acceleration it has), with the figures."""
         braked = {} if report is None else {e.vehicle: e for e in report.braked}
         names = [m.name for m in self.members]
-        for i in sorted(braked.keys() - self._braking):
+        for i in sorted(braked):
+            last = self._braked_at.get(i)
+            self._braked_at[i] = now_s
+            if last is not None and now_s - last < FILTER_CLEAR_S:
+                continue    # the same episode: braking on and off from tick to tick
             e = braked[i]
             what = (f"{names[e.other]} {e.distance_m:.2f} m away" if e.other is not None
                     else f"obstacle {e.obstacle} {e.distance_m:.2f} m from its surface")
@@ -310,7 +315,6 @@ class FormationLoop:
             self.events.append(LoopEvent(now_s, names[i], "filter_brake", text))
             if self.on_filter is not None:
                 self.on_filter(text)
-        self._braking = set(braked)
 
     def hold_formation(self, reason: str) -> None:
         if not self.held:
@@ -460,6 +464,11 @@ class FormationLoop:
                                 if e.kind.startswith("escape_")]
         out["tick_errors"] = self.tick_errors
         return out
+
+
+#: A vehicle the safety filter has not made brake for this long (station s) starts a new
+#: braking episode, with its own event.
+FILTER_CLEAR_S = 1.0
 
 
 def _refuse_nan(name: str, *arrays: np.ndarray | None) -> None:
