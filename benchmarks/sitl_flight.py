@@ -267,6 +267,8 @@ def hold_stats(log: Path, report: dict[str, Any]) -> dict[str, Any]:
         return {}
     d = np.load(log)
     t, pos, lead = d["times_s"], d["positions_m"], d["leader_pos_m"]
+    if len(t) == 0:    # the formation never flew (fly writes the log all the same)
+        return {"hold_s": 0.0}
     still = np.linalg.norm(lead - lead[-1], axis=1) < 0.01
     # The hold starts where the reference stops for good.
     idx = len(still) - int(np.argmin(still[::-1])) if not still.all() else 0
