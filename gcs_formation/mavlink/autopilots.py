@@ -228,14 +228,24 @@ class PX4(Autopilot):
             await v.set_param("MIS_TAKEOFF_ALT", float(alt_m))
         except VehicleError as exc:  # includes VehicleTimeout
             log.warning("%s: MIS_TAKEOFF_ALT not set (%s); relying on param7", v.name, exc)
-        home = v.telemetry.home
-        if home is None:
-            await v.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION)
-            await v.wait_for(lambda t: t.home is not None, 5.0, "HOME_POSITION")
-            home = v.telemetry.home
-        assert home is not None
         if not v.telemetry.armed:
             await v.arm()
+        # PX4 resets its home where it arms, and param7 is AMSL: take it from that home, not
+        # the one read at connect (where the previous flight armed). Measured on SITL: after
+        # two flights a vehicle's altitude estimate had moved 0.8 m, it climbed 0.8 m short
+        # of what the station waited for, and the takeoff timed out.
+        before = v.telemetry.home
+        try:
+            await v.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION)
+            await v.wait_for(lambda t: t.home is not None and t.home is not before, 5.0,
+                             "HOME_POSITION after arming")
+        except VehicleError as exc:  # includes VehicleTimeout and a refused request
+            if before is None:
+                raise
+            log.warning("%s: no fresh HOME_POSITION (%s); using the one read before", v.name,
+                        exc)
+        home = v.telemetry.home
+        assert home is not None
         nan = float("nan")
         await v.command(MAV_CMD_NAV_TAKEOFF, -1.0, 0.0, 0.0, nan, nan, nan, home.alt_m + alt_m)
         if wait:
