@@ -330,6 +330,7 @@ class _Signals:
 def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
     """The report: ``simulate``'s keys (metrics, variant, settings, run) plus ``link``."""
     from gcs_formation.report import compute_metrics
+    from gcs_formation.station.assembly import assembly_summary
 
     cfg = st.config
     report: dict[str, Any] = {}
@@ -337,7 +338,7 @@ def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
     if len(st.log):
         traj = st.log.trajectory()
         report.update(compute_metrics(
-            traj, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
+            traj, offsets_m=flown_offsets(st), target_m=cfg.leader_target_m,
             obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
             influence_m=cfg.gains.d_o, collision_distance_m=cfg.limits.collision_distance_m))
     report["variant"] = cfg.variant
@@ -363,6 +364,7 @@ def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
         "events": st.events,
     }
     report["safety"] = st.safety_summary()
+    report["assignment"] = assembly_summary(st)
     bridge = getattr(st, "mqtt", None)
     if bridge is not None:
         report["mqtt"] = {"url": bridge.cfg.url, "topic_root": bridge.root,
@@ -380,6 +382,13 @@ def build_report(st: Station, summary: dict[str, Any]) -> dict[str, Any]:
         report["tlog"] = {"path": str(st.tlog.path), "records": st.tlog.records}
     st.trajectory = traj  # type: ignore[attr-defined]
     return report
+
+
+def flown_offsets(st: Station) -> Any:
+    """(n, 3) the offsets the formation flew: the file's in the slot assignment chosen at its
+    start (``station.assembly``), the file's own before."""
+    plan = getattr(st, "assembly", None)
+    return st.config.offsets_m if plan is None else plan.offsets_m
 
 
 def model_caps(st: Station) -> dict[str, float | None]:
@@ -415,7 +424,7 @@ def plot_flight(st: Station, traj: Any, path: Path) -> bool:
     cfg = st.config
     autopilots = {m.autopilot for m in st.members}
     path.parent.mkdir(parents=True, exist_ok=True)
-    draw(traj, path, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
+    draw(traj, path, offsets_m=flown_offsets(st), target_m=cfg.leader_target_m,
          obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
          influence_m=cfg.gains.d_o, names=cfg.names,
          title=f"{cfg.name}: MAVLink flight ({', '.join(sorted(autopilots))})",

@@ -52,7 +52,7 @@ def run_report(args: argparse.Namespace) -> int:
         cfg = rb.config
         plot_path = Path(args.plot) if args.plot else log.with_suffix(".png")
         plot_path.parent.mkdir(parents=True, exist_ok=True)
-        plot_flight(rb.trajectory, plot_path, offsets_m=cfg.offsets_m,
+        plot_flight(rb.trajectory, plot_path, offsets_m=rb.offsets_m(),
                     target_m=cfg.leader_target_m, obstacle_centers_m=cfg.obstacles.centers_m,
                     obstacle_radii_m=cfg.obstacles.radii_m, influence_m=cfg.gains.d_o,
                     names=cfg.names, title=f"{cfg.name}: from {log.name}",

@@ -14,6 +14,7 @@ Where things are: :mod:`.model` the typed result (frozen dataclasses, the allowe
 """
 
 from gcs_formation.config.model import (
+    ASSIGN_MODES,
     AUTOPILOTS,
     BROKER_LOSS_ACTIONS,
     GAIN_PROFILES,
@@ -25,6 +26,7 @@ from gcs_formation.config.model import (
     VARIANTS,
     ControlConfig,
     FlightConfig,
+    FormationConfig,
     Geodetic,
     Geofence,
     Limits,
@@ -39,6 +41,7 @@ from gcs_formation.config.parse import TOP_LEVEL_KEYS, load_config, parse_config
 from gcs_formation.config.station import MQTT_KEYS, masked_url, mqtt_config, parse_mqtt_url
 
 __all__ = [
+    "ASSIGN_MODES",
     "AUTOPILOTS",
     "BROKER_LOSS_ACTIONS",
     "GAIN_PROFILES",
@@ -52,6 +55,7 @@ __all__ = [
     "VARIANTS",
     "ControlConfig",
     "FlightConfig",
+    "FormationConfig",
     "Geodetic",
     "Geofence",
     "Limits",

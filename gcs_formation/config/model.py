@@ -24,6 +24,7 @@ SAFETY_ACTIONS = ("hold", "land", "none")
 BROKER_LOSS_ACTIONS = ("continue", "hold", "land")
 SIGNING_MODES = ("off", "sign", "require")
 LOST_LINK_FAILSAFES = ("keep", "land", "rtl")
+ASSIGN_MODES = ("auto", "fixed")
 
 # Gains that are divided by somewhere in the law: zero is as wrong as negative.
 # --------------------------------------------------------------------------- typed result
@@ -202,6 +203,23 @@ class SafetyConfig:
     landing_spacing_m: float | None = None
 
 
+@dataclass(frozen=True, kw_only=True)
+class FormationConfig:
+    """``formation:``: which vehicle flies which slot (docs/config.md ``formation``).
+
+    ``assign_slots``: ``auto`` (default): when the formation starts, the station gives the
+    file's slots (its ``offset_m`` values) to the vehicles by the minimum sum of squared
+    distances from where they are measured to be (CAPT: straight synchronised paths never
+    cross); the file's own assignment whenever it is already that minimum, as it is when the
+    vehicles start at or near their own slots. ``fixed``: every vehicle flies its own
+    ``offset_m``. ``keep_slots``: vehicles that always fly their own ``offset_m`` under
+    ``auto`` (e.g. the one carrying the camera); the others share the remaining slots.
+    """
+
+    assign_slots: Literal["auto", "fixed"] = "auto"
+    keep_slots: tuple[str, ...] = ()
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Geofence:
     """Where the vehicles may be, in ENU metres around the formation origin.
@@ -245,6 +263,7 @@ class FlightConfig:
     geofence: Geofence | None
     switch_overrides: Mapping[str, Any] = field(default_factory=dict)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    formation: FormationConfig = field(default_factory=FormationConfig)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -259,6 +278,14 @@ class FlightConfig:
     def starts_m(self) -> np.ndarray:
         """(n, 3) initial positions."""
         return np.array([v.start_m for v in self.vehicles], dtype=float)
+
+    def kept_slots(self) -> np.ndarray:
+        """(n,) bool: the vehicles that fly their own ``offset_m`` whatever the assignment
+        (every one under ``formation.assign_slots: fixed``)."""
+        if self.formation.assign_slots == "fixed":
+            return np.ones(len(self.vehicles), dtype=bool)
+        keep = set(self.formation.keep_slots)
+        return np.array([v.name in keep for v in self.vehicles], dtype=bool)
 
     def with_variant(self, variant: Variant) -> FlightConfig:
         """The same flight under another variant (the file's switch overrides still apply)."""

@@ -28,6 +28,7 @@ from gcs_formation.config._checks import (
     _vector,
 )
 from gcs_formation.config.model import (
+    ASSIGN_MODES,
     AUTOPILOTS,
     GAIN_PROFILES,
     SETPOINT_FORMS,
@@ -35,6 +36,7 @@ from gcs_formation.config.model import (
     VARIANTS,
     ControlConfig,
     FlightConfig,
+    FormationConfig,
     Geodetic,
     Limits,
     VehicleConfig,
@@ -167,6 +169,29 @@ def _topology(ctx: _Ctx, raw: Any, names: tuple[str, ...]) -> tuple[np.ndarray, 
     return adjacency, pinning
 
 
+def _formation(ctx: _Ctx, raw: Any, names: tuple[str, ...]) -> FormationConfig:
+    """``formation:``: the slot assignment (auto | fixed) and the vehicles that keep theirs."""
+    m = _mapping(ctx, {} if raw is None else raw, "formation", ("assign_slots", "keep_slots"))
+    d = FormationConfig()
+    mode = _choice(ctx, m.get("assign_slots", d.assign_slots), "formation.assign_slots",
+                   ASSIGN_MODES)
+    keep: list[str] = []
+    if m.get("keep_slots") is not None:
+        for k, name in enumerate(_list(ctx, m["keep_slots"], "formation.keep_slots")):
+            p = f"formation.keep_slots[{k}]"
+            if not isinstance(name, str) or name not in names:
+                close = difflib.get_close_matches(str(name), list(names), n=1, cutoff=0.5)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ctx.fail_text(p, f"expected a vehicle name (got {_show(name)}{hint})")
+            if name in keep:
+                raise ctx.fail(p, "each vehicle named once", name)
+            keep.append(name)
+        if keep and mode == "fixed":
+            raise ctx.fail_text("formation.keep_slots", "expected no keep_slots with "
+                                "assign_slots: fixed (every vehicle keeps its slot already)")
+    return FormationConfig(assign_slots=mode, keep_slots=tuple(keep))  # type: ignore[arg-type]
+
+
 def _gains(ctx: _Ctx, raw: Any) -> Gains:
     allowed = [f.name for f in dataclasses.fields(Gains)]
     m = _mapping(ctx, {} if raw is None else raw, "gains", allowed)
@@ -260,7 +285,8 @@ def _control(ctx: _Ctx, raw: Any) -> ControlConfig:
 # --------------------------------------------------------------------------- entry points
 
 TOP_LEVEL_KEYS = ("name", "origin", "leader", "vehicles", "topology", "gains", "obstacles",
-                  "limits", "control", "switches", "station", "geofence", "safety")
+                  "limits", "control", "switches", "station", "geofence", "safety",
+                  "formation")
 
 
 def parse_config(data: Any, *, source: str | Path = "<config>") -> FlightConfig:
@@ -292,6 +318,7 @@ def parse_config(data: Any, *, source: str | Path = "<config>") -> FlightConfig:
         limits=_limits(ctx, m.get("limits")), control=control,
         station=station, geofence=_geofence(ctx, m.get("geofence")),
         switch_overrides=overrides, safety=_safety(ctx, m.get("safety")),
+        formation=_formation(ctx, m.get("formation"), names),
     )
 
 

@@ -5,8 +5,10 @@ slot, all starting and arriving together, the paths of two vehicles never come c
 the closer of their start and goal distances divided by √2 (Turpin, Michael and Kumar,
 "CAPT: Concurrent assignment and planning of trajectories for multiple robots", IJRR 2014):
 no two segments cross, so an assembly from anywhere is collision-free when the starts and the
-slots are far enough apart. The station (or a passage reshape) asks ``assign_slots`` for the
-assignment and checks the segments with ``min_separation_along``.
+slots are far enough apart. A passage reshape asks ``assign_slots`` for the assignment and
+checks the segments with ``min_separation_along``; the formation's assembly (the station at
+``start``, the offline simulator at t = 0: the same call) asks ``plan_assembly``, which keeps
+the vehicles the file pins to their own slot and the file's assignment on a tie.
 
 The assignment is the Hungarian algorithm (shortest augmenting paths with potentials,
 O(n³)), numpy over the columns, no solver. Pure: arrays in, arrays out.
@@ -14,13 +16,20 @@ O(n³)), numpy over the columns, no solver. Pure: arrays in, arrays out.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 # The operator's reshape check, imported rather than copied so both say the same (station's
 # reshape module is pure numpy and imports nothing of the station's loop: no import cycle).
 from gcs_formation.control.shapes import pair_min_along
 
-__all__ = ["assign_offsets", "assign_slots", "linear_assignment", "min_separation_along"]
+__all__ = ["Assembly", "assign_offsets", "assign_slots", "linear_assignment",
+           "min_separation_along", "plan_assembly"]
+
+#: Two assignments whose sums of squared distances differ by less than this (relative) are a
+#: tie, and a tie keeps the file's assignment.
+TIE_RTOL = 1e-9
 
 
 def linear_assignment(cost: np.ndarray) -> np.ndarray:
@@ -105,3 +114,55 @@ def assign_offsets(positions_m: np.ndarray, reference_m: np.ndarray, offsets_m: 
     slots = np.asarray(reference_m, dtype=np.float64).reshape(3) + off
     perm = assign_slots(x, slots)
     return off[perm], min_separation_along(x, slots[perm])
+
+
+@dataclass(frozen=True, eq=False)
+class Assembly:
+    """Who flies which slot from here (``plan_assembly``).
+
+    ``slot_of`` (n,) ints: vehicle i flies the slot the file gives vehicle ``slot_of[i]``
+    (identity: the file's assignment). ``offsets_m`` (n, 3): the offsets in vehicle order
+    (``offsets[slot_of]``). ``min_separation_m`` / ``file_min_separation_m``: the closest two
+    vehicles come on straight synchronised paths to their slots with this assignment / with
+    the file's (inf for fewer than two)."""
+
+    slot_of: np.ndarray
+    offsets_m: np.ndarray
+    min_separation_m: float
+    file_min_separation_m: float
+
+    @property
+    def changed(self) -> bool:
+        """True when some vehicle flies another vehicle's slot."""
+        return bool(np.any(self.slot_of != np.arange(len(self.slot_of))))
+
+
+def plan_assembly(positions_m: np.ndarray, reference_m: np.ndarray, offsets_m: np.ndarray, *,
+                  keep: np.ndarray | None = None) -> Assembly:
+    """The assignment for an assembly from ``positions_m`` (n, 3) onto the slots
+    ``reference_m`` (3,) + ``offsets_m`` (n, 3): the minimum sum of squared distances
+    (CAPT) over the vehicles not in ``keep`` (n,) bool (those, and any vehicle whose position
+    is not finite, fly their own offset). The file's assignment is kept unless the minimum is
+    smaller by more than ``TIE_RTOL``."""
+    x = np.asarray(positions_m, dtype=np.float64)
+    off = np.asarray(offsets_m, dtype=np.float64)
+    n = len(off)
+    if x.shape != (n, 3) or off.shape != (n, 3):
+        raise ValueError(f"plan_assembly: expected two (n, 3) arrays, got {x.shape} and "
+                         f"{off.shape}")
+    slots = np.asarray(reference_m, dtype=np.float64).reshape(3) + off
+    fixed = np.zeros(n, dtype=bool) if keep is None else np.asarray(keep, dtype=bool).copy()
+    fixed |= ~np.isfinite(x).all(axis=1)
+    slot_of = np.arange(n)
+    free = np.flatnonzero(~fixed)
+    if len(free) > 1:
+        d2 = ((x[free, None, :] - slots[None, free, :]) ** 2).sum(axis=2)
+        perm = linear_assignment(d2)
+        best = float(d2[np.arange(len(free)), perm].sum())
+        own = float(np.trace(d2))
+        if best < own - TIE_RTOL * max(own, 1.0):
+            slot_of[free] = free[perm]
+    known = np.isfinite(x).all(axis=1)
+    return Assembly(slot_of=slot_of, offsets_m=off[slot_of].copy(),
+                    min_separation_m=min_separation_along(x[known], slots[slot_of][known]),
+                    file_min_separation_m=min_separation_along(x[known], slots[known]))

@@ -242,6 +242,18 @@ class FormationController:
             raise SafetyError(f"reshape: duration_s: expected a number > 0 (got {duration_s!r})")
         self._reshape = (self.offsets_m, new, None, float(duration_s))
 
+    def assign(self, offsets_m: np.ndarray) -> None:
+        """Fly ``offsets_m`` (n, 3) ENU m from the next tick, at once (no blend): the
+        assembly's slot assignment (``assign.plan_assembly``), chosen before the formation
+        starts from where the vehicles are, so no slot in use jumps. Cancels a reshape."""
+        new = np.array(offsets_m, dtype=np.float64)
+        if new.shape != (self.n, 3):
+            raise SafetyError(f"assign: expected offsets of shape ({self.n}, 3), got "
+                              f"{new.shape}")
+        safety.refuse_non_finite("assign offsets_m", new)
+        self._reshape = None
+        self.law = dataclasses.replace(self.law, offsets_m=new)
+
     def _blend_offsets(self, now_s: float) -> None:
         if self._reshape is None:
             return

@@ -9,7 +9,9 @@ station's own records from its sysid/compid, never sent (``gcs_formation.mavlink
 - ``DEBUG_VECT "rec_start"`` when the formation record starts (``time_usec``: station µs;
   x, y, z: the start-altitude shift), then one ``DEBUG_VECT "tick"`` per recorded tick
   (station µs; x, y, z: the leader reference, flight frame, ENU m) right after that tick's
-  setpoints; ``NAMED_VALUE_INT "loopclose"`` when the loop-closure flag changes.
+  setpoints; ``NAMED_VALUE_INT "loopclose"`` when the loop-closure flag changes;
+  ``NAMED_VALUE_INT "slot<i>"`` (value j) once at the formation's start: vehicle i (the
+  flight file's order) flies vehicle j's slot (``station.assembly``).
 
 Rebuilt (:func:`rebuild`): the vehicles are placed in the common frame from their own
 GPS_GLOBAL_ORIGIN (else HOME_POSITION) in the log, as the station did; at each tick record the
@@ -73,6 +75,11 @@ class FlightRecorder:
         self.writer.event(f"flight log {FORMAT}: {cfg.source} embedded"
                           + ("" if text is not None else " (file unreadable: not embedded)"))
 
+    def assignment(self, slot_of: Any) -> None:
+        """The slot assignment chosen at the formation's start: one ``slot<i>`` per vehicle."""
+        for i, j in enumerate(slot_of):
+            self.writer.named_int(f"slot{i}", int(j))
+
     def tick(self, now_s: float, pos: Any, vel: Any, active: Any, sp: Any,
              sample_s: Any = None, age_s: Any = None) -> None:
         log = self.station.log
@@ -107,6 +114,13 @@ class Rebuilt:
     events: list[str] = field(default_factory=list)
     tlog: dict[str, Any] = field(default_factory=dict)
     tick_unix_s: list[float] = field(default_factory=list)
+    #: Vehicle i flew vehicle ``slot_of[i]``'s slot (None: no assignment recorded).
+    slot_of: list[int] | None = None
+
+    def offsets_m(self) -> Any:
+        """(n, 3) the offsets flown: the file's, in the recorded slot assignment."""
+        off = self.config.offsets_m
+        return off if self.slot_of is None else off[np.asarray(self.slot_of, dtype=int)]
 
 
 class _Vehicle:
@@ -154,6 +168,7 @@ def rebuild(path: str | Path) -> Rebuilt:
     rows: dict[str, list[Any]] = {k: [] for k in ("t", "pos", "vel", "acc", "leader", "lc")}
     tick_unix: list[float] = []
     loop_closure = False
+    slot_of: list[int] | None = None
     first_unix = last_unix = None
 
     for m in read_tlog(p, scan=scan):
@@ -183,6 +198,12 @@ def rebuild(path: str | Path) -> Rebuilt:
                     v.acc_ned = (f["afx"], f["afy"], f["afz"])
             elif m.type == "NAMED_VALUE_INT" and _text(f["name"]) == "loopclose":
                 loop_closure = bool(f["value"])
+            elif m.type == "NAMED_VALUE_INT" and _text(f["name"]).startswith("slot"):
+                i, j = int(_text(f["name"])[4:]), int(f["value"])
+                n = len(config.vehicles)
+                if 0 <= i < n and 0 <= j < n:
+                    slot_of = slot_of or list(range(n))
+                    slot_of[i] = j
             elif m.type == "DEBUG_VECT":
                 name = _text(f["name"])
                 if name == "rec_start":
@@ -227,7 +248,7 @@ def rebuild(path: str | Path) -> Rebuilt:
             "vehicles": {v.name: {"messages": v.messages, "signed": v.signed}
                          for v in sorted(by_sysid.values(), key=lambda x: x.index)}}
     return Rebuilt(config=config, header=header, trajectory=traj, events=events, tlog=info,
-                   tick_unix_s=tick_unix)
+                   tick_unix_s=tick_unix, slot_of=slot_of)
 
 
 def _read_header(p: Path, blob: bytes, parse_config: Any) -> tuple[dict[str, Any], Any,
@@ -292,7 +313,7 @@ def report_from(rb: Rebuilt) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if rb.trajectory is not None:
         out.update(compute_metrics(
-            rb.trajectory, offsets_m=cfg.offsets_m, target_m=cfg.leader_target_m,
+            rb.trajectory, offsets_m=rb.offsets_m(), target_m=cfg.leader_target_m,
             obstacle_centers_m=cfg.obstacles.centers_m, obstacle_radii_m=cfg.obstacles.radii_m,
             influence_m=cfg.gains.d_o, collision_distance_m=cfg.limits.collision_distance_m))
     h = rb.header

@@ -45,6 +45,11 @@ class FlightLog:
         self.age_s: list[np.ndarray] = []
         self.t0: float | None = None
         self.recording = False
+        #: The slot assignment the formation flew (``station.assembly``): ``slot_of`` (n,)
+        #: vehicle i flew vehicle ``slot_of[i]``'s slot of the file, ``offsets_m`` (n, 3)
+        #: the offsets in vehicle order; None until the formation started.
+        self.slot_of: np.ndarray | None = None
+        self.offsets_m: np.ndarray | None = None
 
     def start(self, now_s: float) -> None:
         """Begin recording; times in the trajectory are relative to this instant."""
@@ -113,9 +118,17 @@ class FlightLog:
             return np.full((0, len(self.names)), np.nan)
         return np.stack(self.age_s)
 
+    def _assignment(self) -> dict[str, np.ndarray]:
+        n = len(self.names)
+        return {"slot_of": (np.full(n, -1) if self.slot_of is None
+                            else np.asarray(self.slot_of, dtype=int)),
+                "offsets_m": (np.full((n, 3), np.nan) if self.offsets_m is None
+                              else np.asarray(self.offsets_m, dtype=float))}
+
     def save_npz(self, path: str | Path) -> None:
         """Raw arrays (scenario frame) for later analysis; a flight that never formed (a
-        refusal or a safety stop before the formation phase) writes the same keys, empty."""
+        refusal or a safety stop before the formation phase) writes the same keys, empty.
+        ``slot_of`` / ``offsets_m``: the slot assignment flown (-1 / NaN: none chosen)."""
         if not self.t:
             n = len(self.names)
             empty = np.zeros((0, n, 3))
@@ -125,7 +138,7 @@ class FlightLog:
                                 active=np.zeros((0, n), dtype=bool),
                                 loop_closure=np.zeros(0, dtype=bool), setpoint_pos_m=empty,
                                 setpoint_vel_mps=empty, vehicle_time_s=self.vehicle_times_s(),
-                                age_s=self.ages_s(), t0_s=np.nan)
+                                age_s=self.ages_s(), t0_s=np.nan, **self._assignment())
             return
         tr = self.trajectory()
         np.savez_compressed(path, names=np.array(self.names), times_s=tr.times_s,
@@ -135,7 +148,7 @@ class FlightLog:
                             setpoint_pos_m=np.stack(self.pos_sp) - self.shift_m,
                             setpoint_vel_mps=np.stack(self.vel_sp),
                             vehicle_time_s=self.vehicle_times_s(), age_s=self.ages_s(),
-                            t0_s=np.nan if self.t0 is None else self.t0)
+                            t0_s=np.nan if self.t0 is None else self.t0, **self._assignment())
 
 
 def write_json(path: str | Path, obj: Any) -> None:

@@ -8,6 +8,10 @@ norm-capped if an acceleration limit is set, goes through the model's first-orde
 for the autopilot presets). The leader reference (x_d, v_d) is integrated the same way under
 ``FormationLaw.leader`` (no cap, no lag: it is a state of the ground station, not an airframe).
 
+Both loops start with the station's slot assignment (``control.assign.plan_assembly`` from
+the start positions, ``formation.assign_slots``), so the offsets flown are the file's in the
+order the station would give them.
+
 Continuous loop: the law is evaluated at every step. Sampled loop (:class:`SampledLoop`): a
 controller ticks every ``period_s``, sees each vehicle's state as it was ``latency_s`` earlier
 (the whole link latency is modelled as measurement age, the part a controller can predict
@@ -35,6 +39,7 @@ import numpy as np
 
 from gcs_formation.config import FlightConfig
 from gcs_formation.control import FormationLaw, Gains
+from gcs_formation.control.assign import Assembly, plan_assembly
 from gcs_formation.errors import ConfigError, SafetyError
 from gcs_formation.simulate.plant import PLANTS, Plant, PlantModel
 from gcs_formation.simulate.result import SimResult, _Recorder
@@ -198,6 +203,12 @@ def run_simulation(
     elif not loop_closure:
         law = dataclasses.replace(law, gains=dataclasses.replace(law.gains, eta=0.0))
     rng_seed = ctl.seed if seed is None else seed
+    # The station's assembly: who flies which slot, from where the vehicles start (the
+    # station chooses it at ``start`` from their measured positions: the same call).
+    plan = plan_assembly(config.starts_m, config.leader_start_m, law.offsets_m,
+                         keep=config.kept_slots())
+    if plan.changed:
+        law = dataclasses.replace(law, offsets_m=plan.offsets_m)
 
     n_steps = max(1, math.ceil(duration_s / dt_s - 1e-9))
     echo: dict[str, Any] = {
@@ -215,6 +226,7 @@ def run_simulation(
         "stop_when_settled": stop_when_settled, "settle_hold_s": settle_hold_s,
         "record_every": record_every, "sal_delta_m": law.gains.delta,
         "d_safe_m": law.d_safe_m, "controller": None,
+        "assignment": assignment_echo(plan, config),
     }
     model = Plant(plant, n=law.n, dt=dt_s, lag_s=lag, accel_limit_mps2=accel_limit)
     ctx = _Run(config=config, law=law, dt=dt_s, n_steps=n_steps, plant=model,
@@ -262,6 +274,18 @@ def run_simulation(
             {"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in ctx.escape.events],
         escape_mode=None if ctx.escape is None else ctx.escape.mode,
         obstacle_margin_m=config.limits.obstacle_margin_m)
+
+
+def assignment_echo(plan: Assembly, config: FlightConfig) -> dict[str, Any]:
+    """The report's ``settings.assignment``: the mode, who flies whose slot, and the closest
+    approach on straight paths with it and with the file's assignment (None: one vehicle)."""
+    names = config.names
+    def m(value: float) -> float | None:
+        return float(value) if math.isfinite(value) else None
+    return {"mode": config.formation.assign_slots, "changed": plan.changed,
+            "slots": {names[i]: names[int(j)] for i, j in enumerate(plan.slot_of)},
+            "min_separation_m": m(plan.min_separation_m),
+            "file_min_separation_m": m(plan.file_min_separation_m)}
 
 
 def _check(echo: dict[str, Any], config: FlightConfig, law: FormationLaw, *, force: bool,

@@ -86,6 +86,9 @@ class Station:
         self.loop: FormationLoop | None = None
         self.controller: Any = None
         self.log = FlightLog(self.names, shift_m=self.shift_m)
+        #: The slot assignment chosen at the formation's start (``station.assembly``;
+        #: ``control.assign.Assembly``), None before.
+        self.assembly: Any = None
         self.events: list[str] = []
         self.formation_started = asyncio.Event()
         self.lost = asyncio.Event()
@@ -306,7 +309,7 @@ class Station:
         """A progress line for the operator (and the report's event list), also handed to
         every event sink with its ``kind`` (``note``, ``mode``, ``armed``, ``vehicle_text``,
         ``vehicle_lost``, ``safety``, ``formation_hold``, ``filter_brake``, ``refused``,
-        ``command``, ``retarget``, ``reshape``,
+        ``command``, ``retarget``, ``reshape``, ``assignment``,
         ``landing``, ``broker``: docs/mqtt.md#events)."""
         now = self.clock.now_s()
         self.events.append(f"t={now:.2f}s {text}")

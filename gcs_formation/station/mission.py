@@ -14,8 +14,9 @@ operator's request):
 ``start``
     the formation: stream setpoints first, then switch (PX4: OFFBOARD is refused without a
     stream; ArduPilot: GUIDED); the law pulls every vehicle onto its slot with the reference
-    held (*assembly*), then the reference is released toward the target. After ``stop`` it
-    only releases the reference.
+    held (*assembly*), then the reference is released toward the target. Which vehicle flies
+    which slot is chosen first, once, from where the vehicles are (``assembly.py``:
+    ``formation.assign_slots``). After ``stop`` it only releases the reference.
 ``stop``
     the reference stops: the formation holds in place, setpoints keep streaming.
 ``land`` / ``rtl`` / ``abort``, and ``wait_landed``, ``safe_end`` (Ctrl-C)
@@ -31,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from gcs_formation.errors import CommandRejected, GcsError, SafetyError
+from gcs_formation.station.assembly import choose_assignment
 from gcs_formation.station.core import Result, Station, results_ok
 from gcs_formation.station.fleet import Member
 from gcs_formation.station.landing import (
@@ -198,6 +200,8 @@ async def start(st: Station, vehicle: str | None = None, *,
     if st.state != "airborne":
         raise GcsError(f"cannot start the formation while {st.state} "
                        "(take off first: every vehicle must be airborne)")
+    # Who flies which slot, once, from where the vehicles are now (station/assembly.py).
+    choose_assignment(st)
     for m in st.members:
         loop.streaming[m.index] = bool(loop.active[m.index])
     st.start_loop()
