@@ -356,21 +356,26 @@ def _pairs_grid(x: np.ndarray, d_safe: float) -> tuple[np.ndarray, np.ndarray] |
     """
     n = x.shape[0]
     # Cells may be larger than d_safe (still correct: a pair within d_safe is at most one cell
-    # apart); grow them until the bounding box fits the direct table.
-    extent = x.max(axis=0) - x.min(axis=0)
+    # apart); grow them until the bounding box fits the direct table. The bounding box's
+    # arithmetic is on three Python floats (the same IEEE operations, in the same order, as
+    # on the (3,) arrays: the same cells, a fraction of the cost at a few hundred vehicles).
+    x_lo, x_hi = x.min(axis=0), x.max(axis=0)
+    ex, ey, ez = (x_hi - x_lo).tolist()
     budget = max(_DENSE_CELLS_MIN, _DENSE_CELLS_PER_VEHICLE * n)
     cell = d_safe
     for _ in range(64):
-        if float(np.prod(extent / cell + 4.0)) <= budget:
+        if (ex / cell + 4.0) * (ey / cell + 4.0) * (ez / cell + 4.0) <= budget:
             break
         cell *= 1.5
-    cells = np.floor(x * (1.0 / cell))
-    lo = cells.min(axis=0) - 1.0
-    span = cells.max(axis=0) - lo + 2.0
-    n_cells = float(np.prod(span))
+    inv = 1.0 / cell
+    cells = np.floor(x * inv)
+    # floor(x·inv) is monotonic in x: the cells' extremes are the extremes' cells.
+    lo = np.floor(x_lo * inv) - 1.0
+    s0, s1, s2 = (np.floor(x_hi * inv) - lo + 2.0).tolist()
+    n_cells = s0 * s1 * s2
     if n_cells >= 2.0**52:          # keys are built in float64: exact below 2^53
         return None
-    mult = np.array([span[1] * span[2], span[2], 1.0])
+    mult = np.array([s1 * s2, s2, 1.0])
     keys = ((cells - lo) @ mult).astype(np.int64)
     imult = mult.astype(np.int64)
     order = np.argsort(keys, kind="stable")
