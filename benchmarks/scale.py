@@ -24,7 +24,9 @@ CPU time (``time.process_time``, all threads) counts all of it; the worker also 
 has no child process.
 
 Usage: ``python3 benchmarks/scale.py [--sizes 5,50,200,500] [--seconds S] [--json OUT]
-[--mavsdk-max N] [--no-mavsdk] [--pin] [--supervise] [--tlog] [--python-walk]``. ``--tlog``:
+[--mavsdk-max N] [--no-mavsdk] [--pin] [--supervise] [--tlog] [--python-walk] [--no-filter]``.
+The station runs the improved variant's safety filter (control/barrier.py) every tick, as in
+flight; ``--no-filter`` turns it off (its cost, side by side). ``--tlog``:
 the station records a flight log, as ``fly`` and ``demo`` do; ``--python-walk``: it receives
 through the Python walk, as where no C compiler built the C one. ``--pin``: the client (station or
 MAVSDK, with all its threads) on one core and the emulator on another, as on two machines
@@ -87,7 +89,7 @@ def grid(n: int) -> list[list[float]]:
     return [[3.0 * (i % side), 3.0 * (i // side), 0.0] for i in range(n)]
 
 
-def station_yaml(n: int, urls: list[str]) -> dict[str, Any]:
+def station_yaml(n: int, urls: list[str], use_filter: bool = True) -> dict[str, Any]:
     base = yaml.safe_load((ROOT / "tests" / "data" / "station-three.yaml").read_text())
     vehicles = [{"name": f"v{i + 1}", "offset_m": off, "start_m": off, "url": urls[i],
                  "sysid": sysid(i), "autopilot": "px4"} for i, off in enumerate(grid(n))]
@@ -96,6 +98,8 @@ def station_yaml(n: int, urls: list[str]) -> dict[str, Any]:
     base["station"]["connect_timeout_s"] = 120
     base["station"]["stale_after_s"] = 5.0  # measure cost, not staleness
     base["station"]["rate_hz"] = RATE_HZ
+    if not use_filter:   # the improved variant's safety filter off (its cost, A/B)
+        base["switches"] = {"safety_filter": False}
     return base
 
 
@@ -320,7 +324,8 @@ class _Emulator:
 
 
 def measure(n: int, seconds: float, mavsdk_n: int, supervise: bool = False,
-            tlog: bool = False, python_walk: bool = False) -> dict[str, Any]:
+            tlog: bool = False, python_walk: bool = False, use_filter: bool = True
+            ) -> dict[str, Any]:
     """The station against ``n`` emulated vehicles, then MAVSDK against ``mavsdk_n`` (its own
     emulator process, the same fleet settings: a client must not pay for the telemetry of
     vehicles it does not fly)."""
@@ -328,7 +333,7 @@ def measure(n: int, seconds: float, mavsdk_n: int, supervise: bool = False,
         out: dict[str, Any] = {}
         with _Emulator(n, Path(tmp) / "emu") as (pid, urls):
             cfg = Path(tmp) / "station.yaml"
-            cfg.write_text(yaml.safe_dump(station_yaml(n, urls)))
+            cfg.write_text(yaml.safe_dump(station_yaml(n, urls, use_filter)))
             out["station"] = _run_worker(
                 ["--worker", "station", "--config", str(cfg), "--seconds", str(seconds),
                  *(["--supervise"] if supervise else []),
@@ -360,6 +365,9 @@ def main() -> int:
     ap.add_argument("--python-walk", action="store_true",
                     help="the station receives through the Python walk (as without a C "
                          "compiler)")
+    ap.add_argument("--no-filter", action="store_true",
+                    help="the station flies without the improved variant's safety filter "
+                         "(control/barrier.py; on by default, as in flight)")
     ap.add_argument("--worker", choices=("station", "mavsdk"), help=argparse.SUPPRESS)
     ap.add_argument("--config", help=argparse.SUPPRESS)
     ap.add_argument("--urls", help=argparse.SUPPRESS)
@@ -399,7 +407,8 @@ def main() -> int:
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, nproc {os.cpu_count()}, "
           f"load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; {args.seconds:g} s per "
           f"measurement at {RATE_HZ:g} Hz; "
-          + (f"client on core {PIN[0]}, emulator on core {PIN[1]}" if PIN else "not pinned"))
+          + (f"client on core {PIN[0]}, emulator on core {PIN[1]}" if PIN else "not pinned")
+          + ("; safety filter off" if args.no_filter else "; safety filter on"))
     print(f"{'vehicles':>8} {'loop':>6} {'rate':>8} {'tick p50':>9} {'tick p99':>9} "
           f"{'age p50/p99':>12} {'CPU s':>6} {'emu CPU s':>9} {'updates/CPU-s':>13} "
           f"{'ratio':>6}")
@@ -407,7 +416,7 @@ def main() -> int:
     for n in sizes:
         mn = 0 if args.no_mavsdk else min(n, args.mavsdk_max, SHARE)
         r = measure(n, args.seconds, mn, args.supervise, args.tlog,
-                    args.python_walk)
+                    args.python_walk, not args.no_filter)
         s = r["station"]
         s_ups = s["updates"] / s["cpu_s"]
         row = {"rate_hz": s["rate_hz"], "tick_p50_ms": s["tick_p50_ms"],
