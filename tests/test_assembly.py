@@ -102,6 +102,22 @@ def test_a_tie_keeps_the_files_assignment() -> None:
     assert plan_assembly(x, np.zeros(3), off).slot_of.tolist() == [0, 1]
 
 
+def test_the_announcement_names_who_moved_and_the_closest_approach() -> None:
+    from gcs_formation.station.assembly import describe
+
+    x, off = np.array(HOMES), np.array(OFFSETS)
+    names = [f"v{i}" for i in range(4)]
+    auto = describe(plan_assembly(x, np.zeros(3), off), names, parse_config(shuffled()))
+    assert auto == ("slot assignment (auto): v0 flies v3's slot, v1 flies v2's slot, v2 flies "
+                    "v1's slot, v3 flies v0's slot; closest approach on the way 2.00 m (the "
+                    "file's assignment: 0.00 m)")
+    cfg = parse_config(shuffled("fixed"))
+    fixed = describe(plan_assembly(x, np.zeros(3), off, keep=cfg.kept_slots()), names, cfg)
+    assert fixed == ("slot assignment (fixed): every vehicle flies its own slot "
+                     "(formation.assign_slots: fixed); closest approach on the way 0.00 m, "
+                     "under limits.collision_distance_m 0.4 m")
+
+
 # ------------------------------------------------------------------------------ offline
 
 def _order_flips(pos: np.ndarray) -> int:
@@ -171,8 +187,8 @@ def test_the_station_assigns_the_slots_from_where_the_vehicles_are(tmp_path: Pat
                                 "--no-table", "--report", str(report), "--log", str(log),
                                 "--tlog", str(tlog), "--duration", "2"), 240)
     assert rc == 0, err[-3000:]
-    said = re.search(r"slot assignment \(auto\): a flies c's slot, c flies a's slot; 1 keep "
-                     r"their own; closest approach on the way ([\d.]+) m \(the file's "
+    said = re.search(r"slot assignment \(auto\): a flies c's slot, c flies a's slot; 1 keeps "
+                     r"its own; closest approach on the way ([\d.]+) m \(the file's "
                      r"assignment: ([\d.]+) m\)", err)
     assert said is not None, err[-3000:]
     assert float(said[1]) > 1.9 and float(said[2]) < 0.1

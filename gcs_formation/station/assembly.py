@@ -57,7 +57,7 @@ def describe(plan: Assembly, names: list[str], cfg: Any) -> str:
         who = ", ".join(moved)
         rest = len(names) - len(moved)
         if rest:
-            who += f"; {rest} keep their own"
+            who += "; 1 keeps its own" if rest == 1 else f"; {rest} keep their own"
     elif mode == "fixed":
         who = "every vehicle flies its own slot (formation.assign_slots: fixed)"
     else:
