@@ -201,7 +201,7 @@ async def start(st: Station, vehicle: str | None = None, *,
         raise GcsError(f"cannot start the formation while {st.state} "
                        "(take off first: every vehicle must be airborne)")
     # Who flies which slot, once, from where the vehicles are now (station/assembly.py).
-    choose_assignment(st)
+    await choose_assignment(st)
     for m in st.members:
         loop.streaming[m.index] = bool(loop.active[m.index])
     st.start_loop()
