@@ -1,6 +1,6 @@
 """Record one real SITL vehicle's step responses to every setpoint form the station sends.
 
-    python3 benchmarks/sitl_record.py --autopilot px4|ardupilot
+    python3 benchmarks/sitl_record.py --autopilot px4|ardupilot [--programme steps|vertical]
         [--forms pos_vel_accel,vel_accel,accel] [--out NPZ] [--raw NPZ] [--rate 50]
 
 Starts one instance with the kit (``../shared/sitl``), takes off, switches to OFFBOARD /
@@ -8,7 +8,9 @@ GUIDED and streams, with pymavlink at ``--rate`` Hz, the step programme of each 
 (:data:`PROGRAMMES`: position + velocity + acceleration steps, ramps and jumps of a few metres
 (mask 3072); velocity steps of 1-3 m/s and velocity ramps with their acceleration (3079);
 acceleration pulses of 1-2 m/s^2 with the vehicle stopped after (3135, then a velocity-zero
-hold)), then lands and stops the instance (also on failure). It records every setpoint sent
+hold)) -- or, with ``--programme vertical``, :data:`VERTICAL`: climbs and descents alone and
+during horizontal legs in the same three forms --, then lands and stops the instance (also
+on failure). It records every setpoint sent
 (host time, mask, position, velocity, acceleration, segment) and every LOCAL_POSITION_NED
 received (host time, the vehicle's ``time_boot_ms``, position, velocity). For PX4 SIH it also
 reads the flight's ULog (pyulog, ``PYULOG_PATH`` if it is not importable) for SIH's ground
@@ -19,7 +21,7 @@ Clocks: the vehicle's samples are put on the host clock by ``host ≈ a + b * bo
 the receive times and shifted onto their lower envelope (the fastest delivery), so a setpoint
 and the response it caused share one time axis.
 
-``--out`` (default ``tests/data/sitl-<autopilot>-steps.npz``) keeps what the replay needs,
+``--out`` (default ``tests/data/sitl-<autopilot>-<programme>.npz``) keeps what the replay needs,
 float32, the vehicle's samples resampled at 25 Hz; ``--raw`` keeps everything as received.
 Exits 2 with the reason when the SITL builds are absent.
 """
@@ -166,9 +168,65 @@ PROGRAMMES: dict[str, list[Segment]] = {
 }
 
 
-def programme(forms: list[str]) -> list[tuple[str, Segment]]:
+def pulse3(name: str, a: tuple[float, float, float], half_s: float, stop_s: float
+           ) -> list[Segment]:
+    """:func:`pulse` along any direction (a climb or descent, alone or with a horizontal
+    component)."""
+    down = (-a[0], -a[1], -a[2])
+    return [Segment(f"{name}_push", half_s, accel(a)),
+            Segment(f"{name}_brake", half_s, accel(down)),
+            Segment(f"{name}_stop", stop_s, vel(Z3))]
+
+
+#: Vertical motion (NED: -z is up), from the take-off height (8 m): climbs and descents alone
+#: and during horizontal legs, in each form; the vehicle never goes below its start height
+#: in the position form and ends every form within a few metres of where it began.
+VERTICAL: dict[str, list[Segment]] = {
+    "pos_vel_accel": [
+        Segment("vpva_settle", 3.0, hold_pva(Z3)),
+        Segment("vpva_mjUp3", 7.0, min_jerk(Z3, (0, 0, -3), 3.0)),
+        Segment("vpva_mjDown3", 7.0, min_jerk((0, 0, -3), Z3, 3.0)),
+        Segment("vpva_mjN+4Up3", 8.0, min_jerk(Z3, (4, 0, -3), 4.0)),
+        Segment("vpva_mjSEDown3", 8.0, min_jerk((4, 0, -3), (0, 3, 0), 4.0)),
+        Segment("vpva_rampWUp", 6.0, ramp((0, 3, 0), (0, -1.5, -1.0), 2.0)),
+        Segment("vpva_jumpDown2", 6.0, hold_pva((0, 0, 0))),
+        Segment("vpva_jumpUp2.5", 7.0, hold_pva((0, 0, -2.5))),
+        Segment("vpva_jumpHomeN2", 7.0, hold_pva((2, 0, 0))),
+    ],
+    "vel_accel": [
+        Segment("vva_settle", 3.0, vel(Z3)),
+        Segment("vva_vUp1", 3.0, vel((0, 0, -1))),
+        Segment("vva_vUp1_stop", 4.0, vel(Z3)),
+        Segment("vva_vDown1", 3.0, vel((0, 0, 1))),
+        Segment("vva_vDown1_stop", 4.0, vel(Z3)),
+        Segment("vva_vN+2Up1", 3.0, vel((2, 0, -1))),
+        Segment("vva_vN+2Up1_stop", 4.0, vel(Z3)),
+        Segment("vva_vE-2Down1", 3.0, vel((0, -2, 1))),
+        Segment("vva_vE-2Down1_stop", 4.0, vel(Z3)),
+        Segment("vva_rampUp", 2.0, vel_ramp(Z3, (0, 0, -1), 1.5)),
+        Segment("vva_rampUp_back", 2.0, vel_ramp((0, 0, -1.5), (0, 0, 1), 1.5)),
+        Segment("vva_rampUp_stop", 4.0, vel(Z3)),
+        Segment("vva_vUp2", 2.0, vel((0, 0, -2))),
+        Segment("vva_vUp2_stop", 4.0, vel(Z3)),
+        Segment("vva_vDown1.5W1", 3.0, vel((0, 1, 1.5))),
+        Segment("vva_vDown1.5W1_stop", 4.0, vel(Z3)),
+    ],
+    "accel": [
+        Segment("vacc_settle", 3.0, vel(Z3)),
+        *pulse3("vacc_Up1", (0, 0, -1.0), 1.5, 4.0),
+        *pulse3("vacc_Down1", (0, 0, 1.0), 1.5, 4.0),
+        *pulse3("vacc_N1.5Up1", (1.5, 0, -1.0), 1.5, 4.0),
+        *pulse3("vacc_E-1.5Down1", (0, -1.5, 1.0), 1.5, 4.0),
+    ],
+}
+
+PROGRAMME_SETS = {"steps": PROGRAMMES, "vertical": VERTICAL}
+
+
+def programme(forms: list[str], programmes: dict[str, list[Segment]] = PROGRAMMES
+              ) -> list[tuple[str, Segment]]:
     """(form, segment) in flight order."""
-    return [(f, s) for f in forms for s in PROGRAMMES[f]]
+    return [(f, s) for f in forms for s in programmes[f]]
 
 
 class Link:
@@ -234,10 +292,11 @@ def take_off(link: Link, fleet: SitlFleet) -> object:
     return lp
 
 
-def fly(link: Link, forms: list[str], rate_hz: float) -> dict[str, np.ndarray]:
+def fly(link: Link, forms: list[str], rate_hz: float,
+        programmes: dict[str, list[Segment]] = PROGRAMMES) -> dict[str, np.ndarray]:
     """Stream the programmes; returns the raw arrays (host time from the programme start)."""
     m = link.m
-    plan = programme(forms)
+    plan = programme(forms, programmes)
     lp = m.messages["LOCAL_POSITION_NED"]
     anchor = np.array([lp.x, lp.y, lp.z])
     sp_rows: list[list[float]] = []
@@ -395,6 +454,8 @@ def export(raw: dict, rate_hz: float = 25.0) -> dict[str, np.ndarray]:
         "autopilot": np.asarray(raw["autopilot"]),
         "made_by": np.asarray(raw["made_by"]),
     }
+    if "params" in raw:   # what the vehicle booted with ("NAME VALUE"), for the replay
+        out["params"] = np.asarray(raw["params"], dtype=str)
     if "ulog" in raw:
         ul = raw["ulog"]
         truth = ul["vehicle_local_position_groundtruth"]
@@ -414,6 +475,8 @@ def raw_from_file(path: Path) -> dict:
         ulog = {k[5:]: d[k] for k in d.files if k.startswith("ulog_")}
     raw["autopilot"] = str(raw["autopilot"])
     raw["made_by"] = str(raw["made_by"])
+    if "params" in raw:
+        raw["params"] = [str(x) for x in raw["params"]]
     if ulog:
         raw["ulog"] = ulog
     return raw
@@ -444,6 +507,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), required=True)
     ap.add_argument("--forms", default=",".join(FORMS),
                     help="comma-separated, flown in this order (default: all three)")
+    ap.add_argument("--programme", choices=tuple(PROGRAMME_SETS), default="steps",
+                    help="steps: horizontal steps (PROGRAMMES); vertical: climbs and descents, "
+                         "alone and during horizontal legs (VERTICAL)")
     ap.add_argument("--rate", type=float, default=50.0)
     ap.add_argument("--nice", type=int, default=-10)
     ap.add_argument("--out", type=Path, default=None)
@@ -457,9 +523,13 @@ def main(argv: list[str] | None = None) -> int:
     bad = [f for f in forms if f not in PROGRAMMES]
     if bad:
         ap.error(f"--forms: unknown form {bad[0]!r} (expected {', '.join(FORMS)})")
-    out = a.out or REPO / "tests" / "data" / f"sitl-{a.autopilot}-steps.npz"
+    out = a.out or REPO / "tests" / "data" / f"sitl-{a.autopilot}-{a.programme}.npz"
+    params = a.px4_params if a.px4_params is not None else px4_params_arg(str(PX4_PARAMS))
     if a.from_raw is not None:
         raw = raw_from_file(a.from_raw)
+        if "params" not in raw and raw["autopilot"] == "px4" and a.px4_params is not None:
+            # A raw file from before the params were kept: the caller names them.
+            raw["params"] = [f"{k} {v}" for k, v in a.px4_params.items()]
         return write(raw, out)
     if (why := sitl_missing({a.autopilot})) is not None:
         print(f"sitl_record: {why}", file=sys.stderr)
@@ -472,11 +542,10 @@ def main(argv: list[str] | None = None) -> int:
     if px4:
         os.environ["PX4_PARAM_MIS_TAKEOFF_ALT"] = f"{TAKEOFF_M:g}"
     started = time.time()
-    params = a.px4_params if a.px4_params is not None else px4_params_arg(str(PX4_PARAMS))
     with SitlFleet([slot], work, nice=a.nice, px4_params=params if px4 else None) as fleet:
         link = Link(url, px4)
         take_off(link, fleet)
-        raw = fly(link, forms, a.rate)
+        raw = fly(link, forms, a.rate, PROGRAMME_SETS[a.programme])
         link.mode("land")
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:   # land and disarm: PX4 closes its ULog then
@@ -484,8 +553,11 @@ def main(argv: list[str] | None = None) -> int:
             if hb is not None and not hb.base_mode & 128:
                 break
     raw["autopilot"] = a.autopilot
+    if px4:
+        raw["params"] = [f"{k} {v}" for k, v in params.items()]
     raw["made_by"] = (f"benchmarks/sitl_record.py --autopilot {a.autopilot} --forms "
-                      f"{','.join(forms)} ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+                      f"{','.join(forms)} --programme {a.programme} "
+                      f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
                       f"{os.uname().nodename})")
     if px4:
         ulog = newest_ulog(started)
