@@ -131,6 +131,10 @@ def _ctl_px4(s: VehicleState, pos: Vec3, vel: Vec3, cmd: Command, h: float,
         vsp = _pos_to_vel(m, cmd, pos, h, use_sqrt=False)
     else:
         vsp = cmd._vel  # type: ignore[assignment]
+    # PositionControl::_positionControl: the whole vertical velocity setpoint (correction +
+    # feed-forward) within MPC_Z_VEL_MAX_UP / _DN; the airframe itself has no such cap.
+    _, up, down = _speed_limits(m, cmd)
+    vsp = (vsp[0], vsp[1], max(-up, min(down, vsp[2])))
     ff = cmd._acc if (kind in ("vel_accel", "pos_vel_accel") and cmd._acc is not None) else ZERO
     v, acc = vel, s.acc
     lim = m.integ_limit_mps2

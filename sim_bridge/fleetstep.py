@@ -43,7 +43,7 @@ MODEL_FIELDS = ("tau_s", "delay_s", "plant_gain", "drag_per_s", "max_accel_xy_mp
                 "jerk_xy_mps3", "jerk_z_mps3", "shape_accel_xy_mps2", "shape_accel_z_mps2",
                 "accel_ff_gain", "yaw_follow_min_speed_mps", "yaw_rate_max_radps",
                 "dist_n", "dist_e", "dist_d", "family", "integrator_in_accel",
-                "reinit_on_kind_change", "yaw_follows_travel")
+                "reinit_on_kind_change", "yaw_follows_travel", "delay_z_eff", "tau_z_eff")
 _COL = {name: i for i, name in enumerate(MODEL_FIELDS)}
 
 
@@ -52,7 +52,7 @@ def model_row(m: ResponseModel) -> list[float]:
     plain = [float(getattr(m, f)) for f in MODEL_FIELDS[:25]]
     return plain + [float(x) for x in m.disturbance_mps2] + [
         float(FAMILY[m.family]), float(INTEG_IN_ACCEL[m.integrator_in_accel]),
-        float(m.reinit_on_kind_change), float(m.yaw_follows_travel)]
+        float(m.reinit_on_kind_change), float(m.yaw_follows_travel), *m.lag_z_s]
 
 
 @dataclass
@@ -142,10 +142,7 @@ def _pos_to_vel(mp: np.ndarray, c: Commands, pos: np.ndarray, h: float,
     given = ~np.isnan(ms)
     vmax = np.where(given, np.minimum(_col(mp, "max_speed_xy_mps"), np.where(given, ms, 0.0)),
                     _col(mp, "max_speed_xy_mps"))
-    up = np.where(given, np.minimum(_col(mp, "max_speed_up_mps"), np.where(given, ms, 0.0)),
-                  _col(mp, "max_speed_up_mps"))
-    down = np.where(given, np.minimum(_col(mp, "max_speed_down_mps"),
-                                      np.where(given, ms, 0.0)), _col(mp, "max_speed_down_mps"))
+    up, down = _vz_limits(mp, c)
     vx, vy = _clip_xy(v[:, 0], v[:, 1], vmax)
     vz = np.maximum(-up, np.minimum(down, v[:, 2]))
     out = np.stack([vx, vy, vz], axis=1)
@@ -164,12 +161,26 @@ def _ctl_ideal(s: dict, c: Commands, h: float, mp: np.ndarray, ff: np.ndarray,
     return a, s["integ"], np.zeros(len(kind), bool), zero3, zero3, zero3
 
 
+def _vz_limits(mp: np.ndarray, c: Commands) -> tuple[np.ndarray, np.ndarray]:
+    """(up, down) speed limits of each row's command (physics._speed_limits)."""
+    ms = c.max_speed
+    given = ~np.isnan(ms)
+    up = np.where(given, np.minimum(_col(mp, "max_speed_up_mps"), np.where(given, ms, 0.0)),
+                  _col(mp, "max_speed_up_mps"))
+    down = np.where(given, np.minimum(_col(mp, "max_speed_down_mps"),
+                                      np.where(given, ms, 0.0)), _col(mp, "max_speed_down_mps"))
+    return up, down
+
+
 def _ctl_px4(s: dict, c: Commands, h: float, mp: np.ndarray, ff: np.ndarray,
              pos_kind: np.ndarray) -> tuple[np.ndarray, ...]:
     kind, pos, vel, acc, integ = c.kind, s["pos"], s["vel"], s["acc"], s["integ"]
     n = len(kind)
     vsp = np.where(pos_kind[:, None], _pos_to_vel(mp, c, pos, h, np.zeros(n, bool)), c.vel) \
         if pos_kind.any() else c.vel
+    up, down = _vz_limits(mp, c)
+    vsp = np.stack([vsp[:, 0], vsp[:, 1], np.maximum(-up, np.minimum(down, vsp[:, 2]))],
+                   axis=1)
     vp = _xyz(_col(mp, "vel_p_xy"), _col(mp, "vel_p_z"))
     vi = _xyz(_col(mp, "vel_i_xy"), _col(mp, "vel_i_z"))
     vd = _xyz(_col(mp, "vel_d_xy"), _col(mp, "vel_d_z"))
@@ -302,10 +313,11 @@ def _moving(s: dict, c: Commands, h: float, mp: np.ndarray, wind: np.ndarray,
         mz = _col(mp, "max_accel_z_mps2")
         az = np.maximum(-mz, np.minimum(mz, a_des[:, 2]))
         a = np.stack([ax, ay, az], axis=1)
-        delay = _col(mp, "delay_s")[:, None]
+        # Horizontal and vertical lags apart (physics.py, ResponseModel.tau_z_s).
+        delay = _xyz(_col(mp, "delay_s"), _col(mp, "delay_z_eff"))
         e = np.exp(-h / np.where(delay > 0, delay, 1.0))
         d = np.where(delay > 0, a + (s["delay"] - a) * e, a)
-        tau = _col(mp, "tau_s")[:, None]
+        tau = _xyz(_col(mp, "tau_s"), _col(mp, "tau_z_eff"))
         safe_tau = np.where(tau > 0, tau, 1.0)
         e = np.exp(-h / safe_tau)
         cmean = safe_tau / h * (1.0 - e)
@@ -337,9 +349,11 @@ def _moving(s: dict, c: Commands, h: float, mp: np.ndarray, wind: np.ndarray,
         v = np.where(k > 0, v_drag, v0 + h * force)
         v = np.where(stuck[:, None], zero3, v)
         vx, vy = _clip_xy(v[:, 0], v[:, 1], _col(mp, "max_speed_xy_mps"))
-        vz = np.where(idle, v[:, 2], np.maximum(-_col(mp, "max_speed_up_mps"),
-                                                np.minimum(_col(mp, "max_speed_down_mps"),
-                                                           v[:, 2])))
+        # The climb/descent caps are the airframe's only in the ideal family (physics.py).
+        capped = ~idle & (_col(mp, "family") == FAMILY["ideal"])
+        vz = np.where(capped, np.maximum(-_col(mp, "max_speed_up_mps"),
+                                         np.minimum(_col(mp, "max_speed_down_mps"), v[:, 2])),
+                      v[:, 2])
         v = np.stack([vx, vy, vz], axis=1)
         p = p0 + 0.5 * (v0 + v) * h
         acc = (v - v0) / h

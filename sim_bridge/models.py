@@ -53,6 +53,11 @@ class ResponseModel:
     # state small and the step independent of dt (a true delay line would need a buffer).
     tau_s: float = 0.05
     delay_s: float = 0.0
+    # The vertical channel's own delay and lag (collective thrust: the rotors' spin-up, no
+    # attitude change in between, unlike the horizontal channel's tilt); negative: the same
+    # as the horizontal ones (tau_s, delay_s).
+    tau_z_s: float = -1.0
+    delay_z_s: float = -1.0
     plant_gain: float = 1.0
     drag_per_s: float = 0.0           # linear drag relative to the air (wind acts through it)
     disturbance_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)  # trim error of the airframe
@@ -103,13 +108,20 @@ class ResponseModel:
                     isinstance(v, (int, float)) and math.isfinite(v) for v in values):
                 raise ModelError(f"model {self.name!r}: {f.name}: expected finite number(s) "
                                  f"(got {value!r})")
-            if not isinstance(value, tuple) and value < 0:
+            if not isinstance(value, tuple) and value < 0 and f.name not in ("tau_z_s",
+                                                                               "delay_z_s"):
                 raise ModelError(f"model {self.name!r}: {f.name}: expected >= 0 (got {value!r})")
         if self.max_substep_s <= 0:
             raise ModelError(f"model {self.name!r}: max_substep_s: expected > 0")
         if self.integrator_in_accel not in ("drop", "reset", "keep"):
             raise ModelError(f"model {self.name!r}: integrator_in_accel: expected "
                              f"drop|reset|keep (got {self.integrator_in_accel!r})")
+
+    @property
+    def lag_z_s(self) -> tuple[float, float]:
+        """(delay, tau) of the vertical channel in force (see ``tau_z_s``)."""
+        return (self.delay_s if self.delay_z_s < 0 else self.delay_z_s,
+                self.tau_s if self.tau_z_s < 0 else self.tau_z_s)
 
     def replace(self, **changes: Any) -> ResponseModel:
         """A copy with some fields changed (validated again)."""

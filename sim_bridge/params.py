@@ -44,13 +44,17 @@ PX4_DEFAULTS: list[tuple[str, float, int]] = [
     ("MPC_XY_CRUISE", 5.0, REAL32),          # m/s RTL horizontal
     ("MPC_Z_VEL_MAX_UP", 3.0, REAL32),
     ("MPC_Z_VEL_MAX_DN", 1.0, REAL32),
-    # Horizontal position / velocity loop gains: the PX4 personality flies with these (its
-    # model's pos_p_xy, vel_p/i/d_xy; the values here are PX4's defaults, and the calibrated
+    # Position / velocity loop gains: the PX4 personality flies with these (its model's
+    # pos_p_xy/z, vel_p/i/d_xy/z; the values here are PX4's defaults, and the calibrated
     # model's own values replace them at boot, see PX4.__init__).
     ("MPC_XY_P", 0.95, REAL32),              # 1/s
     ("MPC_XY_VEL_P_ACC", 1.8, REAL32),       # 1/s
     ("MPC_XY_VEL_I_ACC", 0.4, REAL32),       # 1/s^2
     ("MPC_XY_VEL_D_ACC", 0.2, REAL32),       # 1
+    ("MPC_Z_P", 1.0, REAL32),                # 1/s
+    ("MPC_Z_VEL_P_ACC", 4.0, REAL32),        # 1/s
+    ("MPC_Z_VEL_I_ACC", 2.0, REAL32),        # 1/s^2
+    ("MPC_Z_VEL_D_ACC", 0.0, REAL32),        # 1
     ("RTL_RETURN_ALT", 60.0, REAL32),        # m above home
     ("RTL_DESCEND_ALT", 30.0, REAL32),
     ("RTL_LAND_DELAY", 0.0, REAL32),

@@ -127,22 +127,32 @@ def _substep(s: VehicleState, cmd: Command, h: float, m: ResponseModel,
                                                                       h, m)
         ax, ay = clip_xy(a_des[0], a_des[1], m.max_accel_xy_mps2)
         az = max(-m.max_accel_z_mps2, min(m.max_accel_z_mps2, a_des[2]))
+        # Horizontal (tilt) and vertical (collective thrust) each through its own delay
+        # stage and lag (ResponseModel.tau_z_s).
+        dz_s, tz_s = m.lag_z_s
+        d0 = s.delay
         if m.delay_s > 0:
             e = math.exp(-h / m.delay_s)
-            d0 = s.delay
-            d = (ax + (d0[0] - ax) * e, ay + (d0[1] - ay) * e, az + (d0[2] - az) * e)
+            dx, dy = ax + (d0[0] - ax) * e, ay + (d0[1] - ay) * e
         else:
-            d = (ax, ay, az)
+            dx, dy = ax, ay
+        dz = az + (d0[2] - az) * math.exp(-h / dz_s) if dz_s > 0 else az
+        d = (dx, dy, dz)
         l0 = s.lag
         if m.tau_s > 0:
             e = math.exp(-h / m.tau_s)
             c = m.tau_s / h * (1.0 - e)  # mean of the exponential over the step (exact)
-            lag = (d[0] + (l0[0] - d[0]) * e, d[1] + (l0[1] - d[1]) * e,
-                   d[2] + (l0[2] - d[2]) * e)
-            mean = (d[0] + (l0[0] - d[0]) * c, d[1] + (l0[1] - d[1]) * c,
-                    d[2] + (l0[2] - d[2]) * c)
+            lx, ly = d[0] + (l0[0] - d[0]) * e, d[1] + (l0[1] - d[1]) * e
+            mx, my = d[0] + (l0[0] - d[0]) * c, d[1] + (l0[1] - d[1]) * c
         else:
-            lag = mean = d
+            lx, mx, ly, my = d[0], d[0], d[1], d[1]
+        if tz_s > 0:
+            e = math.exp(-h / tz_s)
+            c = tz_s / h * (1.0 - e)
+            lz, mz = d[2] + (l0[2] - d[2]) * e, d[2] + (l0[2] - d[2]) * c
+        else:
+            lz = mz = d[2]
+        lag, mean = (lx, ly, lz), (mx, my, mz)
         g = m.plant_gain
         thrust = (g * lag[0], g * lag[1], g * lag[2])
         dist = m.disturbance_mps2
@@ -167,9 +177,13 @@ def _substep(s: VehicleState, cmd: Command, h: float, m: ResponseModel,
         vz = (v0[2] + h * (force[2] + k * w[2])) / den
     else:
         vx, vy, vz = v0[0] + h * force[0], v0[1] + h * force[1], v0[2] + h * force[2]
-    # Speed caps.
+    # Speed caps. The climb and descent limits are the airframe's only in the ideal model;
+    # the autopilots apply theirs in their loops (control_loops: PX4 to the whole velocity
+    # setpoint, ArduPilot to the position correction only), and a feed-forward velocity or an
+    # acceleration setpoint takes the real vehicle past them (measured: ArduCopter descended
+    # at 2.03 m/s with WPNAV_SPEED_DN 1.5 m/s, tests/data/sitl-ardupilot-vertical.npz).
     vx, vy = clip_xy(vx, vy, m.max_speed_xy_mps)
-    if cmd.kind != "idle":
+    if cmd.kind != "idle" and m.family == "ideal":
         vz = max(-m.max_speed_up_mps, min(m.max_speed_down_mps, vz))
     px = p0[0] + 0.5 * (v0[0] + vx) * h
     py = p0[1] + 0.5 * (v0[1] + vy) * h

@@ -1,6 +1,6 @@
 """Replay recorded SITL step responses to the station's three setpoint forms.
 
-    python -m sim_bridge.step_replay [NPZ ...] [--model calibrated|ideal]
+    python -m sim_bridge.step_replay [NPZ ...] [--channels] [--no-estimator-error]
 
 ``NPZ`` is a recording made by ``benchmarks/sitl_record.py`` (default: the two in
 ``tests/data/``, ``sitl-px4-steps.npz`` and ``sitl-ardupilot-steps.npz``): one real vehicle
@@ -26,6 +26,7 @@ its estimate. Nothing of the ground station is imported.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass
@@ -64,6 +65,17 @@ class StepRecording:
     truth_vel: np.ndarray | None
     thrust_err: np.ndarray | None
     made_by: str
+    params: dict[str, float] = dataclasses.field(default_factory=dict)  # what it booted with
+
+    def model(self, kind: str = "calibrated") -> ResponseModel:
+        """The personality's model as the vehicle flew: for PX4 the loop gains it booted with
+        (``params``, as the PX4 personality applies them: GAIN_PARAMS)."""
+        m = get_model(self.autopilot, kind)
+        if self.autopilot == "px4" and kind == "calibrated":
+            from sim_bridge.autopilot.px4 import GAIN_PARAMS
+            m = m.replace(**{f: self.params[n] for n, f in GAIN_PARAMS.items()
+                             if n in self.params})
+        return m
 
     @property
     def ref_pos(self) -> np.ndarray:
@@ -93,7 +105,8 @@ def load(path: Path) -> StepRecording:
         if missing:
             raise ValueError(f"{path}: not a step recording (missing {', '.join(missing)})")
         f64 = {k: np.asarray(d[k], dtype=np.float64) for k in d.files
-               if k not in ("segments", "autopilot", "made_by", "sp_mask", "sp_segment")}
+               if k not in ("segments", "autopilot", "made_by", "sp_mask", "sp_segment",
+                            "params")}
         opt = {k: f64.get(k) for k in ("truth_pos_ned_m", "truth_vel_ned_mps",
                                        "thrust_err_ned_mps2")}
         bad = sorted(set(int(m) for m in d["sp_mask"]) - set(FORM_OF_MASK))
@@ -105,7 +118,9 @@ def load(path: Path) -> StepRecording:
             f64["sp_acc_ned_mps2"], np.asarray(d["sp_segment"], dtype=np.int64), f64["t_s"],
             f64["pos_ned_m"], f64["vel_ned_mps"], opt["truth_pos_ned_m"],
             opt["truth_vel_ned_mps"], opt["thrust_err_ned_mps2"],
-            str(d["made_by"]) if "made_by" in d.files else "")
+            str(d["made_by"]) if "made_by" in d.files else "",
+            {str(x).split()[0]: float(str(x).split()[1]) for x in d["params"]}
+            if "params" in d.files else {})
 
 
 class SampledEstimatorError:
@@ -218,6 +233,25 @@ def segment_errors(rec: StepRecording, r: FormReplay) -> list[SegmentError]:
     return out
 
 
+AXES = ("N", "E", "D")
+
+
+def channel_errors(rec: StepRecording, r: FormReplay) -> dict[str, tuple[float, float]]:
+    """Per channel (N, E, D): (velocity rms m/s, position rms m) over the form's rows, the
+    position as in :func:`segment_errors` (absolute in the position form, else relative to
+    each segment's first row). Horizontal and vertical errors apart: a model can replay the
+    level steps and still miss a climb."""
+    ref_p, ref_v = rec.ref_pos[r.rows], rec.ref_vel[r.rows]
+    dv = r.vel - ref_v
+    dp = r.pos - ref_p
+    if r.form != "pos_vel_accel":
+        for k in dict.fromkeys(r.segment.tolist()):
+            sel = r.segment == k
+            dp[sel] -= dp[sel][0]
+    return {a: (float(np.sqrt(np.mean(dv[:, i] ** 2))), float(np.sqrt(np.mean(dp[:, i] ** 2))))
+            for i, a in enumerate(AXES)}
+
+
 def cost_terms(model: ResponseModel, rec: StepRecording) -> list[float]:
     """The fit's terms from one recording: every segment's velocity rms (m/s) and, in the
     position form, its position rms (m)."""
@@ -257,16 +291,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("recordings", nargs="*", type=Path)
     ap.add_argument("--no-estimator-error", action="store_true",
                     help="PX4: do not inject the recorded EKF error")
+    ap.add_argument("--channels", action="store_true",
+                    help="per channel (N, E, D) rms per form instead of the segment tables")
     a = ap.parse_args(argv)
     try:
         for path in a.recordings or default_recordings():
             rec = load(path)
             env = replay_env(rec, inject_estimator_error=not a.no_estimator_error)
+            if a.channels:
+                print(f"\n== {rec.autopilot} ({path.name}): calibrated, rms per channel "
+                      f"(velocity m/s / position m)")
+                print(f"{'form':<14}" + "".join(f"{ax:>16}" for ax in AXES))
             for form in FORMS:
                 if not rec.form_segments(form):
                     continue
-                cal = segment_errors(rec, replay(get_model(rec.autopilot, "calibrated"), rec,
-                                                 form, env))
+                if a.channels:
+                    ch = channel_errors(rec, replay(rec.model(), rec, form, env))
+                    print(f"{form:<14}" + "".join(f"{ch[ax][0]:>8.3f}/{ch[ax][1]:<7.3f}"
+                                                  for ax in AXES))
+                    continue
+                cal = segment_errors(rec, replay(rec.model(), rec, form, env))
                 ideal = segment_errors(rec, replay(get_model(rec.autopilot, "ideal"), rec,
                                                    form, env))
                 print(f"\n== {rec.autopilot} {form} ({path.name}): calibrated vs recorded")

@@ -31,8 +31,12 @@ ArduPilot's PSC/WPNAV values as fitted in ``sim_bridge/calibration/ardupilot.jso
 5.14 / 3.48 m/s³, shaping acceleration 2.48 / 1.08 m/s², near the defaults PSC_JERK_XY 5,
 WPNAV_ACCEL 2.5, WPNAV_ACCEL_Z 1). Numbers only: the code is written from the autopilots'
 public sources (PX4 PositionControl.cpp, ArduPilot AC_PosControl.cpp / control.cpp), not from
-the emulator, which stays an independent check. Not modelled: speed caps, per-axis
-acceleration caps, estimator noise, yaw, the limit vectors of ``AC_PosControl``.
+the emulator, which stays an independent check. The vertical axis has its own delay and lag
+(``delay_z_s``, ``lag_z_s``: thrust, not tilt) and PX4 limits its vertical velocity setpoint
+(``vel_z_limits_mps``); no climb or descent cap is the airframe's (ArduPilot's WPNAV_SPEED_UP/DN
+bound only the position correction, which this plant does not cap). Not modelled: horizontal
+speed caps, per-axis acceleration caps, estimator noise, yaw, the limit vectors of
+``AC_PosControl``.
 
 One step: ``v ← (v + dt·(g·lag + d)) / (1 + k·dt)``, ``x ← x + dt·v`` (semi-implicit Euler; with
 no drag and no disturbance exactly the ideal ``v += a·dt; x += v·dt``).
@@ -55,6 +59,13 @@ class PlantModel:
     name: str
     delay_s: float = 0.0              # first first-order stage ("delay")
     lag_s: float | None = None        # second stage; None: the run's plant_lag_s
+    # The vertical axis's own stages (collective thrust needs no tilt first: PX4 SIH answers
+    # a climb step within a few samples); None: the horizontal ones above.
+    delay_z_s: float | None = None
+    lag_z_s: float | None = None
+    # PX4 PositionControl: the whole vertical velocity setpoint (feed-forward + position
+    # correction) within (MPC_Z_VEL_MAX_DN, MPC_Z_VEL_MAX_UP), ENU m/s; None: no limit.
+    vel_z_limits_mps: tuple[float, float] | None = None
     plant_gain: float = 1.0           # achieved / commanded acceleration
     drag_per_s: float = 0.0           # linear drag k: dv/dt = ... − k·v
     disturbance_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -77,12 +88,14 @@ class PlantModel:
 PLANTS: dict[str, PlantModel] = {
     "ideal": PlantModel(name="ideal"),
     # sim_bridge/calibration/px4.json (fitted to px4-step-responses-groundtruth.csv and the SIH
-    # step recording tests/data/sitl-px4-steps.npz).
+    # step recording tests/data/sitl-px4-steps.npz; the vertical stages to
+    # tests/data/sitl-px4-vertical.npz).
     "px4": PlantModel(
         name="px4", delay_s=0.11, lag_s=0.1358, plant_gain=1.0215, drag_per_s=1.0154,
         disturbance_mps2=(-0.0137, -0.0009, 0.202), accel_ff_gain=1.0,
         pos_p=(0.95, 0.95, 1.0), vel_p=(1.8, 1.8, 4.0), vel_i=(0.4, 0.4, 2.0),
-        vel_d=(0.2, 0.2, 0.0), integ_limit_mps2=6.0, reset_integrator_in_accel=True),
+        vel_d=(0.2, 0.2, 0.0), integ_limit_mps2=6.0, reset_integrator_in_accel=True,
+        delay_z_s=0.0, lag_z_s=0.005, vel_z_limits_mps=(-1.5, 3.0)),
     # sim_bridge/calibration/ardupilot.json numbers; AC_PosControl's kinematic target.
     "ardupilot": PlantModel(
         name="ardupilot", delay_s=0.0484, lag_s=0.073, plant_gain=1.0, drag_per_s=0.29,
@@ -141,8 +154,11 @@ class Plant:
         self.limit = accel_limit_mps2
         lag = lag_s if model.lag_s is None else model.lag_s
         self.lag_s = lag
-        self.g1 = _gain(dt, model.delay_s)
-        self.g2 = _gain(dt, lag)
+        dz = model.delay_s if model.delay_z_s is None else model.delay_z_s
+        lz = lag if model.lag_z_s is None else model.lag_z_s
+        # Per axis (x, y, z): the vertical stages may differ from the horizontal ones.
+        self.g1 = np.array([_gain(dt, model.delay_s)] * 2 + [_gain(dt, dz)])
+        self.g2 = np.array([_gain(dt, lag)] * 2 + [_gain(dt, lz)])
         self.kp = np.array(model.pos_p)
         self.kv = np.array(model.vel_p)
         self.ki = np.array(model.vel_i)
@@ -182,6 +198,9 @@ class Plant:
         vsp = v if vel_sp is None else vel_sp
         if pos_sp is not None:
             vsp = vsp + self.kp * (pos_sp - x)
+        if m.vel_z_limits_mps is not None:
+            vsp = vsp.copy()
+            vsp[:, 2] = np.clip(vsp[:, 2], *m.vel_z_limits_mps)
         err = vsp - v
         lim = m.integ_limit_mps2
         self.integ = np.clip(self.integ + self.ki * err * self.dt, -lim, lim)
@@ -256,13 +275,15 @@ class Plant:
     def step(self, demand: np.ndarray, x: np.ndarray, v: np.ndarray) -> None:
         """Advance by dt under ``demand`` (n, 3), already capped; updates x, v in place."""
         dt, m = self.dt, self.model
-        if self.g1 < 1.0:
+        if (self.g1 < 1.0).any():
             self.s1 += (demand - self.s1) * self.g1
+            self.s1[:, self.g1 >= 1.0] = demand[:, self.g1 >= 1.0]   # no stage: exactly it
             d = self.s1
         else:
             d = demand
-        if self.g2 < 1.0:
+        if (self.g2 < 1.0).any():
             self.s2 += (d - self.s2) * self.g2
+            self.s2[:, self.g2 >= 1.0] = d[:, self.g2 >= 1.0]
             a = self.s2
         else:
             a = d

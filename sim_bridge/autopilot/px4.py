@@ -41,9 +41,12 @@ from sim_bridge.params import PX4_DEFAULTS
 MANUAL, ALTCTL, POSCTL, AUTO, ACRO, OFFBOARD, STABILIZED = 1, 2, 3, 4, 5, 6, 7
 READY, TAKEOFF, LOITER, MISSION, RTL, LAND = 1, 2, 3, 4, 5, 6
 OFFBOARD_SIGNAL_S = 0.5
-#: mc_pos_control's horizontal gains and the response model's fields that fly them.
+#: mc_pos_control's gains and the response model's fields that fly them (the vertical ones
+#: too: a flight file's PX4 with MPC_Z_P / MPC_Z_VEL_P_ACC set climbs on them).
 GAIN_PARAMS = {"MPC_XY_P": "pos_p_xy", "MPC_XY_VEL_P_ACC": "vel_p_xy",
-               "MPC_XY_VEL_I_ACC": "vel_i_xy", "MPC_XY_VEL_D_ACC": "vel_d_xy"}
+               "MPC_XY_VEL_I_ACC": "vel_i_xy", "MPC_XY_VEL_D_ACC": "vel_d_xy",
+               "MPC_Z_P": "pos_p_z", "MPC_Z_VEL_P_ACC": "vel_p_z",
+               "MPC_Z_VEL_I_ACC": "vel_i_z", "MPC_Z_VEL_D_ACC": "vel_d_z"}
 
 # PX4 "onboard" link defaults (mavlink_main.cpp, MAVLINK_MODE_ONBOARD), Hz.
 PX4_ONBOARD_RATES_HZ = {
