@@ -12,6 +12,7 @@ position / velocity loops. Also the ``run_simulation(settings=...)`` path the de
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -287,3 +288,60 @@ def test_offline_plant_responds_like_the_emulator(autopilot: str, form: str, dra
         ideal_dv, ideal_dx = fly("ideal")
         print(f"  ideal plant: mean |dv| {ideal_dv:.4f} m/s, max |dx| {ideal_dx:.4f} m")
         assert ideal_dv > 3 * mean_dv and ideal_dx > max_dx, (ideal_dv, ideal_dx)
+
+
+def _climb(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A climb peaking at 3 m/s, then a descent peaking at 2 m/s, during a 1.5 m/s horizontal
+    leg (ENU): faster than ArduPilot's limits on its position correction (WPNAV_SPEED_UP/DN
+    2.5/1.5 m/s). Each half is a cosine bump of w = 0.7 rad/s (4.5 s)."""
+    w = 0.7
+    half = math.pi / w
+    up, down = 3.0 / w, 2.0 / w
+    if t < half:
+        z, vz, az = up * (1 - math.cos(w * t)), 3.0 * math.sin(w * t), 3.0 * w * math.cos(w * t)
+    else:
+        u = min(t - half, half)
+        on = t - half < half
+        z = 2 * up - down * (1 - math.cos(w * u))
+        vz = -2.0 * math.sin(w * u) if on else 0.0
+        az = -2.0 * w * math.cos(w * u) if on else 0.0
+    return np.array([1.5 * t, 0.0, z]), np.array([1.5, 0.0, vz]), np.array([0.0, 0.0, az])
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_offline_plant_climbs_like_the_emulator(autopilot: str) -> None:
+    """Issue 28: a climb faster than the autopilots' correction limits. Neither the emulator
+    (since the climb/descent caps left its airframe) nor the offline plant caps the vehicle,
+    PX4 limits the whole vertical velocity setpoint in both (MPC_Z_VEL_MAX_UP/DN 3/1.5 m/s),
+    and both fly PX4's vertical channel on its own fitted lag: they agree (measured 11:30 UTC,
+    mean |dv| px4 0.0003 m/s, ardupilot 0.060 m/s; before, with the emulator's airframe caps
+    and one lag for every axis, 0.156 and 0.427 m/s)."""
+    from sim_bridge import models, physics
+
+    model = models.calibrated_model(autopilot)
+    env = physics.Environment(ground_down_m=100.0)
+    s = physics.initial_state((0.0, 0.0, 0.0), tuple(_enu_to_ned(np.array([1.5, 0.0, 0.0]))),
+                              on_ground=False, model=model, env=env)
+    plant = Plant(PLANTS[autopilot], n=1, dt=DT, lag_s=0.05, accel_limit_mps2=None)
+    x, v = np.zeros((1, 3)), np.array([[1.5, 0.0, 0.0]])
+    every = round(PERIOD / DT)
+    dv, vz_emu = [], []
+    for k in range(round(9.0 / DT)):
+        if k % every == 0:
+            p, vel, acc = _climb(k * DT)
+            cmd = physics.Command("pos_vel_accel", pos_ned_m=tuple(_enu_to_ned(p)),
+                                  vel_ned_mps=tuple(_enu_to_ned(vel)),
+                                  acc_ned_mps2=tuple(_enu_to_ned(acc)))
+            held = (acc[None].copy(), vel[None].copy(), p[None].copy())
+        s = physics.step(s, cmd, DT, model, env)
+        plant.step(plant.cap(plant.command(held[0], v, x, held[1], held[2])), x, v)
+        dv.append(np.linalg.norm(np.array(s.vel) - _enu_to_ned(v[0])))
+        vz_emu.append(-s.vel[2])
+    mean_dv = float(np.mean(dv))
+    print(f"{autopilot}: mean |dv| {mean_dv:.4f} m/s, emulator climb {max(vz_emu):.2f} m/s, "
+          f"descent {-min(vz_emu):.2f} m/s")
+    assert mean_dv < (0.005 if autopilot == "px4" else 0.08), mean_dv
+    if autopilot == "ardupilot":   # past its 2.5 / 1.5 m/s correction limits
+        assert max(vz_emu) > 2.7 and min(vz_emu) < -1.7
+    else:                          # PX4's setpoint limits hold
+        assert max(vz_emu) < 3.2 and min(vz_emu) > -1.7
