@@ -441,8 +441,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{label}: {rep['error']}")
     if a.json is not None:
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps({c: {k: rep.get(k) for k in (*ROWS, "hold_std_m")}
-                                      for c, rep in columns}, indent=2, default=str) + "\n")
+        keys = (*ROWS, "hold_std_m", "exit_status", "error")
+        a.json.write_text(json.dumps({c: {k: rep.get(k) for k in keys} for c, rep in columns},
+                                     indent=2, default=str) + "\n")
     return 0
 
 

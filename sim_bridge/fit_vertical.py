@@ -51,7 +51,8 @@ def fit(rec: step_replay.StepRecording, log=print) -> tuple[float, float, float,
 
     res = minimize(f, x0, method="Nelder-Mead",
                    options={"xatol": 2e-3, "fatol": 2e-4, "maxiter": 80,
-                            "initial_simplex": [x0, x0 + (0.04, 0.0), x0 + (0.0, 0.05)]})
+                            "initial_simplex": [x0, np.add(x0, (0.04, 0.0)),
+                                                np.add(x0, (0.0, 0.05))]})
     d, t = float(np.clip(res.x[0], 0.0, 0.3)), float(np.clip(res.x[1], 0.005, 0.4))
     log(f"{rec.autopilot}: delay_z_s {x0[0]:.4f} -> {d:.4f}, tau_z_s {x0[1]:.4f} -> {t:.4f}; "
         f"D velocity rms (mean of the forms) {before:.4f} -> {res.fun:.4f} m/s "
