@@ -220,7 +220,25 @@ VERTICAL: dict[str, list[Segment]] = {
     ],
 }
 
-PROGRAMME_SETS = {"steps": PROGRAMMES, "vertical": VERTICAL}
+#: Climbs and descents faster than ArduCopter's WPNAV_SPEED_UP/DN (2.5 / 1.5 m/s): does the
+#: feed-forward take the vehicle past them (it does at 1.9 m/s, VERTICAL)?
+FAST_VERTICAL: dict[str, list[Segment]] = {
+    "pos_vel_accel": [
+        Segment("fpva_settle", 3.0, hold_pva(Z3)),
+        Segment("fpva_rampUp3", 6.0, ramp(Z3, (0, 0, -3.0), 2.0)),
+        Segment("fpva_rampDown2.5", 6.0, ramp((0, 0, -6.0), (0, 0, 2.5), 2.0)),
+        Segment("fpva_mjDown3N3", 7.0, min_jerk((0, 0, -1.0), (3, 0, 2.0), 1.6)),
+    ],
+    "vel_accel": [
+        Segment("fva_settle", 2.0, vel(Z3)),
+        Segment("fva_vUp3", 2.0, vel((0, 0, -3.0))),
+        Segment("fva_vUp3_stop", 4.0, vel(Z3)),
+        Segment("fva_vDown2.5", 2.0, vel((0, 0, 2.5))),
+        Segment("fva_vDown2.5_stop", 4.0, vel(Z3)),
+    ],
+}
+
+PROGRAMME_SETS = {"steps": PROGRAMMES, "vertical": VERTICAL, "fast-vertical": FAST_VERTICAL}
 
 
 def programme(forms: list[str], programmes: dict[str, list[Segment]] = PROGRAMMES
@@ -509,7 +527,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated, flown in this order (default: all three)")
     ap.add_argument("--programme", choices=tuple(PROGRAMME_SETS), default="steps",
                     help="steps: horizontal steps (PROGRAMMES); vertical: climbs and descents, "
-                         "alone and during horizontal legs (VERTICAL)")
+                         "alone and during horizontal legs (VERTICAL); fast-vertical: past "
+                         "ArduCopter's speed limits (FAST_VERTICAL, two forms)")
     ap.add_argument("--rate", type=float, default=50.0)
     ap.add_argument("--nice", type=int, default=-10)
     ap.add_argument("--out", type=Path, default=None)
@@ -520,7 +539,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="no flight: export a --raw file of an earlier run to --out")
     a = ap.parse_args(argv)
     forms = [f.strip() for f in a.forms.split(",") if f.strip()]
-    bad = [f for f in forms if f not in PROGRAMMES]
+    if a.programme == "fast-vertical" and a.forms == ",".join(FORMS):
+        forms = list(FAST_VERTICAL)
+    bad = [f for f in forms if f not in PROGRAMME_SETS[a.programme]]
     if bad:
         ap.error(f"--forms: unknown form {bad[0]!r} (expected {', '.join(FORMS)})")
     out = a.out or REPO / "tests" / "data" / f"sitl-{a.autopilot}-{a.programme}.npz"

@@ -147,3 +147,20 @@ def test_the_cli_prints_the_channels(capsys) -> None:
     assert "== ardupilot (sitl-ardupilot-vertical.npz)" in out
     for form in step_replay.FORMS:
         assert form in out
+
+
+def test_ardupilot_fast_descents_pass_the_speed_limits_in_both_forms() -> None:
+    # tests/data/sitl-ardupilot-fast-vertical.npz (benchmarks/sitl_record.py --autopilot
+    # ardupilot --programme fast-vertical, 11:55 UTC): a 2.5 m/s descent ramp (3072) and a
+    # 2.5 m/s descent velocity step (3079). ArduCopter reached 2.83 and 2.37 m/s (its
+    # WPNAV_SPEED_DN is 1.5); the emulator 2.30 / 2.23 (1.50 / 1.50 with the old airframe cap),
+    # and its vertical rms is 0.586 / 0.266 m/s (0.677 / 0.430 before).
+    rec = step_replay.load(DATA / "sitl-ardupilot-fast-vertical.npz")
+    model = rec.model()
+    bound = {"pos_vel_accel": 0.65, "vel_accel": 0.32}
+    for form, seg in (("pos_vel_accel", "fpva_rampDown2.5"), ("vel_accel", "fva_vDown2.5_stop")):
+        r = step_replay.replay(model, rec, form)
+        sel = r.segment == rec.segments.index(f"{form}:{seg}")
+        assert rec.ref_vel[r.rows[sel], 2].max() > 2.2
+        assert r.vel[sel, 2].max() > 2.0, (form, r.vel[sel, 2].max())
+        assert step_replay.channel_errors(rec, r)["D"][0] <= bound[form]
