@@ -313,27 +313,28 @@ def test_offline_plant_climbs_like_the_emulator(autopilot: str) -> None:
     """Issue 28: a climb faster than the autopilots' correction limits. Neither the emulator
     (since the climb/descent caps left its airframe) nor the offline plant caps the vehicle,
     PX4 limits the whole vertical velocity setpoint in both (MPC_Z_VEL_MAX_UP/DN 3/1.5 m/s),
-    and both fly PX4's vertical channel on its own fitted lag: they agree (measured 11:30 UTC,
-    mean |dv| px4 0.0003 m/s, ardupilot 0.060 m/s; before, with the emulator's airframe caps
-    and one lag for every axis, 0.156 and 0.427 m/s)."""
+    and both fly PX4's vertical channel on its own fitted lag: they agree (measured 12:02 UTC,
+    mean |dv| px4 0.0013 m/s, ardupilot 0.064 m/s; before, with the emulator's airframe caps
+    and one lag for every axis, 0.158 and 0.424 m/s: the test fails there)."""
     from sim_bridge import models, physics
 
     model = models.calibrated_model(autopilot)
     env = physics.Environment(ground_down_m=100.0)
     s = physics.initial_state((0.0, 0.0, 0.0), tuple(_enu_to_ned(np.array([1.5, 0.0, 0.0]))),
                               on_ground=False, model=model, env=env)
-    plant = Plant(PLANTS[autopilot], n=1, dt=DT, lag_s=0.05, accel_limit_mps2=None)
+    dt = 0.004   # 4x the module's DT: this test's 9 s stay cheap
+    plant = Plant(PLANTS[autopilot], n=1, dt=dt, lag_s=0.05, accel_limit_mps2=None)
     x, v = np.zeros((1, 3)), np.array([[1.5, 0.0, 0.0]])
-    every = round(PERIOD / DT)
+    every = round(PERIOD / dt)
     dv, vz_emu = [], []
-    for k in range(round(9.0 / DT)):
+    for k in range(round(9.0 / dt)):
         if k % every == 0:
-            p, vel, acc = _climb(k * DT)
+            p, vel, acc = _climb(k * dt)
             cmd = physics.Command("pos_vel_accel", pos_ned_m=tuple(_enu_to_ned(p)),
                                   vel_ned_mps=tuple(_enu_to_ned(vel)),
                                   acc_ned_mps2=tuple(_enu_to_ned(acc)))
             held = (acc[None].copy(), vel[None].copy(), p[None].copy())
-        s = physics.step(s, cmd, DT, model, env)
+        s = physics.step(s, cmd, dt, model, env)
         plant.step(plant.cap(plant.command(held[0], v, x, held[1], held[2])), x, v)
         dv.append(np.linalg.norm(np.array(s.vel) - _enu_to_ned(v[0])))
         vz_emu.append(-s.vel[2])
