@@ -1,14 +1,17 @@
 """Record one real SITL vehicle's step responses to every setpoint form the station sends.
 
     python3 benchmarks/sitl_record.py --autopilot px4|ardupilot
-        [--forms pos_vel_accel,vel_accel,accel] [--out NPZ] [--raw NPZ] [--rate 50]
+        [--programme steps|vertical|fast-vertical] [--forms pos_vel_accel,vel_accel,accel]
+        [--out NPZ] [--raw NPZ] [--rate 50]
 
 Starts one instance with the kit (``../shared/sitl``), takes off, switches to OFFBOARD /
 GUIDED and streams, with pymavlink at ``--rate`` Hz, the step programme of each form in turn
-(:data:`PROGRAMMES`: position + velocity + acceleration steps, ramps and jumps of a few metres
-(mask 3072); velocity steps of 1-3 m/s and velocity ramps with their acceleration (3079);
-acceleration pulses of 1-2 m/s^2 with the vehicle stopped after (3135, then a velocity-zero
-hold)), then lands and stops the instance (also on failure). It records every setpoint sent
+(``sitl_programmes.py``: by default position + velocity + acceleration steps, ramps and jumps
+of a few metres (mask 3072); velocity steps of 1-3 m/s and velocity ramps with their
+acceleration (3079); acceleration pulses of 1-2 m/s^2 with the vehicle stopped after (3135,
+then a velocity-zero hold); ``--programme vertical``: climbs and descents alone and during
+horizontal legs in the same three forms; ``fast-vertical``: past ArduCopter's speed limits),
+then lands and stops the instance (also on failure). It records every setpoint sent
 (host time, mask, position, velocity, acceleration, segment) and every LOCAL_POSITION_NED
 received (host time, the vehicle's ``time_boot_ms``, position, velocity). For PX4 SIH it also
 reads the flight's ULog (pyulog, ``PYULOG_PATH`` if it is not importable) for SIH's ground
@@ -19,7 +22,7 @@ Clocks: the vehicle's samples are put on the host clock by ``host ≈ a + b * bo
 the receive times and shifted onto their lower envelope (the fastest delivery), so a setpoint
 and the response it caused share one time axis.
 
-``--out`` (default ``tests/data/sitl-<autopilot>-steps.npz``) keeps what the replay needs,
+``--out`` (default ``tests/data/sitl-<autopilot>-<programme>.npz``) keeps what the replay needs,
 float32, the vehicle's samples resampled at 25 Hz; ``--raw`` keeps everything as received.
 Exits 2 with the reason when the SITL builds are absent.
 """
@@ -31,8 +34,6 @@ import itertools
 import os
 import sys
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -52,123 +53,19 @@ from sitl_flight import (
     px4_params_arg,
     sitl_missing,
 )
-
-MASK = {"pos_vel_accel": 0x0C00, "vel_accel": 0x0C07, "accel": 0x0C3F}
-FORMS = tuple(MASK)
-TAKEOFF_M = 8.0
-Z3 = (0.0, 0.0, 0.0)
-
-#: A setpoint relative to the segment's anchor (the measured position where the form began):
-#: (form, pos, vel, acc) NED at time t into the segment.
-Setpoint = tuple[str, tuple[float, float, float], tuple[float, float, float],
-                 tuple[float, float, float]]
-
-
-@dataclass(frozen=True)
-class Segment:
-    name: str
-    duration_s: float
-    at: Callable[[float], Setpoint]
-
-
-def hold_pva(p: tuple[float, float, float]) -> Callable[[float], Setpoint]:
-    return lambda t: ("pos_vel_accel", p, Z3, Z3)
-
-
-def min_jerk(p0: tuple[float, ...], p1: tuple[float, ...], move_s: float
-             ) -> Callable[[float], Setpoint]:
-    """A smooth move p0 -> p1 over move_s (peak speed 1.875 D/T, peak accel 5.77 D/T^2),
-    then a hold at p1."""
-    d = np.subtract(p1, p0)
-
-    def at(t: float) -> Setpoint:
-        s = min(max(t / move_s, 0.0), 1.0)
-        f = 10 * s**3 - 15 * s**4 + 6 * s**5
-        fd = (30 * s**2 - 60 * s**3 + 30 * s**4) / move_s if t < move_s else 0.0
-        fdd = (60 * s - 180 * s**2 + 120 * s**3) / move_s**2 if t < move_s else 0.0
-        return ("pos_vel_accel", tuple(p0 + f * d), tuple(fd * d), tuple(fdd * d))
-    return at
-
-
-def ramp(p0: tuple[float, ...], v: tuple[float, ...], ramp_s: float
-         ) -> Callable[[float], Setpoint]:
-    """Constant velocity v from p0 for ramp_s (a velocity step with a consistent position),
-    then an abrupt stop at the end point."""
-    def at(t: float) -> Setpoint:
-        if t < ramp_s:
-            return ("pos_vel_accel", tuple(np.add(p0, np.multiply(v, t))), tuple(v), Z3)
-        return ("pos_vel_accel", tuple(np.add(p0, np.multiply(v, ramp_s))), Z3, Z3)
-    return at
-
-
-def vel(v: tuple[float, float, float], a: tuple[float, float, float] = Z3
-        ) -> Callable[[float], Setpoint]:
-    return lambda t: ("vel_accel", Z3, v, a)
-
-
-def vel_ramp(v0: tuple[float, ...], acc: tuple[float, ...], ramp_s: float
-             ) -> Callable[[float], Setpoint]:
-    """Velocity v0 + acc*t with acc as feed-forward for ramp_s, then the end velocity."""
-    def at(t: float) -> Setpoint:
-        if t < ramp_s:
-            return ("vel_accel", Z3, tuple(np.add(v0, np.multiply(acc, t))), tuple(acc))
-        return ("vel_accel", Z3, tuple(np.add(v0, np.multiply(acc, ramp_s))), Z3)
-    return at
-
-
-def accel(a: tuple[float, float, float]) -> Callable[[float], Setpoint]:
-    return lambda t: ("accel", Z3, Z3, a)
-
-
-def pulse(name: str, axis: int, a_mps2: float, half_s: float, stop_s: float) -> list[Segment]:
-    """+a for half_s then -a for half_s (the vehicle comes back to rest), then a
-    velocity-zero hold: the station's acceleration-only form and how a flight ends it."""
-    up = [0.0, 0.0, 0.0]
-    up[axis] = a_mps2
-    down = [0.0, 0.0, 0.0]
-    down[axis] = -a_mps2
-    return [Segment(f"{name}_push", half_s, accel(tuple(up))),       # type: ignore[arg-type]
-            Segment(f"{name}_brake", half_s, accel(tuple(down))),    # type: ignore[arg-type]
-            Segment(f"{name}_stop", stop_s, vel(Z3))]
-
-
-PROGRAMMES: dict[str, list[Segment]] = {
-    "pos_vel_accel": [
-        Segment("pva_settle", 4.0, hold_pva(Z3)),
-        Segment("pva_mjN+4", 8.0, min_jerk(Z3, (4, 0, 0), 4.0)),
-        Segment("pva_mjN-4", 8.0, min_jerk((4, 0, 0), Z3, 4.0)),
-        Segment("pva_mjE+3", 8.0, min_jerk(Z3, (0, 3, 0), 3.0)),
-        Segment("pva_rampW1.5", 9.0, ramp((0, 3, 0), (0, -1.5, 0), 4.0)),
-        Segment("pva_jumpN+2", 6.0, hold_pva((2, -3, 0))),
-        Segment("pva_jumpHome", 7.0, hold_pva(Z3)),
-    ],
-    "vel_accel": [
-        Segment("va_settle", 3.0, vel(Z3)),
-        Segment("va_vN+1", 4.0, vel((1, 0, 0))),
-        Segment("va_vN+1_stop", 4.0, vel(Z3)),
-        Segment("va_vN-2", 4.0, vel((-2, 0, 0))),
-        Segment("va_vN-2_stop", 4.0, vel(Z3)),
-        Segment("va_vE+3", 3.0, vel((0, 3, 0))),
-        Segment("va_vE+3_stop", 5.0, vel(Z3)),
-        Segment("va_rampE-", 4.0, vel_ramp(Z3, (0, -1, 0), 3.0)),
-        Segment("va_rampE+", 3.0, vel_ramp((0, -3, 0), (0, 1, 0), 3.0)),
-        Segment("va_ramp_stop", 4.0, vel(Z3)),
-        Segment("va_vN+2", 2.0, vel((2, 0, 0))),
-        Segment("va_vN+2_stop", 4.0, vel(Z3)),
-    ],
-    "accel": [
-        Segment("acc_settle", 3.0, vel(Z3)),
-        *pulse("acc_N1", 0, 1.0, 2.0, 4.0),
-        *pulse("acc_E-2", 1, -2.0, 1.0, 4.0),
-        *pulse("acc_N-1.5", 0, -1.5, 1.5, 4.0),
-        *pulse("acc_E1", 1, 1.0, 2.0, 4.0),
-    ],
-}
-
-
-def programme(forms: list[str]) -> list[tuple[str, Segment]]:
-    """(form, segment) in flight order."""
-    return [(f, s) for f in forms for s in PROGRAMMES[f]]
+from sitl_programmes import (  # noqa: F401  (re-exported: the programmes were defined here)
+    FAST_VERTICAL,
+    FORMS,
+    MASK,
+    PROGRAMME_SETS,
+    PROGRAMMES,
+    TAKEOFF_M,
+    VERTICAL,
+    Z3,
+    Segment,
+    hold_pva,
+    programme,
+)
 
 
 class Link:
@@ -234,10 +131,11 @@ def take_off(link: Link, fleet: SitlFleet) -> object:
     return lp
 
 
-def fly(link: Link, forms: list[str], rate_hz: float) -> dict[str, np.ndarray]:
+def fly(link: Link, forms: list[str], rate_hz: float,
+        programmes: dict[str, list[Segment]] = PROGRAMMES) -> dict[str, np.ndarray]:
     """Stream the programmes; returns the raw arrays (host time from the programme start)."""
     m = link.m
-    plan = programme(forms)
+    plan = programme(forms, programmes)
     lp = m.messages["LOCAL_POSITION_NED"]
     anchor = np.array([lp.x, lp.y, lp.z])
     sp_rows: list[list[float]] = []
@@ -395,6 +293,8 @@ def export(raw: dict, rate_hz: float = 25.0) -> dict[str, np.ndarray]:
         "autopilot": np.asarray(raw["autopilot"]),
         "made_by": np.asarray(raw["made_by"]),
     }
+    if "params" in raw:   # what the vehicle booted with ("NAME VALUE"), for the replay
+        out["params"] = np.asarray(raw["params"], dtype=str)
     if "ulog" in raw:
         ul = raw["ulog"]
         truth = ul["vehicle_local_position_groundtruth"]
@@ -414,6 +314,8 @@ def raw_from_file(path: Path) -> dict:
         ulog = {k[5:]: d[k] for k in d.files if k.startswith("ulog_")}
     raw["autopilot"] = str(raw["autopilot"])
     raw["made_by"] = str(raw["made_by"])
+    if "params" in raw:
+        raw["params"] = [str(x) for x in raw["params"]]
     if ulog:
         raw["ulog"] = ulog
     return raw
@@ -444,6 +346,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), required=True)
     ap.add_argument("--forms", default=",".join(FORMS),
                     help="comma-separated, flown in this order (default: all three)")
+    ap.add_argument("--programme", choices=tuple(PROGRAMME_SETS), default="steps",
+                    help="steps: horizontal steps (PROGRAMMES); vertical: climbs and descents, "
+                         "alone and during horizontal legs (VERTICAL); fast-vertical: past "
+                         "ArduCopter's speed limits (FAST_VERTICAL, two forms)")
     ap.add_argument("--rate", type=float, default=50.0)
     ap.add_argument("--nice", type=int, default=-10)
     ap.add_argument("--out", type=Path, default=None)
@@ -454,12 +360,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="no flight: export a --raw file of an earlier run to --out")
     a = ap.parse_args(argv)
     forms = [f.strip() for f in a.forms.split(",") if f.strip()]
-    bad = [f for f in forms if f not in PROGRAMMES]
+    if a.programme == "fast-vertical" and a.forms == ",".join(FORMS):
+        forms = list(FAST_VERTICAL)
+    bad = [f for f in forms if f not in PROGRAMME_SETS[a.programme]]
     if bad:
         ap.error(f"--forms: unknown form {bad[0]!r} (expected {', '.join(FORMS)})")
-    out = a.out or REPO / "tests" / "data" / f"sitl-{a.autopilot}-steps.npz"
+    out = a.out or REPO / "tests" / "data" / f"sitl-{a.autopilot}-{a.programme}.npz"
+    params = a.px4_params if a.px4_params is not None else px4_params_arg(str(PX4_PARAMS))
     if a.from_raw is not None:
         raw = raw_from_file(a.from_raw)
+        if "params" not in raw and raw["autopilot"] == "px4" and a.px4_params is not None:
+            # A raw file from before the params were kept: the caller names them.
+            raw["params"] = [f"{k} {v}" for k, v in a.px4_params.items()]
         return write(raw, out)
     if (why := sitl_missing({a.autopilot})) is not None:
         print(f"sitl_record: {why}", file=sys.stderr)
@@ -472,11 +384,10 @@ def main(argv: list[str] | None = None) -> int:
     if px4:
         os.environ["PX4_PARAM_MIS_TAKEOFF_ALT"] = f"{TAKEOFF_M:g}"
     started = time.time()
-    params = a.px4_params if a.px4_params is not None else px4_params_arg(str(PX4_PARAMS))
     with SitlFleet([slot], work, nice=a.nice, px4_params=params if px4 else None) as fleet:
         link = Link(url, px4)
         take_off(link, fleet)
-        raw = fly(link, forms, a.rate)
+        raw = fly(link, forms, a.rate, PROGRAMME_SETS[a.programme])
         link.mode("land")
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:   # land and disarm: PX4 closes its ULog then
@@ -484,8 +395,11 @@ def main(argv: list[str] | None = None) -> int:
             if hb is not None and not hb.base_mode & 128:
                 break
     raw["autopilot"] = a.autopilot
+    if px4:
+        raw["params"] = [f"{k} {v}" for k, v in params.items()]
     raw["made_by"] = (f"benchmarks/sitl_record.py --autopilot {a.autopilot} --forms "
-                      f"{','.join(forms)} ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+                      f"{','.join(forms)} --programme {a.programme} "
+                      f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
                       f"{os.uname().nodename})")
     if px4:
         ulog = newest_ulog(started)
