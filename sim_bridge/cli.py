@@ -41,6 +41,8 @@ FAULT_FLAGS = {
     "gust_std_mps": ("--gust", "gusts: rms per horizontal axis, m/s"),
     "battery_at_s": ("--battery-at", "sim time at which the battery drops to --battery-pct"),
     "battery_pct": ("--battery-pct", "remaining charge after --battery-at, percent"),
+    "home_up_m": ("--home-up", "HOME_POSITION reported this many m above the vehicle until "
+                               "it first arms"),
 }
 
 

@@ -41,6 +41,11 @@ class FaultSpec:
     (nothing on the ``ideal`` model, which has none).
     battery_at_s / battery_pct: the battery's remaining charge drops to battery_pct at
     battery_at_s (a failing cell); before, it drains while armed (``vehicle.BATTERY_DRAIN``).
+    home_up_m: the HOME_POSITION the vehicle reports lies home_up_m above where it stands
+    (altitude + home_up_m, local z - home_up_m; the EKF origin is unchanged) until it first
+    arms, when it is set where it stands: the home PX4's commander leaves after a flight
+    (its in-flight home-altitude correction moves it by steps of over 1 m, and a disarmed
+    vehicle is re-homed only once 1.5 m away; measured on PX4 SIH, docs/sitl.md).
     """
 
     loss_in: float = 0.0
@@ -61,6 +66,7 @@ class FaultSpec:
     gust_std_mps: float = 0.0
     battery_at_s: float | None = None
     battery_pct: float = 0.0
+    home_up_m: float = 0.0
 
     def validate(self) -> list[tuple[str, str]]:
         """Problems as (key, message); empty when valid."""
@@ -73,7 +79,8 @@ class FaultSpec:
             v = getattr(self, name)
             if not (v >= 0.0) or (math.isinf(v) and name not in FOR_EVER_KEYS):
                 bad.append((name, f"expected a finite number >= 0 (got {v})"))
-        for name in ("jump_north_m", "jump_east_m", "wind_north_mps", "wind_east_mps"):
+        for name in ("jump_north_m", "jump_east_m", "wind_north_mps", "wind_east_mps",
+                     "home_up_m"):
             v = getattr(self, name)
             if not math.isfinite(v):
                 bad.append((name, f"expected a finite number (got {v})"))

@@ -26,7 +26,7 @@ Fleet YAML (every key optional; flags given on the command line override the top
              cut_at_s: null, restore_at_s: null, freeze_at_s: null, freeze_for_s: .inf,
              jump_at_s: null, jump_for_s: .inf, jump_north_m: 0, jump_east_m: 0,
              leave_mode_at_s: null, wind_north_mps: 0, wind_east_mps: 0, gust_std_mps: 0,
-             battery_at_s: null, battery_pct: 0}
+             battery_at_s: null, battery_pct: 0, home_up_m: 0}
     vehicles:                 # per vehicle; each key overrides the top level for that vehicle
       - name: v1
         autopilot: ardupilot

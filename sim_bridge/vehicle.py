@@ -85,6 +85,7 @@ class Vehicle:
         # Faults that act on every tick, known at boot (most vehicles have neither).
         self._battery_fault = f.battery_at_s is not None
         self._may_freeze = f.freeze_at_s is not None
+        self._home_up_m = f.home_up_m   # the home_up_m fault, until the first arming
         self.mav = make_sender(spec.sysid, 1)
         self.verifier = signing.Verifier(signing_key) if signing_key else None
         if signing_key:
@@ -345,9 +346,12 @@ class Vehicle:
         if not self.autopilot.is_ready():
             return None
         h = self.home
+        if self.autopilot.armed:
+            self._home_up_m = 0.0   # PX4 sets its home where it arms (Commander::arm)
+        up = self._home_up_m
         return M.MAVLink_home_position_message(
-            round(h.lat_deg * 1e7), round(h.lon_deg * 1e7), round(h.alt_m * 1000),
-            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.clock.now() * 1e6))
+            round(h.lat_deg * 1e7), round(h.lon_deg * 1e7), round((h.alt_m + up) * 1000),
+            0.0, 0.0, -up, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.clock.now() * 1e6))
 
     def _gps_global_origin(self) -> Any:
         if not self.autopilot.is_ready():

@@ -164,18 +164,48 @@ class Autopilot:
         return mode is not None and mode == self.offboard_mode
 
 
-async def _wait_climb(v: FlownVehicle, alt_m: float, timeout_s: float) -> None:
-    """Wait until the vehicle is within 5 % (min 0.2 m) of ``alt_m`` above home and, where it
-    reports EXTENDED_SYS_STATE, its landed state is IN_AIR (the takeoff phase is over: a
-    setpoint sent earlier would abort ArduPilot's takeoff)."""
+async def _wait_climb(v: FlownVehicle, alt_m: float, timeout_s: float,
+                      height: Callable[[], float | None] | None = None) -> None:
+    """Wait until the vehicle is within 5 % (min 0.2 m) of ``alt_m`` up (``height()``: its
+    height now; default above home) and, where it reports EXTENDED_SYS_STATE, its landed
+    state is IN_AIR (the takeoff phase is over: a setpoint sent earlier would abort
+    ArduPilot's takeoff)."""
     tol = max(0.2, 0.05 * alt_m)
+    up = height if height is not None else v.altitude_above_home_m
 
     def reached(t: Any) -> bool:
-        alt = v.altitude_above_home_m()
+        alt = up()
         climbed = alt is not None and alt >= alt_m - tol
         return climbed and (t.landed is None or t.landed.state == "in_air")
 
-    await v.wait_for(reached, timeout_s, f"climb to {alt_m:g} m above home")
+    await v.wait_for(reached, timeout_s, f"climb to {alt_m:g} m")
+
+
+def _standing_down_m(v: FlownVehicle) -> float:
+    """The vehicle's local z (NED, m) now; ``VehicleError`` without LOCAL_POSITION_NED."""
+    lp = v.telemetry.local_position
+    if lp is None:
+        raise VehicleError("no LOCAL_POSITION_NED yet: cannot take off", vehicle=v.name)
+    return float(lp.pos_ned_m[2])
+
+
+def _amsl_of_down(v: FlownVehicle, down_m: float) -> float:
+    """The altitude AMSL of local z ``down_m``: from the EKF origin (GPS_GLOBAL_ORIGIN, or the
+    one derived from HOME_POSITION, whose altitude plus local z is the origin's in PX4), else
+    from GLOBAL_POSITION_INT's altitude and the local z of the same moment."""
+    t = v.telemetry
+    if t.origin is not None:
+        return float(t.origin.alt_m) - down_m
+    if t.global_position is not None and t.local_position is not None:
+        return float(t.global_position.alt_amsl_m) + float(t.local_position.pos_ned_m[2]) \
+            - down_m
+    raise VehicleError("no EKF origin, HOME_POSITION or GLOBAL_POSITION_INT yet: cannot "
+                       "take off", vehicle=v.name)
+
+
+def _height_above(v: FlownVehicle, down_m: float) -> float | None:
+    lp = v.telemetry.local_position
+    return None if lp is None else down_m - float(lp.pos_ned_m[2])
 
 
 class PX4(Autopilot):
@@ -222,34 +252,29 @@ class PX4(Autopilot):
 
     async def takeoff(self, v: FlownVehicle, alt_m: float, *, wait: bool,
                       timeout_s: float) -> None:
-        # PX4 climbs to max(param7 (AMSL), home + MIS_TAKEOFF_ALT): set the parameter too
-        # (as MAVSDK does), or a takeoff lower than its default (2.5 m) would overshoot.
+        # PX4 climbs to param7 (AMSL) when it is finite, else to its altitude +
+        # MIS_TAKEOFF_ALT (navigator Takeoff::set_takeoff_position); set the parameter too,
+        # as MAVSDK does, for a PX4 that ignores param7.
         try:
             await v.set_param("MIS_TAKEOFF_ALT", float(alt_m))
         except VehicleError as exc:  # includes VehicleTimeout
             log.warning("%s: MIS_TAKEOFF_ALT not set (%s); relying on param7", v.name, exc)
         if not v.telemetry.armed:
             await v.arm()
-        # PX4 resets its home where it arms, and param7 is AMSL: take it from that home, not
-        # the one read at connect (where the previous flight armed). Measured on SITL: after
-        # two flights a vehicle's altitude estimate had moved 0.8 m, it climbed 0.8 m short
-        # of what the station waited for, and the takeoff timed out.
-        before = v.telemetry.home
-        try:
-            await v.request_message(mav.MAVLINK_MSG_ID_HOME_POSITION)
-            await v.wait_for(lambda t: t.home is not None and t.home is not before, 5.0,
-                             "HOME_POSITION after arming")
-        except VehicleError as exc:  # includes VehicleTimeout and a refused request
-            if before is None:
-                raise
-            log.warning("%s: no fresh HOME_POSITION (%s); using the one read before", v.name,
-                        exc)
-        home = v.telemetry.home
-        assert home is not None
+        # ``alt_m`` above where the vehicle stands, in its own local frame: param7 is the EKF
+        # origin's altitude minus the goal's local z, the very conversion PX4 makes back
+        # (FlightTaskAuto: z = -(alt - ref_alt); EKF2: local z = -(alt - origin alt)). Not
+        # from HOME_POSITION: PX4's home moves by itself (commander HomePosition::update
+        # "corrects" its altitude in steps of over 1 m for 120 s after each takeoff, from
+        # GNSS against baro; on SIH it wandered +-1.4 m and was left 1.2 m off the ground
+        # after a landing, benchmarks/px4_takeoff_repeat.py), so a takeoff counted from one
+        # home and sent from another climbed 1.2 m short (docs/sitl.md).
+        start_down = _standing_down_m(v)
+        amsl = _amsl_of_down(v, start_down)
         nan = float("nan")
-        await v.command(MAV_CMD_NAV_TAKEOFF, -1.0, 0.0, 0.0, nan, nan, nan, home.alt_m + alt_m)
+        await v.command(MAV_CMD_NAV_TAKEOFF, -1.0, 0.0, 0.0, nan, nan, nan, amsl + alt_m)
         if wait:
-            await _wait_climb(v, alt_m, timeout_s)
+            await _wait_climb(v, alt_m, timeout_s, lambda: _height_above(v, start_down))
 
     async def start_offboard(self, v: FlownVehicle, timeout_s: float,
                              prime: bool = True) -> None:

@@ -125,7 +125,8 @@ class VehicleCommands:
         return ack
 
     async def takeoff(self, alt_m: float, *, wait: bool = True, timeout_s: float = 60.0) -> None:
-        """Take off to ``alt_m`` above home, the adapter's way; with ``wait``, until there."""
+        """Take off to ``alt_m`` above where the vehicle stands (PX4: its local position; ArduPilot:
+        the home it sets where it arms), the adapter's way; with ``wait``, until there."""
         if not (math.isfinite(alt_m) and alt_m > 0):
             raise SafetyError(f"{self.name}: takeoff altitude must be a positive number "
                               f"(got {alt_m})")

@@ -6,7 +6,8 @@ operator's request):
 ``arm``
     ``MAV_CMD_COMPONENT_ARM_DISARM``; refused on the ground (prearm) with its reason.
 ``takeoff``
-    to each vehicle's start slot (scenario start + start altitude), or ``alt_m`` above home.
+    to each vehicle's start slot (scenario start + start altitude), or ``alt_m`` above where it
+    stands (not above HOME_POSITION, which PX4 moves by itself).
     PX4: ``MAV_CMD_NAV_TAKEOFF`` (AUTO.TAKEOFF, then it loiters). ArduPilot: GUIDED +
     ``NAV_TAKEOFF`` (param 7 = relative altitude); **no setpoint until the climb is done** (a
     setpoint aborts ArduPilot's takeoff). Waits until every vehicle is within
@@ -91,7 +92,7 @@ def _prearm_ok(m: Member) -> bool:
 
 def takeoff_altitudes(st: Station, members: Sequence[Member],
                       alt_m: float | None) -> dict[str, float]:
-    """Relative altitude (m above where the vehicle stands now) per vehicle."""
+    """Altitude to climb (m above where the vehicle stands now) per vehicle."""
     out = {}
     pos = st.positions_m()
     for m in members:
@@ -99,26 +100,19 @@ def takeoff_altitudes(st: Station, members: Sequence[Member],
             out[m.name] = float(alt_m)
         else:
             slot_up = float(st.config.vehicles[m.index].start_m[2] + st.shift_m[2])
-            out[m.name] = slot_up - _ground_up(m, float(pos[m.index, 2]))
+            out[m.name] = slot_up - float(pos[m.index, 2])
     return out
-
-
-def _ground_up(m: Member, fallback: float) -> float:
-    """Height of the vehicle's home in the common frame (the autopilot's takeoff altitude is
-    relative to it); the current position if no HOME_POSITION came (a noisy estimate on the
-    ground would otherwise shift every takeoff)."""
-    home = m.telemetry.home
-    if home is None or m.placement is None:
-        return fallback
-    return float(m.placement.to_common(home.pos_ned_m)[2])
 
 
 async def takeoff(st: Station, vehicle: str | None = None, alt_m: float | None = None,
                   *, timeout_s: float = 90.0) -> list[Result]:
     members = st.select(vehicle)
-    alts = takeoff_altitudes(st, members, alt_m)
+    # Counted from where each vehicle stands, as each adapter counts them (PX4: from its
+    # local position and EKF origin; ArduPilot: from the home it sets where it arms), not from
+    # HOME_POSITION: PX4 moves its home by itself, over 1 m after a flight (docs/sitl.md).
     pos0 = st.positions_m()
-    ground = {m.name: _ground_up(m, float(pos0[m.index, 2])) for m in members}
+    alts = takeoff_altitudes(st, members, alt_m)
+    ground = {m.name: float(pos0[m.index, 2]) for m in members}
     for m in members:
         if not 0.5 <= alts[m.name] <= 120.0:
             raise SafetyError(f"{m.name}: takeoff altitude {alts[m.name]:.2f} m out of "
