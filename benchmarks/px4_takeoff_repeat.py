@@ -9,7 +9,7 @@ machine-wide SITL lock itself: do not wrap it in flock; into a temporary
 (one per flight, as each ``gcs-formation fly`` is its own process) and flies ``fly_mission``:
 arm, take off to the start slots, formation ``--formation-s`` s toward a target 8 m north,
 land. Per vehicle it prints at arming, at NAV_TAKEOFF and once the climb is over: the
-HOME_POSITION (alt AMSL, local z), the station's ground estimate and takeoff altitude, the
+HOME_POSITION (alt AMSL, local z, its height in the common frame), the takeoff altitude, the
 EKF origin's altitude, LOCAL_POSITION_NED z, GLOBAL_POSITION_INT alt / relative_alt and the
 NAV_TAKEOFF param7 sent; and every HOME_POSITION change PX4 sends during the flight. This is
 how the third-flight short climb of the SITL tier's link cut was traced (docs/sitl.md).
@@ -59,15 +59,18 @@ def flight_doc(vehicles: list[kit.Vehicle]) -> dict[str, Any]:
 def snapshot(st: Station, m: Any, what: str) -> str:
     t = m.telemetry
     home, lp, gp, org = t.home, t.local_position, t.global_position, t.origin
-    ground = mission._ground_up(m, float("nan"))
     slot_up = float(st.config.vehicles[m.index].start_m[2] + st.shift_m[2])
     pos_up = float(st.positions_m()[m.index, 2])
+    # The ground the station counts the takeoff from: where the vehicle stands (it was the
+    # home's height in the common frame before 2026-12-25, "home_up" below).
+    home_up = (float(m.placement.to_common(home.pos_ned_m)[2])
+               if home is not None and m.placement is not None else None)
 
     def f(x: float | None) -> str:
         return "-" if x is None else f"{x:8.3f}"
     return (f"{what:10s} {m.name:7s} home.alt {f(home and home.alt_m)} "
-            f"home.z {f(home and home.pos_ned_m[2])} ground_up {f(ground)} "
-            f"takeoff_alt {f(slot_up - ground)} origin.alt {f(org and org.alt_m)} "
+            f"home.z {f(home and home.pos_ned_m[2])} home_up {f(home_up)} "
+            f"takeoff_alt {slot_up - pos_up:7.3f} origin.alt {f(org and org.alt_m)} "
             f"lpos.z {f(lp and lp.pos_ned_m[2])} up {pos_up:7.3f} "
             f"gpos.alt {f(gp and gp.alt_amsl_m)} rel_alt {f(gp and gp.relative_alt_m)} "
             f"mode {t.mode} landed {t.landed and t.landed.state}")

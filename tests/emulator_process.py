@@ -43,19 +43,13 @@ from typing import Any
 MAX_TRIES = 200
 
 
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def port_free(kind: int, port: int, host: str = "127.0.0.1") -> bool:
+    """Whether ``port`` (``socket.SOCK_DGRAM`` or ``SOCK_STREAM``) can be bound on ``host``
+    right now: 127.0.0.1 for what the emulator binds, 0.0.0.0 for SITL (PX4's ``udpin`` and
+    ArduCopter's ``tcp:0`` bind every interface)."""
+    with socket.socket(socket.AF_INET, kind) as s:
         try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _tcp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
+            s.bind((host, port))
         except OSError:
             return False
     return True
@@ -71,7 +65,7 @@ def free_udp_base(n: int) -> int:
     """A port p such that p .. p+n-1 are free UDP ports on 127.0.0.1 (right now)."""
     for _ in range(MAX_TRIES):
         base = _any_port(socket.SOCK_DGRAM)
-        if base + n < 65535 and all(_udp_free(base + i) for i in range(n)):
+        if base + n < 65535 and all(port_free(socket.SOCK_DGRAM, base + i) for i in range(n)):
             return base
     raise RuntimeError(f"no {n} consecutive free UDP ports found")
 
@@ -80,7 +74,8 @@ def free_tcp_base(n: int) -> int:
     """A port p such that p + 10*i (i < n) are free TCP ports on 127.0.0.1 (right now)."""
     for _ in range(MAX_TRIES):
         base = _any_port(socket.SOCK_STREAM)
-        if base + 10 * n < 65535 and all(_tcp_free(base + 10 * i) for i in range(n)):
+        if base + 10 * n < 65535 and all(port_free(socket.SOCK_STREAM, base + 10 * i)
+                                           for i in range(n)):
             return base
     raise RuntimeError(f"no free TCP port set for {n} vehicles found")
 

@@ -38,6 +38,8 @@ from typing import Any
 
 import yaml
 
+from tests.emulator_process import port_free
+
 REPO = Path(__file__).resolve().parents[2]
 KIT = Path(os.environ.get("SITL_KIT", REPO.parent / "shared" / "sitl"))
 PX4_PARAMS = REPO / "vehicles" / "px4-sih.params"
@@ -49,6 +51,8 @@ LON_STEP_DEG = 0.00005
 #: Seconds from start to armable (kit README §6: PX4 ~4.5 s, ArduCopter ~42 s), with margin.
 BOOT_WAIT_S = {"px4": 8.0, "ardupilot": 46.0}
 LOCK_PATH = Path("/tmp/gcs-formation-sitl.lock")
+#: Where SITL binds its ports (every interface), so where a port must be free.
+ANY_HOST = "0.0.0.0"
 
 PX4_REL = Path("px4/PX4-Autopilot/build/px4_sitl_sih/bin/px4")
 AP_REL = Path("ardupilot/build/sitl/bin/arducopter")
@@ -96,24 +100,6 @@ def home_spacing_m(home: tuple[float, float, float] = CMAC) -> float:
     return math.radians(LON_STEP_DEG) * 6378137.0 * math.cos(math.radians(home[0]))
 
 
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
-def _tcp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
 def pick_ports(n_px4: int, n_ap: int, start: int = 41000) -> tuple[int, list[int]]:
     """A PX4 API-link base (base .. base+9 free UDP: PX4's instances >= 10 all send to base+9)
     and per ArduCopter a base P (TCP P, P+2, P+3 and UDP P+5 free), from ``start`` up in steps
@@ -121,9 +107,10 @@ def pick_ports(n_px4: int, n_ap: int, start: int = 41000) -> tuple[int, list[int
     port, px4_base, ap = start, 0, []
     while port < 64000 and (not px4_base or len(ap) < n_ap):
         if not px4_base and n_px4:
-            if all(_udp_free(port + i) for i in range(10)):
+            if all(port_free(socket.SOCK_DGRAM, port + i, ANY_HOST) for i in range(10)):
                 px4_base = port
-        elif all(_tcp_free(port + d) for d in (0, 2, 3)) and _udp_free(port + 5):
+        elif (all(port_free(socket.SOCK_STREAM, port + d, ANY_HOST) for d in (0, 2, 3))
+              and port_free(socket.SOCK_DGRAM, port + 5, ANY_HOST)):
             ap.append(port)
         if not n_px4:
             px4_base = -1

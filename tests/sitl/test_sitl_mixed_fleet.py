@@ -321,11 +321,6 @@ class Watch(threading.Thread):
         self.conn.close()
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "open bug (2026-12-25): on the fleet's third flight PX4 SIH vehicles sometimes climb short "
-    "of the takeoff altitude the station waits for ('climb to 4.18 m: not done after 90 s', "
-    "exit 2): failed in 2 of the last 4 CI runs; reading HOME_POSITION after arming did not "
-    "fix it (docs/sitl.md)"))
 def test_link_cut_mid_flight_fails_safe_and_nothing_collides(
         fleet: kit.SitlFleet, out: Path, flown: dict[str, kit.Flight]) -> None:
     fleet.wait_armable()
