@@ -159,6 +159,9 @@ class FormationController:
         #: the start is the first tick after the request.
         self._reshape: tuple[np.ndarray, np.ndarray, float | None, float] | None = None
         self.ticks = 0
+        #: The reference's speed bound in force (m/s; None: unbounded): the settings' bound,
+        #: lowered while a vehicle is far behind its slot (``_pace``).
+        self._ref_speed = self.settings.reference_speed_mps
         fence = self.settings.geofence
         bounds = None if fence is None else fence_bounds(fence, law.offsets_m)
         self._bounds = bounds
@@ -274,7 +277,12 @@ class FormationController:
         out = leader_accel(self._xd, self._vd, law.target_m, law.obstacles, law.gains,
                            law.switches, self.rng, goal=goal)
         self._lc = bool(out.loop_closure_active)
-        return np.array(out.accel_mps2, dtype=np.float64)
+        a = np.array(out.accel_mps2, dtype=np.float64)
+        s = self.settings
+        if s.reference_speed_mps is None and s.reference_accel_mps2 is None:
+            return a
+        return safety.bound_reference_accel(self._vd, a, self.h, speed_mps=self._ref_speed,
+                                            accel_mps2=s.reference_accel_mps2)
 
     def _advance_reference(self, now_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Commit fine steps up to ``now_s``; return (x_d, v_d) at ``now_s`` exactly."""
@@ -365,6 +373,7 @@ class FormationController:
         lx, lv = (mx, mv) if s.law_input == "model" else (x, v)
         assert lx is not None and lv is not None
         u = self.law.vehicles(lx, lv, xd, vd, ad, active=act, accel_limit_mps2=self._cap_each)
+        self._pace(lx - slots, act)
         if s.integral_gain_s3 > 0:
             u = u - self._integral(lx - slots, act, dt)
         u[~act] = 0.0
@@ -425,6 +434,20 @@ class FormationController:
         return Setpoints(accel_mps2=a_out, vel_mps=vel_sp, pos_m=pos_sp, leader_pos_m=xd,
                          leader_vel_mps=vd, loop_closure_active=self._lc,
                          leader_accel_mps2=ad, held=self._held, barrier=barrier)
+
+    def _pace(self, err: np.ndarray, act: np.ndarray) -> None:
+        """The reference's speed bound for the next fine steps: ``reference_speed_mps``
+        scaled by ``safety.pace_factor`` of the worst slot error of the vehicles in the loop
+        (on what the law sees): a formation waits for a vehicle held back (by an obstacle, by
+        its autopilot) instead of leaving it further behind every second. The slowing itself
+        is held to ``reference_accel_mps2`` by ``bound_reference_accel``."""
+        s = self.settings
+        if s.reference_speed_mps is None:
+            return
+        e = float(np.sqrt(np.max(np.einsum("ij,ij->i", err[act], err[act])))) if act.any() \
+            else 0.0
+        self._ref_speed = s.reference_speed_mps * safety.pace_factor(
+            e, free_m=s.pace_free_m, span_m=s.pace_span_m, floor=s.pace_floor)
 
     def _integral(self, err: np.ndarray, act: np.ndarray, dt: float) -> np.ndarray:
         s = self.settings

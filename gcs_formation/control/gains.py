@@ -180,6 +180,9 @@ class Switches:
     scaled, a column), then back (passage.py).
     ``follower_escape``: a follower stalled in its own local minimum is led out along the
     reference's track while the reference holds (followers.py).
+    ``obstacle_slide``: the part of a follower's pull blocked by an obstacle's surface is
+    turned along it towards the slot's side (slide.py), so a follower whose slot lies behind
+    an obstacle goes round it instead of stopping on its near side.
     """
 
     target_near_scaled: bool
@@ -194,6 +197,7 @@ class Switches:
     safety_filter: bool = False
     passage: bool = False
     follower_escape: bool = False
+    obstacle_slide: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -236,6 +240,7 @@ class Switches:
                        repulsion_corrected=True, relative_damping=True,
                        loop_trigger_excludes_damping=True, signed_loop_noise=True,
                        min_d_safe=0.5, escape=True, saturation_priority=True,
-                       safety_filter=True, passage=True, follower_escape=True)
+                       safety_filter=True, passage=True, follower_escape=True,
+                       obstacle_slide=True)
         raise ControlInputError(
             f"variant: expected 'paper', 'improved' or 'printed', got {variant!r}")

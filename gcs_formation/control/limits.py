@@ -28,6 +28,7 @@ setpoint), one vehicle or (k, 3) rows at once.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -39,6 +40,7 @@ __all__ = [
     "Fence",
     "FenceLike",
     "LimitsLike",
+    "bound_reference_accel",
     "clamp_accel_norm",
     "clip_reference",
     "clip_to_fence",
@@ -47,6 +49,7 @@ __all__ = [
     "limit_setpoint",
     "limit_setpoints",
     "limit_speed",
+    "pace_factor",
     "refuse_non_finite",
 ]
 
@@ -121,6 +124,40 @@ def clamp_accel_norm(accel_mps2: np.ndarray, limit_mps2: float | None) -> np.nda
     over = norm > limit_mps2
     a[over] *= (limit_mps2 / norm[over])[:, None]
     return a
+
+
+def bound_reference_accel(v_mps: np.ndarray, a_mps2: np.ndarray, step_s: float, *,
+                          speed_mps: float | None, accel_mps2: float | None) -> np.ndarray:
+    """The leader reference's acceleration (3,) held to what the vehicles can follow.
+
+    ``v_mps`` (3,): the reference velocity now; ``a_mps2`` (3,): F_l; ``step_s``: the fine
+    step it is held for. Speed: if ``|v + a·h|`` would exceed ``speed_mps`` the next velocity
+    is put back on that sphere and the acceleration recomputed from it (the part along the
+    motion that would overspeed is cut, a turn or a braking force passes). Then the norm is
+    capped at ``accel_mps2``. The result is what the reference really does, so it is also
+    what the followers are fed forward (a_d stays the derivative of v_d). None: no bound.
+    """
+    a = a_mps2
+    if speed_mps is not None:
+        nxt = v_mps + a * step_s
+        sp = math.sqrt(float(nxt @ nxt))
+        if sp > speed_mps:
+            a = (nxt * (speed_mps / sp) - v_mps) / step_s
+    if accel_mps2 is not None:
+        mag = math.sqrt(float(a @ a))
+        if mag > accel_mps2:
+            a = a * (accel_mps2 / mag)
+    return a
+
+
+def pace_factor(error_m: float, *, free_m: float, span_m: float, floor: float) -> float:
+    """Share of the reference's speed bound kept when the worst vehicle is ``error_m`` from
+    its slot: 1 up to ``free_m`` (the deformation the law makes round an obstacle), then
+    down linearly to ``floor`` at ``free_m + span_m`` and beyond (a floor > 0: a vehicle
+    that cannot follow at all is the follower escape's, not a reason to stop for good)."""
+    if error_m <= free_m:
+        return 1.0
+    return max(floor, 1.0 - (1.0 - floor) * (error_m - free_m) / span_m)
 
 
 def limit_speed(accel_mps2: np.ndarray, vel_mps: np.ndarray, period_s: float,

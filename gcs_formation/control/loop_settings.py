@@ -59,6 +59,19 @@ class LoopSettings:
     #: ``speed_limit_mps`` by the autopilot's measured overshoot so that the *vehicles* stay
     #: within the limit (``tuning.command_speed``); None: ``speed_limit_mps`` itself.
     command_speed_mps: float | None = None
+    #: The leader reference's own bounds (m/s, m/s²; None: unbounded, the paper's
+    #: reference): below the vehicles' command speed and acceleration cap by the headroom a
+    #: follower needs to catch up with its slot (``tuning.reference_bounds``). A reference
+    #: faster than the vehicles can fly leaves the formation behind it (the long leg:
+    #: 27 m behind, docs/control.md).
+    reference_speed_mps: float | None = None
+    reference_accel_mps2: float | None = None
+    #: Pacing (with ``reference_speed_mps``): the bound is scaled by
+    #: ``limits.pace_factor(worst slot error)``: 1 up to ``pace_free_m``, down linearly to
+    #: ``pace_floor`` over the next ``pace_span_m``.
+    pace_free_m: float = 1.0
+    pace_span_m: float = 2.0
+    pace_floor: float = 0.5
     #: Narrow passages (control/passage.py): reshape where the way is narrower than the
     #: formation; None: off. ``tuning.loop_settings`` sets it with the ``passage`` switch.
     passage: PassageSettings | None = None
@@ -85,6 +98,13 @@ class LoopSettings:
         positive("accel_limit_mps2", self.accel_limit_mps2, allow_none=True)
         positive("speed_limit_mps", self.speed_limit_mps, allow_none=True)
         positive("command_speed_mps", self.command_speed_mps, allow_none=True)
+        positive("reference_speed_mps", self.reference_speed_mps, allow_none=True)
+        positive("reference_accel_mps2", self.reference_accel_mps2, allow_none=True)
+        positive("pace_free_m", self.pace_free_m)
+        positive("pace_span_m", self.pace_span_m)
+        if isinstance(self.pace_floor, bool) or not 0.0 < float(self.pace_floor) <= 1.0:
+            raise SafetyError(f"loop settings: pace_floor: expected a number in (0, 1] "
+                              f"(got {self.pace_floor!r})")
         positive("internal_step_s", self.internal_step_s, allow_none=True)
         for name in ("integral_gain_s3", "integral_band_m", "integral_limit_mps2",
                      "model_radius_m", "model_radius_mps", "fence_push_mps2",

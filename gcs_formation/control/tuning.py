@@ -80,6 +80,7 @@ __all__ = [
     "loop_settings",
     "max_stable_kv",
     "max_stable_latency",
+    "reference_bounds",
     "sampled_loop_matrix",
     "spectral_radius",
     "spectral_radius_kpkv",
@@ -162,6 +163,16 @@ BARRIER_BRAKE_MPS2 = 2.0
 #: Share of an autopilot's own guidance acceleration limit (``guidance_accel_mps2``,
 #: ArduPilot's WPNAV_ACCEL) that its model may ask for.
 GUIDANCE_ACCEL_SHARE = 0.9
+#: The leader reference's speed bound as a share of the vehicles' command speed: the rest is
+#: the followers' headroom to catch up with their slots after a deformation. Measured on
+#: ``vehicles/chevron-long.yaml`` (offline, the station's loop, docs/control.md "The long
+#: leg"): unbounded, the reference cruised at up to 13 m/s and the formation trailed it by
+#: 27 m; at 0.8 with the pacing below the post-avoidance error fell 0.74 -> 0.15 m (PX4) and
+#: 0.87 -> 0.61 m (ArduPilot).
+REFERENCE_SPEED_SHARE = 0.8
+#: The reference's acceleration bound as a share of the command's cap (the slowest vehicle's):
+#: a reference that speeds up or slows down faster than the vehicles can leaves them behind.
+REFERENCE_ACCEL_SHARE = 0.5
 #: Setpoint form per autopilot (the station's ``FLIGHT_SETPOINT_FORMS`` lookup).
 DEFAULT_SETPOINT_FORM: dict[str, str] = {k: v["setpoint_form"] for k, v in LOOP_PROFILES.items()}
 FLIGHT_SETPOINT_FORMS = DEFAULT_SETPOINT_FORM
@@ -324,17 +335,32 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
         if prof.get("integral"):
             g = gains_for_config(config) if gains is None else gains
             ki = follower_loop_gains(g)[0] / INTEGRAL_TIME_S
+    cmd_speed = command_speed(getattr(limits, "speed_mps", None), per_vehicle)
+    ref_speed, ref_accel = reference_bounds(cmd_speed, accel if caps is None else min(caps))
     return LoopSettings(period_s=float(period), predict=bool(getattr(control, "predict", True)),
                         setpoint_form=form, law_input=law_input,
                         accel_limit_mps2=accel, vehicle_accel_limit_mps2=caps,
                         speed_limit_mps=getattr(limits, "speed_mps", None),
                         integral_gain_s3=ki, drag_ff_per_s=drag,
                         geofence=getattr(config, "geofence", None),
-                        command_speed_mps=command_speed(getattr(limits, "speed_mps", None),
-                                                        per_vehicle),
+                        command_speed_mps=cmd_speed,
+                        reference_speed_mps=ref_speed, reference_accel_mps2=ref_accel,
                         barrier=barrier_settings(config, per_vehicle),
                         passage=_passage_settings(config),
                         follower_escape=_follower_settings(config))
+
+
+def reference_bounds(command_speed_mps: float | None, accel_cap_mps2: float | None
+                     ) -> tuple[float | None, float | None]:
+    """(speed m/s, acceleration m/s²) the leader reference is held to: shares
+    ``REFERENCE_SPEED_SHARE`` of the command speed and ``REFERENCE_ACCEL_SHARE`` of the
+    acceleration cap, so that the followers have room to catch up (both None without a speed
+    limit: the paper's reference, which the demo and the reproduction fly, is left alone)."""
+    if command_speed_mps is None:
+        return None, None
+    accel = None if accel_cap_mps2 is None or not math.isfinite(accel_cap_mps2) \
+        else REFERENCE_ACCEL_SHARE * float(accel_cap_mps2)
+    return REFERENCE_SPEED_SHARE * float(command_speed_mps), accel
 
 
 def command_speed(limit_mps: float | None, autopilots: Sequence[str | None]) -> float | None:

@@ -1,0 +1,98 @@
+"""A follower's way round an obstacle its slot lies behind (switch ``obstacle_slide``).
+
+The law pulls vehicle i towards its slot and the obstacle repulsion pushes it out along the
+surface normal n. When the slot lies behind the obstacle the two are nearly opposed: the
+vehicle stops on the near side (a saddle of the potential, the follower's own local minimum)
+and only the slot's small sideways offset from the obstacle's centre line lets it creep
+round. Measured on ``vehicles/chevron-long.yaml`` (offline, ArduPilot model): a follower held
+5–10 m behind its slot for 8 s, the formation waiting for it. Here the part of the pull
+blocked by the surface, −(p·n) > 0, is turned along the surface towards the slot's side:
+
+    u_i += w_ij · max(0, −p_i·n_ij) · t̂_ij,   w_ij = clip(1 − d_ij / d_o, 0, 1)
+
+with t̂ the unit projection of (slot − x_i) onto the tangent plane (the horizontal
+perpendicular to n when the slot is dead behind the centre), d_ij the distance to the surface.
+The turned pull is never larger than the blocked pull, and it fades to zero at the edge of
+the repulsion's range, so the command stays continuous there; the repulsion keeps the
+clearance (and the safety filter, after the law, the margin).
+
+Under the acceleration cap the repulsion is served first (``saturation_priority``) and the
+law's damping shares what is left: a vehicle pressed against an obstacle by a saturated pull
+then has no damping along the normal, and its (ideal-model) state bang-bangs in and out of
+the repulsion's range at the cap (measured, ArduPilot's 2.25 m/s² model cap on the long leg:
+±2.2 m/s² every second for 10 s beside the first obstacle, the vehicle 0.6 m from its surface).
+``obstacle_normal_damping`` is the law's own velocity gain k_v on the velocity *into* the
+obstacle, faded in like the slide, to be served with the repulsion. Pure numpy, no state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .forces import Obstacles
+
+__all__ = ["obstacle_normal_damping", "obstacle_slide"]
+
+_UP = np.array([0.0, 0.0, 1.0])
+_EPS = 1e-9
+
+
+def obstacle_slide(x: np.ndarray, pull: np.ndarray, slots: np.ndarray, obstacles: Obstacles,
+                   *, d_o: float) -> np.ndarray:
+    """The slide acceleration (n, 3) m/s² for vehicles at ``x`` (n, 3) whose law (without
+    the obstacle repulsion) asks ``pull`` (n, 3), towards ``slots`` (n, 3); see the module
+    docstring. Zero outside every obstacle's range ``d_o`` (m)."""
+    out = np.zeros_like(pull)
+    if len(obstacles) == 0 or d_o <= 0:
+        return out
+    centers = np.asarray(obstacles.centers_m, dtype=float).reshape(-1, 3)
+    radii = np.asarray(obstacles.radii_m, dtype=float).reshape(-1)
+    for c, r in zip(centers, radii, strict=True):
+        rel = x - c
+        dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+        w = np.clip(1.0 - (dist - r) / d_o, 0.0, 1.0)
+        near = (w > 0) & (dist > _EPS)
+        if not near.any():
+            continue
+        n = rel[near] / dist[near, None]
+        blocked = np.maximum(0.0, -np.einsum("ij,ij->i", pull[near], n))
+        to_slot = slots[near] - x[near]
+        q = to_slot - np.einsum("ij,ij->i", to_slot, n)[:, None] * n
+        qn = np.sqrt(np.einsum("ij,ij->i", q, q))
+        side = np.cross(n, _UP)
+        q = np.where((qn > 1e-3)[:, None], q, side)
+        qn = np.sqrt(np.einsum("ij,ij->i", q, q))
+        ok = qn > _EPS
+        t = np.where(ok[:, None], q / np.where(ok, qn, 1.0)[:, None], 0.0)
+        out[near] += (w[near] * blocked)[:, None] * t
+    return out
+
+
+def obstacle_normal_damping(x: np.ndarray, v: np.ndarray, obstacles: Obstacles, *, d_o: float,
+                            kv_per_s: float, limit_mps2: float | np.ndarray | None = None
+                            ) -> np.ndarray:
+    """−w·k_v·min(0, v·n)·n summed over obstacles (n, 3) m/s²: damping of the velocity into
+    each obstacle within its range ``d_o`` (w as the slide's), each row's norm held to
+    ``limit_mps2`` (the command's cap; None: unbounded)."""
+    out = np.zeros_like(v)
+    if len(obstacles) == 0 or d_o <= 0 or kv_per_s <= 0:
+        return out
+    centers = np.asarray(obstacles.centers_m, dtype=float).reshape(-1, 3)
+    radii = np.asarray(obstacles.radii_m, dtype=float).reshape(-1)
+    for c, r in zip(centers, radii, strict=True):
+        rel = x - c
+        dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+        w = np.clip(1.0 - (dist - r) / d_o, 0.0, 1.0)
+        near = (w > 0) & (dist > _EPS)
+        if not near.any():
+            continue
+        n = rel[near] / dist[near, None]
+        inward = np.minimum(0.0, np.einsum("ij,ij->i", v[near], n))
+        out[near] -= (w[near] * kv_per_s * inward)[:, None] * n
+    if limit_mps2 is not None:
+        cap = np.broadcast_to(np.asarray(limit_mps2, dtype=float), (len(out),))
+        norm = np.sqrt(np.einsum("ij,ij->i", out, out))
+        over = norm > cap
+        out[over] *= (cap[over] / norm[over])[:, None]
+    return out
+
