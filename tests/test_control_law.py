@@ -21,6 +21,7 @@ from gcs_formation.control import (
     sal,
     vehicle_repulsion,
 )
+from gcs_formation.control.slide import obstacle_normal_damping, obstacle_slide
 
 OFFSETS = np.array([[0, 0, 0], [0.25, 0, 0.5], [0.5, 0.5, 0], [0.75, 0, 1], [1, 1, 0]], float)
 NAMES = ["leader", "f1", "f2", "f3", "f4"]
@@ -71,12 +72,18 @@ def test_vehicles_composition_matches_the_formula():
     g = law.gains
     slots = x_d + OFFSETS
     lap = np.diag(law.adjacency.sum(1)) - law.adjacency
-    want = (a_d - sal(x - slots, 10, 0.1, 0.01) - sal(v - v_d, 30, 0.1, 0.01)
+    pull = (a_d - sal(x - slots, 10, 0.1, 0.01) - sal(v - v_d, 30, 0.1, 0.01)
             - lap @ (x - OFFSETS) - 3 * lap @ v
             + 500 * formation_attraction(x, slots, alpha2=1, d_bmin=0.005)
             + 10 * vehicle_repulsion(x, alpha3=10, d_safe=0.5)
-            + 100 * obstacle_repulsion(x, OBST, alpha4=400, d_o=2)
             - 50 * (v - v_d))
+    # obstacle_slide (improved): the blocked pull turned along the surface, and the law's own
+    # k_v on the velocity into the obstacle, with the repulsion.
+    want = (pull + obstacle_slide(x, pull, slots, OBST, d_o=2)
+            + 100 * obstacle_repulsion(x, OBST, alpha4=400, d_o=2)
+            + obstacle_normal_damping(x, v, OBST, d_o=2, sal_p=30, sal_a=0.1, sal_delta=0.01,
+                                      linear_per_s=50))
+    assert np.abs(obstacle_slide(x, pull, slots, OBST, d_o=2)).max() > 0  # it acts here
     np.testing.assert_allclose(law.vehicles(x, v, x_d, v_d, a_d), want, rtol=1e-12, atol=1e-9)
     # paper damping is absolute
     pap = paper_law("paper")

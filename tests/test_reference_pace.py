@@ -3,15 +3,15 @@ a follower's slide round an obstacle its slot lies behind (control/slide.py)."""
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from gcs_formation.config import load_config
-from gcs_formation.control import FormationLaw, Obstacles, Switches, adjacency
+from gcs_formation.control import FormationLaw, Obstacles, Switches, adjacency, tuning
 from gcs_formation.control import limits as safety
-from gcs_formation.control import tuning
 from gcs_formation.control.controller import FormationController, LoopSettings
 from gcs_formation.control.slide import obstacle_normal_damping, obstacle_slide
 from gcs_formation.control.tuning import flight_gains
@@ -74,7 +74,7 @@ def test_reference_keeps_its_bounds_and_feeds_forward_what_it_does():
                                        reference_accel_mps2=1.5))
     assert bounded.max() <= 2.0 + 1e-9
     assert bounded[-1] == pytest.approx(2.0, abs=1e-6)
-    for (t0, v0, a0), (t1, v1, _) in zip(states, states[1:], strict=False):
+    for (t0, v0, a0), (t1, v1, _) in itertools.pairwise(states):
         # a_d is the derivative of the v_d that is flown, within the cap.
         assert np.linalg.norm(a0) <= 1.5 + 1e-9
         assert np.linalg.norm(v1 - v0) <= 1.5 * (t1 - t0) + 1e-6
@@ -120,6 +120,11 @@ def test_slide_turns_the_blocked_pull_towards_the_slots_side():
 def test_normal_damping_only_into_the_obstacle_and_capped():
     x = np.array([[0.0, 2.0, 0.0], [0.0, 2.0, 0.0]])
     v = np.array([[0.0, 2.0, 0.0], [0.0, -2.0, 0.0]])        # into it; out of it
-    d = obstacle_normal_damping(x, v, SPHERE, d_o=2.0, kv_per_s=12.0, limit_mps2=5.0)
+    lin = obstacle_normal_damping(x, v, SPHERE, d_o=2.0, sal_p=0.0, sal_a=1.0, sal_delta=1.0,
+                                  linear_per_s=3.0)
+    assert lin[0] == pytest.approx([0.0, -3.0, 0.0])        # w 0.5 · 3 /s · 2 m/s
+    assert lin[1] == pytest.approx(np.zeros(3))
+    # The flight gains' split (sal's linear zone + the linear share) is k_v; capped.
+    d = obstacle_normal_damping(x, v, SPHERE, d_o=2.0, sal_p=6.0, sal_a=1.0, sal_delta=5.0,
+                                linear_per_s=6.0, limit_mps2=5.0)
     assert d[0] == pytest.approx([0.0, -5.0, 0.0])          # 0.5·12·2 = 12, capped at 5
-    assert d[1] == pytest.approx(np.zeros(3))

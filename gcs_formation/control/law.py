@@ -26,7 +26,6 @@ from .forces import (
 )
 from .gains import ControlInputError, Gains, Switches, check_rows, check_vector
 from .leader import LeaderOutput, leader_accel
-from .sampled_loop import follower_loop_gains
 from .slide import obstacle_normal_damping, obstacle_slide
 
 __all__ = ["FormationLaw"]
@@ -56,7 +55,6 @@ class FormationLaw:
     obstacles: Obstacles
     target_m: np.ndarray
     _graph: LaplacianOperator = field(init=False, repr=False, compare=False)
-    _kv: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.gains, Gains):
@@ -84,7 +82,6 @@ class FormationLaw:
         object.__setattr__(self, "pinning", _frozen(pin))
         object.__setattr__(self, "target_m", _frozen(check_vector("target_m", self.target_m)))
         object.__setattr__(self, "_graph", LaplacianOperator(adj))
-        object.__setattr__(self, "_kv", follower_loop_gains(self.gains)[1])
 
     @property
     def n(self) -> int:
@@ -177,8 +174,9 @@ class FormationLaw:
             rep += g.k3 * obstacle_repulsion(x, self.obstacles, alpha4=g.alpha4, d_o=g.d_o,
                                              gradient=s.obstacle_gradient)
             if s.obstacle_slide:
-                rep += obstacle_normal_damping(x, v, self.obstacles, d_o=g.d_o,
-                                               kv_per_s=self._kv, limit_mps2=accel_limit_mps2)
+                rep += obstacle_normal_damping(
+                    x, v, self.obstacles, d_o=g.d_o, sal_p=g.alpha * g.gamma, sal_a=g.a,
+                    sal_delta=g.delta, linear_per_s=g.k4 * g.alpha5, limit_mps2=accel_limit_mps2)
         if accel_limit_mps2 is not None and s.saturation_priority:
             u = prioritised_sum(rep, u, accel_limit_mps2)
         else:

@@ -21,8 +21,9 @@ law's damping shares what is left: a vehicle pressed against an obstacle by a sa
 then has no damping along the normal, and its (ideal-model) state bang-bangs in and out of
 the repulsion's range at the cap (measured, ArduPilot's 2.25 m/s² model cap on the long leg:
 ±2.2 m/s² every second for 10 s beside the first obstacle, the vehicle 0.6 m from its surface).
-``obstacle_normal_damping`` is the law's own velocity gain k_v on the velocity *into* the
-obstacle, faded in like the slide, to be served with the repulsion. Pure numpy, no state.
+``obstacle_normal_damping`` is the law's own velocity term (k_v with the flight gains) on the
+velocity *into* the obstacle, faded in like the slide, to be served with the repulsion.
+Pure numpy, no state.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from .forces import Obstacles
+from .sal import sal
 
 __all__ = ["obstacle_normal_damping", "obstacle_slide"]
 
@@ -69,13 +71,15 @@ def obstacle_slide(x: np.ndarray, pull: np.ndarray, slots: np.ndarray, obstacles
 
 
 def obstacle_normal_damping(x: np.ndarray, v: np.ndarray, obstacles: Obstacles, *, d_o: float,
-                            kv_per_s: float, limit_mps2: float | np.ndarray | None = None
-                            ) -> np.ndarray:
-    """−w·k_v·min(0, v·n)·n summed over obstacles (n, 3) m/s²: damping of the velocity into
-    each obstacle within its range ``d_o`` (w as the slide's), each row's norm held to
-    ``limit_mps2`` (the command's cap; None: unbounded)."""
+                            sal_p: float, sal_a: float, sal_delta: float, linear_per_s: float,
+                            limit_mps2: float | np.ndarray | None = None) -> np.ndarray:
+    """Damping (n, 3) m/s² of the velocity into each obstacle within its range ``d_o``: the
+    law's own velocity term on that component, sal(s, p, a, δ) + linear·s with s the speed
+    into the obstacle (flight gains: k_v·s; the paper's gains: as bounded as its sal), times
+    the slide's weight w, along the outward normal; each row's norm held to ``limit_mps2``
+    (the command's cap; None: unbounded)."""
     out = np.zeros_like(v)
-    if len(obstacles) == 0 or d_o <= 0 or kv_per_s <= 0:
+    if len(obstacles) == 0 or d_o <= 0:
         return out
     centers = np.asarray(obstacles.centers_m, dtype=float).reshape(-1, 3)
     radii = np.asarray(obstacles.radii_m, dtype=float).reshape(-1)
@@ -87,12 +91,12 @@ def obstacle_normal_damping(x: np.ndarray, v: np.ndarray, obstacles: Obstacles, 
         if not near.any():
             continue
         n = rel[near] / dist[near, None]
-        inward = np.minimum(0.0, np.einsum("ij,ij->i", v[near], n))
-        out[near] -= (w[near] * kv_per_s * inward)[:, None] * n
+        speed_in = np.maximum(0.0, -np.einsum("ij,ij->i", v[near], n))
+        push = sal(speed_in, sal_p, sal_a, sal_delta) + linear_per_s * speed_in
+        out[near] += (w[near] * push)[:, None] * n
     if limit_mps2 is not None:
         cap = np.broadcast_to(np.asarray(limit_mps2, dtype=float), (len(out),))
         norm = np.sqrt(np.einsum("ij,ij->i", out, out))
         over = norm > cap
         out[over] *= (cap[over] / norm[over])[:, None]
     return out
-
