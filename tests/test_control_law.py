@@ -68,6 +68,8 @@ def test_table1_and_variants():
 
 def test_vehicles_composition_matches_the_formula():
     law = paper_law("improved")
+    law = dataclasses.replace(law, switches=dataclasses.replace(law.switches,
+                                                                obstacle_slide=True))
     x, v, x_d, v_d, a_d = busy_state()
     g = law.gains
     slots = x_d + OFFSETS

@@ -91,12 +91,14 @@ def test_the_reference_waits_for_a_vehicle_held_back():
 
 def test_reference_bounds_from_the_file():
     long_leg = load_config(REPO / "vehicles" / "chevron-long.yaml")
-    for ap in ("px4", "ardupilot"):
-        s = tuning.loop_settings(long_leg, ap)
-        assert s.reference_speed_mps == pytest.approx(
-            tuning.REFERENCE_SPEED_SHARE * s.command_speed)
-        assert s.reference_accel_mps2 == pytest.approx(
-            tuning.REFERENCE_ACCEL_SHARE * s.accel_limit_mps2)
+    s = tuning.loop_settings(long_leg, "px4")
+    assert s.reference_speed_mps == pytest.approx(tuning.REFERENCE_SPEED_SHARE * s.command_speed)
+    assert s.reference_accel_mps2 == pytest.approx(
+        tuning.REFERENCE_ACCEL_SHARE * s.accel_limit_mps2)
+    # ArduPilot's profile does not pace (yet), nor a mixed fleet with one.
+    for aps in ("ardupilot", ["px4", "ardupilot", "px4", "px4", "px4"]):
+        s = tuning.loop_settings(long_leg, aps)
+        assert s.reference_speed_mps is None and s.reference_accel_mps2 is None
     # No speed limit (the paper's file, the demo): the paper's reference, unbounded.
     paper = tuning.loop_settings(load_config(REPO / "vehicles" / "paper-five.yaml"), "px4")
     assert paper.reference_speed_mps is None and paper.reference_accel_mps2 is None

@@ -241,6 +241,6 @@ class Switches:
                        loop_trigger_excludes_damping=True, signed_loop_noise=True,
                        min_d_safe=0.5, escape=True, saturation_priority=True,
                        safety_filter=True, passage=True, follower_escape=True,
-                       obstacle_slide=True)
+                       obstacle_slide=False)
         raise ControlInputError(
             f"variant: expected 'paper', 'improved' or 'printed', got {variant!r}")

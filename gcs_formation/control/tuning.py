@@ -137,7 +137,10 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
             "brake_mps2": 2.0, "tracking_margin_m": 0.05, "reaction_s": 0.15,
             # Its speed overshoot over a model that reaches a speed v at 5 m/s^2 and holds it
             # (benchmarks/barrier_budget.py --speed): peak <= (1 + 0.15) v + 0.04 m/s.
-            "speed_overshoot": (0.15, 0.04)},
+            "speed_overshoot": (0.15, 0.04),
+            # The leader reference held to what the vehicles can follow (reference_bounds):
+            # on the long leg 0.737 -> 0.083 m offline, 0.53 -> 0.141/0.152 m on SIH.
+            "reference_pacing": True},
     # ArduPilot jerk-limits (5 m/s^3) every acceleration it is given: a loop closed through
     # that diverges; its own kinematic target + position loop tracks the ideal model.
     # Drag feed-forward makes it worse (its target integrates the extra acceleration).
@@ -156,7 +159,12 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
                   # model): braking at 1 m/s^2 it stops <= 0.049 m + 0.07 s * v past its model.
                   "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.07,
                   # Speed overshoot at its 2.25 m/s^2 model cap: peak <= v + 0.72 m/s.
-                  "speed_overshoot": (0.0, 0.72)},
+                  "speed_overshoot": (0.0, 0.72),
+                  # Not for ArduPilot yet: a paced reference leaves a follower longer behind
+                  # an obstacle its slot crosses, and its 2.25 m/s^2 model then goes inside
+                  # the obstacle margin (long leg, plant step 10 ms: clearance 0.52 m against
+                  # 1.0; docs/control.md "The long leg").
+                  "reference_pacing": False},
 }
 #: The safety filter's braking without an autopilot profile (m/s²; capped by the vehicle's cap).
 BARRIER_BRAKE_MPS2 = 2.0
@@ -336,7 +344,10 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
             g = gains_for_config(config) if gains is None else gains
             ki = follower_loop_gains(g)[0] / INTEGRAL_TIME_S
     cmd_speed = command_speed(getattr(limits, "speed_mps", None), per_vehicle)
-    ref_speed, ref_accel = reference_bounds(cmd_speed, accel if caps is None else min(caps))
+    paced = bool(per_vehicle) and per_vehicle[0] is not None and all(
+        LOOP_PROFILES[ap].get("reference_pacing", False) for ap in per_vehicle)
+    ref_speed, ref_accel = reference_bounds(cmd_speed if paced else None,
+                                            accel if caps is None else min(caps))
     return LoopSettings(period_s=float(period), predict=bool(getattr(control, "predict", True)),
                         setpoint_form=form, law_input=law_input,
                         accel_limit_mps2=accel, vehicle_accel_limit_mps2=caps,
@@ -355,7 +366,8 @@ def reference_bounds(command_speed_mps: float | None, accel_cap_mps2: float | No
     """(speed m/s, acceleration m/s²) the leader reference is held to: shares
     ``REFERENCE_SPEED_SHARE`` of the command speed and ``REFERENCE_ACCEL_SHARE`` of the
     acceleration cap, so that the followers have room to catch up (both None without a speed
-    limit: the paper's reference, which the demo and the reproduction fly, is left alone)."""
+    limit: the paper's reference, which the demo and the reproduction fly, is left alone).
+    ``loop_settings`` applies them where every vehicle's profile has ``reference_pacing``."""
     if command_speed_mps is None:
         return None, None
     accel = None if accel_cap_mps2 is None or not math.isfinite(accel_cap_mps2) \
