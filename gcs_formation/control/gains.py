@@ -182,7 +182,8 @@ class Switches:
     reference's track while the reference holds (followers.py).
     ``obstacle_slide``: the part of a follower's pull blocked by an obstacle's surface is
     turned along it towards the slot's side (slide.py), so a follower whose slot lies behind
-    an obstacle goes round it instead of stopping on its near side.
+    an obstacle goes round it instead of stopping on its near side. Off in every variant
+    (opt-in): with ArduPilot's plant it brings pairs closer (docs/control.md "The long leg").
     """
 
     target_near_scaled: bool

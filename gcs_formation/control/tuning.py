@@ -175,8 +175,9 @@ GUIDANCE_ACCEL_SHARE = 0.9
 #: the followers' headroom to catch up with their slots after a deformation. Measured on
 #: ``vehicles/chevron-long.yaml`` (offline, the station's loop, docs/control.md "The long
 #: leg"): unbounded, the reference cruised at up to 13 m/s and the formation trailed it by
-#: 27 m; at 0.8 with the pacing below the post-avoidance error fell 0.74 -> 0.15 m (PX4) and
-#: 0.87 -> 0.61 m (ArduPilot).
+#: 27 m; at 0.8 with pacing (floor 0.5) the post-avoidance error fell 0.74 -> 0.12 m (PX4;
+#: ArduPilot 0.87 -> 0.61 m but inside the obstacle margin at a 10 ms plant step, so its
+#: profile does not pace: ``reference_pacing``).
 REFERENCE_SPEED_SHARE = 0.8
 #: The reference's acceleration bound as a share of the command's cap (the slowest vehicle's):
 #: a reference that speeds up or slows down faster than the vehicles can leaves them behind.
