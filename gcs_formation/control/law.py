@@ -26,6 +26,7 @@ from .forces import (
 )
 from .gains import ControlInputError, Gains, Switches, check_rows, check_vector
 from .leader import LeaderOutput, leader_accel
+from .slide import obstacle_normal_damping, obstacle_slide
 
 __all__ = ["FormationLaw"]
 
@@ -166,10 +167,16 @@ class FormationLaw:
             # vehicles came 0.14 m apart: the fault matrix's lat100 cell).
             u += g.k2 * vehicle_repulsion(x, alpha3=g.alpha3, d_safe=self.d_safe_m,
                                           corrected=s.repulsion_corrected, active=mask)
+        if s.obstacle_slide and g.k3 != 0 and len(self.obstacles):
+            u += obstacle_slide(x, u, slots, self.obstacles, d_o=g.d_o)
         rep = np.zeros_like(u)
         if g.k3 != 0 and len(self.obstacles):
             rep += g.k3 * obstacle_repulsion(x, self.obstacles, alpha4=g.alpha4, d_o=g.d_o,
                                              gradient=s.obstacle_gradient)
+            if s.obstacle_slide:
+                rep += obstacle_normal_damping(
+                    x, v, self.obstacles, d_o=g.d_o, sal_p=g.alpha * g.gamma, sal_a=g.a,
+                    sal_delta=g.delta, linear_per_s=g.k4 * g.alpha5, limit_mps2=accel_limit_mps2)
         if accel_limit_mps2 is not None and s.saturation_priority:
             u = prioritised_sum(rep, u, accel_limit_mps2)
         else:
