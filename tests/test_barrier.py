@@ -179,3 +179,37 @@ def test_controller_reports_the_filter_and_leaves_it_out_when_off() -> None:
     sp = off.tick(0.0, np.array([[0.0, 0, 0], [1.0, 0, 0]]), np.zeros((2, 3)), np.zeros(2),
                   np.ones(2, dtype=bool))
     assert sp.barrier is None
+
+
+def test_response_offsets_carry_the_vehicles_own_acceleration_on() -> None:
+    """A vehicle accelerating at a keeps on for response_s, then ramps down at J: its
+    velocity gains a·t_p, t_p = response_s + |a|/(2J); the offsets are relative to its model."""
+    from gcs_formation.control.barrier import predicts_response, response_offsets
+    s = settings(response_s=0.1, response_jerk_mps3=5.0)
+    assert predicts_response(s) and not predicts_response(settings())
+    x = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    v = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    a = np.array([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    off_x, off_v = response_offsets(s, x, v, a, x, v)
+    tp = 0.1 + 2.0 / (2 * 5.0)
+    assert off_v[0] == pytest.approx([2.0 * tp, 0.0, 0.0])
+    assert off_x[0] == pytest.approx([0.5 * 2.0 * tp * tp, 0.0, 0.0])
+    assert not off_v[1].any() and not off_x[1].any()
+
+
+def test_a_pair_whose_models_are_safe_brakes_when_the_vehicles_still_close() -> None:
+    """Models 1.2 m apart at rest; the vehicles there too but still accelerating toward each
+    other (an autopilot's jerk-limited response): the filter brakes them apart."""
+    from gcs_formation.control.barrier import response_offsets
+    s = settings(collision_distance_m=0.4, response_s=0.12, response_jerk_mps3=5.0)
+    x = np.array([[-0.6, 0.0, 0.0], [0.6, 0.0, 0.0]])
+    v = np.zeros((2, 3))
+    u_nom = np.zeros((2, 3))
+    calm = safety_filter(u_nom, x, v, settings=s, period_s=T, cap_mps2=np.full(2, 2.25))
+    assert calm.accel_mps2 is u_nom or np.array_equal(calm.accel_mps2, u_nom)
+    a = np.array([[2.25, 0.0, 0.0], [-2.25, 0.0, 0.0]])
+    vv = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    off_x, off_v = response_offsets(s, x, vv, a, x, v)
+    r = safety_filter(u_nom, x, v, settings=s, period_s=T, cap_mps2=np.full(2, 2.25),
+                      offset_m=off_x, offset_mps=off_v)
+    assert r.accel_mps2[0, 0] < -0.5 and r.accel_mps2[1, 0] > 0.5

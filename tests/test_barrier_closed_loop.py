@@ -95,3 +95,23 @@ def test_profile_budget_covers_the_plant_models_overshoot(autopilot: str) -> Non
         assert barrier_budget.peak_speed(autopilot, v, accel) <= (1 + ratio) * v + offset
     cmd = command_speed(5.0, [autopilot])
     assert cmd is not None and barrier_budget.peak_speed(autopilot, cmd, accel) <= 5.0
+
+
+def swap(n: int, spread_m: float, stagger_m: float) -> dict[str, Any]:
+    """n vehicles abreast (1 m apart) whose starts are their slots mirrored across the line of
+    flight, ``spread_m`` apart: the law drives them through each other at the cap."""
+    raw = _flight(f"swap{n}", [(0.0, i - (n - 1) / 2, 0.0) for i in range(n)], (6.0, 0.0, 0.0),
+                  [], 0.4)
+    for i, veh in enumerate(raw["vehicles"]):
+        veh["start_m"] = [-3.0 + stagger_m * i, -(i - (n - 1) / 2) * spread_m, 0.0]
+    return raw
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_vehicles_crossing_at_the_cap_keep_the_collision_distance(autopilot: str) -> None:
+    """Two vehicles sent through each other: the models brake in time, the vehicles' own
+    response (ArduPilot's jerk-limited target) carries them on; before the response
+    prediction the ArduPilot pair came 0.372 m apart against 0.4 m."""
+    cfg = parse_config(swap(2, 3.0, 0.3), source="<swap>")
+    m = station_run(cfg, autopilot, dt_s=0.01, duration_s=8.0, record_every=2).metrics()
+    assert m["collisions"] == 0 and m["min_separation_m"] >= 0.4

@@ -59,7 +59,8 @@ import numpy as np
 
 from .forces import Obstacles, pairs_within
 
-__all__ = ["BarrierReport", "BarrierSettings", "BrakeEntry", "FilterResult", "safety_filter"]
+__all__ = ["BarrierReport", "BarrierSettings", "BrakeEntry", "FilterResult", "predicts_response",
+           "response_offsets", "safety_filter"]
 
 #: The solver aims this far (m/s²) inside each constraint and accepts what it reaches, so a
 #: constraint is met exactly when the solver stops.
@@ -97,6 +98,13 @@ class BarrierSettings:
     reaction_s: float | tuple[float, ...] = 0.0
     #: a_i: the braking the barrier counts on (m/s²), never more than the vehicle's cap.
     brake_mps2: float | tuple[float, ...] = 2.0
+    #: The vehicle's own response (docs/control.md "Safety filter", "The response"): how
+    #: long its present acceleration carries on before a new command acts (s; 0: no
+    #: prediction) and how fast its autopilot may change an acceleration (jerk limit, m/s³;
+    #: 0: none). With either set, the rows also count where each vehicle will be and how
+    #: fast it will close once that acceleration has run out (``response_offsets``).
+    response_s: float | tuple[float, ...] = 0.0
+    response_jerk_mps3: float | tuple[float, ...] = 0.0
     #: Fastest separation asked of a pair (or vehicle and obstacle) already too close (m/s).
     recovery_mps: float = 0.2
     max_iterations: int = 60
@@ -112,7 +120,8 @@ class BarrierSettings:
         if int(self.max_iterations) < 1:
             raise ValueError("barrier: max_iterations: expected >= 1")
         for name, positive in (("tracking_margin_m", False), ("reaction_s", False),
-                               ("brake_mps2", True)):
+                               ("brake_mps2", True), ("response_s", False),
+                               ("response_jerk_mps3", False)):
             value = getattr(self, name)
             _per_vehicle(name, value, len(value) if isinstance(value, tuple) else 1,
                          positive=positive)
@@ -128,6 +137,35 @@ def _vehicle_arrays(s: BarrierSettings, n: int) -> tuple[np.ndarray, np.ndarray,
     for arr in out:
         arr.flags.writeable = False
     return out
+
+
+def predicts_response(s: BarrierSettings) -> bool:
+    """True when ``s`` asks for the vehicles' response to be predicted (``response_offsets``)."""
+    return any(float(np.max(np.asarray(v))) > 0 for v in (s.response_s, s.response_jerk_mps3))
+
+
+def response_offsets(s: BarrierSettings, x: np.ndarray, v: np.ndarray, accel: np.ndarray,
+                     model_x: np.ndarray, model_v: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(offset_m, offset_mps) (n, 3) for ``safety_filter``: where each vehicle (measured at
+    ``x``, ``v`` with acceleration ``accel``, all (n, 3)) will be, and how fast it will move,
+    when the acceleration it has now has run out, relative to its model (``model_x``,
+    ``model_v``).
+
+    An autopilot does not drop an acceleration at once: it carries on for ``response_s``
+    and then, jerk-limited at J (``response_jerk_mps3``), ramps down over |a|/J, which adds
+    a·t_p to the velocity with t_p = response_s + |a|/(2J) (and ½·a·t_p² to the position).
+    A vehicle that accelerates toward a neighbour while its model already brakes closes
+    faster than either state shows (the ArduPilot plant: a pair 0.8 m apart, models
+    separating, vehicles closing at 1.25 m/s 0.4 s later); these offsets let the rows see it.
+    """
+    n = x.shape[0]
+    t0 = _per_vehicle("response_s", s.response_s, n, positive=False)
+    jerk = _per_vehicle("response_jerk_mps3", s.response_jerk_mps3, n, positive=False)
+    amag = np.sqrt(np.einsum("ij,ij->i", accel, accel))
+    ramp = np.where(jerk > 0, amag / (2.0 * np.where(jerk > 0, jerk, 1.0)), 0.0)
+    tp = (t0 + ramp)[:, None]
+    return (x + 0.5 * accel * tp * tp - model_x, v + accel * tp - model_v)
 
 
 @dataclass(frozen=True)

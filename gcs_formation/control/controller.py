@@ -81,7 +81,7 @@ import numpy as np
 from gcs_formation.control import limits as safety
 from gcs_formation.errors import SafetyError
 
-from .barrier import safety_filter
+from .barrier import predicts_response, response_offsets, safety_filter
 from .followers import make_follower_escape
 from .law import FormationLaw
 from .leader import leader_accel
@@ -101,6 +101,9 @@ __all__ = [
 
 #: Fine step of the leader reference between ticks (s): the paper reproduction's dt.
 DEFAULT_INTERNAL_STEP_S = 0.001
+#: Time constant of the vehicles' measured-acceleration low-pass (s), for the safety filter's
+#: response prediction (``barrier.response_offsets``).
+ACCEL_FILTER_S = 0.05
 
 
 class FormationController:
@@ -148,6 +151,10 @@ class FormationController:
         self._lc = False
         self._held = False
         self._u_prev = np.zeros((self.n, 3))
+        # The vehicles' measured acceleration (low-passed differences of their velocities),
+        # for the safety filter's response prediction; None until a first measurement.
+        self._v_meas: np.ndarray | None = None
+        self._a_meas = np.zeros((self.n, 3))
         self._integ = np.zeros((self.n, 3))
         self._model_x: np.ndarray | None = None
         self._model_v: np.ndarray | None = None
@@ -370,12 +377,17 @@ class FormationController:
         u[~act] = 0.0
         u = self._clamp(u, lx, lv)
         barrier = None
+        a_meas = self._measured_accel(v, act, dt)
         if s.barrier is not None:
             # Last, so nothing after it undoes what it keeps; within the same caps.
+            off_x = None if s.law_input != "model" else x - lx
+            off_v = None
+            if predicts_response(s.barrier):
+                off_x, off_v = response_offsets(s.barrier, x, v, a_meas, lx, lv)
             res = safety_filter(u, lx, lv, settings=s.barrier, period_s=s.period_s,
                                 obstacles=self.law.obstacles, cap_mps2=self._cap_each,
                                 active=act, extra_reaction_s=age,
-                                offset_m=None if s.law_input != "model" else x - lx)
+                                offset_m=off_x, offset_mps=off_v)
             u, barrier = res.accel_mps2.copy(), res.report
 
         vel_sp = pos_sp = None
@@ -414,6 +426,7 @@ class FormationController:
         safety.refuse_non_finite("leader reference", xd)
         # Only a tick that emits commits its state.
         self._u_prev = u.copy()
+        self._v_meas, self._a_meas = np.where(act[:, None], v, np.nan), a_meas
         self._hold_pos = hold_pos
         self._last_seen = np.where((act & good)[:, None], x_meas, self._last_seen)
         self._was_active = act
@@ -425,6 +438,16 @@ class FormationController:
         return Setpoints(accel_mps2=a_out, vel_mps=vel_sp, pos_m=pos_sp, leader_pos_m=xd,
                          leader_vel_mps=vd, loop_closure_active=self._lc,
                          leader_accel_mps2=ad, held=self._held, barrier=barrier)
+
+    def _measured_accel(self, v: np.ndarray, act: np.ndarray, dt: float) -> np.ndarray:
+        """Each vehicle's acceleration from its measured velocities: differences between
+        ticks, low-passed over ``ACCEL_FILTER_S``; zero for a vehicle just (re)joined."""
+        if self._v_meas is None or dt <= 0:
+            return np.zeros_like(v)
+        fresh = act & np.isfinite(self._v_meas).all(axis=1)
+        raw = np.where(fresh[:, None], (v - np.where(fresh[:, None], self._v_meas, v)) / dt, 0.0)
+        gain = min(1.0, dt / ACCEL_FILTER_S)
+        return np.where(fresh[:, None], self._a_meas + gain * (raw - self._a_meas), 0.0)
 
     def _integral(self, err: np.ndarray, act: np.ndarray, dt: float) -> np.ndarray:
         s = self.settings

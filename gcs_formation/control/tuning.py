@@ -152,8 +152,14 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
     "ardupilot": {"setpoint_form": "pos_vel_accel", "law_input": "model", "integral": False,
                   "drag_ff_per_s": 0.0, "guidance_accel_mps2": 2.5,
                   # Safety filter budget (benchmarks/barrier_budget.py, ArduPilot's plant
-                  # model): braking at 1 m/s^2 it stops <= 0.049 m + 0.07 s * v past its model.
-                  "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.07,
+                  # model): braking at 1 m/s^2 it stops <= 0.049 m + 0.07 s * v past its model
+                  # after a gentle ramp; after a step to the cap its jerk-limited target
+                  # (PSC_JERK_XY 5 m/s^3) carries its acceleration on: the response is
+                  # predicted (delay 0.048 s + lag 0.073 s, then a ramp at 5 m/s^3) and the
+                  # reaction is the ramp's, 0.12 + (2.25 + 1) / (2 * 5) = 0.44 s
+                  # (docs/control.md "The response").
+                  "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.44,
+                  "response_s": 0.12, "response_jerk_mps3": 5.0,
                   # Speed overshoot at its 2.25 m/s^2 model cap: peak <= v + 0.72 m/s.
                   "speed_overshoot": (0.0, 0.72)},
 }
@@ -365,7 +371,8 @@ def barrier_settings(config: object, autopilots: Sequence[str | None]) -> Barrie
     collision = float(getattr(limits, "collision_distance_m", 0.2))
     margin = getattr(limits, "obstacle_margin_m", None)
     lag = float(getattr(config.control, "plant_lag_s", 0.0))  # type: ignore[attr-defined]
-    plain = {"brake_mps2": BARRIER_BRAKE_MPS2, "tracking_margin_m": 0.0, "reaction_s": lag}
+    plain = {"brake_mps2": BARRIER_BRAKE_MPS2, "tracking_margin_m": 0.0, "reaction_s": lag,
+             "response_s": 0.0, "response_jerk_mps3": 0.0}
     profs = [LOOP_PROFILES.get(ap, plain) if ap is not None else plain for ap in autopilots]
 
     def each(key: str) -> float | tuple[float, ...]:
@@ -376,7 +383,8 @@ def barrier_settings(config: object, autopilots: Sequence[str | None]) -> Barrie
                            obstacle_margin_m=collision if margin is None else float(margin),
                            brake_mps2=each("brake_mps2"),
                            tracking_margin_m=each("tracking_margin_m"),
-                           reaction_s=each("reaction_s"))
+                           reaction_s=each("reaction_s"), response_s=each("response_s"),
+                           response_jerk_mps3=each("response_jerk_mps3"))
 
 
 def _passage_settings(config: object) -> PassageSettings | None:
