@@ -9,7 +9,9 @@ ArduPilot's jerk-limited kinematic target) on the station's setpoints (position 
 acceleration at 50 Hz from an ideal model, PX4 with its 1 /s drag feed-forward): the model
 accelerates to a speed v, cruises, then brakes to rest at the filter's braking acceleration
 (``brake_mps2`` of the profile), and the vehicle's overshoot past the model's stop is
-recorded. The budget is the envelope overshoot <= e + tau * v over the speeds flown, with
+recorded; and the same after a step to the profile's cap from rest with no cruise (the worst
+the law asks: ArduPilot's jerk-limited target overshoots it by up to 1.16 m at 1.5 m/s). The
+budget is the envelope overshoot <= e + tau * v over the speeds flown (both cases), with
 tau the smallest reaction time that leaves e at most ``E_CAP_M`` (what the filter adds to
 the collision distance per vehicle), and prints the numbers ``tuning.LOOP_PROFILES`` carries
 (``tracking_margin_m``, ``reaction_s``).
@@ -39,11 +41,13 @@ SPEEDS_MPS = (0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0)
 E_CAP_M = 0.05
 
 
-def overshoot(autopilot: str, speed: float, brake: float, ramp_mps2: float = 1.0) -> float:
-    """Overshoot (m) past the model's stop of one vehicle braking from ``speed``."""
+def overshoot(autopilot: str, speed: float, brake: float, ramp_mps2: float = 1.0,
+              cruise_s: float = 5.0) -> float:
+    """Overshoot (m) past the model's stop of one vehicle braking from ``speed`` (the model
+    reaches it at ``ramp_mps2`` and cruises ``cruise_s`` before it brakes)."""
     drag_ff = float(LOOP_PROFILES[autopilot].get("drag_ff_per_s", 0.0))
     t_acc = speed / ramp_mps2
-    t_brake = t_acc + 5.0
+    t_brake = t_acc + cruise_s
     t_end = t_brake + speed / brake + 6.0
     every = round(PERIOD / DT)
     p = Plant(PLANTS[autopilot], n=1, dt=DT, lag_s=0.05, accel_limit_mps2=None)
@@ -133,7 +137,15 @@ def main(argv: list[str] | None = None) -> int:
         e, tau = fit(values)
         row = ", ".join(f"{s:g} m/s: {o:.3f}" for s, o in values.items())
         print(f"{autopilot}: brake {brake:g} m/s^2; overshoot past the model's stop {row}")
-        print(f"  budget: tracking_margin_m {e:.3f}, reaction_s {tau:.2f} "
+        print(f"  after a gentle ramp: tracking_margin_m {e:.3f}, reaction_s {tau:.2f}")
+        # The worst the law asks: a step to the cap from rest, then the brake at once.
+        cap = SPEED_ACCEL_MPS2[autopilot]
+        step = {s: overshoot(autopilot, s, brake, ramp_mps2=cap, cruise_s=0.0)
+                for s in SPEEDS_MPS if s <= 3.0}
+        e2, tau2 = fit(step)
+        row = ", ".join(f"{s:g} m/s: {o:.3f}" for s, o in step.items())
+        print(f"  after a step to the cap ({cap:g} m/s^2), no cruise: {row}")
+        print(f"  budget: tracking_margin_m {max(e, e2):.3f}, reaction_s {max(tau, tau2):.2f} "
               f"(profile: {LOOP_PROFILES[autopilot].get('tracking_margin_m')}, "
               f"{LOOP_PROFILES[autopilot].get('reaction_s')})")
     return 0

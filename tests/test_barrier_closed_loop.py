@@ -89,6 +89,11 @@ def test_profile_budget_covers_the_plant_models_overshoot(autopilot: str) -> Non
     for speed in (0.5, 1.0, 2.0):
         over = barrier_budget.overshoot(autopilot, speed, float(prof["brake_mps2"]))
         assert over <= prof["tracking_margin_m"] + prof["reaction_s"] * speed
+    # A step to the cap from rest, then the brake at once: ArduPilot's worst (1.5 m/s).
+    over = barrier_budget.overshoot(autopilot, 1.5, float(prof["brake_mps2"]),
+                                    ramp_mps2=barrier_budget.SPEED_ACCEL_MPS2[autopilot],
+                                    cruise_s=0.0)
+    assert over <= prof["tracking_margin_m"] + prof["reaction_s"] * 1.5
     ratio, offset = prof["speed_overshoot"]
     accel = barrier_budget.SPEED_ACCEL_MPS2[autopilot]
     for v in (2.0, 5.0):

@@ -153,12 +153,12 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
                   "drag_ff_per_s": 0.0, "guidance_accel_mps2": 2.5,
                   # Safety filter budget (benchmarks/barrier_budget.py, ArduPilot's plant
                   # model): braking at 1 m/s^2 it stops <= 0.049 m + 0.07 s * v past its model
-                  # after a gentle ramp; after a step to the cap its jerk-limited target
-                  # (PSC_JERK_XY 5 m/s^3) carries its acceleration on: the response is
-                  # predicted (delay 0.048 s + lag 0.073 s, then a ramp at 5 m/s^3) and the
-                  # reaction is the ramp's, 0.12 + (2.25 + 1) / (2 * 5) = 0.44 s
-                  # (docs/control.md "The response").
-                  "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.44,
+                  # after a gentle ramp, but <= 0.037 m + 0.75 s * v after a step to its
+                  # 2.25 m/s^2 cap (1.16 m at 1.5 m/s): its jerk-limited target (PSC_JERK_XY
+                  # 5 m/s^3) carries an acceleration on. The response is also predicted
+                  # (delay 0.048 s + lag 0.073 s, then a ramp at 5 m/s^3; docs/control.md
+                  # "The response").
+                  "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.75,
                   "response_s": 0.12, "response_jerk_mps3": 5.0,
                   # Speed overshoot at its 2.25 m/s^2 model cap: peak <= v + 0.72 m/s.
                   "speed_overshoot": (0.0, 0.72)},
