@@ -65,9 +65,9 @@ def test_slalom_without_the_filter_breaks_both() -> None:
 
 
 # A 3×2 block (1 m) through a 2.4 m corridor narrower than it is not kept yet: with the
-# passage logic's reshapes pairs come 0.47 m (PX4) / 0.29 m (ArduPilot) apart against 0.5 m,
-# and ArduPilot's plant inside the margin (docs/control.md, "Known limits of the filter";
-# measured by benchmarks/traps.py). Not flown here: two minutes of CI to restate it.
+# passage logic's reshapes pairs come 0.47 m (PX4) / 0.49 m (ArduPilot, with the response
+# prediction; 0.29 m before) apart against 0.5 m (docs/control.md, "Known limits of the
+# filter"). Not flown here: two minutes of CI to restate it.
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
