@@ -154,6 +154,7 @@ class FormationController:
         # The vehicles' measured acceleration (low-passed differences of their velocities),
         # for the safety filter's response prediction; None until a first measurement.
         self._v_meas: np.ndarray | None = None
+        self._t_meas = np.full(self.n, np.nan)
         self._a_meas = np.zeros((self.n, 3))
         self._integ = np.zeros((self.n, 3))
         self._model_x: np.ndarray | None = None
@@ -377,7 +378,7 @@ class FormationController:
         u[~act] = 0.0
         u = self._clamp(u, lx, lv)
         barrier = None
-        a_meas = self._measured_accel(v, act, dt)
+        a_meas = self._measured_accel(vel_mps, now_s - age, act)
         if s.barrier is not None:
             # Last, so nothing after it undoes what it keeps; within the same caps.
             off_x = None if s.law_input != "model" else x - lx
@@ -426,7 +427,8 @@ class FormationController:
         safety.refuse_non_finite("leader reference", xd)
         # Only a tick that emits commits its state.
         self._u_prev = u.copy()
-        self._v_meas, self._a_meas = np.where(act[:, None], v, np.nan), a_meas
+        self._v_meas = np.where(act[:, None], np.asarray(vel_mps, dtype=np.float64), np.nan)
+        self._t_meas, self._a_meas = np.where(act, now_s - age, np.nan), a_meas
         self._hold_pos = hold_pos
         self._last_seen = np.where((act & good)[:, None], x_meas, self._last_seen)
         self._was_active = act
@@ -439,15 +441,25 @@ class FormationController:
                          leader_vel_mps=vd, loop_closure_active=self._lc,
                          leader_accel_mps2=ad, held=self._held, barrier=barrier)
 
-    def _measured_accel(self, v: np.ndarray, act: np.ndarray, dt: float) -> np.ndarray:
-        """Each vehicle's acceleration from its measured velocities: differences between
-        ticks, low-passed over ``ACCEL_FILTER_S``; zero for a vehicle just (re)joined."""
-        if self._v_meas is None or dt <= 0:
-            return np.zeros_like(v)
-        fresh = act & np.isfinite(self._v_meas).all(axis=1)
-        raw = np.where(fresh[:, None], (v - np.where(fresh[:, None], self._v_meas, v)) / dt, 0.0)
-        gain = min(1.0, dt / ACCEL_FILTER_S)
-        return np.where(fresh[:, None], self._a_meas + gain * (raw - self._a_meas), 0.0)
+    def _measured_accel(self, vel: Any, t_meas: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """Each vehicle's acceleration from its measured velocities ``vel`` (taken at
+        ``t_meas``): differences between measurements (not ticks: a telemetry stream slower
+        than the loop repeats a sample, then jumps), low-passed over ``ACCEL_FILTER_S`` and
+        no larger than the vehicle's cap; zero for a vehicle just (re)joined."""
+        if self._v_meas is None:
+            return np.zeros((self.n, 3))
+        v = np.asarray(vel, dtype=np.float64)
+        span = t_meas - self._t_meas
+        fresh = act & np.isfinite(self._v_meas).all(axis=1) & np.isfinite(span)
+        new = fresh & (span > 1e-6)
+        step = np.where(new, span, 1.0)[:, None]
+        raw = np.where(new[:, None], (v - np.where(new[:, None], self._v_meas, v)) / step, 0.0)
+        gain = np.minimum(1.0, np.where(new, span, 0.0) / ACCEL_FILTER_S)[:, None]
+        a = np.where(fresh[:, None], self._a_meas + gain * (raw - self._a_meas), 0.0)
+        if self._cap_each is not None:
+            norm = np.sqrt(np.einsum("ij,ij->i", a, a))
+            a = a * np.minimum(1.0, self._cap_each / np.where(norm > 0, norm, 1.0))[:, None]
+        return a
 
     def _integral(self, err: np.ndarray, act: np.ndarray, dt: float) -> np.ndarray:
         s = self.settings
