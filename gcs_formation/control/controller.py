@@ -81,7 +81,7 @@ import numpy as np
 from gcs_formation.control import limits as safety
 from gcs_formation.errors import SafetyError
 
-from .barrier import safety_filter
+from .barrier import predicts_response, response_offsets, safety_filter
 from .followers import make_follower_escape
 from .law import FormationLaw
 from .leader import leader_accel
@@ -101,6 +101,9 @@ __all__ = [
 
 #: Fine step of the leader reference between ticks (s): the paper reproduction's dt.
 DEFAULT_INTERNAL_STEP_S = 0.001
+#: Time constant of the vehicles' measured-acceleration low-pass (s), for the safety filter's
+#: response prediction (``barrier.response_offsets``).
+ACCEL_FILTER_S = 0.05
 
 
 class FormationController:
@@ -148,6 +151,11 @@ class FormationController:
         self._lc = False
         self._held = False
         self._u_prev = np.zeros((self.n, 3))
+        # The vehicles' measured acceleration (low-passed differences of their velocities),
+        # for the safety filter's response prediction; None until a first measurement.
+        self._v_meas: np.ndarray | None = None
+        self._t_meas = np.full(self.n, np.nan)
+        self._a_meas = np.zeros((self.n, 3))
         self._integ = np.zeros((self.n, 3))
         self._model_x: np.ndarray | None = None
         self._model_v: np.ndarray | None = None
@@ -391,12 +399,17 @@ class FormationController:
         u[~act] = 0.0
         u = self._clamp(u, lx, lv)
         barrier = None
+        a_meas = self._measured_accel(vel_mps, now_s - age, act)
         if s.barrier is not None:
             # Last, so nothing after it undoes what it keeps; within the same caps.
+            off_x = None if s.law_input != "model" else x - lx
+            off_v = None
+            if predicts_response(s.barrier):
+                off_x, off_v = response_offsets(s.barrier, x, v, a_meas, lx, lv)
             res = safety_filter(u, lx, lv, settings=s.barrier, period_s=s.period_s,
                                 obstacles=self.law.obstacles, cap_mps2=self._cap_each,
                                 active=act, extra_reaction_s=age,
-                                offset_m=None if s.law_input != "model" else x - lx)
+                                offset_m=off_x, offset_mps=off_v)
             u, barrier = res.accel_mps2.copy(), res.report
 
         vel_sp = pos_sp = None
@@ -435,6 +448,8 @@ class FormationController:
         safety.refuse_non_finite("leader reference", xd)
         # Only a tick that emits commits its state.
         self._u_prev = u.copy()
+        self._v_meas = np.where(act[:, None], np.asarray(vel_mps, dtype=np.float64), np.nan)
+        self._t_meas, self._a_meas = np.where(act, now_s - age, np.nan), a_meas
         self._hold_pos = hold_pos
         self._last_seen = np.where((act & good)[:, None], x_meas, self._last_seen)
         self._was_active = act
@@ -460,6 +475,26 @@ class FormationController:
             else 0.0
         self._ref_speed = s.reference_speed_mps * safety.pace_factor(
             e, free_m=s.pace_free_m, span_m=s.pace_span_m, floor=s.pace_floor)
+
+    def _measured_accel(self, vel: Any, t_meas: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """Each vehicle's acceleration from its measured velocities ``vel`` (taken at
+        ``t_meas``): differences between measurements (not ticks: a telemetry stream slower
+        than the loop repeats a sample, then jumps), low-passed over ``ACCEL_FILTER_S`` and
+        no larger than the vehicle's cap; zero for a vehicle just (re)joined."""
+        if self._v_meas is None:
+            return np.zeros((self.n, 3))
+        v = np.asarray(vel, dtype=np.float64)
+        span = t_meas - self._t_meas
+        fresh = act & np.isfinite(self._v_meas).all(axis=1) & np.isfinite(span)
+        new = fresh & (span > 1e-6)
+        step = np.where(new, span, 1.0)[:, None]
+        raw = np.where(new[:, None], (v - np.where(new[:, None], self._v_meas, v)) / step, 0.0)
+        gain = np.minimum(1.0, np.where(new, span, 0.0) / ACCEL_FILTER_S)[:, None]
+        a = np.where(fresh[:, None], self._a_meas + gain * (raw - self._a_meas), 0.0)
+        if self._cap_each is not None:
+            norm = np.sqrt(np.einsum("ij,ij->i", a, a))
+            a = a * np.minimum(1.0, self._cap_each / np.where(norm > 0, norm, 1.0))[:, None]
+        return a
 
     def _integral(self, err: np.ndarray, act: np.ndarray, dt: float) -> np.ndarray:
         s = self.settings
