@@ -87,6 +87,7 @@ from .law import FormationLaw
 from .leader import leader_accel
 from .loop_settings import SETPOINT_FORMS, LoopSettings, Setpoints, clip_norm, fence_bounds
 from .passage import make_passage
+from .response import measured_accel
 
 if TYPE_CHECKING:
     from .escape import Escape
@@ -101,9 +102,6 @@ __all__ = [
 
 #: Fine step of the leader reference between ticks (s): the paper reproduction's dt.
 DEFAULT_INTERNAL_STEP_S = 0.001
-#: Time constant of the vehicles' measured-acceleration low-pass (s), for the safety filter's
-#: response prediction (``barrier.response_offsets``).
-ACCEL_FILTER_S = 0.05
 
 
 class FormationController:
@@ -399,7 +397,9 @@ class FormationController:
         u[~act] = 0.0
         u = self._clamp(u, lx, lv)
         barrier = None
-        a_meas = self._measured_accel(vel_mps, now_s - age, act)
+        a_meas = measured_accel(self._v_meas, self._t_meas, self._a_meas,
+                                np.asarray(vel_mps, dtype=np.float64), now_s - age, act,
+                                self._cap_each)
         if s.barrier is not None:
             # Last, so nothing after it undoes what it keeps; within the same caps.
             off_x = None if s.law_input != "model" else x - lx
@@ -475,26 +475,6 @@ class FormationController:
             else 0.0
         self._ref_speed = s.reference_speed_mps * safety.pace_factor(
             e, free_m=s.pace_free_m, span_m=s.pace_span_m, floor=s.pace_floor)
-
-    def _measured_accel(self, vel: Any, t_meas: np.ndarray, act: np.ndarray) -> np.ndarray:
-        """Each vehicle's acceleration from its measured velocities ``vel`` (taken at
-        ``t_meas``): differences between measurements (not ticks: a telemetry stream slower
-        than the loop repeats a sample, then jumps), low-passed over ``ACCEL_FILTER_S`` and
-        no larger than the vehicle's cap; zero for a vehicle just (re)joined."""
-        if self._v_meas is None:
-            return np.zeros((self.n, 3))
-        v = np.asarray(vel, dtype=np.float64)
-        span = t_meas - self._t_meas
-        fresh = act & np.isfinite(self._v_meas).all(axis=1) & np.isfinite(span)
-        new = fresh & (span > 1e-6)
-        step = np.where(new, span, 1.0)[:, None]
-        raw = np.where(new[:, None], (v - np.where(new[:, None], self._v_meas, v)) / step, 0.0)
-        gain = np.minimum(1.0, np.where(new, span, 0.0) / ACCEL_FILTER_S)[:, None]
-        a = np.where(fresh[:, None], self._a_meas + gain * (raw - self._a_meas), 0.0)
-        if self._cap_each is not None:
-            norm = np.sqrt(np.einsum("ij,ij->i", a, a))
-            a = a * np.minimum(1.0, self._cap_each / np.where(norm > 0, norm, 1.0))[:, None]
-        return a
 
     def _integral(self, err: np.ndarray, act: np.ndarray, dt: float) -> np.ndarray:
         s = self.settings
