@@ -50,6 +50,6 @@ def test_the_low_pass_follows_a_step_with_its_time_constant() -> None:
     dt = 0.004
     ticks = [(dt * k, dt * k, 1.0 * dt * k) for k in range(200)]
     est = _run(ticks)
-    k = int(round(ACCEL_FILTER_S / dt))
+    k = round(ACCEL_FILTER_S / dt)
     # A discrete first-order low-pass of a unit step after one time constant: ~0.63-0.67.
     assert 0.55 < est[k] < 0.75 and est[-1] > 0.99
