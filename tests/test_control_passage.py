@@ -23,6 +23,7 @@ from gcs_formation.control.assign import (
     min_separation_along,
 )
 from gcs_formation.control.controller import FormationController
+from gcs_formation.control.followers import FollowerEscape, FollowerEscapeSettings
 from gcs_formation.control.passage import candidates, free_width, slot_clearance
 from gcs_formation.simulate import station_run
 from gcs_formation.simulate.traps import PASSAGE_FAMILIES, formation, mixed, scene
@@ -202,3 +203,45 @@ def test_followers_left_behind_the_wall_are_led_out_along_the_reference_track() 
     kinds = [(e.kind, e.vehicle) for e in followers.events]
     assert ("led-out", 0) in kinds and ("led-out", 4) in kinds
     assert all(k != "left" for k, _ in kinds)
+
+
+def _circle_escape() -> tuple[FollowerEscape, FormationController]:
+    """Two vehicles sharing the reference's slot on a 10 m circle round an obstacle of 8 m:
+    a vehicle 70° behind on the circle cannot see its slot past the obstacle."""
+    from gcs_formation.control import FormationLaw, adjacency
+    from gcs_formation.control.tuning import flight_gains
+
+    obstacles = Obstacles(centers_m=np.zeros((1, 3)), radii_m=np.array([8.0]))
+    law = FormationLaw(gains=flight_gains(0.02, 0.0, 0.0, accel_limit_mps2=3.0),
+                       switches=Switches.for_variant("improved"),
+                       offsets_m=np.array([[0.0, 0.0, 0.0], [0.0, 0.5, 0.0]]),
+                       adjacency=adjacency(["a", "b"], "ring"), pinning=np.ones(2),
+                       obstacles=obstacles, target_m=np.array([0.0, 50.0, 0.0]))
+    ctl = FormationController(law, leader_start_m=np.array([10.0, 0.0, 0.0]))
+    return FollowerEscape(obstacles=obstacles, settings=FollowerEscapeSettings(), n=2), ctl
+
+
+def _on_circle(angle: float) -> np.ndarray:
+    return np.array([10.0 * np.cos(angle), 10.0 * np.sin(angle), 0.0])
+
+
+@pytest.mark.parametrize("lagging", [True, False])
+def test_a_follower_chasing_its_slot_is_slow_not_stalled(lagging: bool) -> None:
+    # The slot runs round the circle at 4 m/s; vehicle 1 follows 70° (12 m) behind, its error
+    # never improving: a vehicle that travels is not trapped (ArduCopter SITL's long leg, where
+    # one was led 27 m back). Pinned where it is, it is stalled and led out.
+    fe, ctl = _circle_escape()
+    behind = np.radians(70.0)
+    omega = 0.4
+    for k in range(int(25.0 / 0.02)):
+        t = k * 0.02
+        x_d = _on_circle(omega * t)
+        x1 = _on_circle(omega * t - behind) if lagging else _on_circle(-behind)
+        fe.step(ctl, t, x_d, np.array([x_d, x1 - [0.0, 0.5, 0.0]]), np.ones(2, dtype=bool))
+        if fe.events:
+            break
+    if lagging:
+        assert fe.events == []
+    else:
+        assert [e.kind for e in fe.events] in (["stall"], ["left"])
+        assert fe.events[0].vehicle == 1

@@ -3,7 +3,9 @@ a follower's slide round an obstacle its slot lies behind (control/slide.py)."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import math
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +82,30 @@ def test_reference_keeps_its_bounds_and_feeds_forward_what_it_does():
         assert np.linalg.norm(v1 - v0) <= 1.5 * (t1 - t0) + 1e-6
 
 
+def test_a_bounded_reference_stops_on_its_target_without_swinging_past():
+    # ArduCopter SITL's long leg: braking only at the bound's last moment, the reference ran
+    # 1.3 m past the target, back and past again. It now slows in time (stopping_speed).
+    # The long leg's reference damping (alpha5 5 /s) on a 30 m leg.
+    lw = FormationLaw(gains=dataclasses.replace(GAINS, alpha5=5.0),
+                      switches=Switches.for_variant("improved"), offsets_m=OFFSETS,
+                      adjacency=adjacency(["a", "b", "c"], "ring"), pinning=np.ones(3),
+                      obstacles=NONE, target_m=np.array([0.0, 30.0, 0.0]))
+    ctl = FormationController(lw, leader_start_m=np.zeros(3),
+                              settings=LoopSettings(period_s=0.02, reference_speed_mps=4.0,
+                                                    reference_accel_mps2=1.0))
+    ys, t = [], 0.0
+    while t <= 30.0:
+        xd, vd = ctl.leader_state
+        ctl.tick(t, xd + OFFSETS, np.repeat(vd[None], 3, axis=0), np.zeros(3),
+                 np.ones(3, dtype=bool))
+        ys.append(float(xd[1]))
+        t = round(t + 0.02, 9)
+    assert max(ys) <= 30.0 + 0.02
+    assert ys[-1] == pytest.approx(30.0, abs=0.02)
+    assert safety.stopping_speed(2.0, 1.0, share=0.5) == pytest.approx(math.sqrt(2.0))
+    assert safety.stopping_speed(-1.0, 1.0) == 0.0
+
+
 def test_the_reference_waits_for_a_vehicle_held_back():
     s = LoopSettings(period_s=0.02, reference_speed_mps=2.0, reference_accel_mps2=1.5)
     paced, _ = fly(s, held_back=1)
@@ -95,10 +121,14 @@ def test_reference_bounds_from_the_file():
     assert s.reference_speed_mps == pytest.approx(tuning.REFERENCE_SPEED_SHARE * s.command_speed)
     assert s.reference_accel_mps2 == pytest.approx(
         tuning.REFERENCE_ACCEL_SHARE * s.accel_limit_mps2)
-    # ArduPilot's profile does not pace (yet), nor a mixed fleet with one.
+    # Every fleet with a speed limit: ArduPilot's, a mixed one.
     for aps in ("ardupilot", ["px4", "ardupilot", "px4", "px4", "px4"]):
         s = tuning.loop_settings(long_leg, aps)
-        assert s.reference_speed_mps is None and s.reference_accel_mps2 is None
+        assert s.reference_speed_mps == pytest.approx(
+            tuning.REFERENCE_SPEED_SHARE * s.command_speed)
+        assert s.reference_accel_mps2 == pytest.approx(
+            tuning.REFERENCE_ACCEL_SHARE * min(s.vehicle_accel_limit_mps2 or
+                                               [s.accel_limit_mps2]))
     # No speed limit (the paper's file, the demo): the paper's reference, unbounded.
     paper = tuning.loop_settings(load_config(REPO / "vehicles" / "paper-five.yaml"), "px4")
     assert paper.reference_speed_mps is None and paper.reference_accel_mps2 is None

@@ -299,7 +299,12 @@ class FormationController:
         s = self.settings
         if s.reference_speed_mps is None and s.reference_accel_mps2 is None:
             return a
-        return safety.bound_reference_accel(self._vd, a, self.h, speed_mps=self._ref_speed,
+        speed = self._ref_speed
+        if speed is not None and s.reference_accel_mps2 is not None:
+            # Slow down in time to stop on the target, not at the bound's last moment.
+            to_target = float(np.linalg.norm(law.target_m - self._xd))
+            speed = min(speed, safety.stopping_speed(to_target, s.reference_accel_mps2))
+        return safety.bound_reference_accel(self._vd, a, self.h, speed_mps=speed,
                                             accel_mps2=s.reference_accel_mps2)
 
     def _advance_reference(self, now_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,9 @@ look-ahead did not see, a start behind a wall). ``FollowerEscape.step`` runs in 
    the reference itself has flown, so one that goes round (or through) whatever is there.
 2. **Stall detection**, per vehicle, as the escape does for the reference: a slot error above
    ``stall_error_m`` that has not improved by ``stall_progress_m`` for ``stall_window_s``
-   (the clocks stop while the formation is held or reshaping).
+   while the vehicle has travelled less than ``stall_travel_m`` (one that travels is chasing
+   a slot that moves away: slow, not trapped; the clocks stop while the formation is held or
+   reshaping).
 3. **Sub-goals.** From the stalled vehicle, the latest breadcrumb it can reach in a straight
    line keeping ``clearance_m`` from every surface, then line of sight along the breadcrumbs
    to the first point from which its slot is in view, then the slot. A vehicle whose slot is
@@ -50,6 +52,11 @@ class FollowerEscapeSettings:
     stall_error_m: float = 2.0
     stall_window_s: float = 10.0
     stall_progress_m: float = 0.25
+    #: A vehicle that has travelled this far (m) since its error last improved is following
+    #: a slot that moves away, not pressed into a minimum: its window starts again. On
+    #: ArduCopter SITL a follower lagging at 4 m/s behind a fast reference was taken for
+    #: stalled and led 27 m back (docs/control.md "The long leg").
+    stall_travel_m: float = 5.0
     crumb_m: float = 0.5
     #: Every leg of a vehicle's way out keeps this much from every surface.
     clearance_m: float = 0.75
@@ -101,6 +108,7 @@ class FollowerEscape:
         self.crumbs: list[np.ndarray] = []
         self._best = np.full(self.n, np.inf)
         self._best_t = np.full(self.n, np.nan)
+        self._best_x = np.full((self.n, 3), np.nan)
         self._leads = np.zeros(self.n, dtype=int)
         self._next = -math.inf
         # The vehicle being led: (index, remaining sub-goals, its own offset, leg start time).
@@ -153,9 +161,11 @@ class FollowerEscape:
         self._next = t_s + self.settings.check_every_s
         s = self.settings
         err = np.linalg.norm(x_m - (x_d + ctl.offsets_m), axis=1)
-        better = err < self._best - s.stall_progress_m
+        travelled = np.linalg.norm(x_m - self._best_x, axis=1) >= s.stall_travel_m
+        better = (err < self._best - s.stall_progress_m) | travelled
         self._best = np.where(better, err, self._best)
         self._best_t = np.where(better, t_s, self._best_t)
+        self._best_x = np.where(better[:, None], x_m, self._best_x)
         stalled = (active & (err > s.stall_error_m) & (t_s - self._best_t >= s.stall_window_s)
                    & (self._leads < s.max_leads))
         if stalled.any():

@@ -182,8 +182,9 @@ class Switches:
     reference's track while the reference holds (followers.py).
     ``obstacle_slide``: the part of a follower's pull blocked by an obstacle's surface is
     turned along it towards the slot's side (slide.py), so a follower whose slot lies behind
-    an obstacle goes round it instead of stopping on its near side. Off in every variant
-    (opt-in): with ArduPilot's plant it brings pairs closer (docs/control.md "The long leg").
+    an obstacle goes round it instead of stopping on its near side. On in ``improved`` since
+    the safety filter predicts each vehicle's response (before, with ArduPilot's plant it
+    brought pairs closer; docs/control.md "The long leg").
     """
 
     target_near_scaled: bool
@@ -242,6 +243,6 @@ class Switches:
                        loop_trigger_excludes_damping=True, signed_loop_noise=True,
                        min_d_safe=0.5, escape=True, saturation_priority=True,
                        safety_filter=True, passage=True, follower_escape=True,
-                       obstacle_slide=False)
+                       obstacle_slide=True)
         raise ControlInputError(
             f"variant: expected 'paper', 'improved' or 'printed', got {variant!r}")

@@ -51,6 +51,7 @@ __all__ = [
     "limit_speed",
     "pace_factor",
     "refuse_non_finite",
+    "stopping_speed",
 ]
 
 _EPS = 1e-9
@@ -148,6 +149,15 @@ def bound_reference_accel(v_mps: np.ndarray, a_mps2: np.ndarray, step_s: float, 
         if mag > accel_mps2:
             a = a * (accel_mps2 / mag)
     return a
+
+
+def stopping_speed(distance_m: float, accel_mps2: float, *, share: float = 0.8) -> float:
+    """The fastest the leader reference may move ``distance_m`` from its target and still stop
+    on it braking at ``share`` of ``accel_mps2``: sqrt(2·share·a·d). A bounded reference
+    that is not told where to stop brakes too late and swings about its target (ArduCopter
+    SITL, the long leg: 1.3 m past it, back, and past again, the formation 0.3 m behind the
+    swings); the share leaves room for the fine steps' discretisation."""
+    return math.sqrt(2.0 * share * accel_mps2 * max(distance_m, 0.0))
 
 
 def pace_factor(error_m: float, *, free_m: float, span_m: float, floor: float) -> float:

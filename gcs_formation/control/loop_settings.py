@@ -68,10 +68,14 @@ class LoopSettings:
     reference_accel_mps2: float | None = None
     #: Pacing (with ``reference_speed_mps``): the bound is scaled by
     #: ``limits.pace_factor(worst slot error)``: 1 up to ``pace_free_m``, down linearly to
-    #: ``pace_floor`` over the next ``pace_span_m``.
+    #: ``pace_floor`` over the next ``pace_span_m`` (1: not paced, the bound alone). The floor
+    #: lets a follower held back by an obstacle its slot crosses catch up before the formation
+    #: flies on (chevron-long offline, ArduPilot model: post-avoidance 0.19 m at a floor of
+    #: 0.5, 0.04 m at 0.1; docs/control.md "The long leg"); above 0, a vehicle that cannot
+    #: follow at all is the follower escape's, not a reason to stop for good.
     pace_free_m: float = 1.0
     pace_span_m: float = 2.0
-    pace_floor: float = 0.5
+    pace_floor: float = 0.1
     #: Narrow passages (control/passage.py): reshape where the way is narrower than the
     #: formation; None: off. ``tuning.loop_settings`` sets it with the ``passage`` switch.
     passage: PassageSettings | None = None

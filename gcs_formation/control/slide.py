@@ -28,6 +28,8 @@ Pure numpy, no state.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
 from .forces import Obstacles
@@ -39,6 +41,21 @@ _UP = np.array([0.0, 0.0, 1.0])
 _EPS = 1e-9
 
 
+def _within_range(x: np.ndarray, obstacles: Obstacles, d_o: float
+                  ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per obstacle within range of some vehicle: (mask of those vehicles, their weight
+    w = 1 − d/d_o, their outward unit normals), the two terms' common geometry."""
+    centers = np.asarray(obstacles.centers_m, dtype=float).reshape(-1, 3)
+    radii = np.asarray(obstacles.radii_m, dtype=float).reshape(-1)
+    for c, r in zip(centers, radii, strict=True):
+        rel = x - c
+        dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+        w = np.clip(1.0 - (dist - r) / d_o, 0.0, 1.0)
+        near = (w > 0) & (dist > _EPS)
+        if near.any():
+            yield near, w[near], rel[near] / dist[near, None]
+
+
 def obstacle_slide(x: np.ndarray, pull: np.ndarray, slots: np.ndarray, obstacles: Obstacles,
                    *, d_o: float) -> np.ndarray:
     """The slide acceleration (n, 3) m/s² for vehicles at ``x`` (n, 3) whose law (without
@@ -47,16 +64,7 @@ def obstacle_slide(x: np.ndarray, pull: np.ndarray, slots: np.ndarray, obstacles
     out = np.zeros_like(pull)
     if len(obstacles) == 0 or d_o <= 0:
         return out
-    centers = np.asarray(obstacles.centers_m, dtype=float).reshape(-1, 3)
-    radii = np.asarray(obstacles.radii_m, dtype=float).reshape(-1)
-    for c, r in zip(centers, radii, strict=True):
-        rel = x - c
-        dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-        w = np.clip(1.0 - (dist - r) / d_o, 0.0, 1.0)
-        near = (w > 0) & (dist > _EPS)
-        if not near.any():
-            continue
-        n = rel[near] / dist[near, None]
+    for near, w, n in _within_range(x, obstacles, d_o):
         blocked = np.maximum(0.0, -np.einsum("ij,ij->i", pull[near], n))
         to_slot = slots[near] - x[near]
         q = to_slot - np.einsum("ij,ij->i", to_slot, n)[:, None] * n
@@ -66,7 +74,7 @@ def obstacle_slide(x: np.ndarray, pull: np.ndarray, slots: np.ndarray, obstacles
         qn = np.sqrt(np.einsum("ij,ij->i", q, q))
         ok = qn > _EPS
         t = np.where(ok[:, None], q / np.where(ok, qn, 1.0)[:, None], 0.0)
-        out[near] += (w[near] * blocked)[:, None] * t
+        out[near] += (w * blocked)[:, None] * t
     return out
 
 
@@ -81,19 +89,10 @@ def obstacle_normal_damping(x: np.ndarray, v: np.ndarray, obstacles: Obstacles, 
     out = np.zeros_like(v)
     if len(obstacles) == 0 or d_o <= 0:
         return out
-    centers = np.asarray(obstacles.centers_m, dtype=float).reshape(-1, 3)
-    radii = np.asarray(obstacles.radii_m, dtype=float).reshape(-1)
-    for c, r in zip(centers, radii, strict=True):
-        rel = x - c
-        dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-        w = np.clip(1.0 - (dist - r) / d_o, 0.0, 1.0)
-        near = (w > 0) & (dist > _EPS)
-        if not near.any():
-            continue
-        n = rel[near] / dist[near, None]
+    for near, w, n in _within_range(x, obstacles, d_o):
         speed_in = np.maximum(0.0, -np.einsum("ij,ij->i", v[near], n))
         push = sal(speed_in, sal_p, sal_a, sal_delta) + linear_per_s * speed_in
-        out[near] += (w[near] * push)[:, None] * n
+        out[near] += (w * push)[:, None] * n
     if limit_mps2 is not None:
         cap = np.broadcast_to(np.asarray(limit_mps2, dtype=float), (len(out),))
         norm = np.sqrt(np.einsum("ij,ij->i", out, out))

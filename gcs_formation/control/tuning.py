@@ -134,13 +134,13 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
             "drag_ff_per_s": 1.0,
             # The safety filter's budget (benchmarks/barrier_budget.py, PX4's plant model):
             # braking at 2 m/s^2 from v it stops <= 0.047 m + 0.15 s * v past its model.
-            "brake_mps2": 2.0, "tracking_margin_m": 0.05, "reaction_s": 0.15,
+            # The tracking margin is SITL's, not the model's: on the long leg PX4 SIH's
+            # estimate passed 0.18 m closer to obstacle 1 than its setpoint (1.169 -> 0.989 m
+            # against a 1.0 m margin; its lag, and the 0.07-0.09 m its estimate wanders).
+            "brake_mps2": 2.0, "tracking_margin_m": 0.15, "reaction_s": 0.15,
             # Its speed overshoot over a model that reaches a speed v at 5 m/s^2 and holds it
             # (benchmarks/barrier_budget.py --speed): peak <= (1 + 0.15) v + 0.04 m/s.
-            "speed_overshoot": (0.15, 0.04),
-            # The leader reference held to what the vehicles can follow (reference_bounds):
-            # on the long leg 0.737 -> 0.083 m offline, 0.53 -> 0.141/0.152 m on SIH.
-            "reference_pacing": True},
+            "speed_overshoot": (0.15, 0.04)},
     # ArduPilot jerk-limits (5 m/s^3) every acceleration it is given: a loop closed through
     # that diverges; its own kinematic target + position loop tracks the ideal model.
     # Drag feed-forward makes it worse (its target integrates the extra acceleration).
@@ -165,12 +165,7 @@ LOOP_PROFILES: dict[str, dict[str, Any]] = {
                   "brake_mps2": 1.0, "tracking_margin_m": 0.05, "reaction_s": 0.75,
                   "response_s": 0.12, "response_jerk_mps3": 5.0,
                   # Speed overshoot at its 2.25 m/s^2 model cap: peak <= v + 0.72 m/s.
-                  "speed_overshoot": (0.0, 0.72),
-                  # Not for ArduPilot yet: a paced reference leaves a follower longer behind
-                  # an obstacle its slot crosses, and its 2.25 m/s^2 model then goes inside
-                  # the obstacle margin (long leg, plant step 10 ms: clearance 0.52 m against
-                  # 1.0; docs/control.md "The long leg").
-                  "reference_pacing": False},
+                  "speed_overshoot": (0.0, 0.72)},
 }
 #: The safety filter's braking without an autopilot profile (m/s²; capped by the vehicle's cap).
 BARRIER_BRAKE_MPS2 = 2.0
@@ -181,9 +176,9 @@ GUIDANCE_ACCEL_SHARE = 0.9
 #: the followers' headroom to catch up with their slots after a deformation. Measured on
 #: ``vehicles/chevron-long.yaml`` (offline, the station's loop, docs/control.md "The long
 #: leg"): unbounded, the reference cruised at up to 13 m/s and the formation trailed it by
-#: 27 m; at 0.8 with pacing (floor 0.5) the post-avoidance error fell 0.74 -> 0.12 m (PX4;
-#: ArduPilot 0.87 -> 0.61 m but inside the obstacle margin at a 10 ms plant step, so its
-#: profile does not pace: ``reference_pacing``).
+#: 27 m; at 0.8 with pacing (floor 0.5) the post-avoidance error fell 0.74 -> 0.12 m (PX4).
+#: Unbounded, ArduCopter SITL's reference ran 62 m in 10 s and the formation trailed it by
+#: 32 m (docs/control.md): every fleet with a speed limit is bounded and paced.
 REFERENCE_SPEED_SHARE = 0.8
 #: The reference's acceleration bound as a share of the command's cap (the slowest vehicle's):
 #: a reference that speeds up or slows down faster than the vehicles can leaves them behind.
@@ -351,10 +346,7 @@ def loop_settings(config: object, autopilot: str | Sequence[str] | None = None, 
             g = gains_for_config(config) if gains is None else gains
             ki = follower_loop_gains(g)[0] / INTEGRAL_TIME_S
     cmd_speed = command_speed(getattr(limits, "speed_mps", None), per_vehicle)
-    paced = bool(per_vehicle) and per_vehicle[0] is not None and all(
-        LOOP_PROFILES[ap].get("reference_pacing", False) for ap in per_vehicle)
-    ref_speed, ref_accel = reference_bounds(cmd_speed if paced else None,
-                                            accel if caps is None else min(caps))
+    ref_speed, ref_accel = reference_bounds(cmd_speed, accel if caps is None else min(caps))
     return LoopSettings(period_s=float(period), predict=bool(getattr(control, "predict", True)),
                         setpoint_form=form, law_input=law_input,
                         accel_limit_mps2=accel, vehicle_accel_limit_mps2=caps,
@@ -374,7 +366,8 @@ def reference_bounds(command_speed_mps: float | None, accel_cap_mps2: float | No
     ``REFERENCE_SPEED_SHARE`` of the command speed and ``REFERENCE_ACCEL_SHARE`` of the
     acceleration cap, so that the followers have room to catch up (both None without a speed
     limit: the paper's reference, which the demo and the reproduction fly, is left alone).
-    ``loop_settings`` applies them where every vehicle's profile has ``reference_pacing``."""
+    The controller paces the speed bound (``LoopSettings.pace_*``) and slows it in time to
+    stop on the target (``limits.stopping_speed``)."""
     if command_speed_mps is None:
         return None, None
     accel = None if accel_cap_mps2 is None or not math.isfinite(accel_cap_mps2) \
