@@ -86,7 +86,14 @@ def test_vehicles_composition_matches_the_formula():
             + obstacle_normal_damping(x, v, OBST, d_o=2, sal_p=30, sal_a=0.1, sal_delta=0.01,
                                       linear_per_s=50))
     assert np.abs(obstacle_slide(x, pull, slots, OBST, d_o=2)).max() > 0  # it acts here
-    np.testing.assert_allclose(law.vehicles(x, v, x_d, v_d, a_d), want, rtol=1e-12, atol=1e-9)
+    # The slide acts under a cap (one far above these forces: the sum is not scaled).
+    np.testing.assert_allclose(law.vehicles(x, v, x_d, v_d, a_d, accel_limit_mps2=1e12), want,
+                               rtol=1e-12, atol=1e-6)
+    # Uncapped, the pull it would turn is unbounded: the law without the slide.
+    plain = dataclasses.replace(law, switches=dataclasses.replace(law.switches,
+                                                                  obstacle_slide=False))
+    np.testing.assert_allclose(law.vehicles(x, v, x_d, v_d, a_d),
+                               plain.vehicles(x, v, x_d, v_d, a_d), rtol=1e-12, atol=1e-9)
     # paper damping is absolute
     pap = paper_law("paper")
     diff = pap.vehicles(x, v, x_d, v_d, a_d) - dataclasses.replace(

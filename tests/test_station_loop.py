@@ -117,13 +117,15 @@ def test_silent_vehicle_leaves_the_formation_and_the_others_hold() -> None:
 
 
 def test_the_safety_filter_braking_is_an_event_with_the_vehicles_and_figures() -> None:
-    # a and b 0.6 m apart closing at 4 m/s: no acceleration within the cap keeps 0.2 m plus
-    # the budget, so the filter brakes them and the loop says so once per vehicle.
+    # a and b 1.0 m apart closing at 4 m/s: no acceleration within the cap keeps 0.2 m plus
+    # the budget, so the filter brakes them and the loop says so once per vehicle. (At 0.6 m
+    # they are already inside PX4's budget, 0.2 m + 2 x 0.15 m tracking margin + reaction:
+    # the filter then only asks them to brake, which it can, and reports nothing more.)
     cfg = flight_config(load_config(DATA))
     clock = StationClock()
     plants = [Plant(n, clock, s) for n, s in zip(cfg.names, cfg.starts_m, strict=True)]
     plants[0].pos[:] = (0.0, 0.0, 0.5)
-    plants[1].pos[:] = (0.6, 0.0, 0.5)
+    plants[1].pos[:] = (1.0, 0.0, 0.5)
     plants[0].vel[:] = (2.0, 0.0, 0.0)
     plants[1].vel[:] = (-2.0, 0.0, 0.0)
     texts: list[str] = []

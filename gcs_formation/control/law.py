@@ -167,13 +167,18 @@ class FormationLaw:
             # vehicles came 0.14 m apart: the fault matrix's lat100 cell).
             u += g.k2 * vehicle_repulsion(x, alpha3=g.alpha3, d_safe=self.d_safe_m,
                                           corrected=s.repulsion_corrected, active=mask)
-        if s.obstacle_slide and g.k3 != 0 and len(self.obstacles):
+        # The slide turns the pull the surface blocks; uncapped (the paper's gains, k1 = 500,
+        # in the continuous reproduction) that pull is what the repulsion balances, and
+        # turned it gave 113 m/s^2: it acts under an acceleration cap only.
+        slide = (s.obstacle_slide and g.k3 != 0 and len(self.obstacles) > 0
+                 and accel_limit_mps2 is not None)
+        if slide:
             u += obstacle_slide(x, u, slots, self.obstacles, d_o=g.d_o)
         rep = np.zeros_like(u)
         if g.k3 != 0 and len(self.obstacles):
             rep += g.k3 * obstacle_repulsion(x, self.obstacles, alpha4=g.alpha4, d_o=g.d_o,
                                              gradient=s.obstacle_gradient)
-            if s.obstacle_slide:
+            if slide:
                 rep += obstacle_normal_damping(
                     x, v, self.obstacles, d_o=g.d_o, sal_p=g.alpha * g.gamma, sal_a=g.a,
                     sal_delta=g.delta, linear_per_s=g.k4 * g.alpha5, limit_mps2=accel_limit_mps2)

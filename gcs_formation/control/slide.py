@@ -23,7 +23,9 @@ the repulsion's range at the cap (measured, ArduPilot's 2.25 m/s² model cap on 
 ±2.2 m/s² every second for 10 s beside the first obstacle, the vehicle 0.6 m from its surface).
 ``obstacle_normal_damping`` is the law's own velocity term (k_v with the flight gains) on the
 velocity *into* the obstacle, faded in like the slide, to be served with the repulsion.
-Pure numpy, no state.
+The law applies both under an acceleration cap only (``FormationLaw.vehicles``): uncapped,
+the pull the surface blocks is whatever the repulsion balances (the paper's k1 = 500), and
+turned along the surface it is unbounded. Pure numpy, no state.
 """
 
 from __future__ import annotations
