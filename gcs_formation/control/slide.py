@@ -30,8 +30,6 @@ turned along the surface it is unbounded. Pure numpy, no state.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 
 from .forces import Obstacles
@@ -44,18 +42,17 @@ _EPS = 1e-9
 
 
 def _within_range(x: np.ndarray, obstacles: Obstacles, d_o: float
-                  ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Per obstacle within range of some vehicle: (mask of those vehicles, their weight
-    w = 1 − d/d_o, their outward unit normals), the two terms' common geometry."""
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every (vehicle, obstacle) pair within range, at once (a wall is a hundred spheres):
+    (the pairs' vehicle indices, their weights w = 1 − d/d_o, their outward unit normals),
+    the two terms' common geometry."""
     centers = np.asarray(obstacles.centers_m, dtype=float).reshape(-1, 3)
     radii = np.asarray(obstacles.radii_m, dtype=float).reshape(-1)
-    for c, r in zip(centers, radii, strict=True):
-        rel = x - c
-        dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-        w = np.clip(1.0 - (dist - r) / d_o, 0.0, 1.0)
-        near = (w > 0) & (dist > _EPS)
-        if near.any():
-            yield near, w[near], rel[near] / dist[near, None]
+    rel = x[:, None, :] - centers[None, :, :]
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel))
+    w = np.clip(1.0 - (dist - radii[None, :]) / d_o, 0.0, 1.0)
+    iv, io = np.nonzero((w > 0) & (dist > _EPS))
+    return iv, w[iv, io], rel[iv, io] / dist[iv, io, None]
 
 
 def obstacle_slide(x: np.ndarray, pull: np.ndarray, slots: np.ndarray, obstacles: Obstacles,
@@ -66,17 +63,19 @@ def obstacle_slide(x: np.ndarray, pull: np.ndarray, slots: np.ndarray, obstacles
     out = np.zeros_like(pull)
     if len(obstacles) == 0 or d_o <= 0:
         return out
-    for near, w, n in _within_range(x, obstacles, d_o):
-        blocked = np.maximum(0.0, -np.einsum("ij,ij->i", pull[near], n))
-        to_slot = slots[near] - x[near]
-        q = to_slot - np.einsum("ij,ij->i", to_slot, n)[:, None] * n
-        qn = np.sqrt(np.einsum("ij,ij->i", q, q))
-        side = np.cross(n, _UP)
-        q = np.where((qn > 1e-3)[:, None], q, side)
-        qn = np.sqrt(np.einsum("ij,ij->i", q, q))
-        ok = qn > _EPS
-        t = np.where(ok[:, None], q / np.where(ok, qn, 1.0)[:, None], 0.0)
-        out[near] += (w * blocked)[:, None] * t
+    iv, w, n = _within_range(x, obstacles, d_o)
+    if len(iv) == 0:
+        return out
+    blocked = np.maximum(0.0, -np.einsum("ij,ij->i", pull[iv], n))
+    to_slot = slots[iv] - x[iv]
+    q = to_slot - np.einsum("ij,ij->i", to_slot, n)[:, None] * n
+    qn = np.sqrt(np.einsum("ij,ij->i", q, q))
+    side = np.cross(n, _UP)
+    q = np.where((qn > 1e-3)[:, None], q, side)
+    qn = np.sqrt(np.einsum("ij,ij->i", q, q))
+    ok = qn > _EPS
+    t = np.where(ok[:, None], q / np.where(ok, qn, 1.0)[:, None], 0.0)
+    np.add.at(out, iv, (w * blocked)[:, None] * t)
     return out
 
 
@@ -91,10 +90,10 @@ def obstacle_normal_damping(x: np.ndarray, v: np.ndarray, obstacles: Obstacles, 
     out = np.zeros_like(v)
     if len(obstacles) == 0 or d_o <= 0:
         return out
-    for near, w, n in _within_range(x, obstacles, d_o):
-        speed_in = np.maximum(0.0, -np.einsum("ij,ij->i", v[near], n))
-        push = sal(speed_in, sal_p, sal_a, sal_delta) + linear_per_s * speed_in
-        out[near] += (w * push)[:, None] * n
+    iv, w, n = _within_range(x, obstacles, d_o)
+    speed_in = np.maximum(0.0, -np.einsum("ij,ij->i", v[iv], n))
+    push = sal(speed_in, sal_p, sal_a, sal_delta) + linear_per_s * speed_in
+    np.add.at(out, iv, (w * push)[:, None] * n)
     if limit_mps2 is not None:
         cap = np.broadcast_to(np.asarray(limit_mps2, dtype=float), (len(out),))
         norm = np.sqrt(np.einsum("ij,ij->i", out, out))
